@@ -1,0 +1,78 @@
+"""Run a frame-and-time protocol object on a clock and a transport.
+
+This is the "main loop" of an embedded node: frames received are fed to the
+object, the object's ``process`` is called when its next deadline comes, and
+whatever it returns is sent. There is exactly one pending timer per hosted
+object, re-armed after every call, so an idle node costs nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import can
+
+from fieldbus.clock import Clock, Timer
+from fieldbus.transport import FrameTransport
+
+
+class Processable(Protocol):
+    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]: ...
+
+    def process(self, now_s: float) -> list[can.Message]: ...
+
+    def next_deadline_s(self) -> float | None: ...
+
+
+class NodeHost:
+    def __init__(self, obj: Processable, clock: Clock, transport: FrameTransport) -> None:
+        self.obj = obj
+        self.clock = clock
+        self.transport = transport
+        self._timer: Timer | None = None
+        self._armed_for: float | None = None
+        self.running = False
+        transport.add_receiver(self._on_frame)
+
+    def start(self) -> None:
+        """Call once the clock can take timers (inside the loop for a WallClock)."""
+        self.running = True
+        self._tick()
+
+    def stop(self) -> None:
+        self.running = False
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def _send_all(self, frames: list[can.Message]) -> None:
+        for msg in frames:
+            self.transport.send(msg)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if not self.running:
+            return
+        self._send_all(self.obj.on_frame(msg, self.clock.now()))
+        self._rearm()
+
+    def _tick(self) -> None:
+        self._timer = None
+        self._armed_for = None
+        if not self.running:
+            return
+        self._send_all(self.obj.process(self.clock.now()))
+        self._rearm()
+
+    def _rearm(self) -> None:
+        if not self.running:
+            return
+        deadline = self.obj.next_deadline_s()
+        if deadline == self._armed_for and self._timer is not None:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+            self._armed_for = None
+        if deadline is not None:
+            self._armed_for = deadline
+            self._timer = self.clock.call_at(deadline, self._tick)

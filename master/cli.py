@@ -1,0 +1,24 @@
+"""``servonet``: one sub-command group per module, in the cantools spirit."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(
+    help="servonet: a fieldbus motion-system emulator and its digital twin.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+def _mount() -> None:
+    # Each module owns its sub-commands; the root only mounts them.
+    from master.demo import demo
+
+    app.command("demo")(demo)
+
+
+_mount()
+
+if __name__ == "__main__":
+    app()
