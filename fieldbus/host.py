@@ -49,6 +49,11 @@ class NodeHost:
         for msg in frames:
             self.transport.send(msg)
 
+    def emit(self, frames: list[can.Message]) -> None:
+        """Send frames the object produced outside on_frame/process (boot-up, an application call)."""
+        self._send_all(frames)
+        self._rearm()
+
     def _on_frame(self, msg: can.Message) -> None:
         if not self.running:
             return

@@ -11,6 +11,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def main() -> None:
+    """servonet: a fieldbus motion-system emulator and its digital twin."""
+
+
 def _mount() -> None:
     # Each module owns its sub-commands; the root only mounts them.
     from master.demo import demo

@@ -1,0 +1,259 @@
+"""A CANopen device: one object dictionary and the CiA 301 services around it.
+
+This is the communication half of a node's "firmware main loop". It routes each
+received frame to the service that owns its COB-ID, but only when the NMT state
+allows that service (CiA 301, 7.3.2.2), turns service events into the reactions
+the standard defines (an RPDO of the wrong length raises EMCY 0x8210, a heartbeat
+consumer timeout raises EMCY 0x8130, an NMT reset restores the OD and boots
+again), and hands the rest of the events to the application (a device profile,
+such as the CiA 402 drive) through ``app_events``.
+
+The application hooks into SYNC with :meth:`CanopenDevice.add_sync_hook`: the
+hook runs when a valid SYNC is received, before the synchronous TPDOs are
+packed, so a drive can bring its actual values up to the SYNC instant first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import can
+
+from fieldbus.cia301.cobid import COB_ID_NMT, FunctionCode, check_node_id
+from fieldbus.cia301.emcy import (
+    EmcyCode,
+    EmcyConsumer,
+    EmcyProducer,
+    ErrorRegister,
+    add_emcy_objects,
+)
+from fieldbus.cia301.heartbeat import (
+    HeartbeatConsumer,
+    HeartbeatProducer,
+    HeartbeatTimeout,
+    add_heartbeat_objects,
+)
+from fieldbus.cia301.nmt import (
+    CommObject,
+    NmtResetRequested,
+    NmtSlave,
+    NmtState,
+    NmtStateChanged,
+    ResetKind,
+)
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.pdo import PdoService, RpdoLengthError, RpdoTimeout, add_pdo_objects
+from fieldbus.cia301.sdo_server import SdoServer, add_sdo_server_objects
+from fieldbus.cia301.service import Event
+from fieldbus.cia301.sync import SyncConsumer, SyncLengthError, SyncReceived, add_sync_objects
+
+SyncHook = Callable[[int | None, float], None]
+
+DEVICE_TYPE = 0x1000
+MANUFACTURER_DEVICE_NAME = 0x1008
+MANUFACTURER_HARDWARE_VERSION = 0x1009
+MANUFACTURER_SOFTWARE_VERSION = 0x100A
+IDENTITY = 0x1018
+
+SERVONET_VENDOR_ID = 0x00000000  # unassigned: we are an emulator, not a CiA member product
+
+
+def add_communication_profile(
+    od: ObjectDictionary,
+    node_id: int,
+    *,
+    device_type: int = 0,
+    device_name: str = "servonet device",
+    product_code: int = 0,
+    n_rpdo: int = 4,
+    n_tpdo: int = 4,
+    heartbeat_consumers: int = 4,
+) -> None:
+    """The CiA 301 communication objects (0x1000..0x1FFF) every servonet device carries."""
+    od.set_node_id(check_node_id(node_id))
+    od.add_variable(DEVICE_TYPE, "Device type", DataType.UNSIGNED32, access=AccessType.RO,
+                    default=device_type)
+    add_emcy_objects(od)
+    od.add_variable(MANUFACTURER_DEVICE_NAME, "Manufacturer device name", DataType.VISIBLE_STRING,
+                    access=AccessType.CONST, default=device_name)
+    od.add_variable(MANUFACTURER_HARDWARE_VERSION, "Manufacturer hardware version",
+                    DataType.VISIBLE_STRING, access=AccessType.CONST, default="emulated")
+    od.add_variable(MANUFACTURER_SOFTWARE_VERSION, "Manufacturer software version",
+                    DataType.VISIBLE_STRING, access=AccessType.CONST, default="servonet 0.1")
+    add_sync_objects(od)
+    add_heartbeat_objects(od, consumer_entries=heartbeat_consumers)
+    od.add_record(IDENTITY, "Identity object")
+    for sub, name, value in (
+        (0, "Highest sub-index supported", 4),
+        (1, "Vendor-ID", SERVONET_VENDOR_ID),
+        (2, "Product code", product_code),
+        (3, "Revision number", 0x00010000),
+        (4, "Serial number", node_id),
+    ):
+        dt = DataType.UNSIGNED8 if sub == 0 else DataType.UNSIGNED32
+        od.add_sub(IDENTITY, sub, name, dt, access=AccessType.RO, default=value)
+    add_sdo_server_objects(od, node_id)
+    add_pdo_objects(od, node_id, n_rpdo=n_rpdo, n_tpdo=n_tpdo)
+
+
+class CanopenDevice:
+    """The CiA 301 services of one node, fed frames and time, returning frames."""
+
+    def __init__(self, od: ObjectDictionary, node_id: int, *, sdo_timeout_s: float = 1.0,
+                 sync_loss_periods: float | None = None) -> None:
+        self.od = od
+        self.node_id = check_node_id(node_id)
+        if od.node_id != node_id:
+            od.set_node_id(node_id)
+        self.nmt = NmtSlave(node_id)
+        state = self._state
+        self.sdo = SdoServer(od, node_id, timeout_s=sdo_timeout_s)
+        self.pdo = PdoService(od, node_id)
+        self.sync = SyncConsumer(od, loss_periods=sync_loss_periods, state_source=state)
+        self.emcy = EmcyProducer(od, node_id, state_source=state)
+        self.emcy_consumer = EmcyConsumer()
+        self.heartbeat = HeartbeatProducer(od, node_id, state)
+        self.heartbeat_consumer = HeartbeatConsumer(od)
+        #: Events for the application: NMT changes, SYNC, heartbeat timeouts, EMCY from others.
+        self.app_events: list[Event] = []
+        self._sync_hooks: list[SyncHook] = []
+        self._reset_hooks: list[Callable[[ResetKind], None]] = []
+        self._booted = False
+        self.now_s = 0.0
+
+    # --- application side ---------------------------------------------------
+    def _state(self) -> NmtState:
+        return self.nmt.state
+
+    @property
+    def state(self) -> NmtState:
+        return self.nmt.state
+
+    def add_sync_hook(self, hook: SyncHook) -> None:
+        self._sync_hooks.append(hook)
+
+    def add_reset_hook(self, hook: Callable[[ResetKind], None]) -> None:
+        """Called after an NMT reset restored the OD, before the boot-up is sent."""
+        self._reset_hooks.append(hook)
+
+    def raise_error(self, code: int, register: int = ErrorRegister.GENERIC,
+                    manufacturer: bytes = b"") -> list[can.Message]:
+        return self.emcy.raise_error(code, register, manufacturer, now_s=self.now_s)
+
+    def drain_app_events(self) -> list[Event]:
+        out, self.app_events = self.app_events, []
+        return out
+
+    # --- the main loop ------------------------------------------------------
+    def boot(self, now_s: float) -> list[can.Message]:
+        """Power-on: initialisation done, send the boot-up message (CiA 301, 7.3.2.1)."""
+        self.now_s = now_s
+        self._booted = True
+        out = self.nmt.boot(now_s)
+        self.heartbeat.start(now_s)
+        out += self._handle_events(now_s)
+        return out
+
+    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+        self.now_s = now_s
+        if msg.is_error_frame or msg.is_extended_id or not self._booted:
+            return []
+        cob = msg.arbitration_id
+        nmt = self.nmt
+        out: list[can.Message] = []
+        if cob == COB_ID_NMT:
+            out += nmt.on_frame(msg, now_s)
+        elif cob in self.pdo.rpdo_cob_ids() or (msg.is_remote_frame and cob in self.pdo.tpdo_cob_ids()):
+            if nmt.allows(CommObject.PDO):
+                out += self.pdo.on_frame(msg, now_s)
+        elif cob == self.sdo.cob_id_rx:
+            if nmt.allows(CommObject.SDO):
+                out += self.sdo.on_frame(msg, now_s)
+        elif FunctionCode.NMT_ERROR_CONTROL < cob <= FunctionCode.NMT_ERROR_CONTROL + 0x7F:
+            if nmt.allows(CommObject.ERROR_CONTROL):
+                out += self.heartbeat_consumer.on_frame(msg, now_s)
+        else:
+            out += self.sync.on_frame(msg, now_s)
+            if FunctionCode.EMCY < cob <= FunctionCode.EMCY + 0x7F and cob != self.node_id + 0x80:
+                out += self.emcy_consumer.on_frame(msg, now_s)
+        out += self._handle_events(now_s)
+        return out
+
+    def process(self, now_s: float) -> list[can.Message]:
+        self.now_s = now_s
+        if not self._booted:
+            return []
+        out = self.nmt.process(now_s)
+        out += self._handle_events(now_s)
+        out += self.sdo.process(now_s)
+        out += self.heartbeat.process(now_s)
+        out += self.heartbeat_consumer.process(now_s)
+        out += self.sync.process(now_s)
+        if self.nmt.allows(CommObject.PDO):
+            out += self.pdo.process(now_s)
+        out += self._handle_events(now_s)
+        out += self.emcy.process(now_s)
+        return out
+
+    def next_deadline_s(self) -> float | None:
+        if not self._booted:
+            return None
+        services = [self.nmt, self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy]
+        if self.nmt.allows(CommObject.PDO):
+            services.append(self.pdo)
+        deadlines = [d for s in services if (d := s.next_deadline_s()) is not None]
+        return min(deadlines) if deadlines else None
+
+    # --- reactions ------------------------------------------------------------
+    def _handle_events(self, now_s: float) -> list[can.Message]:
+        out: list[can.Message] = []
+        for ev in self.nmt.drain_events():
+            if isinstance(ev, NmtResetRequested):
+                out += self._reset(ev.kind, now_s)
+            elif isinstance(ev, NmtStateChanged):
+                if NmtState.OPERATIONAL in (ev.old, ev.new):
+                    # CiA 301: PDO timers (event timer, RPDO deadline) start on entering operational.
+                    self.pdo.reset(now_s)
+                self.app_events.append(ev)
+        for ev in self.sync.drain_events():
+            if isinstance(ev, SyncReceived):
+                for hook in self._sync_hooks:
+                    hook(ev.counter, now_s)
+                if self.nmt.allows(CommObject.PDO):
+                    out += self.pdo.on_sync(ev.counter, now_s)
+                self.app_events.append(ev)
+            elif isinstance(ev, SyncLengthError):
+                out += self.emcy.raise_error(EmcyCode.UNEXPECTED_SYNC_LENGTH, ErrorRegister.COMMUNICATION,
+                                             now_s=now_s)
+            else:
+                self.app_events.append(ev)
+        for ev in self.pdo.drain_events():
+            if isinstance(ev, RpdoLengthError):
+                out += self.emcy.raise_error(ev.emcy_code, ErrorRegister.COMMUNICATION,
+                                             bytes((ev.pdo,)), now_s=now_s)
+            elif isinstance(ev, RpdoTimeout):
+                out += self.emcy.raise_error(EmcyCode.RPDO_TIMEOUT, ErrorRegister.COMMUNICATION,
+                                             bytes((ev.pdo,)), now_s=now_s)
+                self.app_events.append(ev)
+            else:
+                self.app_events.append(ev)
+        for ev in self.heartbeat_consumer.drain_events():
+            if isinstance(ev, HeartbeatTimeout):
+                out += self.emcy.raise_error(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION,
+                                             bytes((ev.node_id,)), now_s=now_s)
+            self.app_events.append(ev)
+        self.app_events.extend(self.emcy_consumer.drain_events())
+        self.sdo.drain_events()
+        return out
+
+    def _reset(self, kind: ResetKind, now_s: float) -> list[can.Message]:
+        if kind is ResetKind.NODE:
+            self.od.reset_application()
+        self.od.reset_communication()
+        self.emcy.reset(now_s)  # nothing is sent: the node is initialising
+        self.pdo.reset(now_s)
+        for hook in self._reset_hooks:
+            hook(kind)
+        out = self.nmt.boot(now_s)
+        self.heartbeat.start(now_s)
+        return out

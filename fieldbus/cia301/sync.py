@@ -1,0 +1,286 @@
+"""The SYNC object (CiA 301, 7.2.5; objects 0x1005, 0x1006, 0x1019).
+
+0x1005 COB-ID SYNC: bits 0..10 (or 0..28 with bit 29) the identifier, bit 30
+set when this device is the SYNC producer. 0x1006 is the communication cycle
+period in microseconds (0 = not used). 0x1019 is the synchronous counter
+overflow value: 0 means the SYNC carries no data; 2..240 means it carries a
+counter byte that runs 1..overflow.
+
+Producer and consumer read these from the OD; a write takes effect at the
+next call (for the producer, the cycle restarts at the write, since a
+``next_deadline_s`` of "now" makes a host call ``process`` at once).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+
+from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
+from fieldbus.cia301.cobid import COB_ID_EXTENDED, COB_ID_NO_RTR, COB_ID_SYNC
+from fieldbus.cia301.nmt import CommObject, NmtState, service_allowed
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
+from fieldbus.cia301.service import Event, Service
+from fieldbus.clock import NS_PER_S, s_to_ns
+
+COB_ID_SYNC_MESSAGE = 0x1005
+COMMUNICATION_CYCLE_PERIOD = 0x1006
+SYNC_COUNTER_OVERFLOW = 0x1019
+
+#: 0x1005 bit 30: this device generates the SYNC.
+SYNC_PRODUCER_BIT = COB_ID_NO_RTR
+SYNC_COUNTER_MIN = 2
+SYNC_COUNTER_MAX = 240
+_NS_PER_US = 1_000
+
+
+def _id_of(cob_value: int) -> tuple[int, bool]:
+    """(CAN identifier, is extended) of a 0x1005 value."""
+    if cob_value & COB_ID_EXTENDED:
+        return cob_value & 0x1FFFFFFF, True
+    return cob_value & 0x7FF, False
+
+
+def _check_cob_id(var: Variable, value: int) -> None:
+    # CiA 301 7.5.2.5: the identifier may not change while this device produces SYNC.
+    old, new = int(var.get()), int(value)
+    if old & SYNC_PRODUCER_BIT and new & SYNC_PRODUCER_BIT and _id_of(old) != _id_of(new):
+        raise SdoAbortError(SdoAbortCode.INVALID_VALUE,
+                            "0x1005 identifier cannot change while this node produces SYNC")
+
+
+def add_sync_objects(od: ObjectDictionary) -> None:
+    """Add 0x1005 COB-ID SYNC, 0x1006 Communication cycle period and 0x1019 Synchronous counter overflow value."""
+    cob = od.add_variable(
+        COB_ID_SYNC_MESSAGE, "COB-ID SYNC message", DataType.UNSIGNED32,
+        access=AccessType.RW, default=COB_ID_SYNC,
+        description="Bit 30: this device generates SYNC; bits 0..10: CAN-ID (CiA 301, 7.5.2.5).",
+    )
+    cob.write_hooks.append(_check_cob_id)
+    od.add_variable(
+        COMMUNICATION_CYCLE_PERIOD, "Communication cycle period", DataType.UNSIGNED32,
+        access=AccessType.RW, default=0, unit="us",
+        description="SYNC interval in microseconds; 0 = not used (CiA 301, 7.5.2.6).",
+    )
+    overflow = od.add_variable(
+        SYNC_COUNTER_OVERFLOW, "Synchronous counter overflow value", DataType.UNSIGNED8,
+        access=AccessType.RW, default=0,
+        description="0: SYNC without counter; 2..240: counter runs 1..value (CiA 301, 7.5.2.21).",
+    )
+
+    def check_overflow(var: Variable, value: int) -> None:
+        value = int(value)
+        if value == 1 or value > SYNC_COUNTER_MAX:
+            raise SdoAbortError(SdoAbortCode.INVALID_VALUE,
+                                f"0x1019 must be 0 or {SYNC_COUNTER_MIN}..{SYNC_COUNTER_MAX}, got {value}")
+        if int(od.get(COMMUNICATION_CYCLE_PERIOD)) != 0:
+            raise SdoAbortError(SdoAbortCode.CANNOT_TRANSFER_DEVICE_STATE,
+                                "0x1019 can only be changed while 0x1006 is 0")
+
+    overflow.write_hooks.append(check_overflow)
+
+
+def _overflow(od: ObjectDictionary) -> int:
+    # 0x1019 is optional in CiA 301: without it the SYNC has no counter.
+    return int(od.get(SYNC_COUNTER_OVERFLOW)) if SYNC_COUNTER_OVERFLOW in od else 0
+
+
+@dataclass(frozen=True)
+class SyncSent(Event):
+    """This device sent a SYNC (its own PDOs act on it as on a received one)."""
+
+    counter: int | None
+    now_s: float
+
+
+@dataclass(frozen=True)
+class SyncReceived(Event):
+    counter: int | None
+    now_s: float
+
+
+@dataclass(frozen=True)
+class SyncLengthError(Event):
+    """A SYNC whose length does not match 0x1019 (the device raises EMCY 0x8240)."""
+
+    expected_length: int
+    length: int
+    now_s: float
+
+
+@dataclass(frozen=True)
+class SyncLost(Event):
+    """No SYNC within the configured number of cycle periods."""
+
+    now_s: float
+
+
+class SyncProducer(Service):
+    """Sends SYNC on 0x1005's identifier every 0x1006 us while 0x1005 bit 30 is set.
+
+    SYNC ``k`` (k = 1, 2, ...) is due at ``start + k * period``, in integer ns,
+    so the cycle does not drift. A late ``process`` sends one SYNC and keeps the
+    grid. With 0x1019 > 1 each SYNC carries a counter 1..overflow.
+
+    Without an ``od`` (a master with no dictionary of its own) the producer
+    keeps a private one, set from ``period_s``, ``cob_id`` and ``overflow``.
+    ``state_source``, if given, holds SYNC back outside pre-operational and
+    operational (CiA 301, 7.3.2.2). With ``report_sent`` each SYNC sent is also
+    an event :class:`SyncSent` (off by default: at 1 kHz an owner that never
+    drains would pile them up).
+    """
+
+    def __init__(self, od: ObjectDictionary | None = None, *, period_s: float | None = None,
+                 cob_id: int = COB_ID_SYNC, overflow: int = 0,
+                 state_source: Callable[[], NmtState] | None = None,
+                 report_sent: bool = False) -> None:
+        super().__init__()
+        self.report_sent = report_sent
+        if od is None:
+            if period_s is None:
+                raise ValueError("a SyncProducer without an object dictionary needs period_s")
+            period_us = round(period_s * 1e6)
+            if period_us <= 0 or period_us > 0xFFFFFFFF:
+                raise ValueError(f"SYNC period_s={period_s} must be 1 us .. 4294 s")
+            if overflow == 1 or not 0 <= overflow <= SYNC_COUNTER_MAX:
+                raise ValueError(f"SYNC overflow={overflow} must be 0 or 2..240")
+            od = ObjectDictionary()
+            add_sync_objects(od)
+            od.set(SYNC_COUNTER_OVERFLOW, 0, overflow)
+            od.set(COB_ID_SYNC_MESSAGE, 0, cob_id | SYNC_PRODUCER_BIT)
+            od.set(COMMUNICATION_CYCLE_PERIOD, 0, period_us)
+        elif period_s is not None:
+            raise ValueError("give the SYNC period in 0x1006 of the od, or period_s without an od")
+        self.od = od
+        self.state_source = state_source
+        for index in (COB_ID_SYNC_MESSAGE, COMMUNICATION_CYCLE_PERIOD, SYNC_COUNTER_OVERFLOW):
+            if index in od:
+                od.find(index).change_hooks.append(self._on_config_written)
+        self._restart = True
+        self._config: tuple[int, int, int] = (0, 0, 0)
+        self._start_ns = 0
+        self._k = 0
+        self._counter = 0
+        self._last_now_s: float | None = None
+
+    def _read_config(self) -> tuple[int, int, int]:
+        return int(self.od.get(COB_ID_SYNC_MESSAGE)), int(self.od.get(COMMUNICATION_CYCLE_PERIOD)), _overflow(self.od)
+
+    def _on_config_written(self, var: Variable) -> None:
+        self._restart = True
+
+    @property
+    def active(self) -> bool:
+        cob, period_us, _ = self._config
+        return bool(cob & SYNC_PRODUCER_BIT) and period_us > 0
+
+    @property
+    def period_s(self) -> float:
+        return int(self.od.get(COMMUNICATION_CYCLE_PERIOD)) / 1e6
+
+    def start(self, now_s: float) -> None:
+        """Restart the cycle at ``now_s``; the counter starts again at 1."""
+        self._last_now_s = now_s
+        self._config = self._read_config()
+        self._restart = False
+        self._start_ns = s_to_ns(now_s)
+        self._k = 1
+        self._counter = 0
+
+    def _due_ns(self) -> int:
+        return self._start_ns + self._k * self._config[1] * _NS_PER_US
+
+    def process(self, now_s: float) -> list[can.Message]:
+        self._last_now_s = now_s
+        if self._restart or self._read_config() != self._config:
+            self.start(now_s)
+            return []
+        if not self.active:
+            return []
+        now_ns = s_to_ns(now_s)
+        due = self._due_ns()
+        if now_ns < due:
+            return []
+        period_ns = self._config[1] * _NS_PER_US
+        self._k += (now_ns - due) // period_ns + 1
+        if self.state_source is not None and not service_allowed(self.state_source(), CommObject.SYNC):
+            return []
+        cob, _, overflow = self._config
+        counter: int | None = None
+        data = b""
+        if overflow >= SYNC_COUNTER_MIN:
+            self._counter = self._counter % overflow + 1
+            counter = self._counter
+            data = bytes((counter,))
+        ident, extended = _id_of(cob)
+        if self.report_sent:
+            self.events.append(SyncSent(counter, now_s))
+        return [can.Message(arbitration_id=ident, data=data, is_extended_id=extended, dlc=len(data))]
+
+    def next_deadline_s(self) -> float | None:
+        if self._restart:
+            return self._last_now_s
+        if not self.active:
+            return None
+        return self._due_ns() / NS_PER_S
+
+
+class SyncConsumer(Service):
+    """Receives SYNC on 0x1005's identifier.
+
+    A SYNC's length must match 0x1019: one counter byte when it is 2..240,
+    none when it is 0 (CiA 301, 7.2.5.3.2). A mismatch is reported as
+    :class:`SyncLengthError` and the SYNC is not acted on.
+
+    With ``loss_periods`` = k, no valid SYNC for k x 0x1006 after the last one
+    gives one :class:`SyncLost` (until SYNC returns). Watching starts with the
+    first SYNC; it is off while 0x1006 is 0.
+    """
+
+    def __init__(self, od: ObjectDictionary, *, loss_periods: float | None = None,
+                 state_source: Callable[[], NmtState] | None = None) -> None:
+        super().__init__()
+        if loss_periods is not None and loss_periods <= 0:
+            raise ValueError(f"SYNC loss_periods={loss_periods} must be > 0")
+        self.od = od
+        self.loss_periods = loss_periods
+        self.state_source = state_source
+        self._last_sync_ns: int | None = None
+        self._lost = False
+
+    def _loss_deadline_ns(self) -> int | None:
+        if self.loss_periods is None or self._last_sync_ns is None or self._lost:
+            return None
+        period_us = int(self.od.get(COMMUNICATION_CYCLE_PERIOD))
+        if period_us == 0:
+            return None
+        return self._last_sync_ns + round(self.loss_periods * period_us * _NS_PER_US)
+
+    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+        ident, extended = _id_of(int(self.od.get(COB_ID_SYNC_MESSAGE)))
+        if msg.arbitration_id != ident or bool(msg.is_extended_id) != extended or msg.is_remote_frame:
+            return []
+        if self.state_source is not None and not service_allowed(self.state_source(), CommObject.SYNC):
+            return []
+        expected = 1 if _overflow(self.od) >= SYNC_COUNTER_MIN else 0
+        length = len(msg.data)
+        if length != expected:
+            self.events.append(SyncLengthError(expected, length, now_s))
+            return []
+        self._last_sync_ns = s_to_ns(now_s)
+        self._lost = False
+        self.events.append(SyncReceived(msg.data[0] if expected else None, now_s))
+        return []
+
+    def process(self, now_s: float) -> list[can.Message]:
+        deadline = self._loss_deadline_ns()
+        if deadline is not None and s_to_ns(now_s) >= deadline:
+            self._lost = True
+            self.events.append(SyncLost(now_s))
+        return []
+
+    def next_deadline_s(self) -> float | None:
+        deadline = self._loss_deadline_ns()
+        return None if deadline is None else deadline / NS_PER_S

@@ -1,0 +1,143 @@
+"""``servonet demo``: a scripted session on the emulated bus, printed as a candump trace.
+
+Runs on simulated time: the master resets the network, waits for the boot-ups,
+reads the devices' identity over SDO (expedited and segmented), re-maps a TPDO
+and an RPDO by the CiA 301 procedure, starts the nodes, and runs a few SYNC
+cycles in which each node answers the master's RPDO with its TPDO.
+"""
+
+from __future__ import annotations
+
+import io
+import sys
+from pathlib import Path
+from typing import Annotated, TextIO
+
+import typer
+
+from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
+from fieldbus.cia301.device import CanopenDevice, add_communication_profile
+from fieldbus.cia301.nmt import NmtCommand
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.service import frame
+from fieldbus.cia301.sync import SyncProducer
+from fieldbus.clock import SimClock
+from fieldbus.host import NodeHost
+from fieldbus.trace import CandumpTrace, Trace
+from master.network import MasterNetwork
+
+NODE_IDS = (1, 2, 3)
+SAMPLE_COUNTER = 0x2100
+ECHO = 0x2101
+CYCLE_S = 0.001
+
+
+def demo_device(node_id: int) -> CanopenDevice:
+    od = ObjectDictionary(node_id)
+    add_communication_profile(od, node_id, device_name=f"servonet demo node {node_id}")
+    od.add_variable(SAMPLE_COUNTER, "Sample counter", DataType.UNSIGNED16, access=AccessType.RWR,
+                    pdo_mappable=True)
+    od.add_variable(ECHO, "Echo", DataType.INTEGER32, access=AccessType.RWW, pdo_mappable=True)
+    device = CanopenDevice(od, node_id)
+    counter = od.find(SAMPLE_COUNTER)
+
+    def on_sync(_counter: int | None, _now_s: float) -> None:
+        counter.value = (int(counter.value) + 1) & 0xFFFF
+
+    device.add_sync_hook(on_sync)
+    return device
+
+
+async def scripted_session(clock: SimClock, net: SimCanNetwork, cycles: int) -> dict[str, object]:
+    master = MasterNetwork(net.attach("master"), clock)
+    hosts = []
+    for node_id in NODE_IDS:
+        host = NodeHost(demo_device(node_id), clock, net.attach(f"node{node_id}"))
+        host.start()
+        hosts.append(host)
+        host.emit(host.obj.boot(clock.now()))  # type: ignore[attr-defined]
+
+    await master.reset_and_wait_boot(NODE_IDS)
+    names = {}
+    for node_id in NODE_IDS:
+        names[node_id] = (await master.sdo(node_id).upload(0x1008, 0)).decode("latin-1")
+        await master.read_u32(node_id, 0x1000)
+        await master.read_u32(node_id, 0x1018, 1)
+        await master.configure_pdo(node_id, "tpdo", 1, [(SAMPLE_COUNTER, 0, 16), (ECHO, 0, 32)])
+        await master.configure_pdo(node_id, "rpdo", 1, [(ECHO, 0, 32)])
+    echoes: dict[int, list[int]] = {n: [] for n in NODE_IDS}
+    for node_id in NODE_IDS:
+        master.listen(0x180 + node_id,
+                      lambda msg, n=node_id: echoes[n].append(int.from_bytes(msg.data[2:6], "little", signed=True)))
+    master.command(NmtCommand.START)
+    sync = SyncProducer(period_s=CYCLE_S)
+    sync_host = NodeHost(sync, clock, net.attach("sync"))
+    sync_host.start()
+    for k in range(cycles):
+        for node_id in NODE_IDS:
+            master.send(frame(0x200 + node_id, (1000 * node_id + k).to_bytes(4, "little", signed=True)))
+        await clock.sleep(CYCLE_S)
+    sync_host.stop()
+    master.command(NmtCommand.STOP)
+    await clock.sleep(CYCLE_S)
+    for host in hosts:
+        host.stop()
+    return {"names": names, "echoes": echoes, "bus_load": net.bus_load()}
+
+
+def run_demo(cycles: int, traces: list[Trace]) -> dict[str, object]:
+    clock = SimClock()
+    net = SimCanNetwork(clock, bitrate=1_000_000)
+
+    def monitor(ev: BusEvent) -> None:
+        if ev.kind in (BusEventKind.FRAME, BusEventKind.ERROR_FRAME) and ev.message is not None:
+            for trace in traces:
+                trace.record(ev.message, ev.t_s)
+
+    net.add_monitor(monitor)
+
+    async def main() -> dict[str, object]:
+        return await scripted_session(clock, net, cycles)
+
+    try:
+        return clock.run(main())
+    finally:
+        for trace in traces:
+            trace.close()
+
+
+class _Unclosable(io.TextIOBase):
+    """stdout for a trace writer: python-can's writers close their file when they stop."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        return self._stream.write(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def close(self) -> None:
+        self.flush()
+
+
+def demo(
+    trace: Annotated[Path | None, typer.Option(help="Also write the session as a candump .log file.")] = None,
+    cycles: Annotated[int, typer.Option(min=1, help="SYNC cycles to run.")] = 5,
+    quiet: Annotated[bool, typer.Option(help="Do not print the trace.")] = False,
+) -> None:
+    """Run the scripted demo session on simulated time and print it as a candump trace."""
+    traces: list[Trace] = []
+    if not quiet:
+        traces.append(CandumpTrace(_Unclosable(sys.stdout), channel="can0", flush_every=1))
+    if trace is not None:
+        traces.append(CandumpTrace(trace, channel="can0"))
+    result = run_demo(cycles, traces)
+    names = result["names"]
+    assert isinstance(names, dict)
+    typer.echo(f"# booted {len(names)} nodes: " + ", ".join(f"{n}={v!r}" for n, v in names.items()),
+               err=quiet)
+    typer.echo(f"# bus load {100 * float(result['bus_load']):.1f} %", err=quiet)
+
+
