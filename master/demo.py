@@ -17,8 +17,10 @@ import typer
 
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
+from fieldbus.cia301.emcy import EmcyReceived
 from fieldbus.cia301.nmt import NmtCommand
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.cia301.service import frame
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import SimClock
@@ -65,6 +67,12 @@ async def scripted_session(clock: SimClock, net: SimCanNetwork, cycles: int) -> 
         await master.read_u32(node_id, 0x1018, 1)
         await master.configure_pdo(node_id, "tpdo", 1, [(SAMPLE_COUNTER, 0, 16), (ECHO, 0, 32)])
         await master.configure_pdo(node_id, "rpdo", 1, [(ECHO, 0, 32)])
+    # Bad input gets the standard's answer: an SDO abort for a missing object (0x06020000) ...
+    aborts: list[int] = []
+    try:
+        await master.sdo(NODE_IDS[0]).upload(0x2FFF, 0)
+    except SdoClientError as err:
+        aborts.append(err.code)
     echoes: dict[int, list[int]] = {n: [] for n in NODE_IDS}
     for node_id in NODE_IDS:
         master.listen(0x180 + node_id,
@@ -73,6 +81,8 @@ async def scripted_session(clock: SimClock, net: SimCanNetwork, cycles: int) -> 
     sync = SyncProducer(period_s=CYCLE_S)
     sync_host = NodeHost(sync, clock, net.attach("sync"))
     sync_host.start()
+    # ... and EMCY 0x8210 for an RPDO shorter than its mapping.
+    master.send(frame(0x200 + NODE_IDS[-1], b"\x01\x02"))
     for k in range(cycles):
         for node_id in NODE_IDS:
             master.send(frame(0x200 + node_id, (1000 * node_id + k).to_bytes(4, "little", signed=True)))
@@ -82,7 +92,8 @@ async def scripted_session(clock: SimClock, net: SimCanNetwork, cycles: int) -> 
     await clock.sleep(CYCLE_S)
     for host in hosts:
         host.stop()
-    return {"names": names, "echoes": echoes, "bus_load": net.bus_load()}
+    emcy = [(e.node_id, e.code) for e in master.events if isinstance(e, EmcyReceived)]
+    return {"names": names, "echoes": echoes, "aborts": aborts, "emcy": emcy, "bus_load": net.bus_load()}
 
 
 def run_demo(cycles: int, traces: list[Trace]) -> dict[str, object]:
@@ -138,6 +149,8 @@ def demo(
     assert isinstance(names, dict)
     typer.echo(f"# booted {len(names)} nodes: " + ", ".join(f"{n}={v!r}" for n, v in names.items()),
                err=quiet)
+    typer.echo(f"# SDO aborts {[f'0x{c:08X}' for c in result['aborts']]}; "  # type: ignore[attr-defined]
+               f"EMCY {[(n, f'0x{c:04X}') for n, c in result['emcy']]}", err=quiet)  # type: ignore[attr-defined]
     typer.echo(f"# bus load {100 * float(result['bus_load']):.1f} %", err=quiet)
 
 

@@ -16,7 +16,7 @@ import math
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 from typing import Any
 
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
@@ -95,7 +95,7 @@ _INT_RANGE: dict[DataType, tuple[int, int]] = {
 }
 
 
-class AccessType(str, Enum):
+class AccessType(StrEnum):
     """Access types as CiA 306 spells them in an EDS."""
 
     RO = "ro"

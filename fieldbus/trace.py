@@ -1,0 +1,353 @@
+"""Bus traces: candump logs (through python-can's writer) and SocketCAN pcap files.
+
+Both kinds stamp frames with absolute times taken from our :class:`Clock`:
+``timestamp = epoch_offset_s + clock time``. Under a :class:`SimClock` the
+trace of a run is therefore the same file, byte for byte, every time; under a
+wall clock the daemon passes the Unix time at which its clock started.
+
+Injected faults are marked by CAN error frames. Neither reader of candump logs
+accepts a comment line: python-can's ``CanutilsLogReader`` fails to split it,
+and can-utils' ``log2long`` stops at the first line that is not
+``(time) channel frame`` (it stops at a blank line too). An error frame is
+part of the format (``20000080#...``, the CAN_ERR_FLAG) and both read it.
+
+Writes are guarded by a lock: a python-can ``Notifier`` calls a listener from
+its own thread while the daemon may record frames from the asyncio loop.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, BinaryIO, TextIO
+
+import can
+
+from fieldbus.clock import Clock
+
+# SocketCAN can_id flags (linux/can.h).
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_SFF_MASK = 0x000007FF
+#: Error class "bus error" (linux/can/error.h); python-can's candump writer uses it for every error frame.
+CAN_ERR_BUSERROR = 0x00000080
+CAN_ERR_DLC = 8
+
+# CAN FD flags in the third header byte (linux/can.h).
+CANFD_BRS = 0x01
+CANFD_ESI = 0x02
+CANFD_FDF = 0x04
+
+#: tcpdump.org link-layer header types: LINKTYPE_CAN_SOCKETCAN.
+LINKTYPE_CAN_SOCKETCAN = 227
+PCAP_MAGIC_US = 0xA1B2C3D4
+CAN_MTU = 16
+CANFD_MTU = 72
+
+
+def fault_marker(data: bytes = bytes(CAN_ERR_DLC), *, error_class: int = CAN_ERR_BUSERROR) -> can.Message:
+    """An error frame that marks an injected fault in a trace.
+
+    ``data`` follows linux/can/error.h (data[1] controller state, data[2] protocol
+    violation type, ...). The candump writer always writes the bus-error class.
+    """
+    if len(data) > CAN_ERR_DLC:
+        raise ValueError(f"an error frame carries at most {CAN_ERR_DLC} data bytes, not {len(data)}")
+    return can.Message(
+        arbitration_id=error_class & CAN_EFF_MASK,
+        is_error_frame=True,
+        is_extended_id=True,
+        data=bytes(data).ljust(CAN_ERR_DLC, b"\x00"),
+    )
+
+
+class Trace(ABC):
+    """A frame sink with absolute timestamps from a clock, and bounded buffering.
+
+    ``record(msg, t_s)`` takes ``t_s`` in clock time (the ``now_s`` our services
+    see); without it the clock is read, and without a clock the message's own
+    timestamp is used as it is (a real bus on a python-can Notifier).
+
+    The file is flushed every ``flush_every`` frames, when ``flush_interval_s``
+    of trace time has passed since the last flush, and on :meth:`flush` and
+    :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        *,
+        clock: Clock | None = None,
+        epoch_offset_s: float = 0.0,
+        flush_every: int | None = 100,
+        flush_interval_s: float | None = None,
+    ) -> None:
+        if flush_every is not None and flush_every < 1:
+            raise ValueError(f"flush_every must be at least 1 frame, not {flush_every}")
+        self.clock = clock
+        self.epoch_offset_s = epoch_offset_s
+        self.flush_every = flush_every
+        self.flush_interval_s = flush_interval_s
+        self.frames_written = 0
+        self.pending = 0
+        self._last_flush_s: float | None = None
+        self._last_s: float | None = None
+        self._lock = threading.Lock()
+        self.closed = False
+        #: The file, for messages (a path, or the name of the file object).
+        self.name = "<trace>"
+
+    def timestamp_s(self, msg: can.Message, t_s: float | None) -> float:
+        """The absolute time written for ``msg``, rounded to the microsecond both formats keep."""
+        if t_s is None:
+            if self.clock is None:
+                return round(float(msg.timestamp) * 1_000_000) / 1_000_000
+            t_s = self.clock.now()
+        return round((self.epoch_offset_s + t_s) * 1_000_000) / 1_000_000
+
+    def record(self, msg: can.Message, t_s: float | None = None) -> None:
+        """Write one frame (or error frame) at clock time ``t_s``."""
+        ts = self.timestamp_s(msg, t_s)
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{type(self).__name__} {self.name} is closed")
+            self._write(msg, ts)
+            self.frames_written += 1
+            self.pending += 1
+            self._last_s = ts
+            if self._last_flush_s is None:
+                self._last_flush_s = ts
+            due = self.flush_every is not None and self.pending >= self.flush_every
+            if self.flush_interval_s is not None and ts - self._last_flush_s >= self.flush_interval_s:
+                due = True
+            if due:
+                self._flush()
+
+    def mark_fault(self, t_s: float | None = None, data: bytes = bytes(CAN_ERR_DLC)) -> None:
+        """Mark an injected fault with an error frame (see the module docstring for why)."""
+        self.record(fault_marker(data), t_s)
+
+    def flush(self) -> None:
+        with self._lock:
+            if not self.closed:
+                self._flush()
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self._flush()
+            self._close()
+            self.closed = True
+
+    def _flush(self) -> None:
+        self._flush_file()
+        self.pending = 0
+        self._last_flush_s = self._last_s
+
+    def __enter__(self) -> Trace:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @abstractmethod
+    def _write(self, msg: can.Message, timestamp_s: float) -> None: ...
+
+    @abstractmethod
+    def _flush_file(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+class _CandumpWriter(can.CanutilsLogWriter):
+    """python-can's candump writer, keeping the DLC of a remote frame.
+
+    ``CanutilsLogWriter`` writes every remote frame as ``123#R`` and so drops its
+    DLC, which candump writes as ``123#R8`` and both python-can's reader and
+    log2long read back. The line is still formatted by python-can; only the DLC
+    digit is inserted.
+    """
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not (msg.is_remote_frame and msg.dlc and not msg.is_error_frame):
+            super().on_message_received(msg)
+            return
+        real, self.file = self.file, io.StringIO()
+        try:
+            super().on_message_received(msg)
+            line = self.file.getvalue()
+        finally:
+            self.file = real
+        self.file.write(line.replace("#R", f"#R{msg.dlc:X}", 1))
+
+
+class CandumpTrace(Trace):
+    """A candump log (``candump -L`` format), written by python-can's ``CanutilsLogWriter``."""
+
+    def __init__(
+        self,
+        file: str | os.PathLike[str] | TextIO,
+        *,
+        channel: str = "can0",
+        clock: Clock | None = None,
+        epoch_offset_s: float = 0.0,
+        flush_every: int | None = 100,
+        flush_interval_s: float | None = None,
+        append: bool = False,
+    ) -> None:
+        super().__init__(
+            clock=clock, epoch_offset_s=epoch_offset_s, flush_every=flush_every, flush_interval_s=flush_interval_s
+        )
+        self.name = str(getattr(file, "name", file))
+        self.channel = channel
+        # A file the caller opened stays open on close(); python-can's writer would close it.
+        self._owns_file = not hasattr(file, "write")
+        self._writer = _CandumpWriter(file, channel=channel, append=append)
+
+    def _write(self, msg: can.Message, timestamp_s: float) -> None:
+        self._writer.on_message_received(_restamped(msg, timestamp_s, self.channel))
+
+    def _flush_file(self) -> None:
+        self._writer.file.flush()
+
+    def _close(self) -> None:
+        if self._owns_file:
+            self._writer.stop()
+
+
+def _restamped(msg: can.Message, timestamp_s: float, channel: str) -> can.Message:
+    # A copy, so the caller's message (which may be queued elsewhere) keeps its own timestamp;
+    # the channel is ours, not the bus's, so one trace has one channel name.
+    return can.Message(
+        timestamp=timestamp_s,
+        arbitration_id=msg.arbitration_id,
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+        channel=channel,
+        dlc=msg.dlc,
+        data=msg.data,
+        is_fd=msg.is_fd,
+        is_rx=msg.is_rx,
+        bitrate_switch=msg.bitrate_switch,
+        error_state_indicator=msg.error_state_indicator,
+        check=False,
+    )
+
+
+def socketcan_frame(msg: can.Message) -> bytes:
+    """The 16-byte ``struct can_frame`` (72-byte ``canfd_frame``) of LINKTYPE_CAN_SOCKETCAN.
+
+    The can_id word is big-endian in this link type (tcpdump.org, LINKTYPE_CAN_SOCKETCAN),
+    unlike the host-order struct the kernel hands out.
+    """
+    if msg.is_error_frame:
+        can_id = CAN_ERR_FLAG | ((msg.arbitration_id & CAN_EFF_MASK) or CAN_ERR_BUSERROR)
+    elif msg.is_extended_id:
+        can_id = CAN_EFF_FLAG | (msg.arbitration_id & CAN_EFF_MASK)
+    else:
+        can_id = msg.arbitration_id & CAN_SFF_MASK
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    data = b"" if msg.is_remote_frame else bytes(msg.data)
+    if msg.is_fd:
+        flags = CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
+        return struct.pack(">IBBBB", can_id, len(data), flags, 0, 0) + data.ljust(CANFD_MTU - 8, b"\x00")
+    length = msg.dlc if msg.is_remote_frame else len(data)
+    return struct.pack(">IBBBB", can_id, length, 0, 0, 0) + data.ljust(CAN_MTU - 8, b"\x00")
+
+
+class PcapTrace(Trace):
+    """A pcap file of SocketCAN frames (link type 227), microsecond timestamps.
+
+    python-can has no pcap writer, and the format is two fixed structs (the pcap
+    file header and record header, tcpdump.org's pcap format and link-layer
+    list), so it is written here with ``struct``.
+    """
+
+    def __init__(
+        self,
+        file: str | os.PathLike[str] | BinaryIO,
+        *,
+        clock: Clock | None = None,
+        epoch_offset_s: float = 0.0,
+        flush_every: int | None = 100,
+        flush_interval_s: float | None = None,
+        snaplen: int = CANFD_MTU,
+    ) -> None:
+        super().__init__(
+            clock=clock, epoch_offset_s=epoch_offset_s, flush_every=flush_every, flush_interval_s=flush_interval_s
+        )
+        self.name = str(getattr(file, "name", file))
+        if hasattr(file, "write"):
+            self._file: BinaryIO = file  # type: ignore[assignment]
+            self._owns_file = False
+        else:
+            self._file = Path(file).open("wb")  # type: ignore[arg-type]
+            self._owns_file = True
+        # Little-endian, version 2.4, UTC, snaplen, network = LINKTYPE_CAN_SOCKETCAN.
+        self._file.write(struct.pack("<IHHiIII", PCAP_MAGIC_US, 2, 4, 0, 0, snaplen, LINKTYPE_CAN_SOCKETCAN))
+        self._file.flush()  # an empty trace is already a valid pcap
+
+    def _write(self, msg: can.Message, timestamp_s: float) -> None:
+        packet = socketcan_frame(msg)
+        us = round(timestamp_s * 1_000_000)
+        sec, usec = divmod(us, 1_000_000)
+        self._file.write(struct.pack("<IIII", sec, usec, len(packet), len(packet)) + packet)
+
+    def _flush_file(self) -> None:
+        self._file.flush()
+
+    def _close(self) -> None:
+        if self._owns_file:
+            self._file.close()
+        else:
+            self._file.flush()
+
+
+class TraceListener(can.Listener):
+    """Sends every frame to one or more traces.
+
+    As a python-can ``Listener`` it sits on a ``can.Notifier`` (real buses);
+    :meth:`record` is the same for our simulated buses, with the clock time
+    the frame was on the bus.
+    """
+
+    def __init__(self, traces: Trace | Iterable[Trace]) -> None:
+        self.traces: list[Trace] = [traces] if isinstance(traces, Trace) else list(traces)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.record(msg)
+
+    def record(self, msg: can.Message, t_s: float | None = None) -> None:
+        for trace in self.traces:
+            trace.record(msg, t_s)
+
+    def mark_fault(self, t_s: float | None = None, data: bytes = bytes(CAN_ERR_DLC)) -> None:
+        for trace in self.traces:
+            trace.mark_fault(t_s, data)
+
+    def flush(self) -> None:
+        for trace in self.traces:
+            trace.flush()
+
+    def stop(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for trace in self.traces:
+            trace.close()
+
+    def __enter__(self) -> TraceListener:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
