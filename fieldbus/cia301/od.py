@@ -203,6 +203,8 @@ class Variable:
                 raise SdoAbortError(SdoAbortCode.LENGTH_TOO_LOW, f"{self.ref()} takes {size} bytes")
             (v,) = struct.unpack(fmt, data)
             if dt is DataType.BOOLEAN:
+                if v > 1:
+                    raise SdoAbortError(SdoAbortCode.INVALID_VALUE, f"{self.ref()} is BOOLEAN: 0 or 1")
                 return bool(v)
             return v
         if dt is DataType.VISIBLE_STRING:
