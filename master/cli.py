@@ -18,9 +18,11 @@ def main() -> None:
 
 def _mount() -> None:
     # Each module owns its sub-commands; the root only mounts them.
+    from fieldbus.can.cli import app as bus_app
     from master.demo import demo
 
     app.command("demo")(demo)
+    app.add_typer(bus_app, name="bus", help="CAN physical and link layer: frame bits, bus capacity.")
 
 
 _mount()

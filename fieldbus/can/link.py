@@ -1,0 +1,730 @@
+"""CAN link layer on simulated time: arbitration, delivery, error confinement.
+
+:class:`SimCanNetwork` is one CAN bus. Every attached :class:`SimCanPort` is a
+:class:`fieldbus.transport.FrameTransport`, so a node hosted with
+:class:`fieldbus.host.NodeHost` attaches unchanged.
+
+The model, bit-accurate in time (bit time = 1 / bitrate, frame lengths from
+:mod:`fieldbus.can.bits`):
+
+* **TX queue.** Each controller keeps its pending frames ordered by priority
+  (arbitration field, lowest first; FIFO among equal IDs), as a controller
+  with several TX mailboxes that always offers its highest-priority one
+  does. A frame sent while a lower-priority one is on the wire waits for the
+  next arbitration.
+* **Arbitration.** When the bus is idle (end of the 3 intermission bits) the
+  head frames of all controllers contend. The arbitration field is compared
+  bit by bit, dominant (0) winning: base ``ID[10..0] RTR IDE`` and extended
+  ``ID[28..18] SRR IDE ID[17..0] RTR``. So a base frame beats an extended
+  frame with the same top 11 bits (its RTR/IDE are dominant where SRR/IDE are
+  recessive), and a data frame beats a remote frame of the same ID. Two
+  controllers sending the same arbitration field at once is a CANopen
+  configuration error; the model lets the one attached first win instead of
+  simulating the collision. Frames queued while the bus is busy, or at the
+  instant it goes idle from the same callback chain, contend together.
+* **Delivery** happens at the end of the EOF (before intermission), to every
+  other port that is receiving (not killed, not bus-off), with the received
+  copy's ``timestamp`` set to the delivery time; the transmitter's TX listeners
+  are told of the successful transmission at the same instant. (ISO lets
+  receivers accept at the last-but-one EOF bit; one instant for both keeps
+  traces simple.)
+* **Acknowledgement.** A frame nobody acknowledges (no other receiving,
+  non-listen-only port) is an ACK error, as on a real bus: a lone node
+  retransmits forever and ends up error-passive with TEC = 128. Pass
+  ``require_ack=False`` to let a lone port's frames succeed.
+* **Errors** (injected by :mod:`fieldbus.can.faults`, or the missing ACK)
+  produce an error frame (6 flag + 8 delimiter bits) at the bit where they are
+  detected, the counters move by the ISO 11898-1 rules
+  (:mod:`fieldbus.can.confinement`), and the frame goes back to its
+  controller's queue for automatic retransmission. A bus-off controller
+  neither sends nor receives; its queue is kept and resumes after recovery
+  (128 x 11 recessive bits).
+
+Monitors (``add_monitor``) see every :class:`BusEvent`: frames delivered,
+error frames (``can.Message(is_error_frame=True)`` in SocketCAN's error-frame
+encoding, so a candump writer logs them meaningfully), injected faults, and
+error-state changes.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, Protocol
+
+import can
+
+from fieldbus.can.bits import INTERMISSION_BITS, FrameBits, frame_bits
+from fieldbus.can.confinement import (
+    ERROR_FLAG_BITS,
+    ERROR_FRAME_BITS,
+    RECOVERY_SEQUENCE_BITS,
+    SUSPEND_TRANSMISSION_BITS,
+    ErrorCounters,
+    ErrorKind,
+    ErrorState,
+    error_flag_start_bit,
+)
+from fieldbus.clock import NS_PER_S, Clock, Timer
+from fieldbus.transport import FrameCallback
+
+# SocketCAN error-frame encoding (linux/can/error.h): error class in the CAN ID, details in data.
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+CAN_ERR_PROT_BIT = 0x01
+CAN_ERR_PROT_FORM = 0x02
+CAN_ERR_PROT_STUFF = 0x04
+CAN_ERR_PROT_TX = 0x80
+CAN_ERR_PROT_LOC_CRC_SEQ = 0x08
+CAN_ERR_PROT_LOC_ACK = 0x19
+CAN_ERR_PROT_LOC_EOF = 0x1A
+
+_PROT_TYPE = {
+    ErrorKind.BIT: CAN_ERR_PROT_BIT,
+    ErrorKind.STUFF: CAN_ERR_PROT_STUFF,
+    ErrorKind.FORM: CAN_ERR_PROT_FORM,
+    ErrorKind.CRC: 0,
+    ErrorKind.ACK: 0,
+    ErrorKind.EOF_LAST_BIT: CAN_ERR_PROT_FORM,
+}
+_PROT_LOC = {ErrorKind.CRC: CAN_ERR_PROT_LOC_CRC_SEQ, ErrorKind.ACK: CAN_ERR_PROT_LOC_ACK, ErrorKind.EOF_LAST_BIT: CAN_ERR_PROT_LOC_EOF}
+
+
+class BusEventKind(StrEnum):
+    FRAME = "frame"  # a frame delivered (message = the received copy)
+    ERROR_FRAME = "error-frame"  # message = can.Message(is_error_frame=True); original = the frame hit
+    FAULT = "fault"  # an injected fault that is not an error frame (delay, silent drop, kill...)
+    STATE = "state"  # a controller's error state changed (text = "old -> new")
+
+
+@dataclass(frozen=True, slots=True)
+class BusEvent:
+    kind: BusEventKind
+    t_s: float
+    port: str  # the transmitter, or the port the fault/state change concerns
+    message: can.Message | None = None
+    text: str = ""
+    original: can.Message | None = None  # the frame as sent, when the event concerns one
+
+
+BusMonitor = Callable[[BusEvent], None]
+
+
+@dataclass(frozen=True, slots=True)
+class TxFault:
+    """What the fault injector does to one transmission attempt.
+
+    ``error`` set: the attempt fails with that error (``bit_position`` in
+    stuffed bits from SOF, ``detected_by`` the one receiver that sees it first,
+    None = all receivers at once). ``silent_receivers``: the frame succeeds
+    but these ports' software never sees it (empty set with ``silent_all``:
+    every receiver misses it).
+    """
+
+    error: ErrorKind | None = None
+    bit_position: int | None = None
+    detected_by: str | None = None
+    silent_receivers: frozenset[str] = frozenset()
+    silent_all: bool = False
+    text: str = ""
+
+
+class FaultHook(Protocol):
+    def on_send(self, msg: can.Message, sender: str, now_s: float) -> tuple[float, str]:
+        """Extra delay (s) before the frame enters the TX queue, and a text for monitors."""
+        ...
+
+    def on_transmit(self, msg: can.Message, sender: str, now_s: float) -> TxFault | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class LatencyStats:
+    """Queue-to-delivery latency of one CAN ID (from ``send`` to end of EOF)."""
+
+    count: int
+    min_s: float
+    mean_s: float
+    max_s: float
+
+
+def arbitration_key(can_id: int, extended: bool, remote: bool) -> int:
+    """The arbitration field as an integer, MSB first: lower wins (dominant = 0)."""
+    rtr = 1 if remote else 0
+    if extended:
+        return ((can_id >> 18) << 21) | (1 << 20) | (1 << 19) | ((can_id & 0x3FFFF) << 1) | rtr
+    return (can_id << 21) | (rtr << 20)  # IDE (bit 19) dominant
+
+
+class _Pending:
+    __slots__ = ("key", "seq", "send_ns", "msg", "fb", "attempts")
+
+    def __init__(self, key: int, seq: int, send_ns: int, msg: can.Message, fb: FrameBits) -> None:
+        self.key = key
+        self.seq = seq
+        self.send_ns = send_ns
+        self.msg = msg
+        self.fb = fb
+        self.attempts = 0
+
+    def __lt__(self, other: _Pending) -> bool:
+        return (self.key, self.seq) < (other.key, other.seq)
+
+
+class SimCanPort:
+    """One CAN controller on a :class:`SimCanNetwork`; a ``FrameTransport``."""
+
+    def __init__(
+        self, network: SimCanNetwork, name: str, index: int, *, listen_only: bool, tx_queue_limit: int | None
+    ) -> None:
+        self.network = network
+        self.name = name
+        self.index = index
+        self.listen_only = listen_only
+        self.tx_queue_limit = tx_queue_limit
+        self.counters = ErrorCounters()
+        self.killed = False
+        self.frozen = False
+        self.tx_overflows = 0
+        self.frames_sent = 0
+        self.frames_received = 0
+        self._queue: list[_Pending] = []
+        self._receivers: list[FrameCallback] = []
+        self._tx_listeners: list[FrameCallback] = []
+        self._earliest_sof_ns = 0  # suspend transmission of an error-passive transmitter
+        self._boff_from_ns = 0
+
+    # --- FrameTransport ----------------------------------------------------------------------
+    def send(self, msg: can.Message) -> None:
+        self.network._send(self, msg)
+
+    def add_receiver(self, callback: FrameCallback) -> None:
+        self._receivers.append(callback)
+
+    # --- controller view ---------------------------------------------------------------------
+    def add_tx_listener(self, callback: FrameCallback) -> None:
+        """Called with the frame as sent when its transmission succeeded (end of EOF)."""
+        self._tx_listeners.append(callback)
+
+    @property
+    def state(self) -> ErrorState:
+        return self.counters.state
+
+    @property
+    def tec(self) -> int:
+        return self.counters.tec
+
+    @property
+    def rec(self) -> int:
+        return self.counters.rec
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    @property
+    def receiving(self) -> bool:
+        return not self.killed and self.counters.state is not ErrorState.BUS_OFF
+
+    def kill(self, reason: str = "node killed") -> None:
+        """The node disappears: it stops sending and receiving; its pending frames are lost."""
+        self.network._kill(self, reason)
+
+    def revive(self) -> None:
+        """Power the node back on: error-active, counters 0, empty queue."""
+        self.network._revive(self)
+
+    def freeze(self, reason: str = "node frozen") -> None:
+        """Stop transmitting, keep the TX queue (and keep receiving/acknowledging)."""
+        self.network._freeze(self, reason)
+
+    def thaw(self) -> None:
+        self.network._thaw(self)
+
+    def __repr__(self) -> str:
+        return f"SimCanPort({self.name!r}, {self.counters.state.value}, TEC={self.tec}, REC={self.rec})"
+
+
+class SimCanNetwork:
+    """A CAN bus on a :class:`fieldbus.clock.Clock` (normally a ``SimClock``)."""
+
+    def __init__(
+        self,
+        clock: Clock,
+        bitrate: int = 1_000_000,
+        *,
+        faults: FaultHook | None = None,
+        require_ack: bool = True,
+        history: int = 65536,
+    ) -> None:
+        if bitrate <= 0:
+            raise ValueError(f"bitrate must be positive, got {bitrate}")
+        self.clock = clock
+        self.bitrate = bitrate
+        self.bit_ns: float = NS_PER_S / bitrate
+        if self.bit_ns.is_integer():
+            self.bit_ns = int(self.bit_ns)
+        self.faults = faults
+        self.require_ack = require_ack
+        self.ports: list[SimCanPort] = []
+        self._by_name: dict[str, SimCanPort] = {}
+        self._monitors: list[BusMonitor] = []
+        self._seq = 0
+        self._in_frame = False
+        self._busy_until_ns = 0
+        self._arb_timer: Timer | None = None
+        self._recovery_timer: Timer | None = None
+        self._recessive_since_ns = 0
+        # statistics
+        self.frames = 0  # frames delivered
+        self.error_frames = 0
+        self.bits = 0  # bits on the bus (frames incl. intermission, error frames, intermission)
+        self.busy_ns = 0
+        self._history: deque[tuple[int, int]] = deque(maxlen=history)
+        self._latency: dict[tuple[int, bool], list[int]] = {}
+
+    # --- wiring ------------------------------------------------------------------------------
+    def attach(self, name: str, *, listen_only: bool = False, tx_queue_limit: int | None = None) -> SimCanPort:
+        if name in self._by_name:
+            raise ValueError(f"a port named {name!r} is already attached to this CAN network")
+        port = SimCanPort(self, name, len(self.ports), listen_only=listen_only, tx_queue_limit=tx_queue_limit)
+        self.ports.append(port)
+        self._by_name[name] = port
+        return port
+
+    def port(self, name: str) -> SimCanPort:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"no port named {name!r} on this CAN network") from None
+
+    def add_monitor(self, callback: BusMonitor) -> None:
+        self._monitors.append(callback)
+
+    def _ns(self, bits: int) -> int:
+        return round(bits * self.bit_ns)
+
+    def _emit(self, event: BusEvent) -> None:
+        for cb in self._monitors:
+            cb(event)
+
+    def _fault_event(self, port: SimCanPort, text: str, original: can.Message | None = None) -> None:
+        if self._monitors:
+            self._emit(BusEvent(BusEventKind.FAULT, self.clock.now(), port.name, None, text, original))
+
+    # --- statistics --------------------------------------------------------------------------
+    def bus_load(self, start_s: float | None = None, end_s: float | None = None) -> float:
+        """Fraction of [start_s, end_s] the bus was busy (frames, error frames, intermission).
+
+        Without bounds: since time 0. With bounds: from the recent history
+        (the last ``history`` frames).
+        """
+        now_ns = self.clock.now_ns()
+        if start_s is None and end_s is None:
+            # the intermission of the last frame may still lie ahead of now
+            busy = self.busy_ns - max(0, self._busy_until_ns - now_ns)
+            return busy / now_ns if now_ns > 0 else 0.0
+        a = 0 if start_s is None else round(start_s * NS_PER_S)
+        b = now_ns if end_s is None else round(end_s * NS_PER_S)
+        if b <= a:
+            raise ValueError(f"empty bus-load window [{start_s}, {end_s}]")
+        busy = 0
+        for s, e in self._history:
+            lo, hi = max(s, a), min(e, b)
+            if hi > lo:
+                busy += hi - lo
+        return busy / (b - a)
+
+    def stats(self) -> dict[str, float | int]:
+        """Counters since time 0, for reports."""
+        return {
+            "frames": self.frames,
+            "error_frames": self.error_frames,
+            "bits": self.bits,
+            "bus_load": self.bus_load(),
+            "time_s": self.clock.now(),
+        }
+
+    def latency(self, can_id: int, *, extended: bool = False) -> LatencyStats:
+        try:
+            n, total, lo, hi = self._latency[(can_id, extended)]
+        except KeyError:
+            raise KeyError(f"no frame with CAN ID 0x{can_id:X} has been delivered") from None
+        return LatencyStats(n, lo / NS_PER_S, total / n / NS_PER_S, hi / NS_PER_S)
+
+    def latency_table(self) -> dict[int, LatencyStats]:
+        return {cid: self.latency(cid, extended=ext) for cid, ext in sorted(self._latency)}
+
+    # --- TX path -----------------------------------------------------------------------------
+    def _send(self, port: SimCanPort, msg: can.Message) -> None:
+        if port.killed:
+            self._fault_event(port, "killed node: frame not sent", msg)
+            return
+        now_ns = self.clock.now_ns()
+        if self.faults is not None:
+            delay_s, text = self.faults.on_send(msg, port.name, now_ns / NS_PER_S)
+            if delay_s > 0.0:
+                self._fault_event(port, text or f"delayed {delay_s * 1e6:.1f} us", msg)
+                self.clock.call_at_ns(now_ns + round(delay_s * NS_PER_S), self._enqueue, port, msg, now_ns)
+                return
+        self._enqueue(port, msg, now_ns)
+
+    def _enqueue(self, port: SimCanPort, msg: can.Message, send_ns: int) -> None:
+        if port.killed:
+            self._fault_event(port, "killed node: frame not sent", msg)
+            return
+        if port.tx_queue_limit is not None and len(port._queue) >= port.tx_queue_limit:
+            port.tx_overflows += 1
+            self._fault_event(port, f"TX queue full ({port.tx_queue_limit}): frame rejected", msg)
+            return
+        remote = msg.is_remote_frame
+        fb = frame_bits(
+            msg.arbitration_id,
+            b"" if remote else bytes(msg.data),
+            extended=msg.is_extended_id,
+            remote=remote,
+            dlc=msg.dlc,
+        )
+        self._seq += 1
+        heapq.heappush(
+            port._queue,
+            _Pending(arbitration_key(msg.arbitration_id, msg.is_extended_id, remote), self._seq, send_ns, msg, fb),
+        )
+        self._request_arbitration()
+
+    def _request_arbitration(self) -> None:
+        if self._in_frame or self._arb_timer is not None:
+            return
+        self._arb_timer = self.clock.call_at_ns(max(self.clock.now_ns(), self._busy_until_ns), self._arbitrate)
+
+    def _arbitrate(self) -> None:
+        self._arb_timer = None
+        if self._in_frame:
+            return
+        t0 = self.clock.now_ns()
+        winner: SimCanPort | None = None
+        head: _Pending | None = None
+        suspended_until: int | None = None
+        for p in self.ports:
+            q = p._queue
+            if not q or p.killed or p.frozen or p.counters.state is ErrorState.BUS_OFF:
+                continue
+            if p._earliest_sof_ns > t0:
+                if suspended_until is None or p._earliest_sof_ns < suspended_until:
+                    suspended_until = p._earliest_sof_ns
+                continue
+            if head is None or q[0].key < head.key:
+                winner, head = p, q[0]
+        if winner is None or head is None:
+            if suspended_until is not None:
+                self._arb_timer = self.clock.call_at_ns(suspended_until, self._arbitrate)
+            return
+        heapq.heappop(winner._queue)
+        head.attempts += 1
+        self._start_of_frame(t0)
+        msg = head.msg
+        fault: TxFault | None = None
+        if self.faults is not None:
+            fault = self.faults.on_transmit(msg, winner.name, t0 / NS_PER_S)
+        receivers = [
+            p for p in self.ports if p is not winner and not p.killed and p.counters.state is not ErrorState.BUS_OFF
+        ]
+        if (fault is None or fault.error is None) and self.require_ack:
+            if not any(not p.listen_only for p in receivers):
+                fault = TxFault(ErrorKind.ACK, text="no acknowledgement: no other node on the bus")
+        fb = head.fb
+        if fault is None or fault.error is None:
+            self.clock.call_at_ns(
+                t0 + self._ns(fb.bits_without_intermission), self._deliver, winner, head, receivers, t0, fault
+            )
+            return
+        kind = fault.error
+        flag_bit = error_flag_start_bit(kind, fb.stuffed_bits, fault.bit_position)
+        if kind is ErrorKind.EOF_LAST_BIT:
+            # Receivers accept at the last-but-one EOF bit; only the transmitter sees the error.
+            self.clock.call_at_ns(t0 + self._ns(fb.bits_without_intermission - 1), self._receive_only, winner, head, receivers)
+        elif kind is ErrorKind.ACK and winner.counters.state is ErrorState.ERROR_PASSIVE and receivers:
+            # A passive transmitter's recessive error flag is invisible: receivers accept the frame.
+            self.clock.call_at_ns(t0 + self._ns(fb.bits_without_intermission), self._receive_only, winner, head, receivers)
+        self.clock.call_at_ns(t0 + self._ns(flag_bit), self._on_error, winner, head, receivers, t0, fault)
+
+    def _start_of_frame(self, t0: int) -> None:
+        self._in_frame = True
+        if self._recovery_timer is not None:
+            self._recovery_timer.cancel()
+            self._recovery_timer = None
+        seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
+        for p in self.ports:
+            if p.counters.state is ErrorState.BUS_OFF and not p.killed:
+                start = max(self._recessive_since_ns, p._boff_from_ns)
+                n = (t0 - start) // seq_ns if t0 > start else 0
+                p.counters.recessive_sequences(n)
+                if p.counters.state is not ErrorState.BUS_OFF:
+                    self._state_event(p, ErrorState.BUS_OFF, t0 / NS_PER_S)
+                else:
+                    p._boff_from_ns = t0  # the run is broken by this SOF
+
+    def _end_of_frame(self, t_start: int, idle_ns: int, recessive_since_ns: int) -> None:
+        self._in_frame = False
+        self._busy_until_ns = idle_ns
+        self._recessive_since_ns = recessive_since_ns
+        self.busy_ns += idle_ns - t_start
+        self._history.append((t_start, idle_ns))
+        if any(p.counters.state is ErrorState.BUS_OFF and not p.killed for p in self.ports):
+            self._arm_recovery()
+
+    def _arm_recovery(self) -> None:
+        seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
+        when: int | None = None
+        for p in self.ports:
+            if p.counters.state is ErrorState.BUS_OFF and not p.killed:
+                start = max(self._recessive_since_ns, p._boff_from_ns)
+                t = start + p.counters.sequences_to_recovery * seq_ns
+                when = t if when is None else min(when, t)
+        if when is not None:
+            if self._recovery_timer is not None:
+                self._recovery_timer.cancel()
+            self._recovery_timer = self.clock.call_at_ns(when, self._recovery_due)
+
+    def _recovery_due(self) -> None:
+        self._recovery_timer = None
+        if self._in_frame:
+            return
+        now = self.clock.now_ns()
+        seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
+        for p in self.ports:
+            if p.counters.state is ErrorState.BUS_OFF and not p.killed:
+                start = max(self._recessive_since_ns, p._boff_from_ns)
+                p.counters.recessive_sequences((now - start) // seq_ns)
+                p._boff_from_ns = now
+                if p.counters.state is not ErrorState.BUS_OFF:
+                    self._state_event(p, ErrorState.BUS_OFF, now / NS_PER_S)
+        self._arm_recovery()
+        self._request_arbitration()
+
+    # --- outcomes ----------------------------------------------------------------------------
+    def _received_copy(self, sender: SimCanPort, msg: can.Message, t_s: float) -> can.Message:
+        return can.Message(
+            timestamp=t_s,
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            dlc=msg.dlc,
+            data=msg.data,
+            channel=sender.name,
+            is_rx=True,
+        )
+
+    def _hand_to_receivers(
+        self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], fault: TxFault | None, now_ns: int
+    ) -> None:
+        t_s = now_ns / NS_PER_S
+        msg = pend.msg
+        rx = self._received_copy(sender, msg, t_s)
+        self.frames += 1
+        key = (msg.arbitration_id, msg.is_extended_id)
+        lat = now_ns - pend.send_ns
+        entry = self._latency.get(key)
+        if entry is None:
+            self._latency[key] = [1, lat, lat, lat]
+        else:
+            entry[0] += 1
+            entry[1] += lat
+            if lat < entry[2]:
+                entry[2] = lat
+            if lat > entry[3]:
+                entry[3] = lat
+        monitors = self._monitors
+        if monitors:
+            self._emit(BusEvent(BusEventKind.FRAME, t_s, sender.name, rx, "", msg))
+        silent: frozenset[str] = frozenset()
+        silent_all = False
+        if fault is not None and (fault.silent_all or fault.silent_receivers):
+            silent, silent_all = fault.silent_receivers, fault.silent_all
+            missed = [p.name for p in receivers if silent_all or p.name in silent]
+            if monitors:
+                self._emit(
+                    BusEvent(
+                        BusEventKind.FAULT, t_s, sender.name, rx,
+                        fault.text or f"silent drop: not seen by {', '.join(missed) or 'nobody'}", msg,
+                    )
+                )
+        for p in receivers:
+            old = p.counters.state
+            if p.counters.rec:
+                p.counters.receive_success()
+                if p.counters.state is not old:
+                    self._state_event(p, old, t_s)
+        for p in receivers:
+            if not p.receiving or silent_all or (silent and p.name in silent):
+                continue
+            p.frames_received += 1
+            for cb in p._receivers:
+                cb(rx)
+
+    def _deliver(
+        self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault | None
+    ) -> None:
+        now_ns = self.clock.now_ns()
+        fb = pend.fb
+        self.bits += fb.total_bits
+        c = sender.counters
+        old = c.state
+        passive = old is ErrorState.ERROR_PASSIVE
+        if c.tec:
+            c.transmit_success()
+            if c.state is not old:
+                self._state_event(sender, old, now_ns / NS_PER_S)
+        sender.frames_sent += 1
+        idle_ns = now_ns + self._ns(INTERMISSION_BITS)
+        if passive:
+            sender._earliest_sof_ns = idle_ns + self._ns(SUSPEND_TRANSMISSION_BITS)
+        self._end_of_frame(t0, idle_ns, t0 + self._ns(fb.stuffed_bits + 2))
+        self._hand_to_receivers(sender, pend, receivers, fault, now_ns)
+        for cb in sender._tx_listeners:
+            cb(pend.msg)
+        if self._arb_timer is None and any(p._queue for p in self.ports):
+            self._request_arbitration()
+
+    def _receive_only(self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort]) -> None:
+        self._hand_to_receivers(sender, pend, receivers, None, self.clock.now_ns())
+
+    def _on_error(
+        self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault
+    ) -> None:
+        now_ns = self.clock.now_ns()
+        t_s = now_ns / NS_PER_S
+        kind = fault.error
+        assert kind is not None
+        before = {p.name: p.counters.state for p in receivers}
+        tx_old = sender.counters.state
+        tx_passive = tx_old is ErrorState.ERROR_PASSIVE
+        sender.counters.transmit_error(kind)
+        if kind is ErrorKind.ACK:
+            if not tx_passive:
+                for p in receivers:  # the active flag in the ACK delimiter is a form error to them
+                    p.counters.receive_error()
+        elif kind is not ErrorKind.EOF_LAST_BIT:
+            for p in receivers:
+                p.counters.receive_error(first_to_detect=(p.name == fault.detected_by))
+        error_bits = ERROR_FRAME_BITS + INTERMISSION_BITS
+        flag_bits = round((now_ns - t0) / self.bit_ns)
+        self.error_frames += 1
+        self.bits += flag_bits + error_bits
+        idle_ns = now_ns + self._ns(error_bits)
+        if tx_passive or sender.counters.state is ErrorState.ERROR_PASSIVE:
+            sender._earliest_sof_ns = idle_ns + self._ns(SUSPEND_TRANSMISSION_BITS)
+        if self._monitors:
+            self._emit(
+                BusEvent(
+                    BusEventKind.ERROR_FRAME, t_s, sender.name,
+                    self._error_message(sender, kind, t_s),
+                    fault.text or f"{kind.value} error on attempt {pend.attempts}", pend.msg,
+                )
+            )
+        if sender.counters.state is not tx_old:
+            if sender.counters.state is ErrorState.BUS_OFF:
+                sender._boff_from_ns = now_ns + self._ns(ERROR_FLAG_BITS)
+            self._state_event(sender, tx_old, t_s)
+        for p in receivers:
+            if p.counters.state is not before[p.name]:
+                if p.counters.state is ErrorState.BUS_OFF:
+                    p._boff_from_ns = now_ns + self._ns(ERROR_FLAG_BITS)
+                self._state_event(p, before[p.name], t_s)
+        if not sender.killed:
+            heapq.heappush(sender._queue, pend)  # automatic retransmission
+        self._end_of_frame(t0, idle_ns, now_ns + self._ns(ERROR_FLAG_BITS))
+        self._request_arbitration()
+
+    def _error_message(self, sender: SimCanPort, kind: ErrorKind, t_s: float) -> can.Message:
+        c = sender.counters
+        ident = CAN_ERR_PROT | CAN_ERR_BUSERROR | CAN_ERR_CNT
+        crtl = 0
+        if kind is ErrorKind.ACK:
+            ident |= CAN_ERR_ACK
+        if c.state is ErrorState.BUS_OFF:
+            ident |= CAN_ERR_BUSOFF
+        elif c.state is ErrorState.ERROR_PASSIVE:
+            ident |= CAN_ERR_CRTL
+            crtl |= CAN_ERR_CRTL_TX_PASSIVE if c.tec > 127 else CAN_ERR_CRTL_RX_PASSIVE
+        elif c.warning:
+            ident |= CAN_ERR_CRTL
+            crtl |= CAN_ERR_CRTL_TX_WARNING if c.tec >= 96 else CAN_ERR_CRTL_RX_WARNING
+        data = bytes(
+            [0, crtl, _PROT_TYPE[kind] | CAN_ERR_PROT_TX, _PROT_LOC.get(kind, 0), 0, 0, min(c.tec, 255), min(c.rec, 255)]
+        )
+        return can.Message(
+            timestamp=t_s, arbitration_id=ident, is_extended_id=False, is_error_frame=True,
+            dlc=8, data=data, channel=sender.name,
+        )
+
+    def _state_event(self, port: SimCanPort, old: ErrorState, t_s: float) -> None:
+        new = port.counters.state
+        if new is ErrorState.ERROR_ACTIVE and old is ErrorState.BUS_OFF:
+            self._request_arbitration()
+        if self._monitors:
+            text = f"{old.value} -> {new.value} (TEC={port.tec}, REC={port.rec})"
+            self._emit(BusEvent(BusEventKind.STATE, t_s, port.name, None, text))
+
+    # --- node faults -------------------------------------------------------------------------
+    def _kill(self, port: SimCanPort, reason: str) -> None:
+        if port.killed:
+            return
+        port.killed = True
+        lost, port._queue = port._queue, []
+        self._fault_event(port, f"{reason}: {len(lost)} pending frame(s) lost")
+        for pend in sorted(lost):
+            self._fault_event(port, f"{reason}: pending frame lost", pend.msg)
+
+    def _revive(self, port: SimCanPort) -> None:
+        if not port.killed:
+            return
+        port.killed = False
+        port.frozen = False
+        port.counters.reset()
+        self._fault_event(port, "node revived")
+
+    def _freeze(self, port: SimCanPort, reason: str) -> None:
+        if not port.frozen:
+            port.frozen = True
+            self._fault_event(port, f"{reason}: transmission halted, {len(port._queue)} frame(s) kept")
+
+    def _thaw(self, port: SimCanPort) -> None:
+        if port.frozen:
+            port.frozen = False
+            self._fault_event(port, "node thawed: transmission resumes")
+            self._request_arbitration()
+
+
+class SimCanBus(can.BusABC):
+    """A :class:`SimCanPort` seen as a python-can bus, for code that wants ``BusABC``.
+
+    ``recv`` never blocks (there is nothing to wait for in simulated time): it
+    returns the oldest buffered frame or None. Frames are buffered from the
+    moment the adapter is made, up to ``rx_buffer`` (oldest dropped).
+    """
+
+    def __init__(self, port: SimCanPort, *, rx_buffer: int = 4096, **kwargs: Any) -> None:
+        self.port = port
+        self._rx: deque[can.Message] = deque(maxlen=rx_buffer)
+        port.add_receiver(self._rx.append)
+        super().__init__(channel=port.name, **kwargs)
+        self.channel_info = f"servonet simulated CAN port {port.name!r}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.port.send(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self._rx.popleft() if self._rx else None), False
