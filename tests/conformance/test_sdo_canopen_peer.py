@@ -13,11 +13,9 @@ download with 0x05040001. Both behaviours are asserted below.
 
 from __future__ import annotations
 
-import asyncio
 import struct
-import threading
 import uuid
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 import can
@@ -25,6 +23,7 @@ import canopen
 import canopen.objectdictionary as cod
 import pytest
 
+from fieldbus.background import BackgroundLoop
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.sdo_client import AsyncSdoClient, SdoClient, SdoClientError
@@ -38,29 +37,6 @@ NODE_ID = 0x22
 DOMAIN_BYTES = bytes((i * 7 + 3) & 0xFF for i in range(5000))  # >= 4 KiB
 # canopen's default response timeout (0.3 s) is tight on a loaded CI machine.
 CANOPEN_RESPONSE_TIMEOUT_S = 3.0
-
-
-class LoopThread:
-    """An asyncio loop in a background thread: the node's "firmware main loop"."""
-
-    def __init__(self) -> None:
-        self.loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self._thread.start()
-
-    def call(self, fn: Callable[[], T]) -> T:
-        async def wrapper() -> T:
-            return fn()
-
-        return self.run(wrapper())
-
-    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
-
-    def stop(self) -> None:
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(5.0)
-        self.loop.close()
 
 
 def _channel() -> str:
@@ -102,7 +78,7 @@ class HostedServer:
 
     def __init__(self, channel: str) -> None:
         self.od = servonet_od()
-        self.lt = LoopThread()
+        self.lt = BackgroundLoop()
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.transport = PythonCanTransport(self.bus, loop=self.lt.loop)
         self.clock = WallClock()
@@ -253,7 +229,7 @@ class LocalNodePeer:
         self.node = canopen.LocalNode(NODE_ID, od)
         self.network.add_node(self.node)
         self.node.set_data(0x2002, 0, DOMAIN_BYTES)
-        self.lt = LoopThread()
+        self.lt = BackgroundLoop()
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.transport = PythonCanTransport(self.bus, loop=self.lt.loop)
         self.clock = WallClock()
