@@ -19,6 +19,7 @@ from fieldbus.transport import FrameTransport
 class Processable(Protocol):
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]: ...
 
+
     def process(self, now_s: float) -> list[can.Message]: ...
 
     def next_deadline_s(self) -> float | None: ...
@@ -32,6 +33,7 @@ class NodeHost:
         self._timer: Timer | None = None
         self._armed_for: float | None = None
         self.running = False
+        self._accepts = getattr(obj, "accepts", None)
         transport.add_receiver(self._on_frame)
 
     def start(self) -> None:
@@ -55,7 +57,9 @@ class NodeHost:
         self._rearm()
 
     def _on_frame(self, msg: can.Message) -> None:
-        if not self.running:
+        # The acceptance filter of a CAN controller: frames the node has no use for never
+        # reach its software (and cost no deadline bookkeeping).
+        if not self.running or (self._accepts is not None and not self._accepts(msg.arbitration_id)):
             return
         self._send_all(self.obj.on_frame(msg, self.clock.now()))
         self._rearm()

@@ -100,7 +100,7 @@ class CanopenDevice:
     """The CiA 301 services of one node, fed frames and time, returning frames."""
 
     def __init__(self, od: ObjectDictionary, node_id: int, *, sdo_timeout_s: float = 1.0,
-                 sync_loss_periods: float | None = None) -> None:
+                 sync_loss_periods: float | None = None, consume_emcy: bool = True) -> None:
         self.od = od
         self.node_id = check_node_id(node_id)
         if od.node_id != node_id:
@@ -120,6 +120,8 @@ class CanopenDevice:
         self._reset_hooks: list[Callable[[ResetKind], None]] = []
         self._booted = False
         self.now_s = 0.0
+        #: Whether EMCY frames of other nodes are consumed (reported in ``app_events``).
+        self.consume_emcy = consume_emcy
 
     # --- application side ---------------------------------------------------
     def _state(self) -> NmtState:
@@ -174,7 +176,8 @@ class CanopenDevice:
                 out += self.heartbeat_consumer.on_frame(msg, now_s)
         else:
             out += self.sync.on_frame(msg, now_s)
-            if FunctionCode.EMCY < cob <= FunctionCode.EMCY + 0x7F and cob != self.node_id + 0x80:
+            if (self.consume_emcy and FunctionCode.EMCY < cob <= FunctionCode.EMCY + 0x7F
+                    and cob != self.node_id + 0x80):
                 out += self.emcy_consumer.on_frame(msg, now_s)
         out += self._handle_events(now_s)
         return out
@@ -195,14 +198,32 @@ class CanopenDevice:
         out += self.emcy.process(now_s)
         return out
 
+    def accepts(self, cob_id: int) -> bool:
+        """The acceptance filter: NMT, SYNC, our SDO channel, our RPDOs, heartbeats, EMCY."""
+        if cob_id == COB_ID_NMT or cob_id in self.pdo.rpdo_cob_ids() or cob_id in self.pdo.tpdo_cob_ids():
+            return True
+        if cob_id == self.sdo.cob_id_rx:
+            return True
+        function = cob_id & 0x780
+        if function == FunctionCode.NMT_ERROR_CONTROL:
+            return True
+        if function == FunctionCode.EMCY and self.consume_emcy and cob_id != FunctionCode.EMCY:
+            return True
+        return self.sync.accepts(cob_id)
+
     def next_deadline_s(self) -> float | None:
         if not self._booted:
             return None
-        services = [self.nmt, self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy]
+        best: float | None = None
+        for service in (self.nmt, self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy):
+            d = service.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
         if self.nmt.allows(CommObject.PDO):
-            services.append(self.pdo)
-        deadlines = [d for s in services if (d := s.next_deadline_s()) is not None]
-        return min(deadlines) if deadlines else None
+            d = self.pdo.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        return best
 
     # --- reactions ------------------------------------------------------------
     def _handle_events(self, now_s: float) -> list[can.Message]:

@@ -209,10 +209,21 @@ class HeartbeatConsumer(Service):
         self._entry = od[CONSUMER_HEARTBEAT_TIME]
         self._config: tuple[int, ...] = ()
         self._monitors: dict[int, _Monitor] = {}
+        # 0x1016 is followed by change hooks (SDO writes and OD resets both run them), so the
+        # hot path (every frame, every deadline query) does not re-read the array.
+        self._dirty = True
+        for var in self._entry:
+            var.change_hooks.append(self._mark_dirty)
         self._sync_config()
+
+    def _mark_dirty(self, var: Variable) -> None:
+        self._dirty = True
 
     def _sync_config(self) -> None:
         """Follow 0x1016, keeping running monitors of nodes that stay configured."""
+        if not self._dirty:
+            return
+        self._dirty = False
         raw = tuple(int(v.get()) for v in self._entry if v.subindex)
         if raw == self._config:
             return

@@ -403,11 +403,23 @@ class ObjectDictionary:
 
     # --- lifecycle ----------------------------------------------------------
     def reset(self, lo: int = 0x0000, hi: int = 0xFFFF) -> None:
-        """Restore defaults of every entry in [lo, hi] (NMT reset node / reset communication)."""
+        """Restore defaults of every entry in [lo, hi] (NMT reset node / reset communication).
+
+        The change hooks of every variable whose value changed run afterwards, once the
+        whole range is restored, so a service that follows its objects by hooks sees a
+        consistent dictionary (write hooks do not run: defaults are valid by definition).
+        """
+        changed: list[Variable] = []
         for entry in self.entries.values():
             if lo <= entry.index <= hi:
                 for var in entry.subs.values():
+                    before = var.value
                     var.reset(self.node_id)
+                    if var.change_hooks and var.value != before:
+                        changed.append(var)
+        for var in changed:
+            for hook in var.change_hooks:
+                hook(var)
 
     def set_node_id(self, node_id: int) -> None:
         """Re-apply node-relative defaults for a new node ID (values of other entries are kept)."""

@@ -8,7 +8,8 @@ hear about (a heartbeat timeout, an NMT command, a received EMCY) is appended
 to ``events`` for the owner to drain.
 
 ``next_deadline_s`` says when ``process`` next has something to do, so a
-scheduler can sleep until then instead of polling.
+scheduler can sleep until then instead of polling; ``accepts`` is the
+acceptance filter a host applies before ``on_frame``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ class Service:
 
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
         return []
+
+    def accepts(self, cob_id: int) -> bool:
+        """Whether ``on_frame`` has any use for this identifier (a host may filter on it)."""
+        return True
 
     def process(self, now_s: float) -> list[can.Message]:
         return []

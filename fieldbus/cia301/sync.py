@@ -165,6 +165,9 @@ class SyncProducer(Service):
         self._counter = 0
         self._last_now_s: float | None = None
 
+    def accepts(self, cob_id: int) -> bool:
+        return False  # a producer listens to nothing
+
     def _read_config(self) -> tuple[int, int, int]:
         return int(self.od.get(COB_ID_SYNC_MESSAGE)), int(self.od.get(COMMUNICATION_CYCLE_PERIOD)), _overflow(self.od)
 
@@ -257,6 +260,9 @@ class SyncConsumer(Service):
         if period_us == 0:
             return None
         return self._last_sync_ns + round(self.loss_periods * period_us * _NS_PER_US)
+
+    def accepts(self, cob_id: int) -> bool:
+        return cob_id == _id_of(int(self.od.get(COB_ID_SYNC_MESSAGE)))[0]
 
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
         ident, extended = _id_of(int(self.od.get(COB_ID_SYNC_MESSAGE)))

@@ -1,0 +1,541 @@
+"""The CiA 402 servo drive node: the drive's "firmware main loop".
+
+It wires one object dictionary, the CiA 301 services (:class:`CanopenDevice`),
+the CiA 402 device state machine and modes, and the compiled cascade on its
+plant (:class:`ServoAxisSim`). The node is a plain object fed frames and time
+(``on_frame``, ``process``, ``next_deadline_s``), so it runs under
+:class:`fieldbus.host.NodeHost` on any clock and transport, and it never knows
+which bus it is on.
+
+Time. The drive runs its position-loop cycle (1 ms by default) on its own
+grid, advancing the plant lazily up to whatever instant an event needs. A SYNC
+(CiA 301, 7.2.5) first brings the plant up to the SYNC instant, then the
+actual values are sampled into the OD and the synchronous TPDOs packed, and only
+then do the set-points received by RPDO take effect: that is the order a real
+drive synchronised to SYNC keeps. The first SYNC re-aligns the drive's cycle
+grid to the SYNC (a PLL-locked drive does the same), so with a steady SYNC the
+cycles are whole.
+
+Units. SI inside; counts and per-mille only at the OD boundary, through the
+factor group 0x608F/0x6091/0x6092, which the node derives from the plant's
+encoder and screw so that the OD and the physics agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+
+from drives.axis_sim import Actuals, AxisCommand, AxisConfig, LoopMode, ServoAxisSim
+from drives.cia402.homing import Homing
+from drives.cia402.modes import ModesOfOperation, supported_modes_mask
+from drives.cia402.objects import (
+    AxisDefaults,
+    ScalingFactors,
+    add_cia402_objects,
+    attach_state_machine_options,
+    homing_from_od,
+    profile_position_from_od,
+    profile_velocity_from_od,
+)
+from drives.cia402.profile import FollowingErrorMonitor, ProfilePosition, ProfileVelocity
+from drives.cia402.state_machine import (
+    DeviceStateMachine,
+    PdsState,
+    StopAction,
+    StopRamp,
+)
+from drives.plant.motor import LinearMotor, RotaryMotor
+from fieldbus.cia301.device import CanopenDevice, add_communication_profile
+from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
+from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
+from fieldbus.cia301.nmt import NmtState, NmtStateChanged
+from fieldbus.cia301.od import ObjectDictionary, Variable
+from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
+from fieldbus.cia301.sync import SyncLost
+from fieldbus.clock import NS_PER_S, s_to_ns
+
+#: CiA 301 0x1000: device profile 402 in bits 0..15, "servo drive" (2) in bits 16..23.
+DEVICE_TYPE_CIA402_SERVO = 0x00020192
+
+#: Manufacturer-specific EMCY code for a lost SYNC (CiA 402 defines none; 0xFF00.. is ours).
+EMCY_SYNC_LOST = 0xFF03
+
+_HALT = 0x0100
+_CSP, _CSV, _CST = (ModesOfOperation.CYCLIC_SYNC_POSITION, ModesOfOperation.CYCLIC_SYNC_VELOCITY,
+                    ModesOfOperation.CYCLIC_SYNC_TORQUE)
+_PP, _PV, _HM = ModesOfOperation.PROFILE_POSITION, ModesOfOperation.PROFILE_VELOCITY, ModesOfOperation.HOMING
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """One drive node.
+
+    Attributes:
+        axis: motor, plant effects, sensors and loop rates/gains (SI).
+        start_position_m: where the carriage is at power-on, m.
+        cycle_s: the drive's control cycle (its position-loop period), s.
+        master_heartbeat: (master node ID, consumer time ms) put in 0x1016:01 at boot, or None.
+            A timeout is a fault (EMCY 0x8130).
+        sync_loss_periods: SYNC loss after this many 0x1006 periods without SYNC is a fault
+            (manufacturer EMCY 0xFF03); None = not watched.
+        homing_timeout_s: a homing run not attained within this time ends in homing error.
+        device_name: 0x1008.
+        axis_defaults: overrides of CiA 402 object defaults (profile speeds, windows, homing).
+    """
+
+    axis: AxisConfig = field(default_factory=AxisConfig)
+    start_position_m: float = 0.0
+    cycle_s: float = 0.001
+    master_heartbeat: tuple[int, int] | None = None
+    sync_loss_periods: float | None = None
+    homing_timeout_s: float = 60.0
+    device_name: str = "servonet CiA 402 drive"
+    axis_defaults: dict[str, int] = field(default_factory=dict)
+
+
+def factor_group(axis: AxisConfig) -> dict[str, int]:
+    """0x608F/0x6091/0x6092/0x6075/0x6076 from the plant, so counts in the OD are encoder counts."""
+    motor = axis.motor
+    if isinstance(motor, RotaryMotor):
+        increments = round(axis.sensors.counts_per_motor_rev)
+        feed_um = round(motor.lead_m * 1e6)
+        gear = motor.gear_ratio
+        gear_motor, gear_shaft = (round(gear * 1000), 1000) if gear != round(gear) else (round(gear), 1)
+        rated_torque_mnm = round(motor.torque_constant_nm_a * motor.continuous_current_a * 1e3)
+    elif isinstance(motor, LinearMotor):
+        # One "revolution" = one metre of travel; torque means force here (CiA 402 for linear motors).
+        increments = round(axis.sensors.linear_scale_counts_per_m)
+        feed_um, gear_motor, gear_shaft = 1_000_000, 1, 1
+        rated_force_n = motor.force_constant_n_a * motor.continuous_current_a
+        # newton_per_mille uses torque*2pi/lead with lead = 1 m: store force/(2 pi) as "torque".
+        rated_torque_mnm = round(rated_force_n / (2.0 * math.pi) * 1e3)
+    else:  # pragma: no cover - the motor types are closed
+        raise TypeError(f"unknown motor model {type(motor).__name__}")
+    return {
+        "encoder_increments": increments, "motor_revolutions": 1,
+        "gear_motor_revolutions": gear_motor, "gear_shaft_revolutions": gear_shaft,
+        "feed_um": feed_um, "feed_shaft_revolutions": 1,
+        "rated_torque_mnm": max(1, rated_torque_mnm),
+        "rated_current_ma": round(motor.continuous_current_a * 1e3),
+        "max_current_per_mille": round(1000 * motor.max_current_a / motor.continuous_current_a),
+    }
+
+
+def build_drive_od(node_id: int, config: DriveConfig | None = None) -> ObjectDictionary:
+    """The drive's object dictionary: CiA 301 communication, CiA 402 profile, default PDO mapping."""
+    config = config or DriveConfig()
+    od = ObjectDictionary(node_id)
+    add_communication_profile(od, node_id, device_type=DEVICE_TYPE_CIA402_SERVO,
+                              device_name=config.device_name, product_code=0x402)
+    od.device_info.update({"VendorName": "servonet", "ProductName": config.device_name})
+    defaults = {**factor_group(config.axis), **config.axis_defaults}
+    defaults.setdefault("supported_modes", supported_modes_mask())
+    add_cia402_objects(od, axis_defaults=AxisDefaults(**defaults))
+    # CiA 402 default: one 8-byte frame each way per axis, SYNC-driven (every SYNC).
+    configure_pdo(od, "rpdo", 1, [(0x6040, 0, 16), (0x607A, 0, 32), (0x60B2, 0, 16)], transmission_type=1)
+    configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16)], transmission_type=1)
+    configure_pdo(od, "rpdo", 2, [(0x60FF, 0, 32), (0x60B1, 0, 32)], transmission_type=1, enabled=False)
+    configure_pdo(od, "tpdo", 2, [(0x606C, 0, 32), (0x60F4, 0, 32)], transmission_type=1, enabled=False)
+    if config.master_heartbeat is not None:
+        master_id, time_ms = config.master_heartbeat
+        entry = od.find(0x1016, 1)
+        entry.default = consumer_entry(master_id, time_ms)
+        entry.value = entry.default
+    return od
+
+
+class DriveNode:
+    """A CiA 402 servo drive on a CANopen network (the emulated embedded controller)."""
+
+    def __init__(self, node_id: int, config: DriveConfig | None = None) -> None:
+        self.config = config = config or DriveConfig()
+        self.node_id = node_id
+        self.od = build_drive_od(node_id, config)
+        self.device = CanopenDevice(self.od, node_id, sync_loss_periods=config.sync_loss_periods,
+                                     consume_emcy=False)
+        self.scaling = ScalingFactors.from_od(self.od)
+        self.sim = ServoAxisSim(config.axis, position_m=config.start_position_m)
+        self.cpm = self.scaling.counts_per_m
+        self.sm = DeviceStateMachine()
+        attach_state_machine_options(self.od, self.sm)
+        self.cycle_ns = s_to_ns(config.cycle_s)
+        self.step_ns = s_to_ns(self.sim.plant_step_s)
+        if self.cycle_ns % self.step_ns:
+            raise ValueError(f"node {node_id}: cycle_s {config.cycle_s} is not a whole number of "
+                             f"plant steps ({self.sim.plant_step_s} s)")
+        self.t_ns = 0
+        self._booted = False
+        self._outbox: list[can.Message] = []
+        self.actuals: Actuals | None = None
+        self.mode = 0
+        #: Raw encoder counts + this = 0x6064 (set by homing; CiA 402 home offset convention).
+        self.position_offset_counts = 0.0
+        self.homed = False
+        self._pp: ProfilePosition | None = None
+        self._pv: ProfileVelocity | None = None
+        self._homing: Homing | None = None
+        self._fe = FollowingErrorMonitor(1.0, 1.0)
+        self._hold_position_m: float | None = None
+        self._prev_cw = 0
+        self._cache_objects()
+        self._install_hooks()
+        self._publish_status()
+
+    # --- OD wiring ---------------------------------------------------------------------------
+    def _cache_objects(self) -> None:
+        f = self.od.find
+        self._v_controlword = f(0x6040)
+        self._v_statusword = f(0x6041)
+        self._v_error_code = f(0x603F)
+        self._v_mode = f(0x6060)
+        self._v_mode_display = f(0x6061)
+        self._v_pos = f(0x6064)
+        self._v_pos_internal = f(0x6063)
+        self._v_pos_demand = f(0x6062)
+        self._v_vel = f(0x606C)
+        self._v_vel_demand = f(0x606B)
+        self._v_torque = f(0x6077)
+        self._v_current = f(0x6078)
+        self._v_fe = f(0x60F4)
+        self._v_inputs = f(0x60FD)
+        self._v_target_pos = f(0x607A)
+        self._v_target_vel = f(0x60FF)
+        self._v_target_torque = f(0x6071)
+        self._v_vel_offset = f(0x60B1)
+        self._v_torque_offset = f(0x60B2)
+        self._v_swlim_min = f(0x607D, 1)
+        self._v_swlim_max = f(0x607D, 2)
+
+    def _install_hooks(self) -> None:
+        self._v_controlword.change_hooks.append(self._on_controlword)
+        self._v_mode.change_hooks.append(self._on_mode)
+        self._v_target_pos.change_hooks.append(self._on_target_position)
+        self._v_target_vel.change_hooks.append(self._on_target_velocity)
+        self.device.add_sync_hook(self._on_sync)
+        self.device.add_reset_hook(self._on_reset)
+
+    # --- the Processable interface ------------------------------------------------------------
+    def boot(self, now_s: float) -> list[can.Message]:
+        self.t_ns = s_to_ns(now_s)
+        self._booted = True
+        out = self.device.boot(now_s)
+        return out + self._take_outbox()
+
+    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+        # No plant step here: like firmware, the drive acts on new commands at its next cycle
+        # (or at the SYNC, for synchronous RPDOs), and what it reports is the last cycle's.
+        out = self.device.on_frame(msg, now_s)
+        self._react(now_s)
+        return out + self._take_outbox()
+
+    def process(self, now_s: float) -> list[can.Message]:
+        self.advance_to(now_s)
+        out = self.device.process(now_s)
+        self._react(now_s)
+        return out + self._take_outbox()
+
+    def accepts(self, cob_id: int) -> bool:
+        return self.device.accepts(cob_id)
+
+    def next_deadline_s(self) -> float | None:
+        if not self._booted:
+            return None
+        own = (self.t_ns + self.cycle_ns) / NS_PER_S
+        dev = self.device.next_deadline_s()
+        return own if dev is None else min(own, dev)
+
+    def _take_outbox(self) -> list[can.Message]:
+        if not self._outbox:
+            return []
+        out, self._outbox = self._outbox, []
+        return out
+
+    # --- time ----------------------------------------------------------------------------------
+    def advance_to(self, now_s: float, *, partial: bool = False) -> None:
+        """Run whole drive cycles up to ``now_s``; with ``partial``, also the part-cycle left."""
+        if not self._booted:
+            return
+        now_ns = s_to_ns(now_s)
+        cycle_ns = self.cycle_ns
+        while now_ns - self.t_ns >= cycle_ns:
+            self._cycle(cycle_ns)
+        if partial and now_ns - self.t_ns >= self.step_ns:
+            self._cycle((now_ns - self.t_ns) // self.step_ns * self.step_ns)
+
+    def _on_sync(self, counter: int | None, now_s: float) -> None:
+        self.advance_to(now_s, partial=True)
+        # Lock the cycle grid to the SYNC: what is left below one plant step is dropped.
+        self.t_ns = s_to_ns(now_s)
+
+    # --- the control cycle ---------------------------------------------------------------------
+    def _cycle(self, dt_ns: int) -> None:
+        dt = dt_ns / NS_PER_S
+        sm = self.sm
+        stop = sm.stop_action
+        command = self._command(dt, stop)
+        act = self.sim.advance(dt, command)
+        self.actuals = act
+        self.t_ns += dt_ns
+        if stop is not None and sm.stop_action is stop:
+            if stop.ramp is StopRamp.NONE or act.stopped or command.mode is LoopMode.DISABLED:
+                self._stop_complete()
+        self._check_faults(dt, act)
+        self._publish(act)
+
+    def _command(self, dt: float, stop: StopAction | None) -> AxisCommand:
+        sm = self.sm
+        if stop is not None and stop.ramp is not StopRamp.NONE and sm.drive_function_enabled:
+            if self._pp is not None:
+                self._pp.stop(self._stop_deceleration(stop.ramp))
+            return AxisCommand.ramp_to_stop(self._stop_deceleration(stop.ramp))
+        if sm.state is not PdsState.OPERATION_ENABLED:
+            self._hold_position_m = None
+            return AxisCommand.disabled()
+        act = self.actuals
+        raw_counts = act.position_counts if act is not None else self.sim.truth().motor_position_m * self.cpm
+        mode = self.mode
+        if mode == _CSP:
+            target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
+            return AxisCommand(LoopMode.POSITION, target_m, 0.0, 0.0,
+                               self._v_vel_offset.value / self.cpm,
+                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+        if mode == _CSV:
+            return AxisCommand(LoopMode.VELOCITY, 0.0, self._v_target_vel.value / self.cpm, 0.0,
+                               self._v_vel_offset.value / self.cpm,
+                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+        if mode == _CST:
+            return AxisCommand(LoopMode.TORQUE, 0.0, 0.0,
+                               self.scaling.per_mille_to_force(self._v_target_torque.value), 0.0,
+                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+        if mode == _PP and self._pp is not None:
+            demand = self._pp.step(dt, raw_counts / self.cpm)
+            return AxisCommand(LoopMode.POSITION, demand.position, demand.velocity,
+                               self.config.axis.moving_mass_kg * demand.acceleration)
+        if mode == _PV and self._pv is not None:
+            demand = self._pv.step(dt, act.velocity_m_s if act is not None else 0.0)
+            return AxisCommand(LoopMode.VELOCITY, 0.0, demand.velocity,
+                               self.config.axis.moving_mass_kg * demand.acceleration)
+        if mode == _HM and self._homing is not None and self._homing.running:
+            index_at = act.index_counts if act is not None else None
+            v_counts = self._homing.step(
+                dt, raw_counts, bool(act and act.negative_limit), bool(act and act.positive_limit),
+                bool(act and act.home_switch), index_at)
+            if self._homing.attained:
+                self._homing_attained()
+            self._hold_position_m = None
+            return AxisCommand.velocity(v_counts / self.cpm)
+        # no mode, or a finished homing run: hold where we are
+        if self._hold_position_m is None:
+            self._hold_position_m = raw_counts / self.cpm
+        return AxisCommand.position(self._hold_position_m)
+
+    def _clamped_target(self, target_counts: int) -> int:
+        """0x607D software position limits bound the target (CiA 402-2, 12.x; 0/0 = off)."""
+        lo, hi = int(self._v_swlim_min.value), int(self._v_swlim_max.value)
+        if lo < hi:
+            self._limited = not lo <= target_counts <= hi
+            return min(max(target_counts, lo), hi)
+        self._limited = False
+        return target_counts
+
+    _limited = False
+
+    def _stop_deceleration(self, ramp: StopRamp) -> float:
+        od = self.od
+        if ramp is StopRamp.SLOW_DOWN:
+            return float(od.get(0x6084)) / self.cpm
+        if ramp is StopRamp.QUICK_STOP:
+            return float(od.get(0x6085)) / self.cpm
+        # current / voltage limit: the hardest stop the motor can make
+        axis = self.config.axis
+        return axis.motor.max_current_a * axis.force_constant_n_a / axis.moving_mass_kg
+
+    def _stop_complete(self) -> None:
+        if self.sm.state is PdsState.FAULT_REACTION_ACTIVE:
+            self.sm.fault_reaction_done()
+        else:
+            self.sm.stop_done()
+        self._publish_status()
+
+    # --- faults --------------------------------------------------------------------------------
+    def fault(self, code: int, register: int = ErrorRegister.GENERIC) -> None:
+        """A fault the drive detected: EMCY, then the fault reaction (CiA 402-2, 6.3 transition 13)."""
+        if self.sm.state in (PdsState.FAULT_REACTION_ACTIVE, PdsState.FAULT):
+            return
+        self._outbox += self.device.raise_error(code, register)
+        self.sm.fault(code)
+        self._v_error_code.value = code
+        if self._homing is not None and self._homing.running:
+            self._homing.halt()
+        self._publish_status()
+
+    def _check_faults(self, dt: float, act: Actuals) -> None:
+        sm = self.sm
+        if sm.state is not PdsState.OPERATION_ENABLED:
+            self._fe = FollowingErrorMonitor(self._fe.window, self._fe.timeout_s)
+            return
+        homing = self.mode == _HM and self._homing is not None and self._homing.running
+        if not homing:
+            moving_neg = act.velocity_demand_m_s < 0.0 or act.velocity_m_s < -1e-6
+            moving_pos = act.velocity_demand_m_s > 0.0 or act.velocity_m_s > 1e-6
+            if (act.negative_limit and moving_neg) or (act.positive_limit and moving_pos):
+                self.fault(EmcyCode.LIMIT_SWITCH_ACTIVE, ErrorRegister.MANUFACTURER)
+                return
+        if act.i2t_ratio >= 1.0:
+            self.fault(EmcyCode.CONTINUOUS_OVER_CURRENT, ErrorRegister.CURRENT)
+            return
+        if self.mode in (_CSP, _PP):
+            window = float(self.od.get(0x6065))
+            if window != 0xFFFFFFFF:
+                fe = self._fe
+                fe.window, fe.timeout_s = window, float(self.od.get(0x6066)) * 1e-3
+                if fe.step(dt, act.position_demand_m * self.cpm, act.position_m * self.cpm):
+                    self.fault(EmcyCode.FOLLOWING_ERROR, ErrorRegister.DEVICE_PROFILE)
+
+    def _react(self, now_s: float) -> None:
+        for ev in self.device.drain_app_events():
+            if isinstance(ev, HeartbeatTimeout):
+                self.fault(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION)
+            elif isinstance(ev, RpdoTimeout):
+                self.fault(EmcyCode.RPDO_TIMEOUT, ErrorRegister.COMMUNICATION)
+            elif isinstance(ev, SyncLost):
+                self.fault(EMCY_SYNC_LOST, ErrorRegister.COMMUNICATION)
+            elif isinstance(ev, NmtStateChanged) and ev.old is NmtState.OPERATIONAL:
+                # CiA 402: leaving operational while the drive is enabled is a communication fault
+                # (the master can no longer command it); stop it by the fault reaction.
+                if self.sm.state is PdsState.OPERATION_ENABLED:
+                    self.fault(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION)
+
+    # --- OD hooks ----------------------------------------------------------------------------
+    def _on_controlword(self, var: Variable) -> None:
+        cw = int(var.value)
+        before = self.sm.state
+        after = self.sm.apply(cw)
+        if before is PdsState.FAULT and after is not PdsState.FAULT:
+            self._outbox += self.device.emcy.reset(self.device.now_s)
+            self._v_error_code.value = 0
+        if after is PdsState.OPERATION_ENABLED and before is not PdsState.OPERATION_ENABLED:
+            self._enter_mode(self.mode)
+        if self.mode == _PP and self._pp is not None:
+            self._pp.update(cw, (int(self._v_target_pos.value) - self.position_offset_counts) / self.cpm)
+        elif self.mode == _PV and self._pv is not None:
+            self._pv.update(cw, int(self._v_target_vel.value) / self.cpm)
+        elif self.mode == _HM:
+            self._homing_controlword(cw)
+        self._prev_cw = cw
+        self._publish_status()
+
+    def _on_mode(self, var: Variable) -> None:
+        mode = int(var.value)
+        if mode == self.mode:
+            return
+        self.mode = mode
+        self._v_mode_display.value = mode
+        self._enter_mode(mode)
+        self._publish_status()
+
+    def _on_target_position(self, var: Variable) -> None:
+        if self.mode == _PP and self._pp is not None:
+            self._pp.update(int(self._v_controlword.value),
+                            (int(var.value) - self.position_offset_counts) / self.cpm)
+
+    def _on_target_velocity(self, var: Variable) -> None:
+        if self.mode == _PV and self._pv is not None:
+            self._pv.update(int(self._v_controlword.value), int(var.value) / self.cpm)
+
+    def _position_now_m(self) -> float:
+        return self.actuals.position_m if self.actuals is not None else self.sim.truth().motor_position_m
+
+    def _enter_mode(self, mode: int) -> None:
+        position = self._position_now_m()
+        self._hold_position_m = None
+        self._pp = self._pv = None
+        if mode == _PP:
+            self._pp = profile_position_from_od(self.od, self.scaling, position)
+        elif mode == _PV:
+            self._pv = profile_velocity_from_od(self.od, self.scaling, position)
+        elif mode in (_CSP,):
+            # Take over without a jump: the target starts where the axis is.
+            self._v_target_pos.value = round(position * self.cpm + self.position_offset_counts)
+
+    def _homing_controlword(self, cw: int) -> None:
+        start_edge = bool(cw & 0x10) and not self._prev_cw & 0x10
+        if start_edge and self.sm.state is PdsState.OPERATION_ENABLED:
+            self._homing = homing_from_od(self.od, timeout_s=self.config.homing_timeout_s)
+            self.homed = False
+            raw = self.actuals.position_counts if self.actuals is not None else round(self._position_now_m() * self.cpm)
+            self._homing.start(raw)
+            if self._homing.attained:  # methods 35/37
+                self._homing_attained()
+        elif self._homing is not None and cw & _HALT:
+            self._homing.halt()
+
+    def _homing_attained(self) -> None:
+        assert self._homing is not None
+        self.position_offset_counts = self._homing.position_offset_counts
+        self.homed = True
+        self._hold_position_m = None
+
+    def _on_reset(self, kind: object) -> None:
+        # NMT reset node restores the profile area: the drive leaves its modes and homing.
+        self.mode = int(self._v_mode.value)
+        self._pp = self._pv = self._homing = None
+
+    # --- outputs -----------------------------------------------------------------------------
+    def _publish(self, act: Actuals) -> None:
+        cpm, off = self.cpm, self.position_offset_counts
+        self._v_pos_internal.value = _i32(act.position_counts)
+        self._v_pos.value = _i32(round(act.position_counts + off))
+        self._v_pos_demand.value = _i32(round(act.position_demand_m * cpm + off))
+        self._v_vel.value = _i32(round(act.velocity_m_s * cpm))
+        self._v_vel_demand.value = _i32(round(act.velocity_demand_m_s * cpm))
+        self._v_torque.value = _i16(round(act.force_n / self.scaling.newton_per_mille))
+        rated_a = self.config.axis.motor.continuous_current_a
+        self._v_current.value = _i16(round(1000.0 * act.current_a / rated_a))
+        self._v_fe.value = _i32(round(act.following_error_m * cpm))
+        self._v_inputs.value = act.digital_inputs
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        sm, mode, act = self.sm, self.mode, self.actuals
+        target_reached = bit12 = bit13 = False
+        internal_limit = bool(act is not None and act.internal_limit_active) or self._limited
+        if mode == _PP and self._pp is not None:
+            target_reached, bit12 = self._pp.statusword_bits()
+            bit13 = self._fe.following_error
+        elif mode == _PV and self._pv is not None:
+            target_reached, bit12, bit13 = self._pv.statusword_bits()
+        elif mode == _HM:
+            if self._homing is not None:
+                target_reached, bit12, bit13 = self._homing.statusword_bits()
+            else:
+                target_reached = True
+        elif mode in (_CSP, _CSV, _CST):
+            # bit 12: "drive follows the command value" while enabled; bit 13: following error (csp)
+            bit12 = sm.state is PdsState.OPERATION_ENABLED
+            bit13 = mode == _CSP and self._fe.following_error
+            target_reached = act is not None and act.stopped
+        if sm.state is PdsState.QUICK_STOP_ACTIVE and sm.stop_action is None:
+            target_reached = True  # quick stop done: CiA 402 sets target reached
+        self._v_statusword.value = sm.statusword(target_reached=target_reached,
+                                                 internal_limit=internal_limit, bit12=bit12, bit13=bit13)
+
+    # --- views for tests and the master's tools ---------------------------------------------------
+    @property
+    def state(self) -> PdsState:
+        return self.sm.state
+
+    def position_m(self) -> float:
+        """0x6064 in metres (after homing, the homed frame)."""
+        return int(self._v_pos.value) / self.cpm
+
+
+def _i32(v: int) -> int:
+    return max(-(2**31), min(2**31 - 1, int(v)))
+
+
+def _i16(v: int) -> int:
+    return max(-(2**15), min(2**15 - 1, int(v)))
