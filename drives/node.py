@@ -320,9 +320,11 @@ class DriveNode:
                                self.config.axis.moving_mass_kg * demand.acceleration)
         if mode == _HM and self._homing is not None and self._homing.running:
             index_at = act.index_counts if act is not None else None
+            edge_at = (act.home_edge_position_m * self.cpm
+                       if act is not None and act.home_edge_position_m is not None else None)
             v_counts = self._homing.step(
                 dt, raw_counts, bool(act and act.negative_limit), bool(act and act.positive_limit),
-                bool(act and act.home_switch), index_at)
+                bool(act and act.home_switch), index_at, edge_at)
             if self._homing.attained:
                 self._homing_attained()
             self._hold_position_m = None

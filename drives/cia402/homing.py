@@ -173,6 +173,7 @@ class Homing:
         self.home_position_counts: float | None = None
         self.error_reason = ""
         self._start_bit = False
+        self._home_edge_latch: float | None = None
         self._reset_search()
 
     # --- control ------------------------------------------------------------------
@@ -218,8 +219,15 @@ class Homing:
 
     # --- the step -----------------------------------------------------------------------
     def step(self, dt_s: float, position_counts: float, negative_limit: bool, positive_limit: bool,
-             home_switch: bool, index_pulse_seen_at: float | None = None) -> float:
-        """One step with the inputs sampled now; returns the velocity command (counts/s)."""
+             home_switch: bool, index_pulse_seen_at: float | None = None,
+             home_edge_at: float | None = None) -> float:
+        """One step with the inputs sampled now; returns the velocity command (counts/s).
+
+        ``home_edge_at`` is the position latched by the drive's capture input when the home
+        switch changed during this step (a touch-probe latch, as drives home on); without it
+        the home switch edge is taken at the sampled position, one step's travel coarse.
+        """
+        self._home_edge_latch = home_edge_at
         target = 0.0
         if self.phase in (HomingPhase.SEARCHING, HomingPhase.SEEKING_INDEX):
             self._elapsed_s += dt_s
@@ -303,6 +311,9 @@ class Homing:
     def _defining_edge(self, position: float) -> float:
         spec = self.spec
         assert spec is not None
+        if self._home_edge_latch is not None and spec.switch in (
+                Switch.POSITIVE_HOME, Switch.NEGATIVE_HOME, Switch.HOME_CAM):
+            position = self._home_edge_latch
         if not spec.index:
             self._attain(position)
             return 0.0

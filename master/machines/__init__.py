@@ -1,0 +1,1 @@
+"""Shipped machine files (TOML), loaded with ``master.config.load_config``."""
