@@ -37,6 +37,7 @@ from drives.cia402.objects import (
     add_cia402_objects,
     attach_state_machine_options,
     homing_from_od,
+    interpolation_period_s,
     profile_position_from_od,
     profile_velocity_from_od,
 )
@@ -180,7 +181,10 @@ class DriveNode:
         self._fe = FollowingErrorMonitor(1.0, 1.0)
         self._hold_position_m: float | None = None
         self._prev_cw = 0
+        self._csp_prev_target = 0
+        self._csp_velocity_ff_m_s = 0.0
         self._cache_objects()
+        self._interp_period_s = interpolation_period_s(self.od)
         self._install_hooks()
         self._publish_status()
 
@@ -299,7 +303,7 @@ class DriveNode:
         mode = self.mode
         if mode == _CSP:
             target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
-            return AxisCommand(LoopMode.POSITION, target_m, 0.0, 0.0,
+            return AxisCommand(LoopMode.POSITION, target_m, self._csp_velocity_ff_m_s, 0.0,
                                self._v_vel_offset.value / self.cpm,
                                self.scaling.per_mille_to_force(self._v_torque_offset.value))
         if mode == _CSV:
@@ -440,6 +444,13 @@ class DriveNode:
         self._publish_status()
 
     def _on_target_position(self, var: Variable) -> None:
+        if self.mode == _CSP:
+            # Velocity feed-forward from the target's difference over the interpolation period
+            # 0x60C2, as drives do when 0x60B1 is not mapped: the demand moves that fast while
+            # the position loop interpolates to the new target (CiA 402-2, 14.x csp).
+            target = int(var.value)
+            self._csp_velocity_ff_m_s = (target - self._csp_prev_target) / self.cpm / self._interp_period_s
+            self._csp_prev_target = target
         if self.mode == _PP and self._pp is not None:
             self._pp.update(int(self._v_controlword.value),
                             (int(var.value) - self.position_offset_counts) / self.cpm)
@@ -462,6 +473,8 @@ class DriveNode:
         elif mode in (_CSP,):
             # Take over without a jump: the target starts where the axis is.
             self._v_target_pos.value = round(position * self.cpm + self.position_offset_counts)
+        self._csp_prev_target = int(self._v_target_pos.value)
+        self._csp_velocity_ff_m_s = 0.0
 
     def _homing_controlword(self, cw: int) -> None:
         start_edge = bool(cw & 0x10) and not self._prev_cw & 0x10

@@ -20,8 +20,10 @@ def _mount() -> None:
     # Each module owns its sub-commands; the root only mounts them.
     from fieldbus.can.cli import app as bus_app
     from master.demo import demo
+    from master.dump import dump
 
     app.command("demo")(demo)
+    app.command("dump")(dump)
     app.add_typer(bus_app, name="bus", help="CAN physical and link layer: frame bits, bus capacity.")
 
 
