@@ -1,0 +1,61 @@
+"""A pcap writer for Ethernet frames (LINKTYPE_ETHERNET = 1), nanosecond timestamps.
+
+:class:`fieldbus.trace.PcapTrace` writes SocketCAN records built from
+``can.Message`` objects; EtherCAT frames are raw Ethernet bytes, so this is its
+small sibling. Nanosecond resolution (magic 0xA1B23C4D, tcpdump.org pcap
+format) keeps the sub-microsecond spacing of EtherCAT frames; Wireshark and
+tshark read it. Under a :class:`SimClock` a run gives the same file, byte for
+byte, every time.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+from typing import BinaryIO
+
+LINKTYPE_ETHERNET = 1
+PCAP_MAGIC_NS = 0xA1B23C4D
+SNAPLEN = 65535
+
+
+class EthernetPcapWriter:
+    """Writes ``(t_ns, frame bytes)`` records; ``epoch_offset_ns`` turns clock time into Unix time."""
+
+    def __init__(self, file: str | os.PathLike[str] | BinaryIO, *, epoch_offset_ns: int = 0) -> None:
+        if hasattr(file, "write"):
+            self._file: BinaryIO = file  # type: ignore[assignment]
+            self._owns = False
+        else:
+            self._file = Path(file).open("wb")  # type: ignore[arg-type]
+            self._owns = True
+        self.epoch_offset_ns = epoch_offset_ns
+        self.frames_written = 0
+        self.closed = False
+        self._file.write(struct.pack("<IHHiIII", PCAP_MAGIC_NS, 2, 4, 0, 0, SNAPLEN, LINKTYPE_ETHERNET))
+
+    def record(self, raw: bytes, t_ns: int) -> None:
+        if self.closed:
+            raise ValueError(f"{self!r} is closed")
+        sec, nsec = divmod(self.epoch_offset_ns + t_ns, 1_000_000_000)
+        self._file.write(struct.pack("<IIII", sec, nsec, len(raw), len(raw)) + raw)
+        self.frames_written += 1
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self._owns:
+            self._file.close()
+        else:
+            self._file.flush()
+
+    def __enter__(self) -> EthernetPcapWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,788 @@
+"""An emulated EtherCAT slave controller (ESC) with a CiA 301 device behind it.
+
+The ESC is a 64 KiB address space: registers 0x0000..0x0FFF, process-data RAM
+from 0x1000. The slave processes each datagram on the fly as the frame passes
+(:meth:`EthercatSlave.on_frame`) and increments the working counter by the
+rules of ETG.1000.4 (6.x, "working counter"), once per slave that executes it:
+
+* read command (APRD, FPRD, BRD, LRD): +1 if the read succeeded;
+* write command (APWR, FPWR, BWR, LWR): +1 if the write succeeded;
+* read-write command (APRW, FPRW, BRW, LRW): +1 for the read, +2 for the write, so +3 for both;
+  an LRW through an input-only FMMU gives +1, through an output-only FMMU +2;
+* ARMW/FRMW: the addressed slave reads (+1), every other slave writes (+1).
+
+Addressing: APxx/ARMW execute in the slave that sees ADP == 0, and every
+slave increments ADP (so the master sends ``-position``); FPxx/FRMW execute
+where ADP equals the configured station address (0x0010); BRD/BWR/BRW
+execute in every slave (BRD ORs the slaves' data) and increment ADP; LRD/LWR/
+LRW go through the FMMUs (0x0600 + 16 n) to physical memory.
+
+SyncManagers (0x0800 + 8 n) guard memory: a mailbox SM written by the master
+(SM0) accepts a write only while empty and becomes full when its last byte is
+written; the slave's mailbox (SM1) can be read only while full and is emptied
+when its last byte is read; a failed access leaves the WKC unchanged (that is
+how a master polls a mailbox). A process-data SM that the slave's firmware
+keeps deactivated (PDI control 0x0807 bit 0) refuses access: the outputs SM
+(SM2) is active only in OP, the inputs SM (SM3) in SAFE-OP and OP, so an LRW
+to a slave that dropped out of OP comes back with a lower working counter.
+Process data is single-buffered here (the ESC's 3-buffer mode exists to keep
+PDI and ECAT from tearing a buffer, which cannot happen in a sequential
+simulation); FMMUs map whole bytes (logical start/stop bits 0/7).
+
+Behind the ESC sits the application: a :class:`CanopenDevice` (or an OD and
+its :class:`SdoServer`). CoE mailbox requests go to that SDO server. The
+process image is built, on PRE-OP -> SAFE-OP, from the RxPDO/TxPDO mapping
+objects (0x1600../0x1A00..) assigned in 0x1C12/0x1C13 (ETG.1000.6; without
+them, every non-empty mapping record in index order). Each cycle the outputs
+(SM2) are unpacked into the mapped variables like an RPDO, the cycle hooks run
+(a drive advances its plant there), and the inputs (SM3) are packed from the
+mapped variables like a TPDO. The cycle is the frame that wrote SM2 (read SM3
+on an input-only slave) in SyncManager mode, or SYNC0 in DC mode (0x0981).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import can
+
+from fieldbus.cia301.abort import SdoAbortError
+from fieldbus.cia301.device import CanopenDevice
+from fieldbus.cia301.nmt import NmtCommand, NmtState
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.pdo import RPDO_MAPPING, TPDO_MAPPING
+from fieldbus.cia301.pdo_map import PdoMap, compile_map
+from fieldbus.cia301.sdo_server import SdoServer
+from fieldbus.cia301.service import Event, frame
+from fieldbus.clock import NS_PER_S, Clock, Timer
+from fieldbus.ethercat.al import AlState, AlStateMachine, AlStatusCode
+from fieldbus.ethercat.coe import COE_SDO_MAILBOX_BYTES, CoeServer
+from fieldbus.ethercat.dc import DcClock, DcUnit, JitterModel, Sync0Event
+from fieldbus.ethercat.frame import Command, Datagram, EthercatFrame
+
+ESC_MEMORY_BYTES = 0x10000
+PROCESS_RAM_START = 0x1000
+
+
+class Reg:
+    """ESC register addresses (ETG.1000.4, "ESC register map"; Beckhoff ESC datasheet section II)."""
+
+    TYPE = 0x0000
+    REVISION = 0x0001
+    BUILD = 0x0002
+    FMMUS_SUPPORTED = 0x0004
+    SYNC_MANAGERS_SUPPORTED = 0x0005
+    RAM_SIZE = 0x0006
+    PORT_DESCRIPTOR = 0x0007
+    FEATURES = 0x0008
+    STATION_ADDRESS = 0x0010
+    STATION_ALIAS = 0x0012
+    DL_CONTROL = 0x0100
+    DL_STATUS = 0x0110
+    AL_CONTROL = 0x0120
+    AL_STATUS = 0x0130
+    AL_STATUS_CODE = 0x0134
+    PDI_CONTROL = 0x0140
+    WATCHDOG_DIVIDER = 0x0400
+    WATCHDOG_TIME_PROCESS_DATA = 0x0420
+    FMMU = 0x0600
+    SM = 0x0800
+    DC_RECEIVE_TIME_PORT0 = 0x0900
+    DC_RECEIVE_TIME_PORT1 = 0x0904
+    DC_SYSTEM_TIME = 0x0910
+    DC_RECEIVE_TIME_ECAT = 0x0918
+    DC_SYSTEM_TIME_OFFSET = 0x0920
+    DC_SYSTEM_TIME_DELAY = 0x0928
+    DC_SYSTEM_TIME_DIFFERENCE = 0x092C
+    DC_CYCLIC_UNIT_CONTROL = 0x0980
+    DC_ACTIVATION = 0x0981
+    DC_SYNC0_START_TIME = 0x0990
+    DC_SYNC0_CYCLE_TIME = 0x09A0
+    DC_SYNC1_CYCLE_TIME = 0x09A4
+
+
+FMMU_BYTES = 16
+SM_BYTES = 8
+N_FMMU = 8
+N_SM = 8
+# SyncManager control byte: bits 0..1 mode (0 buffered, 2 mailbox), bits 2..3 direction (0 ECAT reads, 1 ECAT writes).
+SM_MODE_BUFFERED = 0x00
+SM_MODE_MAILBOX = 0x02
+SM_DIR_READ = 0x00
+SM_DIR_WRITE = 0x04
+SM_PDI_IRQ = 0x20
+SM_STATUS_MAILBOX_FULL = 0x08
+#: The control bytes a master writes for SM0..SM3 of a CoE slave.
+SM_CONTROL_MAILBOX_OUT = SM_MODE_MAILBOX | SM_DIR_WRITE | SM_PDI_IRQ  # 0x26
+SM_CONTROL_MAILBOX_IN = SM_MODE_MAILBOX | SM_DIR_READ | SM_PDI_IRQ  # 0x22
+SM_CONTROL_OUTPUTS = SM_MODE_BUFFERED | SM_DIR_WRITE | SM_PDI_IRQ | 0x40  # 0x64, with watchdog
+SM_CONTROL_INPUTS = SM_MODE_BUFFERED | SM_DIR_READ | SM_PDI_IRQ  # 0x20
+FMMU_TYPE_READ = 0x01  # the master reads: inputs
+FMMU_TYPE_WRITE = 0x02  # the master writes: outputs
+DC_ACTIVATE_CYCLIC = 0x01
+DC_ACTIVATE_SYNC0 = 0x02
+#: Smallest mailbox that holds one CoE SDO.
+MIN_MAILBOX_BYTES = COE_SDO_MAILBOX_BYTES
+
+SM_MAILBOX_OUT, SM_MAILBOX_IN, SM_OUTPUTS, SM_INPUTS = 0, 1, 2, 3
+
+#: ETG.1000.6 objects: sync manager communication type, RxPDO and TxPDO assignment.
+SM_COMMUNICATION_TYPE = 0x1C00
+RXPDO_ASSIGN = 0x1C12
+TXPDO_ASSIGN = 0x1C13
+
+CycleHook = Callable[[int | None, float], None]
+
+# Byte ranges the master may write (everything else in 0x0000..0x0FFF is read-only from ECAT).
+_WRITABLE_RANGES = (
+    (0x0010, 0x0014), (0x0100, 0x0104), (0x0120, 0x0122), (0x0200, 0x0204), (0x0400, 0x0444),
+    (0x0600, 0x0700), (0x0900, 0x0904), (0x0910, 0x0918), (0x0920, 0x0936), (0x0980, 0x0982),
+    (0x0990, 0x0998), (0x09A0, 0x09A8),
+)
+
+
+def _writable_mask() -> bytearray:
+    mask = bytearray(PROCESS_RAM_START)
+    for lo, hi in _WRITABLE_RANGES:
+        mask[lo:hi] = b"\x01" * (hi - lo)
+    for n in range(N_SM):
+        base = Reg.SM + SM_BYTES * n
+        mask[base:base + 5] = b"\x01" * 5  # start, length, control
+        mask[base + 6] = 1  # activate; status (5) and PDI control (7) belong to the slave
+    return mask
+
+
+_WRITABLE = _writable_mask()
+
+
+def add_ethercat_objects(od: ObjectDictionary, rx_pdos: list[int] | None = None,
+                         tx_pdos: list[int] | None = None) -> None:
+    """0x1C00 (SM communication types) and the PDO assignment 0x1C12/0x1C13 (ETG.1000.6, 5.6.7.4).
+
+    ``rx_pdos``/``tx_pdos`` are the mapping indices assigned by default
+    (0x1600../0x1A00..); the arrays hold up to 8 entries and are writable, so a
+    master may re-assign in PRE-OP.
+    """
+    rx = list(rx_pdos or [])
+    tx = list(tx_pdos or [])
+    od.add_record(SM_COMMUNICATION_TYPE, "Sync manager communication type")
+    od.add_sub(SM_COMMUNICATION_TYPE, 0, "Number of used sync manager channels", DataType.UNSIGNED8,
+               access=AccessType.RO, default=4)
+    for sub, value in ((1, 1), (2, 2), (3, 3), (4, 4)):  # mailbox out, mailbox in, outputs, inputs
+        od.add_sub(SM_COMMUNICATION_TYPE, sub, f"Communication type SM{sub - 1}", DataType.UNSIGNED8,
+                   access=AccessType.RO, default=value)
+    for index, name, pdos in ((RXPDO_ASSIGN, "Sync manager 2 PDO assignment", rx),
+                              (TXPDO_ASSIGN, "Sync manager 3 PDO assignment", tx)):
+        if len(pdos) > 8:
+            raise ValueError(f"0x{index:04X}: {len(pdos)} PDOs assigned, at most 8")
+        od.add_record(index, name)
+        od.add_sub(index, 0, "Number of assigned PDOs", DataType.UNSIGNED8, default=len(pdos))
+        for sub in range(1, 9):
+            od.add_sub(index, sub, f"PDO mapping index {sub}", DataType.UNSIGNED16,
+                       default=pdos[sub - 1] if sub <= len(pdos) else 0)
+
+
+@dataclass(frozen=True)
+class _Sm:
+    number: int
+    start: int
+    length: int
+    control: int
+    enabled: bool
+    deactivated: bool
+
+    @property
+    def mailbox(self) -> bool:
+        return self.control & 0x03 == SM_MODE_MAILBOX
+
+    @property
+    def ecat_writes(self) -> bool:
+        return self.control & 0x0C == SM_DIR_WRITE
+
+    @property
+    def end(self) -> int:
+        return self.start + self.length
+
+
+@dataclass(frozen=True)
+class _Fmmu:
+    logical_start: int
+    length: int
+    physical_start: int
+    type: int
+
+
+class EthercatSlave:
+    """One ESC and its application. Attach it to an :class:`EthercatBus`, which feeds it frames."""
+
+    def __init__(
+        self,
+        device: CanopenDevice | None = None,
+        *,
+        od: ObjectDictionary | None = None,
+        node_id: int | None = None,
+        name: str = "",
+        dc: bool = True,
+        dc_clock: DcClock | None = None,
+        jitter: JitterModel | None = None,
+        esc_type: int = 0x11,
+        mirror_nmt: bool = True,
+    ) -> None:
+        if device is not None:
+            self.od = device.od
+            sdo = device.sdo
+        else:
+            if od is None or node_id is None:
+                raise ValueError("an EthercatSlave needs a CanopenDevice, or an od and a node_id")
+            self.od = od
+            sdo = SdoServer(od, node_id)
+        self.device = device
+        self.name = name or f"slave node {sdo.node_id}"
+        self.mem = bytearray(ESC_MEMORY_BYTES)
+        self.mem[Reg.TYPE] = esc_type
+        self.mem[Reg.REVISION] = 0x02
+        self.mem[Reg.FMMUS_SUPPORTED] = N_FMMU
+        self.mem[Reg.SYNC_MANAGERS_SUPPORTED] = N_SM
+        self.mem[Reg.RAM_SIZE] = (ESC_MEMORY_BYTES - PROCESS_RAM_START) // 1024
+        self.mem[Reg.PORT_DESCRIPTOR] = 0x0F  # ports 0 and 1: MII
+        struct.pack_into("<H", self.mem, Reg.FEATURES, 0x000C if dc else 0x0000)  # DC, 64-bit DC
+        # ESC reset values: watchdog divider 2498 -> (2498 + 2) x 40 ns = 100 us; process data 1000 x 100 us
+        struct.pack_into("<H", self.mem, Reg.WATCHDOG_DIVIDER, 2498)
+        struct.pack_into("<H", self.mem, Reg.WATCHDOG_TIME_PROCESS_DATA, 1000)
+        #: Follow the AL state with the device's NMT state (OP = OPERATIONAL, else PRE-OPERATIONAL), so a
+        #: profile written for CANopen (e.g. CiA 402, which checks NMT) runs unchanged.
+        self.mirror_nmt = mirror_nmt and device is not None
+        if self.mirror_nmt and device is not None and device.state is NmtState.INITIALISING:
+            device.boot(0.0)  # the boot-up frame has no meaning on EtherCAT
+        self._watchdog: Timer | None = None
+        self.al = AlStateMachine(self._check_transition)
+        self.coe = CoeServer(sdo)
+        self.dc: DcUnit | None = DcUnit(dc_clock, jitter) if dc else None
+        #: False: powered off or its cable cut; the bus closes the link in front of it.
+        self.alive = True
+        self.cycle_hooks: list[CycleHook] = []
+        self.sync0_events: list[Sync0Event] = []
+        self.events: list[Event] = []
+        self.rx_maps: list[PdoMap] = []
+        self.tx_maps: list[PdoMap] = []
+        self.output_bytes = 0
+        self.input_bytes = 0
+        self.cycles = 0
+        self._clock: Clock | None = None
+        self._sync0_timer: Timer | None = None
+        self._sync0_number = 0
+        self._sms: list[_Sm] | None = None
+        self._fmmus: list[_Fmmu] | None = None
+        self._now_ns = 0
+        self._reset_frame_flags()
+        self._sync_al_registers()
+        self._apply_state(AlState.INIT)
+
+    # --- wiring -----------------------------------------------------------------
+    def attach(self, clock: Clock) -> None:
+        """Called by the bus: SYNC0 timers run on its clock."""
+        self._clock = clock
+
+    def add_cycle_hook(self, hook: CycleHook) -> None:
+        """``hook(None, now_s)`` each process-data cycle, after the outputs took effect and before the
+        inputs are packed: the EtherCAT counterpart of :meth:`CanopenDevice.add_sync_hook`."""
+        self.cycle_hooks.append(hook)
+
+    @property
+    def station_address(self) -> int:
+        return int.from_bytes(self.mem[Reg.STATION_ADDRESS:Reg.STATION_ADDRESS + 2], "little")
+
+    @property
+    def state(self) -> AlState:
+        return self.al.state
+
+    def local_error(self, code: int, state: AlState = AlState.SAFE_OP) -> None:
+        """The application reports an error (e.g. a watchdog): fall back with AL status code ``code``."""
+        self.al.local_error(code, state)
+        self._after_al_change()
+
+    def power_off(self) -> None:
+        self.alive = False
+
+    def drain_events(self) -> list[Event]:
+        """AL state changes and refused transitions since the last call."""
+        out, self.events = self.events, []
+        return out
+
+    # --- register helpers ---------------------------------------------------------
+    def read_register(self, address: int, size: int) -> int:
+        """Test/diagnostic view of a register as the PDI sees it (no SyncManager rules)."""
+        self._refresh(address, size, self._now_ns)
+        return int.from_bytes(self.mem[address:address + size], "little")
+
+    def _u(self, address: int, size: int) -> int:
+        return int.from_bytes(self.mem[address:address + size], "little")
+
+    def _sync_al_registers(self) -> None:
+        struct.pack_into("<H", self.mem, Reg.AL_STATUS, self.al.status)
+        struct.pack_into("<H", self.mem, Reg.AL_STATUS_CODE, self.al.code)
+
+    def _sm_list(self) -> list[_Sm]:
+        if self._sms is None:
+            sms = []
+            for n in range(N_SM):
+                base = Reg.SM + SM_BYTES * n
+                start, length, control, _status, activate, pdi = struct.unpack_from("<HHBBBB", self.mem, base)
+                sms.append(_Sm(n, start, length, control, bool(activate & 1) and length > 0, bool(pdi & 1)))
+            self._sms = sms
+        return self._sms
+
+    def _fmmu_list(self) -> list[_Fmmu]:
+        if self._fmmus is None:
+            fmmus = []
+            for n in range(N_FMMU):
+                base = Reg.FMMU + FMMU_BYTES * n
+                log, length, _lsb, _lse, phys, _psb, typ, act = struct.unpack_from("<IHBBHBBB", self.mem, base)
+                if act & 1 and length and typ & 0x03:
+                    fmmus.append(_Fmmu(log, length, phys, typ & 0x03))
+            self._fmmus = fmmus
+        return self._fmmus
+
+    def _sm_full(self, n: int) -> bool:
+        return bool(self.mem[Reg.SM + SM_BYTES * n + 5] & SM_STATUS_MAILBOX_FULL)
+
+    def _set_sm_full(self, n: int, full: bool) -> None:
+        at = Reg.SM + SM_BYTES * n + 5
+        if full:
+            self.mem[at] |= SM_STATUS_MAILBOX_FULL
+        else:
+            self.mem[at] &= ~SM_STATUS_MAILBOX_FULL & 0xFF
+
+    def _set_pdi_deactivated(self, n: int, deactivated: bool) -> None:
+        at = Reg.SM + SM_BYTES * n + 7
+        self.mem[at] = (self.mem[at] & 0xFE) | (1 if deactivated else 0)
+        self._sms = None
+
+    # --- frame processing ---------------------------------------------------------
+    def _reset_frame_flags(self) -> None:
+        self._port1_ns: int | None = None
+        self._al_control_written = False
+        self._mailbox_received = False
+        self._outputs_written = False
+        self._inputs_read = False
+        self._sync_config_written = False
+
+    def on_frame(self, frame: EthercatFrame, port0_ns: int, port1_ns: int | None) -> None:
+        """The frame passes: ``port0_ns`` its arrival (bus time, ns) on port 0; ``port1_ns`` its arrival back
+        on port 1, or None when port 1 is closed (the last slave). The frame is modified in place."""
+        self._reset_frame_flags()
+        self._now_ns = port0_ns
+        self._port1_ns = port1_ns
+        dl = 0x0001 | 0x0010 | 0x0200  # PDI operational, link on port 0, port 0 communicating
+        dl |= (0x0020 | 0x0800) if port1_ns is not None else 0x0400  # port 1 open, or loop closed
+        struct.pack_into("<H", self.mem, Reg.DL_STATUS, dl)
+        for dg in frame.datagrams:
+            self._datagram(dg)
+        self._after_frame(port0_ns)
+
+    def _datagram(self, dg: Datagram) -> None:
+        cmd = dg.cmd
+        if cmd is Command.NOP:
+            return
+        if cmd.is_logical:
+            self._logical(dg)
+            return
+        if cmd in (Command.APRD, Command.APWR, Command.APRW, Command.ARMW):
+            addressed = dg.adp == 0
+            dg.adp = dg.adp + 1
+        elif cmd in (Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW):
+            addressed = dg.adp == self.station_address
+        else:  # broadcast
+            addressed = True
+            dg.adp = dg.adp + 1
+        if cmd in (Command.ARMW, Command.FRMW):
+            if addressed:
+                self._physical(dg, read=True, write=False)
+            else:
+                self._physical(dg, read=False, write=True)
+            return
+        if not addressed:
+            return
+        self._physical(dg, read=cmd.reads, write=cmd.writes, broadcast=cmd in (Command.BRD, Command.BRW))
+
+    def _physical(self, dg: Datagram, *, read: bool, write: bool, broadcast: bool = False) -> None:
+        addr, n = dg.ado, len(dg.data)
+        if n == 0 or addr + n > ESC_MEMORY_BYTES:
+            return
+        old = self._read(addr, n) if read else None
+        wrote = self._write(addr, bytes(dg.data)) if write else False
+        if old is not None:
+            if broadcast:
+                dg.data[:] = bytes(a | b for a, b in zip(dg.data, old, strict=True))
+            else:
+                dg.data[:] = old
+            dg.wkc += 1
+        if wrote:
+            dg.wkc += 2 if read else 1
+
+    def _logical(self, dg: Datagram) -> None:
+        lo = dg.address
+        hi = lo + len(dg.data)
+        cmd = dg.cmd
+        did_read = did_write = False
+        for f in self._fmmu_list():
+            a = max(lo, f.logical_start)
+            b = min(hi, f.logical_start + f.length)
+            if a >= b:
+                continue
+            phys = f.physical_start + (a - f.logical_start)
+            if phys + (b - a) > ESC_MEMORY_BYTES:
+                continue
+            if f.type & FMMU_TYPE_WRITE and cmd in (Command.LWR, Command.LRW):
+                if self._write(phys, bytes(dg.data[a - lo:b - lo])):
+                    did_write = True
+            if f.type & FMMU_TYPE_READ and cmd in (Command.LRD, Command.LRW):
+                got = self._read(phys, b - a)
+                if got is not None:
+                    dg.data[a - lo:b - lo] = got
+                    did_read = True
+        if did_read:
+            dg.wkc += 1
+        if did_write:
+            dg.wkc += 2 if cmd is Command.LRW else 1
+
+    # --- memory access under the SyncManager rules ----------------------------------
+    def _read(self, addr: int, n: int) -> bytes | None:
+        end = addr + n
+        emptied: list[int] = []
+        for sm in self._sm_list():
+            if not sm.enabled or sm.end <= addr or sm.start >= end:
+                continue
+            if sm.mailbox:
+                if sm.ecat_writes or sm.deactivated or not self._sm_full(sm.number):
+                    return None
+                if end >= sm.end:
+                    emptied.append(sm.number)
+            elif sm.deactivated:
+                return None
+            elif not sm.ecat_writes:
+                self._inputs_read = True
+        self._refresh(addr, n, self._now_ns)
+        data = bytes(self.mem[addr:end])
+        for number in emptied:
+            self._set_sm_full(number, False)
+        return data
+
+    def _write(self, addr: int, data: bytes) -> bool:
+        n = len(data)
+        end = addr + n
+        filled: list[int] = []
+        for sm in self._sm_list():
+            if not sm.enabled or sm.end <= addr or sm.start >= end:
+                continue
+            if not sm.ecat_writes:
+                return False
+            if sm.mailbox:
+                if sm.deactivated or self._sm_full(sm.number):
+                    return False
+                if end >= sm.end:
+                    filled.append(sm.number)
+            elif sm.deactivated:
+                return False
+            else:
+                self._outputs_written = True
+        if addr >= PROCESS_RAM_START:
+            self.mem[addr:end] = data
+        else:
+            self._write_registers(addr, data)
+        for number in filled:
+            self._set_sm_full(number, True)
+            if number == SM_MAILBOX_OUT:
+                self._mailbox_received = True
+        return True
+
+    def _write_registers(self, addr: int, data: bytes) -> None:
+        end = addr + len(data)
+        for i, byte in enumerate(data):
+            at = addr + i
+            if at < PROCESS_RAM_START:
+                if _WRITABLE[at] and not Reg.DC_SYSTEM_TIME <= at < Reg.DC_SYSTEM_TIME + 8:
+                    self.mem[at] = byte
+            else:
+                self.mem[at] = byte
+
+        def hit(lo: int, size: int) -> bool:
+            return addr < lo + size and end > lo
+
+        if hit(Reg.AL_CONTROL, 2):
+            self._al_control_written = True
+        if hit(Reg.FMMU, FMMU_BYTES * N_FMMU):
+            self._fmmus = None
+        if hit(Reg.SM, SM_BYTES * N_SM):
+            self._sms = None
+            for sm in self._sm_list():
+                if not sm.enabled:
+                    self._set_sm_full(sm.number, False)
+        dc = self.dc
+        if dc is None:
+            return
+        if hit(Reg.DC_RECEIVE_TIME_PORT0, 4):
+            dc.latch(self._now_ns, self._port1_ns)
+        if hit(Reg.DC_SYSTEM_TIME, 8):
+            self._compensate(addr, data)
+        if hit(Reg.DC_SYSTEM_TIME_OFFSET, 8):
+            dc.set_offset(struct.unpack_from("<q", self.mem, Reg.DC_SYSTEM_TIME_OFFSET)[0])
+        if hit(Reg.DC_SYSTEM_TIME_DELAY, 4):
+            dc.delay_ns = self._u(Reg.DC_SYSTEM_TIME_DELAY, 4)
+        if hit(Reg.DC_ACTIVATION, 1) or hit(Reg.DC_SYNC0_START_TIME, 8) or hit(Reg.DC_SYNC0_CYCLE_TIME, 4):
+            self._sync_config_written = True
+
+    def _compensate(self, addr: int, data: bytes) -> None:
+        assert self.dc is not None
+        if addr != Reg.DC_SYSTEM_TIME or len(data) not in (4, 8):
+            return
+        received = int.from_bytes(data, "little")
+        if len(data) == 4:
+            # A 32-bit write carries the low half; complete it with our own high half.
+            own = self.dc.system_ns(self._now_ns)
+            received |= own & ~0xFFFFFFFF
+            if received - own > 1 << 31:
+                received -= 1 << 32
+            elif own - received > 1 << 31:
+                received += 1 << 32
+        self.dc.compensate(received, self._now_ns)
+
+    def _refresh(self, addr: int, n: int, now_ns: int) -> None:
+        dc = self.dc
+        if dc is None or addr >= Reg.DC_SYSTEM_TIME_DIFFERENCE + 4 or addr + n <= Reg.DC_RECEIVE_TIME_PORT0:
+            return
+        m = self.mem
+        struct.pack_into("<I", m, Reg.DC_RECEIVE_TIME_PORT0, dc.receive_port0 & 0xFFFFFFFF)
+        struct.pack_into("<I", m, Reg.DC_RECEIVE_TIME_PORT1, dc.receive_port1 & 0xFFFFFFFF)
+        struct.pack_into("<Q", m, Reg.DC_SYSTEM_TIME, dc.system_ns(now_ns) & 0xFFFFFFFFFFFFFFFF)
+        struct.pack_into("<Q", m, Reg.DC_RECEIVE_TIME_ECAT, dc.receive_ecat & 0xFFFFFFFFFFFFFFFF)
+        struct.pack_into("<q", m, Reg.DC_SYSTEM_TIME_OFFSET, dc.offset_ns)
+        struct.pack_into("<I", m, Reg.DC_SYSTEM_TIME_DELAY, dc.delay_ns & 0xFFFFFFFF)
+        diff = dc.difference_ns
+        # Sign and magnitude: bit 31 set when our copy was smaller than the received time.
+        struct.pack_into("<I", m, Reg.DC_SYSTEM_TIME_DIFFERENCE,
+                         (min(abs(diff), 0x7FFFFFFF)) | (0x80000000 if diff < 0 else 0))
+
+    # --- the firmware's reaction, after the frame has passed -----------------------
+    def _after_frame(self, now_ns: int) -> None:
+        now_s = now_ns / NS_PER_S
+        if self._al_control_written:
+            self.al.control(self._u(Reg.AL_CONTROL, 2))
+            self._after_al_change()
+        if self._mailbox_received:
+            sm = self._sm_list()[SM_MAILBOX_OUT]
+            raw = bytes(self.mem[sm.start:sm.end])
+            self._set_sm_full(SM_MAILBOX_OUT, False)  # the firmware has taken the mail
+            self.coe.on_mailbox(raw, now_s)
+        self.coe.process(now_s)
+        self._fill_mailbox_in()
+        if self._sync_config_written:
+            self._configure_sync0()
+        if self._outputs_written and self.al.state is AlState.OP:
+            self._arm_watchdog(now_ns)
+        if not self._dc_synchronous() and self.al.state in (AlState.SAFE_OP, AlState.OP):
+            triggered = self._outputs_written if self.output_bytes else self._inputs_read
+            if triggered:
+                self._cycle(now_ns)
+
+    def _fill_mailbox_in(self) -> None:
+        if not self.coe.outbox or self.al.state is AlState.INIT:
+            return
+        sm = self._sm_list()[SM_MAILBOX_IN]
+        if not (sm.enabled and sm.mailbox and not sm.ecat_writes) or self._sm_full(SM_MAILBOX_IN):
+            return
+        mbx = replace(self.coe.outbox.popleft(), address=self.station_address)
+        try:
+            raw = mbx.encode(sm.length)
+        except ValueError:
+            return
+        self.mem[sm.start:sm.end] = raw
+        self._set_sm_full(SM_MAILBOX_IN, True)
+
+    def _after_al_change(self) -> None:
+        self._sync_al_registers()
+        for ev in self.al.drain_events():
+            self.events.append(ev)
+            new = getattr(ev, "new", None)
+            if new is not None:
+                self._apply_state(new)
+
+    def _apply_state(self, state: AlState) -> None:
+        """What the firmware enables in each state (ETG.1000.6, 6.4.1: services per state)."""
+        rank = {AlState.INIT: 0, AlState.BOOT: 0, AlState.PRE_OP: 1, AlState.SAFE_OP: 2, AlState.OP: 3}[state]
+        self._set_pdi_deactivated(SM_MAILBOX_OUT, rank < 1)
+        self._set_pdi_deactivated(SM_MAILBOX_IN, rank < 1)
+        self._set_pdi_deactivated(SM_INPUTS, rank < 2)
+        self._set_pdi_deactivated(SM_OUTPUTS, rank < 3)
+        if rank == 0:
+            self.coe.reset()
+            self._set_sm_full(SM_MAILBOX_OUT, False)
+            self._set_sm_full(SM_MAILBOX_IN, False)
+        if rank >= 2 and state is AlState.SAFE_OP:
+            self._pack_inputs()  # the first inputs the master reads are already valid
+        if rank < 2:
+            self._stop_sync0()
+        if state is AlState.OP:
+            self._arm_watchdog(self._now_ns)
+        elif self._watchdog is not None:
+            self._watchdog.cancel()
+            self._watchdog = None
+        if self.mirror_nmt and self.device is not None:
+            cmd = NmtCommand.START if state is AlState.OP else NmtCommand.ENTER_PRE_OPERATIONAL
+            self.device.on_frame(frame(0x000, bytes((cmd, self.device.node_id))), self._now_ns / NS_PER_S)
+
+    # --- SyncManager watchdog ---------------------------------------------------------
+    def watchdog_time_ns(self) -> int:
+        """Process-data watchdog (0x0420 x (0x0400 + 2) x 40 ns); 0 = off."""
+        return self._u(Reg.WATCHDOG_TIME_PROCESS_DATA, 2) * (self._u(Reg.WATCHDOG_DIVIDER, 2) + 2) * 40
+
+    def _arm_watchdog(self, now_ns: int) -> None:
+        """(Re)start the SM2 watchdog: outputs not written for its time drop OP to SAFE-OP, 0x001B."""
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            self._watchdog = None
+        wd = self.watchdog_time_ns()
+        if wd == 0 or self._clock is None or not self.output_bytes:
+            return
+        self._watchdog = self._clock.call_at_ns(now_ns + wd, self._watchdog_expired)
+
+    def _watchdog_expired(self) -> None:
+        self._watchdog = None
+        if self.alive and self.al.state is AlState.OP:
+            assert self._clock is not None
+            self._now_ns = self._clock.now_ns()
+            self.local_error(AlStatusCode.SYNC_MANAGER_WATCHDOG)
+
+    # --- the application's other frames ---------------------------------------------------
+    def forward(self, frames: list[can.Message]) -> None:
+        """CAN frames the CiA 301 device produced: an EMCY (0x80 + node) becomes a CoE emergency
+        (ETG.1000.6, 5.6.4); PDOs, heartbeats and boot-ups have no meaning on EtherCAT and are dropped."""
+        node = self.coe.sdo.node_id
+        for msg in frames:
+            if msg.arbitration_id == 0x80 + node and len(msg.data) == 8:
+                self.coe.emergency(bytes(msg.data))
+        if self.al.state is not AlState.INIT:
+            self._fill_mailbox_in()
+
+    # --- AL transition checks --------------------------------------------------------
+    def _check_transition(self, old: AlState, new: AlState) -> int:
+        sms = self._sm_list()
+        if new is AlState.PRE_OP:
+            out, inn = sms[SM_MAILBOX_OUT], sms[SM_MAILBOX_IN]
+            ok = (out.enabled and out.mailbox and out.ecat_writes and out.length >= MIN_MAILBOX_BYTES
+                  and inn.enabled and inn.mailbox and not inn.ecat_writes and inn.length >= MIN_MAILBOX_BYTES
+                  and out.start >= PROCESS_RAM_START and inn.start >= PROCESS_RAM_START
+                  and (out.end <= inn.start or inn.end <= out.start))
+            return 0 if ok else AlStatusCode.INVALID_MAILBOX_CONFIGURATION_PREOP
+        if new is AlState.SAFE_OP:
+            try:
+                self._compile_process_image()
+            except (SdoAbortError, ValueError):
+                return AlStatusCode.INVALID_OUTPUT_CONFIGURATION
+            outs, ins = sms[SM_OUTPUTS], sms[SM_INPUTS]
+            if self.output_bytes and not (outs.enabled and not outs.mailbox and outs.ecat_writes
+                                          and outs.length == self.output_bytes):
+                return AlStatusCode.INVALID_OUTPUT_CONFIGURATION
+            if self.input_bytes and not (ins.enabled and not ins.mailbox and not ins.ecat_writes
+                                         and ins.length == self.input_bytes):
+                return AlStatusCode.INVALID_INPUT_CONFIGURATION
+            act = self.mem[Reg.DC_ACTIVATION]
+            if act & DC_ACTIVATE_SYNC0 and (self.dc is None or self._u(Reg.DC_SYNC0_CYCLE_TIME, 4) == 0):
+                return AlStatusCode.INVALID_DC_SYNC_CONFIGURATION
+        return 0
+
+    # --- process data -----------------------------------------------------------------
+    def _assigned(self, assign_index: int, mapping_base: int) -> list[int]:
+        od = self.od
+        if assign_index in od:
+            entry = od[assign_index]
+            n = int(entry[0].get())
+            return [int(entry[i].get()) for i in range(1, n + 1)]
+        return [mapping_base + k for k in range(512) if mapping_base + k in od and int(od[mapping_base + k][0].get())]
+
+    def _maps(self, assign_index: int, mapping_base: int, *, rpdo: bool) -> list[PdoMap]:
+        maps = []
+        for index in self._assigned(assign_index, mapping_base):
+            rec = self.od[index]
+            n = int(rec[0].get())
+            maps.append(compile_map(self.od, [int(rec[i].get()) for i in range(1, n + 1)], rpdo=rpdo))
+        return maps
+
+    def _compile_process_image(self) -> None:
+        """Read the PDO assignment and mapping (the objects a master may have re-written in PRE-OP)."""
+        self.rx_maps = self._maps(RXPDO_ASSIGN, RPDO_MAPPING, rpdo=True)
+        self.tx_maps = self._maps(TXPDO_ASSIGN, TPDO_MAPPING, rpdo=False)
+        for m in (*self.rx_maps, *self.tx_maps):
+            if not m.byte_aligned:
+                raise ValueError(f"{self.name}: a PDO of {m.bit_length} bits is not byte-aligned")
+        self.output_bytes = sum(m.byte_length for m in self.rx_maps)
+        self.input_bytes = sum(m.byte_length for m in self.tx_maps)
+
+    def _apply_outputs(self) -> None:
+        sm = self._sm_list()[SM_OUTPUTS]
+        pos = sm.start
+        for m in self.rx_maps:
+            values = m.unpack(self.mem[pos:pos + m.byte_length])
+            pos += m.byte_length
+            for var, value in zip(m.variables, values, strict=True):
+                try:
+                    var.set(value)
+                except SdoAbortError:
+                    pass  # as an RPDO: a refused value leaves the object unchanged
+
+    def _pack_inputs(self) -> None:
+        if not self.tx_maps:
+            return
+        sm = self._sm_list()[SM_INPUTS]
+        data = b"".join(m.pack() for m in self.tx_maps)
+        self.mem[sm.start:sm.start + len(data)] = data
+
+    def _cycle(self, now_ns: int) -> None:
+        now_s = now_ns / NS_PER_S
+        if self.al.state is AlState.OP:
+            self._apply_outputs()
+        for hook in self.cycle_hooks:
+            hook(None, now_s)
+        self._pack_inputs()
+        self.cycles += 1
+
+    # --- SYNC0 ----------------------------------------------------------------------------
+    def _dc_synchronous(self) -> bool:
+        return self._sync0_timer is not None
+
+    def _stop_sync0(self) -> None:
+        if self._sync0_timer is not None:
+            self._sync0_timer.cancel()
+            self._sync0_timer = None
+
+    def _configure_sync0(self) -> None:
+        self._stop_sync0()
+        dc = self.dc
+        act = self.mem[Reg.DC_ACTIVATION]
+        cycle = self._u(Reg.DC_SYNC0_CYCLE_TIME, 4)
+        if dc is None or self._clock is None or act & 0x03 != 0x03 or cycle == 0:
+            return
+        start = self._u(Reg.DC_SYNC0_START_TIME, 8)
+        now_sys = dc.system_ns(self._now_ns)
+        k = 0 if start > now_sys else (now_sys - start) // cycle + 1
+        self._sync0_number = int(k)
+        self._schedule_sync0()
+
+    def _schedule_sync0(self) -> None:
+        assert self.dc is not None and self._clock is not None
+        cycle = self._u(Reg.DC_SYNC0_CYCLE_TIME, 4)
+        due = self._u(Reg.DC_SYNC0_START_TIME, 8) + self._sync0_number * cycle
+        when = self.dc.true_ns_at_system(due) + self.dc.jitter.sample_ns()
+        self._sync0_timer = self._clock.call_at_ns(when, self._on_sync0, self._sync0_number, due)
+
+    def _on_sync0(self, number: int, due: int) -> None:
+        assert self._clock is not None
+        now = self._clock.now_ns()
+        self.sync0_events.append(Sync0Event(number, due, now))
+        self._sync0_number = number + 1
+        self._schedule_sync0()
+        self._now_ns = now
+        if self.alive and self.al.state in (AlState.SAFE_OP, AlState.OP):
+            self._cycle(now)
