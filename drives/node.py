@@ -322,14 +322,15 @@ class DriveNode:
             demand = self._pv.step(dt, act.velocity_m_s if act is not None else 0.0)
             return AxisCommand(LoopMode.VELOCITY, 0.0, demand.velocity,
                                self.config.axis.moving_mass_kg * demand.acceleration)
-        if mode == _HM and self._homing is not None and self._homing.running:
+        if mode == _HM and self._homing is not None and (self._homing.running or self._homing.velocity != 0.0):
+            # while searching, and after it while the homing ramp brings the speed to zero
             index_at = act.index_counts if act is not None else None
             edge_at = (act.home_edge_position_m * self.cpm
                        if act is not None and act.home_edge_position_m is not None else None)
             v_counts = self._homing.step(
                 dt, raw_counts, bool(act and act.negative_limit), bool(act and act.positive_limit),
                 bool(act and act.home_switch), index_at, edge_at)
-            if self._homing.attained:
+            if self._homing.attained and not self.homed:
                 self._homing_attained()
             self._hold_position_m = None
             return AxisCommand.velocity(v_counts / self.cpm)

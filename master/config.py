@@ -334,6 +334,9 @@ class GantryConfig:
     yaw_damping_n_m_s_rad: float = 5.0
     max_skew_m: float = 0.0005  # |x1 - x2| beyond which the master faults the gantry
     sync: str = "coordinated"
+    #: Where the second axis's home reference sits relative to the first's, measured once at
+    #: commissioning (with a square or a laser); squaring after homing corrects it, m.
+    home_skew_m: float = 0.0
 
     @property
     def yaw_inertia_kg_m2(self) -> float:
@@ -887,6 +890,7 @@ def _parse_gantry(t: _Table, axes: dict[str, AxisConfig]) -> GantryConfig:
         yaw_damping_n_m_s_rad=t.number("yaw_damping_n_m_s_rad", d.yaw_damping_n_m_s_rad, 0.0),
         max_skew_m=t.number("max_skew_m", d.max_skew_m, positive=True),
         sync=t.string("sync", d.sync, SYNC_SCHEMES),
+        home_skew_m=t.number("home_skew_m", d.home_skew_m),
     )
     travel = axes[slider].limits
     if travel.position_max_m - travel.position_min_m > g.beam_length_m:

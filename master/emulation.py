@@ -1,0 +1,91 @@
+"""The emulated hardware of a machine configuration: its drive nodes, built from the TOML.
+
+The master never touches a drive's plant; this module is the other side of the
+bus, the "machine on the bench". It turns each ``[axes.*]`` entry into a
+:class:`drives.node.DriveNode` whose motor, plant effects, encoder, switches,
+index pulse and loops are those of the file, so the master and the emulated
+drives agree on scaling by construction.
+"""
+
+from __future__ import annotations
+
+import math
+
+from drives.axis_sim import AxisConfig as DriveAxisConfig
+from drives.axis_sim import LoopConfig as DriveLoopConfig
+from drives.node import DriveConfig, DriveNode
+from drives.plant.sensors import SensorConfig
+from master.config import AxisConfig, MachineConfig
+
+#: Where a switch the configuration does not place is put: far beyond any travel.
+_FAR_M = 1.0e3
+
+
+def sensors_for(axis: AxisConfig, *, seed: int = 0) -> SensorConfig:
+    h = axis.homing
+    neg = h.negative_limit_m if h.negative_limit_m is not None else -_FAR_M
+    pos = h.positive_limit_m if h.positive_limit_m is not None else _FAR_M
+    window = h.home_switch_window_m()
+    lo, hi = window if window is not None else (2 * _FAR_M, 3 * _FAR_M)  # never active
+    lo, hi = max(lo, -2 * _FAR_M), min(hi, 3 * _FAR_M)
+    return SensorConfig(
+        counts_per_motor_rev=float(axis.scaling.factors().counts_per_motor_rev),
+        linear_scale_counts_per_m=axis.counts_per_m,
+        seed=seed,
+        index_offset_m=h.index_offset_m,
+        index_period_m=axis.index_period_m if h.index_pulse else 0.0,
+        negative_limit_m=neg,
+        positive_limit_m=pos,
+        home_switch_low_m=lo,
+        home_switch_high_m=hi,
+    )
+
+
+def drive_axis_config(axis: AxisConfig, *, seed: int = 0) -> DriveAxisConfig:
+    return DriveAxisConfig(
+        motor=axis.motor,
+        load_mass_kg=axis.plant.mass_kg,
+        effects=tuple(axis.plant.effects),
+        sensors=sensors_for(axis, seed=seed),
+        loops=DriveLoopConfig(**{k: getattr(axis.loops, k) for k in axis.loops.__dataclass_fields__}),
+    )
+
+
+def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 0.0,
+                 master_heartbeat: tuple[int, int] | None = None, seed: int = 0) -> DriveConfig:
+    """A drive node for one configured axis (homing, limits and windows come over SDO at boot)."""
+    cpm = axis.counts_per_m
+    return DriveConfig(
+        axis=drive_axis_config(axis, seed=seed),
+        start_position_m=start_position_m,
+        cycle_s=cycle_s,
+        master_heartbeat=master_heartbeat,
+        homing_timeout_s=axis.homing.timeout_s,
+        device_name=f"servonet CiA 402 drive {axis.name}",
+        axis_defaults={
+            "homing_method": axis.homing.method,
+            "homing_speed_switch": max(1, round(axis.homing.speed_switch_m_s * cpm)),
+            "homing_speed_zero": max(1, round(axis.homing.speed_zero_m_s * cpm)),
+            "following_error_window": max(1, round(axis.limits.following_error_window_m * cpm)),
+            "max_profile_velocity": round(axis.limits.velocity_m_s * cpm),
+        },
+    )
+
+
+def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] | None = None,
+                 master_heartbeat: tuple[int, int] | None = None) -> dict[str, DriveNode]:
+    """One drive node per configured axis, by axis name."""
+    starts = start_positions_m or {}
+    drives: dict[str, DriveNode] = {}
+    for k, axis in enumerate(config.axes):
+        start = starts.get(axis.name, _default_start(axis))
+        drives[axis.name] = DriveNode(axis.node_id, drive_config(
+            axis, config.cycle_s, start_position_m=start, master_heartbeat=master_heartbeat, seed=k + 1))
+    return drives
+
+
+def _default_start(axis: AxisConfig) -> float:
+    lo, hi = axis.limits.position_min_m, axis.limits.position_max_m
+    if math.isfinite(lo) and math.isfinite(hi):
+        return lo + 0.1 * (hi - lo)
+    return 0.0

@@ -1,0 +1,551 @@
+"""The master: boot the network, run the cyclic process-data exchange, and drive the machine.
+
+One asyncio task runs the cycle on the one clock (simulated or wall):
+
+1. at ``t_k`` send SYNC (CiA 301, 7.2.5); the drives sample their actual values
+   and answer with TPDO1, and the set-points sent last cycle take effect;
+2. at ``t_k + phase * cycle`` take stock: late or missing TPDOs are counted,
+   following errors measured, faults detected; then the control step computes
+   each axis's next set-point (trajectory, gantry co-ordination, feed-forward)
+   and sends one RPDO1 per axis, which arrives well before SYNC ``k+1``;
+3. a cycle whose work ends after ``t_(k+1)`` is an overrun.
+
+On wall time, ``WallClock.sleep_until`` spins the last stretch so a 1 kHz cycle
+keeps its period (asyncio's own timers wake a millisecond late); on simulated
+time the same code takes no wall time at all.
+
+Faults (a drive EMCY, a lost heartbeat, a following error beyond the window, a
+limit switch, an E-stop) stop every axis in a controlled way: each drive gets the
+CiA 402 quick-stop command and ramps down on its quick-stop deceleration 0x6085.
+The machine is then in FAULT, refuses motion, and needs an explicit ``reset()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+
+import can
+
+from drives.cia402.state_machine import PdsState
+from fieldbus.cia301.emcy import EmcyReceived
+from fieldbus.cia301.heartbeat import (
+    HeartbeatConsumer,
+    HeartbeatProducer,
+    HeartbeatTimeout,
+    add_heartbeat_objects,
+    consumer_entry,
+)
+from fieldbus.cia301.nmt import NmtCommand, NmtState
+from fieldbus.cia301.od import ObjectDictionary
+from fieldbus.cia301.service import frame
+from fieldbus.clock import Clock, s_to_ns
+from fieldbus.transport import FrameTransport
+from master.axis import Axis
+from master.budget import check_budget
+from master.commands import CommandError, MachineState
+from master.config import MachineConfig
+from master.network import MasterNetwork
+from master.trajectory import MultiAxisMove
+
+log = logging.getLogger("servonet.master")
+
+MASTER_NODE_ID = 0x7F
+CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE, CW_QUICK_STOP, CW_FAULT_RESET = 0x06, 0x07, 0x0F, 0x02, 0x80
+CW_HOMING_START = 0x1F
+MODE_CODES = {"csp": 8, "csv": 9}
+HOMING_MODE = 6
+
+
+class MachineFault(Exception):
+    """The machine went to FAULT while a command was waiting on it."""
+
+
+@dataclass
+class CycleStats:
+    cycles: int = 0
+    overruns: int = 0
+    late_tpdos: int = 0
+    max_work_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class GantryGains:
+    """Cross-coupling of the fully co-ordinated scheme: force on each carriage from x1 - x2.
+
+    ``kp_n_m`` and ``kd_n_s_m`` act on the inter-axis offset and its rate; the X1 carriage
+    gets ``-F`` and X2 ``+F`` so the pair closes the offset without moving the beam's mean.
+    """
+
+    kp_n_m: float = 2.0e5
+    kd_n_s_m: float = 1.5e3
+
+
+class MachineController:
+    def __init__(self, config: MachineConfig, transport: FrameTransport, clock: Clock, *,
+                 phase: float = 0.5, heartbeat_ms: int = 50, master_node_id: int = MASTER_NODE_ID,
+                 gantry_gains: GantryGains | None = None) -> None:
+        check_budget(config)
+        self.config = config
+        self.clock = clock
+        self.cycle_s = config.cycle_s
+        self.phase = phase
+        self.net = MasterNetwork(transport, clock)
+        self.axes: dict[str, Axis] = {a.name: Axis(a) for a in config.axes}
+        self.by_node = {ax.node_id: ax for ax in self.axes.values()}
+        self.state = MachineState.DISABLED
+        self.homed = False
+        self.fault_reason = ""
+        self.stats = CycleStats()
+        self.heartbeat_ms = heartbeat_ms
+        self.master_node_id = master_node_id
+        self.gantry = config.gantry
+        self.gantry_gains = gantry_gains or GantryGains()
+        self.sync_scheme = self.gantry.sync if self.gantry is not None else "setpoint"
+        self._move: Iterator[list] | None = None
+        self._move_axes: list[str] = []
+        self._move_done: asyncio.Event | None = None
+        self._cycle_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self._task: asyncio.Task[None] | None = None
+        self._running = False
+        self._k = 0
+        self._events: list[tuple[float, str]] = []
+        self.on_event: list[Callable[[dict], None]] = []
+        self._prev_offset_m: float | None = None
+        self.offset_samples: list[float] = []
+        # the master's own heartbeat, and the drives' heartbeats it consumes (CiA 301, 7.2.8.3.2)
+        self._od = ObjectDictionary()
+        add_heartbeat_objects(self._od, consumer_entries=max(1, len(self.axes)))
+        self._od.set(0x1017, 0, heartbeat_ms)
+        self._hb_producer = HeartbeatProducer(self._od, master_node_id, lambda: NmtState.OPERATIONAL)
+        self._hb_consumer: HeartbeatConsumer | None = None
+        for ax in self.axes.values():
+            self.net.listen(0x180 + ax.node_id, lambda msg, ax=ax: ax.on_tpdo1(msg, self._k))
+        self.net.on_emcy(self._on_emcy)
+
+    # --- events -------------------------------------------------------------------------
+    def _event(self, text: str, **data: object) -> None:
+        self._events.append((self.clock.now(), text))
+        log.info("%s", text)
+        for cb in self.on_event:
+            cb({"t_s": self.clock.now(), "text": text, **data})
+
+    def _on_emcy(self, ev: EmcyReceived) -> None:
+        if ev.is_reset:
+            return
+        ax = self.by_node.get(ev.node_id)
+        name = ax.name if ax else f"node {ev.node_id}"
+        self.fault(f"EMCY 0x{ev.code:04X} from {name}", node=ev.node_id, code=ev.code)
+
+    # --- boot ---------------------------------------------------------------------------
+    async def boot(self, *, boot_timeout_s: float = 2.0) -> None:
+        """NMT reset, boot-ups, SDO configuration of every drive, heartbeats, then operational."""
+        net = self.net
+        node_ids = [ax.node_id for ax in self.axes.values()]
+        await net.reset_and_wait_boot(node_ids, boot_timeout_s)
+        for ax in self.axes.values():
+            await self._configure(ax)
+        self._od.set(0x1016, 1, 0)
+        for sub, ax in enumerate(self.axes.values(), start=1):
+            self._od.set(0x1016, sub, consumer_entry(ax.node_id, 3 * self.heartbeat_ms))
+        self._hb_consumer = HeartbeatConsumer(self._od)
+        for ax in self.axes.values():
+            net.listen(0x700 + ax.node_id, self._on_heartbeat)
+        net.command(NmtCommand.START)
+        self._event("network operational")
+        self.start()
+
+    async def _configure(self, ax: Axis) -> None:
+        net, n, c, cpm = self.net, ax.node_id, ax.config, ax.cpm
+        await net.write(n, 0x1017, 0, "<H", self.heartbeat_ms)
+        await net.write(n, 0x1016, 1, "<I", consumer_entry(self.master_node_id, 4 * self.heartbeat_ms))
+        await net.write(n, 0x6060, 0, "<b", MODE_CODES[c.mode])
+        await net.write(n, 0x6065, 0, "<I", max(1, round(c.limits.following_error_window_m * cpm)))
+        await net.write(n, 0x6066, 0, "<H", 10)
+        lo, hi = c.limits.position_min_m, c.limits.position_max_m
+        if lo > -1e9 and hi < 1e9:
+            await net.write(n, 0x607D, 1, "<i", round(lo * cpm))
+            await net.write(n, 0x607D, 2, "<i", round(hi * cpm))
+        h = c.homing
+        await net.write(n, 0x6098, 0, "<b", h.method)
+        await net.write(n, 0x6099, 1, "<I", max(1, round(h.speed_switch_m_s * cpm)))
+        await net.write(n, 0x6099, 2, "<I", max(1, round(h.speed_zero_m_s * cpm)))
+        await net.write(n, 0x609A, 0, "<I", max(1, round(h.acceleration_m_s2 * cpm)))
+        await net.write(n, 0x607C, 0, "<i", round(h.home_offset_m * cpm))
+        for number, mapping in enumerate(c.pdo.rpdo, start=1):
+            await net.configure_pdo(n, "rpdo", number, list(mapping.entries), transmission_type=1)
+        for number, mapping in enumerate(c.pdo.tpdo, start=1):
+            await net.configure_pdo(n, "tpdo", number, list(mapping.entries), transmission_type=1)
+
+    def _on_heartbeat(self, msg: can.Message) -> None:
+        if self._hb_consumer is None:
+            return
+        self._hb_consumer.on_frame(msg, self.clock.now())
+        self._drain_heartbeats()
+
+    def _drain_heartbeats(self) -> None:
+        assert self._hb_consumer is not None
+        for ev in self._hb_consumer.drain_events():
+            if isinstance(ev, HeartbeatTimeout):
+                ax = self.by_node.get(ev.node_id)
+                self.fault(f"heartbeat of {ax.name if ax else ev.node_id} lost", node=ev.node_id)
+
+    # --- the cycle ------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._task is None:
+            self._running = True
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="servonet-cycle")
+
+    async def shutdown(self) -> None:
+        """Controlled stop: quick-stop every axis, wait for standstill, NMT stop, end the cycle."""
+        if self._task is not None and self.state not in (MachineState.DISABLED,):
+            for ax in self.axes.values():
+                ax.controlword = CW_QUICK_STOP if ax.state is PdsState.OPERATION_ENABLED else ax.controlword
+            self._move = None
+            try:
+                await self.wait_cycles(lambda: all(ax.state is not PdsState.OPERATION_ENABLED
+                                                   for ax in self.axes.values()), 2.0)
+            except (TimeoutError, MachineFault):
+                pass
+            await self.wait_for_cycles(5)
+        self._running = False
+        if self._task is not None:
+            await self._task
+            self._task = None
+        self.net.command(NmtCommand.STOP)
+
+    async def _run(self) -> None:
+        clock = self.clock
+        cycle_ns = s_to_ns(self.cycle_s)
+        phase_ns = round(self.phase * cycle_ns)
+        t_ns = clock.now_ns()
+        while self._running:
+            await clock.sleep_until_ns(t_ns)
+            self._k += 1
+            self.net.send(frame(0x080))
+            await clock.sleep_until_ns(t_ns + phase_ns)
+            work_start = clock.now_ns()
+            self._step(clock.now())
+            work_end = clock.now_ns()
+            self.stats.cycles += 1
+            self.stats.max_work_s = max(self.stats.max_work_s, (work_end - work_start) / 1e9)
+            t_ns += cycle_ns
+            if work_end > t_ns:
+                self.stats.overruns += 1
+                t_ns = work_end - (work_end - t_ns) % cycle_ns + cycle_ns  # skip, keep the grid
+
+    def _step(self, now_s: float) -> None:
+        k = self._k
+        for frames in (self._hb_producer.process(now_s),):
+            for msg in frames:
+                self.net.send(msg)
+        if self._hb_consumer is not None:
+            self._hb_consumer.process(now_s)
+            self._drain_heartbeats()
+        for ax in self.axes.values():
+            if ax.tpdo_cycle != k:
+                if ax.tpdo_count:
+                    self.stats.late_tpdos += 1
+                continue
+            ax.account()
+            if ax.recording and self.state is MachineState.MOVING \
+                    and abs(ax.last_following_error_m) > ax.max_following_error_m:
+                self.fault(f"following error of {ax.name}: {ax.last_following_error_m * 1e6:.0f} um",
+                           node=ax.node_id)
+            if ax.state in (PdsState.FAULT, PdsState.FAULT_REACTION_ACTIVE) \
+                    and self.state is not MachineState.FAULT:
+                self.fault(f"{ax.name} is in {ax.state.name}", node=ax.node_id)
+        self._control_step()
+        for ax in self.axes.values():
+            self.net.send(ax.rpdo1())
+        waiters, self._cycle_waiters = self._cycle_waiters, []
+        for cond, fut in waiters:
+            if fut.done():
+                continue
+            if cond():
+                fut.set_result(None)
+            else:
+                self._cycle_waiters.append((cond, fut))
+
+    def _control_step(self) -> None:
+        if self._move is not None:
+            try:
+                points = next(self._move)
+            except StopIteration:
+                self._move = None
+                points = None
+                if self.state is MachineState.MOVING:
+                    self.state = MachineState.OPERATIONAL
+                for name in self._move_axes:
+                    ax = self.axes[name]
+                    ax.velocity_m_s = ax.acceleration_m_s2 = 0.0
+                if self._move_done is not None:
+                    self._move_done.set()
+            if points is not None:
+                for name, sp in zip(self._move_axes, points, strict=True):
+                    ax = self.axes[name]
+                    ax.target_m, ax.velocity_m_s, ax.acceleration_m_s2 = (
+                        sp.position_m, sp.velocity_m_s, sp.acceleration_m_s2)
+        self._gantry_step()
+
+    def _gantry_step(self) -> None:
+        g = self.gantry
+        if g is None:
+            return
+        a1, a2 = self.axes[g.axes[0]], self.axes[g.axes[1]]
+        offset = a1.position_m - a2.position_m
+        rate = 0.0 if self._prev_offset_m is None else (offset - self._prev_offset_m) / self.cycle_s
+        self._prev_offset_m = offset
+        if a1.recording:
+            self.offset_samples.append(offset)
+        a1.correction_force_n = a2.correction_force_n = 0.0
+        if (self.state is not MachineState.MOVING and self._move is None) \
+                or self.sync_scheme == "independent":
+            return
+        if self.sync_scheme == "master_slave":
+            # the slave follows the master's actual position (and its feed-forward)
+            a2.target_m = a1.position_m
+            a2.velocity_m_s, a2.acceleration_m_s2 = a1.velocity_m_s, a1.acceleration_m_s2
+        elif self.sync_scheme == "setpoint":
+            a2.target_m, a2.velocity_m_s, a2.acceleration_m_s2 = (
+                a1.target_m, a1.velocity_m_s, a1.acceleration_m_s2)
+        else:  # fully co-ordinated: the same set-point, and the offset fed back to both
+            a2.target_m, a2.velocity_m_s, a2.acceleration_m_s2 = (
+                a1.target_m, a1.velocity_m_s, a1.acceleration_m_s2)
+            gg = self.gantry_gains
+            force = gg.kp_n_m * offset + gg.kd_n_s_m * rate
+            a1.correction_force_n, a2.correction_force_n = -force, force
+
+    # --- waiting on the cycle ------------------------------------------------------------------
+    async def wait_cycles(self, cond: Callable[[], bool], timeout_s: float, what: str = "") -> None:
+        """Wait until ``cond()`` holds at a cycle, or raise TimeoutError naming ``what``."""
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._cycle_waiters.append((cond, fut))
+        try:
+            await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError:
+            raise TimeoutError(f"{what or 'condition'} not reached within {timeout_s} s") from None
+
+    async def wait_for_cycles(self, n: int) -> None:
+        target = self._k + n
+        await self.wait_cycles(lambda: self._k >= target, n * self.cycle_s * 10 + 1.0)
+
+    # --- commands ------------------------------------------------------------------------------
+    def _refuse_in_fault(self) -> None:
+        if self.state is MachineState.FAULT:
+            raise CommandError(f"machine in fault ({self.fault_reason}): reset first")
+
+    async def enable(self, timeout_s: float = 2.0) -> None:
+        """Every drive to OPERATION ENABLED (CiA 402 transitions 2, 3, 4), holding where it is."""
+        self._refuse_in_fault()
+        for ax in self.axes.values():
+            ax.hold()
+        for cw, state in ((CW_SHUTDOWN, PdsState.READY_TO_SWITCH_ON), (CW_SWITCH_ON, PdsState.SWITCHED_ON),
+                          (CW_ENABLE, PdsState.OPERATION_ENABLED)):
+            for ax in self.axes.values():
+                ax.controlword = cw
+            await self.wait_cycles(lambda s=state: all(ax.state is s for ax in self.axes.values()), timeout_s,
+                                   f"all axes in {state.name}")
+            for ax in self.axes.values():
+                ax.hold()
+        self.state = MachineState.OPERATIONAL
+        self._event("machine enabled")
+
+    async def disable(self) -> None:
+        self._move = None
+        for ax in self.axes.values():
+            ax.controlword = CW_SHUTDOWN
+        await self.wait_cycles(lambda: all(ax.state is PdsState.READY_TO_SWITCH_ON for ax in self.axes.values()),
+                               2.0, "all axes disabled")
+        self.state = MachineState.DISABLED
+
+    async def home(self, axes: Sequence[str] = ()) -> None:
+        """Home the axes by their CiA 402 methods; a gantry pair is homed together and squared."""
+        self._refuse_in_fault()
+        if self.state is MachineState.DISABLED:
+            await self.enable()
+        names = list(axes) or list(self.axes)
+        self.state = MachineState.HOMING
+        try:
+            g = self.gantry
+            pair = [n for n in (g.axes if g is not None else ()) if n in names]
+            others = [n for n in names if n not in pair]
+            await asyncio.gather(*(self._home_axis(self.axes[n]) for n in pair + others))
+            if g is not None and len(pair) == 2:
+                await self._square_gantry()
+        finally:
+            if self.state is MachineState.HOMING:
+                self.state = MachineState.OPERATIONAL
+        self.homed = all(ax.homed for ax in self.axes.values())
+        self._event("machine homed" if self.homed else "axes homed: " + ", ".join(names))
+
+    async def _set_mode(self, ax: Axis, code: int) -> None:
+        await self.net.write(ax.node_id, 0x6060, 0, "<b", code)
+
+    async def _home_axis(self, ax: Axis, method: int | None = None) -> None:
+        c = ax.config
+        timeout = c.homing.timeout_s
+        if method is not None:
+            await self.net.write(ax.node_id, 0x6098, 0, "<b", method)
+        await self._set_mode(ax, HOMING_MODE)
+        ax.controlword = CW_ENABLE
+        await self.wait_for_cycles(2)
+        ax.controlword = CW_HOMING_START
+        await self.wait_for_cycles(3)
+
+        def attained_or_error() -> bool:
+            return (ax.statusword_bit(12) and ax.statusword_bit(10)) or ax.statusword_bit(13) \
+                or self.state is MachineState.FAULT
+
+        try:
+            await self.wait_cycles(attained_or_error, timeout, f"homing of {ax.name}")
+        except TimeoutError:
+            self.fault(f"homing of {ax.name} (method {c.homing.method}) not attained within {timeout} s")
+            raise
+        if self.state is MachineState.FAULT:
+            raise MachineFault(self.fault_reason)
+        if ax.statusword_bit(13):
+            self.fault(f"homing error on {ax.name} (method {c.homing.method})")
+            raise MachineFault(self.fault_reason)
+        ax.controlword = CW_ENABLE
+        # Let the homing ramp end, and let a target at the axis's (new, homed) position reach the
+        # drive before it leaves homing: a synchronous RPDO still in flight would otherwise
+        # carry the old target into the cyclic mode.
+        await self.wait_cycles(lambda: ax.statusword_bit(10), 2.0, f"{ax.name} at rest after homing")
+        ax.hold()
+        await self.wait_for_cycles(3)
+        ax.hold()
+        await self._set_mode(ax, MODE_CODES[c.mode])
+        await self.wait_for_cycles(2)
+        ax.homed = True
+
+    async def _square_gantry(self) -> None:
+        """Both carriages at their own home; bring them to one coordinate, then a common zero.
+
+        The switches of X1 and X2 may not sit square to each other; ``gantry.home_skew_m`` (the
+        measured position of X2's home reference relative to X1's, from commissioning) is the
+        correction. Then homing method 35 (current position) gives both the same zero.
+        """
+        g = self.gantry
+        assert g is not None
+        a1, a2 = self.axes[g.axes[0]], self.axes[g.axes[1]]
+        skew = g.home_skew_m
+        meet = max(a1.position_m, a2.position_m + skew)
+        await self._move_to({a1.name: meet, a2.name: meet - skew}, gantry_scheme=False)
+        await self.wait_for_cycles(50)
+        for ax in (a1, a2):
+            await self.net.write(ax.node_id, 0x607C, 0, "<i", round(ax.config.homing.home_offset_m * ax.cpm))
+        await asyncio.gather(self._home_axis(a1, 35), self._home_axis(a2, 35))
+        for ax in (a1, a2):
+            await self.net.write(ax.node_id, 0x6098, 0, "<b", ax.config.homing.method)
+        self._event(f"gantry squared: {a1.name}/{a2.name} offset {(a1.position_m - a2.position_m) * 1e6:.1f} um")
+
+    async def move(self, targets_m: dict[str, float], *, v_max: float | None = None,
+                   a_max: float | None = None, record: bool = True) -> None:
+        """A jerk-limited, time-synchronised move (ruckig); returns when it is done."""
+        self._refuse_in_fault()
+        if not self.homed:
+            raise CommandError("machine not homed: home first")
+        if self.state is not MachineState.OPERATIONAL:
+            raise CommandError(f"machine is {self.state.value}: a move needs it operational")
+        for name in targets_m:
+            if name not in self.axes:
+                raise CommandError(f"unknown axis {name!r} (machine has {', '.join(self.axes)})")
+        await self._move_to(targets_m, v_max=v_max, a_max=a_max, record=record)
+
+    async def _move_to(self, targets_m: dict[str, float], *, v_max: float | None = None,
+                       a_max: float | None = None, record: bool = False, gantry_scheme: bool = True) -> None:
+        g = self.gantry
+        names = list(targets_m)
+        if gantry_scheme and g is not None and g.axes[0] in names and g.axes[1] in names:
+            names.remove(g.axes[1])  # the slave of the pair is driven by the scheme
+        elif gantry_scheme and g is not None and g.axes[1] in names and g.axes[0] not in names:
+            raise CommandError(f"move the gantry by its first axis {g.axes[0]}")
+        axes = [self.axes[n] for n in names]
+        start = [ax.target_m if ax.target_m is not None else ax.position_m for ax in axes]
+        lim = [ax.config.limits for ax in axes]
+        move = MultiAxisMove(
+            start, [targets_m[n] for n in names],
+            [min(v_max or lm.velocity_m_s, lm.velocity_m_s) for lm in lim],
+            [min(a_max or lm.acceleration_m_s2, lm.acceleration_m_s2) for lm in lim],
+            [lm.jerk_m_s3 for lm in lim], self.cycle_s)
+        self._move_axes = names
+        self._move_done = asyncio.Event()
+        previous_scheme = self.sync_scheme
+        if not gantry_scheme:
+            self.sync_scheme = "independent"
+        for ax in self.axes.values():
+            ax.recording = record
+        self._move = iter(move)
+        self.state = MachineState.MOVING
+        try:
+            done = asyncio.ensure_future(self._move_done.wait())
+            while not done.done():
+                await asyncio.wait([done], timeout=0.05)
+                if self.state is MachineState.FAULT:
+                    done.cancel()
+                    raise MachineFault(self.fault_reason)
+            # settle: a few cycles for the drives to answer the last set-point
+            await self.wait_for_cycles(5)
+        finally:
+            self.sync_scheme = previous_scheme
+            for ax in self.axes.values():
+                ax.recording = False
+
+    def fault(self, reason: str, **data: object) -> None:
+        """Stop every axis by its quick-stop ramp and latch the machine in FAULT."""
+        if self.state is MachineState.FAULT:
+            return
+        self.state = MachineState.FAULT
+        self.fault_reason = reason
+        self._move = None
+        if self._move_done is not None:
+            self._move_done.set()
+        for ax in self.axes.values():
+            ax.velocity_m_s = ax.acceleration_m_s2 = 0.0
+            ax.correction_force_n = 0.0
+            if ax.state is PdsState.OPERATION_ENABLED:
+                ax.controlword = CW_QUICK_STOP
+            ax.hold()
+        self._event(f"FAULT: {reason}", fault=True, **data)
+
+    def estop(self) -> None:
+        self.fault("E-stop")
+
+    async def reset(self, timeout_s: float = 2.0) -> None:
+        """Fault reset (CiA 402 transition 15) of every drive, then enable again, holding position."""
+        for ax in self.axes.values():
+            ax.controlword = 0x00
+        await self.wait_for_cycles(2)
+        for ax in self.axes.values():
+            ax.controlword = CW_FAULT_RESET
+        await self.wait_cycles(lambda: all(ax.state in (PdsState.SWITCH_ON_DISABLED, PdsState.READY_TO_SWITCH_ON)
+                                           for ax in self.axes.values()), timeout_s, "fault reset of all axes")
+        if self._hb_consumer is not None:
+            self._hb_consumer = HeartbeatConsumer(self._od)
+        self.state = MachineState.DISABLED
+        self.fault_reason = ""
+        self._event("fault reset")
+        await self.enable(timeout_s)
+
+    # --- views -------------------------------------------------------------------------------
+    def figures(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "following_error_rms_m": {n: ax.figures.rms_m for n, ax in self.axes.items()},
+            "following_error_peak_m": {n: ax.figures.peak_m for n, ax in self.axes.items()},
+            "homed": self.homed,
+            "cycles": self.stats.cycles,
+            "overruns": self.stats.overruns,
+        }
+        s = self.offset_samples
+        out["inter_axis_offset_peak_m"] = max((abs(v) for v in s), default=0.0)
+        out["inter_axis_offset_rms_m"] = (sum(v * v for v in s) / len(s)) ** 0.5 if s else 0.0
+        return out
+
+    def reset_figures(self) -> None:
+        for ax in self.axes.values():
+            ax.figures.samples.clear()
+        self.offset_samples.clear()
+
