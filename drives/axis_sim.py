@@ -456,6 +456,18 @@ class ServoAxisSim:
         return PlantTruth(self.time_s, float(x[K.X_QM]), float(x[K.X_VM]), float(x[K.X_QL]),
                           float(x[K.X_VL]), float(x[K.X_I]))
 
+    def lock_loops_to_now(self) -> None:
+        """Make the next plant step a position-loop tick (a drive synchronised to SYNC).
+
+        A drive locks its control cycle to the SYNC (a PLL in real firmware), so the position
+        loop samples right after it. The plant is not touched: only the loop-phase counter is
+        set back to the last whole position period, which also shifts the plant's own time base
+        (``time_s``, used by time-dependent effects) by less than one position period.
+        """
+        n_pos = int(self._pd[K.D_N_POS])
+        tick = int(self._x[K.X_TICK])
+        self._x[K.X_TICK] = float(tick - tick % n_pos)
+
     def steps_per_cycle(self, cycle_s: float) -> int:
         n = round(cycle_s / self.plant_step_s)
         if n < 1 or abs(n * self.plant_step_s - cycle_s) > 1e-9 * max(cycle_s, 1e-3):

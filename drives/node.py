@@ -271,8 +271,10 @@ class DriveNode:
 
     def _on_sync(self, counter: int | None, now_s: float) -> None:
         self.advance_to(now_s, partial=True)
-        # Lock the cycle grid to the SYNC: what is left below one plant step is dropped.
+        # Lock the cycle grid to the SYNC (what is left below one plant step is dropped), and
+        # the loops with it: the position loop runs at the start of every SYNC-locked cycle.
         self.t_ns = s_to_ns(now_s)
+        self.sim.lock_loops_to_now()
 
     # --- the control cycle ---------------------------------------------------------------------
     def _cycle(self, dt_ns: int) -> None:

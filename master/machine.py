@@ -110,6 +110,7 @@ class MachineController:
         self._cycle_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
         self._task: asyncio.Task[None] | None = None
         self._running = False
+        self.booted = False
         self._k = 0
         self._events: list[tuple[float, str]] = []
         self.on_event: list[Callable[[dict], None]] = []
@@ -154,6 +155,7 @@ class MachineController:
         for ax in self.axes.values():
             net.listen(0x700 + ax.node_id, self._on_heartbeat)
         net.command(NmtCommand.START)
+        self.booted = True
         self._event("network operational")
         self.start()
 
@@ -198,6 +200,13 @@ class MachineController:
             self._running = True
             self._task = asyncio.get_running_loop().create_task(self._run(), name="servonet-cycle")
 
+    async def stop_cycle(self) -> None:
+        """End the cyclic task (the drives keep their state; ``start()`` resumes the cycle)."""
+        self._running = False
+        if self._task is not None:
+            await self._task
+            self._task = None
+
     async def shutdown(self) -> None:
         """Controlled stop: quick-stop every axis, wait for standstill, NMT stop, end the cycle."""
         if self._task is not None and self.state not in (MachineState.DISABLED,):
@@ -210,10 +219,7 @@ class MachineController:
             except (TimeoutError, MachineFault):
                 pass
             await self.wait_for_cycles(5)
-        self._running = False
-        if self._task is not None:
-            await self._task
-            self._task = None
+        await self.stop_cycle()
         self.net.command(NmtCommand.STOP)
 
     async def _run(self) -> None:

@@ -56,6 +56,8 @@ class Peer:
         node = self.node
         node.nmt.state = "PRE-OPERATIONAL"  # NMT command; canopen also records the state it sent
         node.setup_402_state_machine()
+        # A master's first set-point is where the axis is (else CSP jumps to 0 and faults).
+        node.rpdo[1]["Target position"].raw = node.sdo[0x6064].raw
         node.nmt.state = "OPERATIONAL"
         self.network.sync.start(PERIOD_S)
         node.rpdo[1].start(PERIOD_S)
@@ -98,7 +100,7 @@ def test_state_transitions_to_operation_enabled_and_back_follow_the_cia402_table
     assert peer.transitions()[before:] == [2, 3, 4]
     for target, number in (("SWITCHED ON", 5), ("READY TO SWITCH ON", 6), ("SWITCH ON DISABLED", 7)):
         node.state = target
-        assert peer.transitions()[-1] == number
+        assert peer.transitions()[-1] == number, peer.transitions()
     node.state = "OPERATION ENABLED"
     node.state = "SWITCH ON DISABLED"  # from operation enabled: disable voltage
     assert peer.transitions()[-4:] == [2, 3, 4, 9]
@@ -127,7 +129,9 @@ def _home(peer: Peer, method: int) -> None:
     node = peer.node
     node.sdo[0x6098].raw = method
     node.sdo[0x6099][1].raw = 250_000  # counts/s while searching the switch (5 cm/s)
-    node.sdo[0x6099][2].raw = 25_000  # counts/s while searching zero (5 mm/s)
+    # counts/s while searching zero (2 mm/s): under one count of travel per 62.5 us plant step,
+    # the resolution at which the emulated capture input latches the switch edge
+    node.sdo[0x6099][2].raw = 10_000
     node.sdo[0x607C].raw = 1000  # home offset, counts
     assert node.homing(timeout=30)
     assert node.statusword & (1 << 12)  # homing attained

@@ -1,0 +1,291 @@
+"""The master against emulated CiA 402 drives on the simulated CAN bus (CiA 301 + CiA 402).
+
+Boot and configuration are checked frame by frame; homing and gantry squaring
+for repeatability; faults for a controlled stop of every axis and a latched
+FAULT that needs a reset. Figures of merit are asserted only as orderings.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+from typing import Any
+
+import pytest
+
+from drives.cia402.state_machine import PdsState
+from fieldbus.cia301.emcy import EmcyCode
+from master.bench import Bench, make_bench
+from master.commands import CommandError, MachineState
+from master.config import default_config, default_config_path, parse_config, replace_in
+from master.machine import MachineFault
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
+
+def config_with(**changes: Any):  # type: ignore[no-untyped-def]
+    data = tomllib.loads(default_config_path().read_text())
+    for dotted, value in changes.items():
+        data = replace_in(data, dotted.replace("__", "."), value)
+    return parse_config(data, "test")
+
+
+def fast_homing_config():  # type: ignore[no-untyped-def]
+    """The default gantry with quicker homing searches (the method and switches unchanged)."""
+    changes: dict[str, Any] = {}
+    for axis in ("X1", "X2", "Y"):
+        changes[f"axes__{axis}__homing__speed_switch_m_s"] = 0.05
+        changes[f"axes__{axis}__homing__speed_zero_m_s"] = 0.004
+        changes[f"axes__{axis}__homing__acceleration_m_s2"] = 2.0
+    return config_with(**changes)
+
+
+def sdo_downloads(bench: Bench, node_id: int) -> list[tuple[int, int, bytes, int]]:
+    """(index, sub, data, answer command byte) of every expedited SDO download to a node, in order."""
+    out = []
+    pending: tuple[int, int, bytes] | None = None
+    for _, msg in bench.frames:
+        data = bytes(msg.data)
+        if msg.arbitration_id == 0x600 + node_id and data[0] & 0xE0 == 0x20:
+            n = (data[0] >> 2) & 3 if data[0] & 0x01 else 0
+            pending = (data[2] << 8 | data[1], data[3], data[4:8 - n])
+        elif msg.arbitration_id == 0x580 + node_id and pending is not None:
+            out.append((*pending, data[0]))
+            pending = None
+    return out
+
+
+def test_boot_resets_configures_each_drive_by_sdo_then_starts_the_network() -> None:
+    """NMT reset node, boot-ups (CiA 301 7.2.8.3.2.3), SDO configuration in order, PDO re-mapping
+    by the CiA 301 procedure (7.2.2.4), NMT start; every SDO answered with 0x60 (download ok)."""
+    bench = make_bench(record_frames=True)
+
+    async def boot() -> None:
+        await bench.master.boot()
+        await bench.master.wait_for_cycles(3)
+
+    bench.run(boot())
+    frames = [(m.arbitration_id, bytes(m.data)) for _, m in bench.frames]
+    assert (0x000, b"\x81\x00") in frames
+    reset_at = frames.index((0x000, b"\x81\x00"))
+    first_boot = {n: next(i for i, f in enumerate(frames) if i > reset_at and f == (0x700 + n, b"\x00"))
+                  for n in (1, 2, 3)}
+    start_at = frames.index((0x000, b"\x01\x00"))
+    assert start_at > max(first_boot.values())  # NMT start only after every node has booted
+    for n, i in first_boot.items():  # and each node is configured only after its boot-up
+        assert next(j for j, f in enumerate(frames) if f[0] == 0x600 + n) > i
+    cpm = 1e6
+    for axis in bench.config.axes:
+        writes = sdo_downloads(bench, axis.node_id)
+        assert all(answer == 0x60 for *_, answer in writes), writes
+        order = [(i, s) for i, s, _, _ in writes]
+        assert order[:6] == [(0x1017, 0), (0x1016, 1), (0x6060, 0), (0x6065, 0), (0x6066, 0), (0x607D, 1)]
+        values = {(i, s): d for i, s, d, _ in writes}
+        assert struct.unpack("<H", values[(0x1017, 0)])[0] == 50
+        assert struct.unpack("<I", values[(0x1016, 1)])[0] == (0x7F << 16) | 200
+        assert struct.unpack("<b", values[(0x6060, 0)])[0] == 8  # cyclic synchronous position
+        assert struct.unpack("<I", values[(0x6065, 0)])[0] == round(axis.limits.following_error_window_m * cpm)
+        assert struct.unpack("<b", values[(0x6098, 0)])[0] == axis.homing.method
+        # RPDO1 re-mapping: invalidate, count 0, three entries, count 3, SYNC type, valid
+        rpdo = [(i, s, d) for i, s, d, _ in writes if i in (0x1400, 0x1600)]
+        n = axis.node_id
+        assert rpdo == [
+            (0x1400, 1, struct.pack("<I", 0x80000200 + n)), (0x1600, 0, b"\x00"),
+            (0x1600, 1, struct.pack("<I", 0x60400010)), (0x1600, 2, struct.pack("<I", 0x607A0020)),
+            (0x1600, 3, struct.pack("<I", 0x60B20010)), (0x1600, 0, b"\x03"),
+            (0x1400, 2, b"\x01"), (0x1400, 1, struct.pack("<I", 0x200 + n)),
+        ]
+    for drive in bench.drives.values():
+        assert drive.device.state.name == "OPERATIONAL"
+
+
+def test_cycle_sends_sync_then_one_rpdo_per_axis_and_collects_every_tpdo() -> None:
+    bench = make_bench(record_frames=True)
+    m = bench.master
+
+    async def run() -> None:
+        await m.boot()
+        await m.enable()
+        bench.frames.clear()
+        await m.wait_for_cycles(100)
+
+    bench.run(run())
+    ids = [msg.arbitration_id for _, msg in bench.frames]
+    syncs = ids.count(0x080)
+    assert syncs >= 100
+    for n in (1, 2, 3):
+        assert abs(ids.count(0x200 + n) - syncs) <= 1 and abs(ids.count(0x180 + n) - syncs) <= 1
+    assert m.stats.overruns == 0
+    assert all(ax.state is PdsState.OPERATION_ENABLED for ax in m.axes.values())
+
+
+def test_motion_is_refused_until_the_machine_is_homed() -> None:
+    bench = make_bench()
+    m = bench.master
+
+    async def run() -> None:
+        await m.boot()
+        await m.enable()
+        with pytest.raises(CommandError, match="not homed"):
+            await m.move({"X1": 0.2})
+
+    bench.run(run())
+
+
+def _home(bench: Bench) -> None:
+    async def run() -> None:
+        await bench.master.boot()
+        await bench.master.enable()
+        await bench.master.home()
+
+    bench.run(run())
+
+
+def test_homing_of_every_axis_and_gantry_squaring_is_repeatable_to_one_count() -> None:
+    """CiA 402 homing (methods 3 and 1 with index), then squaring corrects the 0.4 mm measured skew;
+    over 20 random, skewed start positions the carriages end at the same place to one count."""
+    cfg = fast_homing_config()
+    rng = random.Random(20261213)
+    finals: list[tuple[float, float, float]] = []
+    for _ in range(20):
+        x1 = rng.uniform(0.012, 0.05)
+        starts = {"X1": x1, "X2": x1 + rng.uniform(-0.002, 0.002), "Y": rng.uniform(0.0, 0.03)}
+        bench = make_bench(cfg, start_positions_m=starts)
+        _home(bench)
+        assert bench.master.homed and bench.master.state is MachineState.OPERATIONAL
+        # where each axis's homed zero lies physically: true position minus what 0x6064 reads
+        finals.append(tuple(bench.truth_m(a) - bench.drives[a].position_m() for a in ("X1", "X2", "Y")))
+        x1, x2 = bench.truth_m("X1"), bench.truth_m("X2")
+        assert abs(x1 - x2) <= 1e-6  # square: X2's reference sits 0.4 mm further, corrected
+    count = 1e-6  # 1e6 counts/m; the reading itself is quantised to one count
+    for axis in range(3):
+        values = [f[axis] for f in finals]
+        assert max(values) - min(values) <= count, (axis, min(values), max(values))
+
+
+def _homed_bench(**kw: Any) -> Bench:
+    bench = make_bench(config_with(**{f"axes__{a}__homing__method": 37 for a in ("X1", "X2", "Y")}), **kw)
+    _home(bench)
+    return bench
+
+
+def _all_stopped(bench: Bench) -> bool:
+    return all(abs(d.sim.truth().motor_velocity_m_s) < 1e-4 for d in bench.drives.values())
+
+
+def _assert_stopped_in_fault(bench: Bench) -> None:
+    m = bench.master
+    assert m.state is MachineState.FAULT
+    assert _all_stopped(bench)
+    assert all(d.state is not PdsState.OPERATION_ENABLED for d in bench.drives.values())
+
+    async def refused() -> None:
+        with pytest.raises(CommandError, match="reset first"):
+            await m.move({"X1": 0.1})
+        positions = {n: bench.truth_m(n) for n in bench.drives}
+        await bench.clock.sleep(0.2)
+        assert {n: bench.truth_m(n) for n in bench.drives} == pytest.approx(positions, abs=1e-7)
+        await m.reset()
+        assert m.state is MachineState.OPERATIONAL
+        assert all(d.state is PdsState.OPERATION_ENABLED for d in bench.drives.values())
+
+    bench.run(refused())
+
+
+def _move_and_fault(bench: Bench, targets: dict[str, float], inject) -> None:  # type: ignore[no-untyped-def]
+    m = bench.master
+
+    async def run() -> None:
+        move = m.move(targets)
+        task = bench.clock.run  # noqa: F841 - the same loop runs below
+        import asyncio
+
+        t = asyncio.ensure_future(move)
+        await bench.clock.sleep(0.15)
+        inject()
+        with pytest.raises(MachineFault):
+            await t
+        await bench.clock.sleep(1.0)
+
+    bench.run(run())
+
+
+def test_a_drive_emcy_stops_every_axis_and_latches_fault() -> None:
+    """A drive fault (EMCY 0x5000, device hardware) reaches the master; all axes quick-stop."""
+    bench = _homed_bench()
+    drive = bench.drives["Y"]
+    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2},
+                    lambda: bench.hosts["Y"].emit(drive.fault(EmcyCode.DEVICE_HARDWARE) or []))
+    assert "EMCY 0x5000 from Y" in bench.master.fault_reason
+    _assert_stopped_in_fault(bench)
+
+
+def test_heartbeat_loss_of_a_drive_stops_every_axis() -> None:
+    """CiA 301 7.2.8.3.2.2: a consumer timeout of X2's heartbeat is a machine fault."""
+    bench = _homed_bench()
+    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2}, lambda: bench.net.port("X2").kill("unplugged"))
+    assert "heartbeat of X2 lost" in bench.master.fault_reason
+    bench.net.port("X2").revive()
+    m = bench.master
+    assert m.state is MachineState.FAULT
+    # the unplugged drive lost its master's heartbeat too and stopped itself (EMCY 0x8130)
+    assert bench.drives["X2"].state in (PdsState.FAULT, PdsState.SWITCH_ON_DISABLED)
+    assert _all_stopped(bench)
+
+
+def test_limit_switch_in_the_direction_of_travel_is_a_fault() -> None:
+    """Y driven past its positive limit switch (software limits off): the drive faults (EMCY 0xFF01)."""
+    bench = _homed_bench()
+    m = bench.master
+
+    async def run() -> None:
+        await m.net.write(3, 0x607D, 1, "<i", 0)
+        await m.net.write(3, 0x607D, 2, "<i", 0)
+        with pytest.raises(MachineFault):
+            await m.move({"Y": 0.515})
+        await bench.clock.sleep(1.0)
+
+    bench.run(run())
+    assert "0xFF01" in m.fault_reason
+    _assert_stopped_in_fault(bench)
+
+
+def test_following_error_beyond_the_window_is_a_fault() -> None:
+    """0x6065 tightened to 2 counts: the drive's following-error fault (EMCY 0x8611) stops the machine."""
+    bench = _homed_bench()
+    m = bench.master
+
+    async def run() -> None:
+        await m.net.write(1, 0x6065, 0, "<I", 2)
+        with pytest.raises(MachineFault):
+            await m.move({"X1": 0.3})
+        await bench.clock.sleep(1.0)
+
+    bench.run(run())
+    assert "0x8611" in m.fault_reason
+    _assert_stopped_in_fault(bench)
+
+
+def test_estop_stops_every_axis_within_the_quick_stop_ramp() -> None:
+    bench = _homed_bench()
+    m = bench.master
+    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2}, m.estop)
+    assert m.fault_reason == "E-stop"
+    _assert_stopped_in_fault(bench)
+
+
+def test_default_machine_fits_the_bus_budget_and_runs_without_overruns() -> None:
+    bench = _homed_bench()
+    m = bench.master
+
+    async def run() -> None:
+        await m.move({"X1": 0.2, "Y": 0.1})
+
+    bench.run(run())
+    figures = m.figures()
+    assert figures["overruns"] == 0 and figures["homed"] is True
+    assert figures["following_error_peak_m"]["X1"] < 200e-6  # type: ignore[index]
+    assert default_config().cycle_s == 0.001
