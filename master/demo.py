@@ -1,6 +1,7 @@
-"""``servonet demo``: a scripted session on the emulated bus, printed as a candump trace.
+"""``servonet demo``: the default gantry machine (see ``master.gantry_demo``), or with
+``--basic`` a scripted CiA 301 session on the emulated bus, printed as a candump trace.
 
-Runs on simulated time: the master resets the network, waits for the boot-ups,
+The scripted session runs on simulated time: the master resets the network, waits for the boot-ups,
 reads the devices' identity over SDO (expedited and segmented), re-maps a TPDO
 and an RPDO by the CiA 301 procedure, starts the nodes, and runs a few SYNC
 cycles in which each node answers the master's RPDO with its TPDO.
@@ -135,10 +136,29 @@ class _Unclosable(io.TextIOBase):
 
 def demo(
     trace: Annotated[Path | None, typer.Option(help="Also write the session as a candump .log file.")] = None,
-    cycles: Annotated[int, typer.Option(min=1, help="SYNC cycles to run.")] = 5,
-    quiet: Annotated[bool, typer.Option(help="Do not print the trace.")] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON.")] = None,
+    basic: Annotated[bool, typer.Option(help="Run the short scripted CiA 301 session instead.")] = False,
+    cycles: Annotated[int, typer.Option(min=1, help="SYNC cycles of the --basic session.")] = 5,
+    quiet: Annotated[bool, typer.Option(help="Print less (no trace of the --basic session).")] = False,
 ) -> None:
-    """Run the scripted demo session on simulated time and print it as a candump trace."""
+    """Run the default gantry machine on simulated time: boot, home and square, move with feed-forward."""
+    if basic:
+        _basic(trace, cycles, quiet)
+        return
+    from rich.console import Console
+
+    from master.gantry_demo import print_figures, run_gantry_demo, write_json
+
+    console = Console()
+    traces: list[Trace] = [CandumpTrace(trace, channel="can0")] if trace is not None else []
+    figures = run_gantry_demo(traces=traces, log=None if quiet else console)
+    print_figures(figures, console)
+    if json_out is not None:
+        write_json(figures, json_out)
+
+
+def _basic(trace: Path | None, cycles: int, quiet: bool) -> None:
+    """The scripted session: boot, SDO reads, PDO re-mapping, an abort, an EMCY, SYNC cycles."""
     traces: list[Trace] = []
     if not quiet:
         traces.append(CandumpTrace(_Unclosable(sys.stdout), channel="can0", flush_every=1))
@@ -152,5 +172,3 @@ def demo(
     typer.echo(f"# SDO aborts {[f'0x{c:08X}' for c in result['aborts']]}; "  # type: ignore[attr-defined]
                f"EMCY {[(n, f'0x{c:04X}') for n, c in result['emcy']]}", err=quiet)  # type: ignore[attr-defined]
     typer.echo(f"# bus load {100 * float(result['bus_load']):.1f} %", err=quiet)
-
-

@@ -82,9 +82,9 @@ def test_demo_candump_log_is_read_back_by_python_can_and_log2long(tmp_path: Path
 
 
 def test_servonet_demo_trace_option_writes_the_session(tmp_path: Path) -> None:
-    """``servonet demo --trace FILE`` writes the same session as a candump log."""
+    """``servonet demo --basic --trace FILE`` writes the same session as a candump log."""
     log = tmp_path / "demo.log"
-    result = CliRunner().invoke(app, ["demo", "--quiet", "--trace", str(log)])
+    result = CliRunner().invoke(app, ["demo", "--basic", "--quiet", "--trace", str(log)])
     assert result.exit_code == 0, result.output
     assert "booted 3 nodes" in result.output
     lines = log.read_text().splitlines()

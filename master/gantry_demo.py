@@ -1,0 +1,71 @@
+"""The main job of ``servonet demo``: the default gantry machine, end to end, on simulated time.
+
+Boot the CANopen network and configure every drive over SDO, enable, home every
+axis by its CiA 402 method and square the gantry, then a time-synchronised,
+jerk-limited XY move with feed-forward, and back. Printed: the following error
+of every axis and the gantry's inter-axis offset (RMS and peak), the cycle
+count and overruns.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from fieldbus.trace import Trace
+from master.bench import make_bench
+from master.config import MachineConfig, default_config
+
+DEMO_MOVES: tuple[dict[str, float], ...] = ({"X1": 0.40, "Y": 0.30}, {"X1": 0.05, "Y": 0.02})
+
+
+def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | None = None,
+                    log: Console | None = None) -> dict[str, Any]:
+    config = config or default_config()
+    bench = make_bench(config, traces=traces)
+    m = bench.master
+    say = (log.print if log is not None else (lambda *a, **k: None))
+    m.on_event.append(lambda ev: say(f"[dim]{ev['t_s']:8.3f} s[/dim]  {ev['text']}"))
+
+    async def session() -> None:
+        await m.boot()
+        await m.enable()
+        await m.home()
+        m.reset_figures()
+        for targets in DEMO_MOVES:
+            say(f"[dim]{bench.clock.now():8.3f} s[/dim]  move to " + ", ".join(f"{k}={v} m" for k, v in targets.items()))
+            await m.move(targets)
+        await m.shutdown()
+
+    try:
+        bench.run(session())
+    finally:
+        for trace in traces or ():
+            trace.close()
+    figures = m.figures()
+    figures["simulated_s"] = bench.clock.now()
+    figures["late_tpdos"] = m.stats.late_tpdos
+    figures["bus_load"] = bench.net.bus_load()
+    return figures
+
+
+def print_figures(figures: dict[str, Any], console: Console) -> None:
+    table = Table(title="default gantry: feed-forward on, fully co-ordinated gantry")
+    table.add_column("axis")
+    table.add_column("following error RMS", justify="right")
+    table.add_column("peak", justify="right")
+    for name, rms in figures["following_error_rms_m"].items():
+        table.add_row(name, f"{rms * 1e6:.1f} um", f"{figures['following_error_peak_m'][name] * 1e6:.1f} um")
+    table.add_row("X1 - X2", f"{figures['inter_axis_offset_rms_m'] * 1e6:.2f} um",
+                  f"{figures['inter_axis_offset_peak_m'] * 1e6:.2f} um")
+    console.print(table)
+    console.print(f"homed: {figures['homed']}   cycles: {figures['cycles']}   overruns: {figures['overruns']}"
+                  f"   simulated: {figures['simulated_s']:.2f} s   bus load: {100 * figures['bus_load']:.1f} %")
+
+
+def write_json(figures: dict[str, Any], path: Path) -> None:
+    path.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
