@@ -53,7 +53,7 @@ from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
 from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
 from fieldbus.cia301.nmt import NmtState, NmtStateChanged
-from fieldbus.cia301.od import ObjectDictionary, Variable
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
 from fieldbus.cia301.sync import SyncLost
 from fieldbus.clock import NS_PER_S, s_to_ns
@@ -63,6 +63,10 @@ DEVICE_TYPE_CIA402_SERVO = 0x00020192
 
 #: Manufacturer-specific EMCY code for a lost SYNC (CiA 402 defines none; 0xFF00.. is ours).
 EMCY_SYNC_LOST = 0xFF03
+
+#: Manufacturer object: gain of the csp velocity feed-forward the drive derives from the
+#: target's difference, per mille (1000 = the full difference quotient; 0 = off).
+CSP_VELOCITY_FEEDFORWARD = 0x2100
 
 _HALT = 0x0100
 _CSP, _CSV, _CST = (ModesOfOperation.CYCLIC_SYNC_POSITION, ModesOfOperation.CYCLIC_SYNC_VELOCITY,
@@ -140,6 +144,9 @@ def build_drive_od(node_id: int, config: DriveConfig | None = None) -> ObjectDic
     configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16)], transmission_type=1)
     configure_pdo(od, "rpdo", 2, [(0x60FF, 0, 32), (0x60B1, 0, 32)], transmission_type=1, enabled=False)
     configure_pdo(od, "tpdo", 2, [(0x606C, 0, 32), (0x60F4, 0, 32)], transmission_type=1, enabled=False)
+    od.add_variable(CSP_VELOCITY_FEEDFORWARD, "CSP velocity feed-forward gain", DataType.UNSIGNED16,
+                    access=AccessType.RW, default=1000, high_limit=2000, unit="per mille",
+                    description="velocity feed-forward from the csp target's difference over 0x60C2")
     if config.master_heartbeat is not None:
         master_id, time_ms = config.master_heartbeat
         entry = od.find(0x1016, 1)
@@ -212,6 +219,7 @@ class DriveNode:
         self._v_torque_offset = f(0x60B2)
         self._v_swlim_min = f(0x607D, 1)
         self._v_swlim_max = f(0x607D, 2)
+        self._v_vff_gain = f(CSP_VELOCITY_FEEDFORWARD)
 
     def _install_hooks(self) -> None:
         self._v_controlword.change_hooks.append(self._on_controlword)
@@ -452,7 +460,8 @@ class DriveNode:
             # 0x60C2, as drives do when 0x60B1 is not mapped: the demand moves that fast while
             # the position loop interpolates to the new target (CiA 402-2, 14.x csp).
             target = int(var.value)
-            self._csp_velocity_ff_m_s = (target - self._csp_prev_target) / self.cpm / self._interp_period_s
+            gain = self._v_vff_gain.value * 1e-3
+            self._csp_velocity_ff_m_s = gain * (target - self._csp_prev_target) / self.cpm / self._interp_period_s
             self._csp_prev_target = target
         if self.mode == _PP and self._pp is not None:
             self._pp.update(int(self._v_controlword.value),

@@ -176,10 +176,17 @@ class MachineController:
         await net.write(n, 0x6099, 2, "<I", max(1, round(h.speed_zero_m_s * cpm)))
         await net.write(n, 0x609A, 0, "<I", max(1, round(h.acceleration_m_s2 * cpm)))
         await net.write(n, 0x607C, 0, "<i", round(h.home_offset_m * cpm))
+        await self.set_velocity_feedforward(ax)
         for number, mapping in enumerate(c.pdo.rpdo, start=1):
             await net.configure_pdo(n, "rpdo", number, list(mapping.entries), transmission_type=1)
         for number, mapping in enumerate(c.pdo.tpdo, start=1):
             await net.configure_pdo(n, "tpdo", number, list(mapping.entries), transmission_type=1)
+
+    async def set_velocity_feedforward(self, ax: Axis) -> None:
+        """The velocity term of the feed-forward lives in the drive's csp cascade (0x2100, its
+        gain on the target's difference quotient): on with the axis's velocity term, else off."""
+        gain = round(1000 * ax.config.feedforward.velocity_gain) if ax.feedforward.terms.velocity else 0
+        await self.net.write(ax.node_id, 0x2100, 0, "<H", gain)
 
     def _on_heartbeat(self, msg: can.Message) -> None:
         if self._hb_consumer is None:

@@ -289,3 +289,13 @@ def test_default_machine_fits_the_bus_budget_and_runs_without_overruns() -> None
     assert figures["overruns"] == 0 and figures["homed"] is True
     assert figures["following_error_peak_m"]["X1"] < 200e-6  # type: ignore[index]
     assert default_config().cycle_s == 0.001
+
+
+def test_feedforward_cuts_the_following_error_at_least_fivefold() -> None:
+    """The book's velocity/acceleration feed-forward (plus friction, ripple) against feedback only."""
+    from benchmarks.feedforward import ROWS, run_row
+
+    feedback_only = run_row(ROWS[0][1])["following_error_rms_m"]
+    all_terms = run_row(ROWS[-1][1])["following_error_rms_m"]
+    for axis, rms in feedback_only.items():
+        assert all_terms[axis] < rms / 5, (axis, all_terms[axis], rms)
