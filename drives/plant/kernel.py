@@ -25,6 +25,16 @@ single current period for a fine trace). At tick ``k`` (time ``k h``), in this o
    current over the step), then :func:`drives.plant.effects.plant_substep` for the mechanics and
    every load effect.
 
+One drive, or several on one mechanics
+--------------------------------------
+The cycle itself is :func:`run_drives`, written once for ``n`` drives whose vectors are blocks
+of flat arrays, with the mechanics step passed in as a compiled function.
+:func:`advance_cycle` is the one-drive case on the drive's own mechanics; a machine whose
+mechanics span several drives (:mod:`drives.plant.machine`, the gantry) runs the same code
+with its coupled mechanics: per plant step every drive computes its force (steps 1-5 up to
+the electrics), the machine moves once under all the forces and hands each drive its new
+position, then each drive looks for index and home-switch events.
+
 Position demand within a cycle: linear interpolation from the previous cycle's target to this
 cycle's, reaching the new target at the last position-loop tick of the call. With the default
 rates (position loop = bus cycle = 1 ms) that is "the new target applies at once and is held".
@@ -51,6 +61,7 @@ from drives import loops
 from drives.plant import effects as _effects_module
 from drives.plant import sensors as _sensors_module
 from drives.plant.effects import (
+    N_FLAT,
     P_EXT_AMP,
     P_EXT_AT_DRIVE,
     P_EXT_COUNT,
@@ -151,7 +162,9 @@ X_I2T = 23  # A^2 s above the continuous current
 X_I_MEAS = 24  # last current sample, A
 X_QM_MEAS = 25  # last motor encoder sample, m
 X_VALID_VEL = 26  # 1 once a previous encoder sample exists
-N_STATE = 27
+X_F_DRIVE = 27  # force the drive applies over the current plant step, N
+X_QM_STEP_START = 28  # motor-side position at the start of the current plant step, m
+N_STATE = 29
 
 # ----------------------------------------------------------------------------------------------
 # Command (float64 vector ``cmd``), constant over one call
@@ -203,25 +216,338 @@ def _sample_position(q: float, cpm: float, noise: float, rng: np.ndarray) -> flo
 
 
 @njit(cache=True)
-def _enter_mode(mode: int, prev: int, x: np.ndarray, cmd: np.ndarray) -> None:
-    """Bumpless transfer between modes (integrators and references)."""
+def _enter_mode(mode: int, prev: int, x: np.ndarray, ox: int, cmd: np.ndarray, oc: int) -> None:
+    """Bumpless transfer between modes (integrators and references) of the drive whose state
+    starts at ``x[ox]`` and command at ``cmd[oc]``."""
     if mode == MODE_DISABLED:
-        x[X_CUR_INT] = 0.0
-        x[X_VEL_INT] = 0.0
-        x[X_I_DEMAND] = 0.0
-        x[X_F_DEMAND] = 0.0
-        x[X_V_DEMAND] = 0.0
-        x[X_U_APPLIED] = 0.0
-        x[X_U_PENDING] = 0.0
+        x[ox + X_CUR_INT] = 0.0
+        x[ox + X_VEL_INT] = 0.0
+        x[ox + X_I_DEMAND] = 0.0
+        x[ox + X_F_DEMAND] = 0.0
+        x[ox + X_V_DEMAND] = 0.0
+        x[ox + X_U_APPLIED] = 0.0
+        x[ox + X_U_PENDING] = 0.0
         return
     if prev == MODE_TORQUE and mode != MODE_TORQUE:
         # the velocity integral takes over the force the torque mode was producing
-        x[X_VEL_INT] = x[X_F_DEMAND]
+        x[ox + X_VEL_INT] = x[ox + X_F_DEMAND]
     if mode == MODE_POSITION:
-        x[X_Q_PREV_TARGET] = cmd[C_POSITION]
+        x[ox + X_Q_PREV_TARGET] = cmd[oc + C_POSITION]
     elif mode == MODE_RAMP_TO_STOP:
-        x[X_V_RAMP] = x[X_V_EST]
-        x[X_RAMP_DONE] = 0.0
+        x[ox + X_V_RAMP] = x[ox + X_V_EST]
+        x[ox + X_RAMP_DONE] = 0.0
+
+
+@njit(cache=True, inline="always")
+def run_drives(n_steps, n_drives, x, rng, pp, pd, cmd, out, trace,  # type: ignore[no-untyped-def]
+               mechanics, xm, pm, mtrace):
+    """Advance ``n_drives`` drives by ``n_steps`` plant steps on one mechanics; fill ``out``.
+
+    The one implementation of a drive's cycle (sensors, loops, electrics, events, actuals),
+    shared by :func:`advance_cycle` (one drive on its own mechanics) and the machine kernels of
+    :mod:`drives.plant.machine` (several drives on one coupled mechanics). Drive ``i``'s vectors
+    are the ``i``-th blocks of the flat arrays: ``x[i * N_STATE:]``, ``pp[i * N_FLAT:]``,
+    ``pd[i * N_DRIVE:]``, ``cmd[i * N_CMD:]``, ``out[i * N_OUT:]``, ``rng[i]``; with one drive
+    they are its own vectors. All drives share the plant step ``pd[D_H]`` of drive 0.
+
+    At every plant step each drive runs its sensors, loops and electrics on its mechanical
+    state ``x[X_QM:X_Z]`` and leaves its force in ``x[X_F_DRIVE]``; then
+    ``mechanics(j, n_drives, x, state0, t, h, pp, xm, pm, mtrace)`` moves the mechanics one
+    step under those forces and writes every drive's new ``X_QM, X_VM, X_QL, X_VL`` back
+    (``state0`` is ``x[0:5]``, ``xm``/``pm`` the machine's own state and parameters,
+    ``mtrace`` its trace). ``mechanics`` is a compiled function passed in, so each caller gets
+    this loop specialised for its mechanics, with no per-step dispatch; :func:`own_mechanics`
+    is written out in place. ``trace`` records drive 0 when there is one drive.
+
+    Inlined into its callers (``inline="always"``): the loop then works on the caller's own
+    arrays, with no per-step array hand-over (numba reference counting, which cost ~50 %
+    of the single-drive kernel when the per-step body was a called helper), and each cached
+    caller carries the code of the mechanics it was built with.
+    """
+    h = pd[D_H]
+    tracing = trace.shape[0] >= n_steps and n_steps > 0 and n_drives == 1
+    # the noise generator of drive i is rng[i]; the sensor laws take a one-element array
+    if n_drives == 1:
+        r1 = rng
+    else:
+        r1 = np.empty(1, dtype=rng.dtype)
+    k0 = int(x[X_TICK])
+    t0 = k0 * h
+    state0 = x[0:5]
+
+    for i in range(n_drives):
+        ox = i * N_STATE
+        op = i * N_DRIVE
+        oc = i * N_CMD
+        oo = i * N_OUT
+        kf = pd[op + D_KF]
+        fmax = pd[op + D_IMAX] * kf
+        mode = int(cmd[oc + C_MODE])
+        prev = int(x[ox + X_PREV_MODE])
+        if mode != prev:
+            _enter_mode(mode, prev, x, ox, cmd, oc)
+            x[ox + X_PREV_MODE] = mode
+        limit_active = 0.0
+        if mode == MODE_TORQUE:
+            # the force demand goes straight to the current loop, from the first current tick
+            f_cmd = cmd[oc + C_FORCE] + cmd[oc + C_FORCE_OFFSET]
+            if f_cmd > fmax or f_cmd < -fmax:
+                limit_active = 1.0
+            f = min(max(f_cmd, -fmax), fmax)
+            x[ox + X_V_DEMAND] = 0.0
+            x[ox + X_F_DEMAND] = f
+            x[ox + X_I_DEMAND] = f / kf
+        # the call's accumulators live in the actuals they end up in
+        out[oo + O_LIMIT_ACTIVE] = limit_active
+        out[oo + O_VOLT_SAT] = 0.0
+        out[oo + O_INDEX_FRAC] = -1.0
+        out[oo + O_INDEX_POS] = 0.0
+        out[oo + O_HOME_EDGE_SEEN] = 0.0
+        out[oo + O_HOME_EDGE_POS] = 0.0
+        # home-switch bit at the call's start, until the end of the call rewrites O_SWITCHES
+        out[oo + O_SWITCHES] = switch_bits(x[ox + X_QL], pd[op + D_NEG_LIMIT],
+                                           pd[op + D_POS_LIMIT], pd[op + D_HOME_LO],
+                                           pd[op + D_HOME_HI]) & 4
+
+    for j in range(n_steps):
+        k = k0 + j
+        t = k * h
+        for i in range(n_drives):
+            ox = i * N_STATE
+            op = i * N_DRIVE
+            opp = i * N_FLAT
+            oc = i * N_CMD
+            oo = i * N_OUT
+            n_cur = int(pd[op + D_N_CUR])
+            n_vel = int(pd[op + D_N_VEL])
+            n_pos = int(pd[op + D_N_POS])
+            kf = pd[op + D_KF]
+            ke = pd[op + D_KE]
+            pos_noise = pd[op + D_POS_NOISE]
+            fb_load = pd[op + D_POS_FB_LOAD] > 0.5 and pd[op + D_CPM_LOAD] > 0.0
+            mode = int(cmd[oc + C_MODE])
+            enabled = mode != MODE_DISABLED
+            pos_tick = k % n_pos == 0
+            vel_tick = k % n_vel == 0
+            cur_tick = k % n_cur == 0
+            r1[0] = rng[i]
+
+            # 1. sensors
+            if pos_tick or vel_tick:
+                x[ox + X_QM_MEAS] = _sample_position(x[ox + X_QM], pd[op + D_CPM_MOTOR],
+                                                     pos_noise, r1)
+
+            # 2. position loop
+            if pos_tick:
+                vmax = pd[op + D_VMAX] if pd[op + D_VMAX] > 0.0 else math.inf
+                if fb_load:
+                    q_fb = _sample_position(x[ox + X_QL], pd[op + D_CPM_LOAD], pos_noise, r1)
+                else:
+                    q_fb = x[ox + X_QM_MEAS]
+                if mode == MODE_POSITION:
+                    # position ticks in this call: so far (this one included), and in all
+                    j_pos = k // n_pos - (k0 - 1) // n_pos
+                    n_pos_ticks = (k0 + n_steps - 1) // n_pos - (k0 - 1) // n_pos
+                    q_prev_target = x[ox + X_Q_PREV_TARGET]
+                    qd = (q_prev_target
+                          + (cmd[oc + C_POSITION] - q_prev_target) * j_pos / n_pos_ticks)
+                    e = qd - q_fb
+                    x[ox + X_Q_DEMAND] = qd
+                    x[ox + X_FE] = e
+                    v_cmd = cmd[oc + C_VELOCITY] + cmd[oc + C_VEL_OFFSET]
+                    x[ox + X_V_DEMAND] = p_step(e, v_cmd, pd[op + D_POS_KP], pd[op + D_VFF_GAIN],
+                                                -vmax, vmax)
+                elif mode == MODE_RAMP_TO_STOP and x[ox + X_RAMP_DONE] > 0.5:
+                    e = x[ox + X_Q_HOLD] - q_fb
+                    x[ox + X_Q_DEMAND] = x[ox + X_Q_HOLD]
+                    x[ox + X_FE] = e
+                    x[ox + X_V_DEMAND] = p_step(e, 0.0, pd[op + D_POS_KP], 0.0, -vmax, vmax)
+                else:
+                    x[ox + X_Q_DEMAND] = q_fb
+                    x[ox + X_FE] = 0.0
+
+            # 3. velocity loop
+            if vel_tick:
+                t_vel = n_vel * h
+                fmax = pd[op + D_IMAX] * kf
+                qm = x[ox + X_QM_MEAS]
+                if x[ox + X_VALID_VEL] > 0.5:
+                    v_raw = (qm - x[ox + X_QMEAS_PREV]) / t_vel
+                else:
+                    v_raw = 0.0
+                    x[ox + X_VALID_VEL] = 1.0
+                x[ox + X_QMEAS_PREV] = qm
+                x[ox + X_V_EST] = lowpass1_step(x[ox + X_V_EST], v_raw, pd[op + D_VEL_LPF_ALPHA])
+                f_ff = 0.0
+                closed = False
+                if mode == MODE_POSITION:
+                    f_ff = pd[op + D_FFF_GAIN] * (cmd[oc + C_FORCE] + cmd[oc + C_FORCE_OFFSET])
+                    closed = True
+                elif mode == MODE_VELOCITY:
+                    vmax = pd[op + D_VMAX] if pd[op + D_VMAX] > 0.0 else math.inf
+                    v_cmd = cmd[oc + C_VELOCITY] + cmd[oc + C_VEL_OFFSET]
+                    x[ox + X_V_DEMAND] = min(max(v_cmd, -vmax), vmax)
+                    f_ff = pd[op + D_FFF_GAIN] * (cmd[oc + C_FORCE] + cmd[oc + C_FORCE_OFFSET])
+                    closed = True
+                elif mode == MODE_RAMP_TO_STOP:
+                    if x[ox + X_RAMP_DONE] < 0.5:
+                        vr = x[ox + X_V_RAMP]
+                        dv = abs(cmd[oc + C_DECEL]) * t_vel
+                        if abs(vr) <= dv:
+                            vr = 0.0
+                            x[ox + X_RAMP_DONE] = 1.0
+                            # hold where the ramp ended (the load encoder's last sample when
+                            # the position loop is closed on it)
+                            x[ox + X_Q_HOLD] = x[ox + X_Q_DEMAND] if fb_load else qm
+                        else:
+                            vr -= dv if vr > 0.0 else -dv
+                        x[ox + X_V_RAMP] = vr
+                        x[ox + X_V_DEMAND] = vr
+                    closed = True
+                if closed:
+                    ev = x[ox + X_V_DEMAND] - x[ox + X_V_EST]
+                    f_pi, x[ox + X_VEL_INT] = pi_step(x[ox + X_VEL_INT], ev, pd[op + D_VEL_KP],
+                                                      pd[op + D_VEL_KI], t_vel, -fmax - f_ff,
+                                                      fmax - f_ff)
+                    f_unlimited = pd[op + D_VEL_KP] * ev + x[ox + X_VEL_INT] + f_ff
+                    f = f_pi + f_ff
+                    if f_unlimited > fmax or f_unlimited < -fmax:
+                        out[oo + O_LIMIT_ACTIVE] = 1.0
+                    f = min(max(f, -fmax), fmax)
+                    x[ox + X_F_DEMAND] = f
+                    x[ox + X_I_DEMAND] = f / kf
+
+            # 4. current loop
+            if cur_tick:
+                i_meas = x[ox + X_I]
+                cur_noise = pd[op + D_CUR_NOISE]
+                if cur_noise > 0.0:
+                    i_meas += cur_noise * gaussian(r1)
+                x[ox + X_I_MEAS] = i_meas
+                if enabled:
+                    umax = pd[op + D_UMAX]
+                    u_ff = ke * x[ox + X_V_EST] if pd[op + D_EMF_FF] > 0.5 else 0.0
+                    ei = x[ox + X_I_DEMAND] - i_meas
+                    u_pi, x[ox + X_CUR_INT] = pi_step(x[ox + X_CUR_INT], ei, pd[op + D_CUR_KP],
+                                                      pd[op + D_CUR_KI], n_cur * h, -umax - u_ff,
+                                                      umax - u_ff)
+                    u_unlimited = pd[op + D_CUR_KP] * ei + x[ox + X_CUR_INT] + u_ff
+                    if u_unlimited > umax or u_unlimited < -umax:
+                        out[oo + O_VOLT_SAT] = 1.0
+                    u = min(max(u_pi + u_ff, -umax), umax)
+                    if pd[op + D_CUR_DELAY] > 0.5:
+                        x[ox + X_U_APPLIED] = x[ox + X_U_PENDING]
+                        x[ox + X_U_PENDING] = u
+                    else:
+                        x[ox + X_U_APPLIED] = u
+            rng[i] = r1[0]
+
+            # 5a. electrics: exact for a voltage held and a velocity frozen over h
+            i0 = x[ox + X_I]
+            if enabled:
+                i_inf = (x[ox + X_U_APPLIED] - ke * x[ox + X_VM]) / pd[op + D_R]
+                x[ox + X_I] = i_inf + (i0 - i_inf) * pd[op + D_ELEC_A]
+                i_mean = i_inf + (i0 - i_inf) * pd[op + D_ELEC_MEAN]
+            else:
+                # power stage off: the bridge is open, no current can flow
+                x[ox + X_I] = 0.0
+                i_mean = 0.0
+            f_drive = kf * i_mean
+            if pp[opp + P_EXT_AT_DRIVE] >= 0.5 and pp[opp + P_EXT_AMP] != 0.0:
+                f_drive += pp[opp + P_EXT_AMP] * pulse_train(
+                    t, pp[opp + P_EXT_ONSET], pp[opp + P_EXT_WIDTH], pp[opp + P_EXT_PERIOD],
+                    pp[opp + P_EXT_COUNT])
+            icont = pd[op + D_ICONT]
+            i2t = x[ox + X_I2T] + (i_mean * i_mean - icont * icont) * h
+            x[ox + X_I2T] = i2t if i2t > 0.0 else 0.0
+            x[ox + X_F_DRIVE] = f_drive
+            # the motor position before the mechanics step, for the index crossing
+            x[ox + X_QM_STEP_START] = x[ox + X_QM]
+
+        # 5b. the mechanics: one step under every drive's force
+        if mechanics is own_mechanics:
+            # called here, not through own_mechanics, to keep array hand-overs (reference
+            # counting) out of the single drive's inner loop
+            plant_substep(state0, x[X_F_DRIVE], t, h, pp)
+        else:
+            mechanics(j, n_drives, x, state0, t, h, pp, xm, pm, mtrace)
+
+        # 6. events over the step: the first index crossing and home-switch edge of the call
+        for i in range(n_drives):
+            ox = i * N_STATE
+            op = i * N_DRIVE
+            oo = i * N_OUT
+            qm_old = x[ox + X_QM_STEP_START]
+            qm = x[ox + X_QM]
+            if out[oo + O_INDEX_FRAC] < 0.0:
+                frac = index_crossing(qm_old, qm, pd[op + D_INDEX_OFFSET],
+                                      pd[op + D_INDEX_PERIOD])
+                if frac >= 0.0:
+                    out[oo + O_INDEX_FRAC] = (t - t0) + frac * h
+                    out[oo + O_INDEX_POS] = qm_old + frac * (qm - qm_old)
+            if out[oo + O_HOME_EDGE_SEEN] == 0.0:
+                ql = x[ox + X_QL]
+                home_now = switch_bits(ql, pd[op + D_NEG_LIMIT], pd[op + D_POS_LIMIT],
+                                       pd[op + D_HOME_LO], pd[op + D_HOME_HI]) & 4
+                if home_now != int(out[oo + O_SWITCHES]):
+                    out[oo + O_HOME_EDGE_SEEN] = 1.0 if home_now else -1.0
+                    out[oo + O_HOME_EDGE_POS] = ql
+        if tracing:
+            enabled = int(cmd[C_MODE]) != MODE_DISABLED
+            trace[j, T_T] = t + h
+            trace[j, T_I] = x[X_I]
+            trace[j, T_U] = x[X_U_APPLIED] if enabled else 0.0
+            trace[j, T_QM] = x[X_QM]
+            trace[j, T_VM] = x[X_VM]
+            trace[j, T_QL] = x[X_QL]
+            trace[j, T_VL] = x[X_VL]
+            trace[j, T_F] = x[X_F_DRIVE]
+            trace[j, T_I_DEMAND] = x[X_I_DEMAND]
+            trace[j, T_V_DEMAND] = x[X_V_DEMAND]
+
+    # actuals at the end of the call (what the next SYNC's TPDO carries)
+    for i in range(n_drives):
+        ox = i * N_STATE
+        op = i * N_DRIVE
+        oc = i * N_CMD
+        oo = i * N_OUT
+        cpm = pd[op + D_CPM_MOTOR]
+        cpm_load = pd[op + D_CPM_LOAD]
+        pos_noise = pd[op + D_POS_NOISE]
+        enabled = int(cmd[oc + C_MODE]) != MODE_DISABLED
+        x[ox + X_TICK] = float(k0 + n_steps)
+        x[ox + X_Q_PREV_TARGET] = cmd[oc + C_POSITION]
+        r1[0] = rng[i]
+        out[oo + O_T] = (k0 + n_steps) * h
+        qe = x[ox + X_QM] + (pos_noise * gaussian(r1) if pos_noise > 0.0 else 0.0)
+        out[oo + O_QM_COUNTS] = encoder_counts(qe, cpm)
+        if cpm_load > 0.0:
+            ql = x[ox + X_QL] + (pos_noise * gaussian(r1) if pos_noise > 0.0 else 0.0)
+            out[oo + O_QL_COUNTS] = encoder_counts(ql, cpm_load)
+        else:
+            out[oo + O_QL_COUNTS] = 0.0
+        rng[i] = r1[0]
+        out[oo + O_V_EST] = x[ox + X_V_EST]
+        out[oo + O_CURRENT] = x[ox + X_I_MEAS] if enabled else 0.0
+        out[oo + O_FORCE] = pd[op + D_KF] * out[oo + O_CURRENT]
+        out[oo + O_VOLTAGE] = x[ox + X_U_APPLIED] if enabled else 0.0
+        out[oo + O_FE] = x[ox + X_FE]
+        out[oo + O_Q_DEMAND] = x[ox + X_Q_DEMAND]
+        out[oo + O_V_DEMAND] = x[ox + X_V_DEMAND]
+        out[oo + O_F_DEMAND] = x[ox + X_F_DEMAND]
+        out[oo + O_SWITCHES] = switch_bits(x[ox + X_QL], pd[op + D_NEG_LIMIT],
+                                           pd[op + D_POS_LIMIT], pd[op + D_HOME_LO],
+                                           pd[op + D_HOME_HI])
+        out[oo + O_I2T] = x[ox + X_I2T]
+        out[oo + O_RAMP_DONE] = x[ox + X_RAMP_DONE]
+
+
+@njit(cache=True)
+def own_mechanics(j: int, n_drives: int, x: np.ndarray, state0: np.ndarray, t: float, h: float,
+                  pp: np.ndarray, xm: np.ndarray, pm: np.ndarray, mtrace: np.ndarray) -> None:
+    """A drive on its own mechanics: :func:`drives.plant.effects.plant_substep` (rigid or
+    two-mass, with every load effect) under the drive's force."""
+    plant_substep(state0, x[X_F_DRIVE], t, h, pp)
 
 
 @njit(cache=True)
@@ -234,241 +560,7 @@ def advance_cycle(n_steps: int, x: np.ndarray, rng: np.ndarray, pp: np.ndarray,
     vector (``D_*``), ``x`` the state (``X_*``), ``rng`` the drive's noise generator state,
     ``trace`` an (n_steps, N_TRACE) array to record every plant step, or (0, N_TRACE) for none.
     """
-    h = pd[D_H]
-    n_cur = int(pd[D_N_CUR])
-    n_vel = int(pd[D_N_VEL])
-    n_pos = int(pd[D_N_POS])
-    t_vel = n_vel * h
-    t_cur = n_cur * h
-    kf = pd[D_KF]
-    ke = pd[D_KE]
-    r_a = pd[D_R]
-    umax = pd[D_UMAX]
-    imax = pd[D_IMAX]
-    fmax = imax * kf
-    icont2 = pd[D_ICONT] * pd[D_ICONT]
-    cpm = pd[D_CPM_MOTOR]
-    cpm_load = pd[D_CPM_LOAD]
-    pos_noise = pd[D_POS_NOISE]
-    cur_noise = pd[D_CUR_NOISE]
-    fb_load = pd[D_POS_FB_LOAD] > 0.5 and cpm_load > 0.0
-    vmax = pd[D_VMAX] if pd[D_VMAX] > 0.0 else math.inf
-    elec_a = pd[D_ELEC_A]
-    elec_mean = pd[D_ELEC_MEAN]
-    delay = pd[D_CUR_DELAY] > 0.5
-    emf_ff = pd[D_EMF_FF] > 0.5
-    ext_at_drive = pp[P_EXT_AT_DRIVE] >= 0.5 and pp[P_EXT_AMP] != 0.0
-    tracing = trace.shape[0] >= n_steps and n_steps > 0
-
-    mode = int(cmd[C_MODE])
-    prev = int(x[X_PREV_MODE])
-    if mode != prev:
-        _enter_mode(mode, prev, x, cmd)
-        x[X_PREV_MODE] = mode
-    enabled = mode != MODE_DISABLED
-    q_target = cmd[C_POSITION]
-    v_cmd = cmd[C_VELOCITY] + cmd[C_VEL_OFFSET]
-    f_cmd = cmd[C_FORCE] + cmd[C_FORCE_OFFSET]
-    decel = abs(cmd[C_DECEL])
-
-    limit_active = 0.0
-    if mode == MODE_TORQUE:
-        # the force demand goes straight to the current loop, from the first current tick
-        if f_cmd > fmax or f_cmd < -fmax:
-            limit_active = 1.0
-        f = min(max(f_cmd, -fmax), fmax)
-        x[X_V_DEMAND] = 0.0
-        x[X_F_DEMAND] = f
-        x[X_I_DEMAND] = f / kf
-
-    k0 = int(x[X_TICK])
-    # position ticks in [k0, k0 + n_steps): the interpolation denominator
-    n_pos_ticks = (k0 + n_steps - 1) // n_pos - (k0 - 1) // n_pos
-    j_pos = 0
-    q_prev_target = x[X_Q_PREV_TARGET]
-
-    state = x[0:5]
-    volt_sat = 0.0
-    index_t = -1.0
-    index_pos = 0.0
-    home_seen = 0.0
-    home_pos = 0.0
-    home_prev = switch_bits(x[X_QL], pd[D_NEG_LIMIT], pd[D_POS_LIMIT], pd[D_HOME_LO],
-                            pd[D_HOME_HI]) & 4
-    t0 = k0 * h
-
-    for j in range(n_steps):
-        k = k0 + j
-        t = k * h
-        pos_tick = k % n_pos == 0
-        vel_tick = k % n_vel == 0
-        cur_tick = k % n_cur == 0
-
-        # 1. sensors
-        if pos_tick or vel_tick:
-            x[X_QM_MEAS] = _sample_position(state[0], cpm, pos_noise, rng)
-
-        # 2. position loop
-        if pos_tick:
-            if fb_load:
-                q_fb = _sample_position(state[2], cpm_load, pos_noise, rng)
-            else:
-                q_fb = x[X_QM_MEAS]
-            if mode == MODE_POSITION:
-                j_pos += 1
-                qd = q_prev_target + (q_target - q_prev_target) * j_pos / n_pos_ticks
-                e = qd - q_fb
-                x[X_Q_DEMAND] = qd
-                x[X_FE] = e
-                x[X_V_DEMAND] = p_step(e, v_cmd, pd[D_POS_KP], pd[D_VFF_GAIN], -vmax, vmax)
-            elif mode == MODE_RAMP_TO_STOP and x[X_RAMP_DONE] > 0.5:
-                e = x[X_Q_HOLD] - q_fb
-                x[X_Q_DEMAND] = x[X_Q_HOLD]
-                x[X_FE] = e
-                x[X_V_DEMAND] = p_step(e, 0.0, pd[D_POS_KP], 0.0, -vmax, vmax)
-            else:
-                x[X_Q_DEMAND] = q_fb
-                x[X_FE] = 0.0
-
-        # 3. velocity loop
-        if vel_tick:
-            qm = x[X_QM_MEAS]
-            if x[X_VALID_VEL] > 0.5:
-                v_raw = (qm - x[X_QMEAS_PREV]) / t_vel
-            else:
-                v_raw = 0.0
-                x[X_VALID_VEL] = 1.0
-            x[X_QMEAS_PREV] = qm
-            x[X_V_EST] = lowpass1_step(x[X_V_EST], v_raw, pd[D_VEL_LPF_ALPHA])
-            f_ff = 0.0
-            closed = False
-            if mode == MODE_POSITION:
-                f_ff = pd[D_FFF_GAIN] * f_cmd
-                closed = True
-            elif mode == MODE_VELOCITY:
-                x[X_V_DEMAND] = min(max(v_cmd, -vmax), vmax)
-                f_ff = pd[D_FFF_GAIN] * f_cmd
-                closed = True
-            elif mode == MODE_RAMP_TO_STOP:
-                if x[X_RAMP_DONE] < 0.5:
-                    vr = x[X_V_RAMP]
-                    dv = decel * t_vel
-                    if abs(vr) <= dv:
-                        vr = 0.0
-                        x[X_RAMP_DONE] = 1.0
-                        # hold where the ramp ended (the load encoder's last sample when
-                        # the position loop is closed on it)
-                        x[X_Q_HOLD] = x[X_Q_DEMAND] if fb_load else qm
-                    else:
-                        vr -= dv if vr > 0.0 else -dv
-                    x[X_V_RAMP] = vr
-                    x[X_V_DEMAND] = vr
-                closed = True
-            if closed:
-                ev = x[X_V_DEMAND] - x[X_V_EST]
-                f_pi, x[X_VEL_INT] = pi_step(x[X_VEL_INT], ev, pd[D_VEL_KP], pd[D_VEL_KI],
-                                             t_vel, -fmax - f_ff, fmax - f_ff)
-                f_unlimited = pd[D_VEL_KP] * ev + x[X_VEL_INT] + f_ff
-                f = f_pi + f_ff
-                if f_unlimited > fmax or f_unlimited < -fmax:
-                    limit_active = 1.0
-                f = min(max(f, -fmax), fmax)
-                x[X_F_DEMAND] = f
-                x[X_I_DEMAND] = f / kf
-
-        # 4. current loop
-        if cur_tick:
-            i_meas = x[X_I]
-            if cur_noise > 0.0:
-                i_meas += cur_noise * gaussian(rng)
-            x[X_I_MEAS] = i_meas
-            if enabled:
-                u_ff = ke * x[X_V_EST] if emf_ff else 0.0
-                ei = x[X_I_DEMAND] - i_meas
-                u_pi, x[X_CUR_INT] = pi_step(x[X_CUR_INT], ei, pd[D_CUR_KP], pd[D_CUR_KI],
-                                             t_cur, -umax - u_ff, umax - u_ff)
-                u_unlimited = pd[D_CUR_KP] * ei + x[X_CUR_INT] + u_ff
-                if u_unlimited > umax or u_unlimited < -umax:
-                    volt_sat = 1.0
-                u = min(max(u_pi + u_ff, -umax), umax)
-                if delay:
-                    x[X_U_APPLIED] = x[X_U_PENDING]
-                    x[X_U_PENDING] = u
-                else:
-                    x[X_U_APPLIED] = u
-
-        # 5. plant: electrics (exact for held u, frozen v), then mechanics and effects
-        i0 = x[X_I]
-        if enabled:
-            i_inf = (x[X_U_APPLIED] - ke * state[1]) / r_a
-            x[X_I] = i_inf + (i0 - i_inf) * elec_a
-            i_mean = i_inf + (i0 - i_inf) * elec_mean
-        else:
-            # power stage off: the bridge is open, no current can flow
-            x[X_I] = 0.0
-            i_mean = 0.0
-        f_drive = kf * i_mean
-        if ext_at_drive:
-            f_drive += pp[P_EXT_AMP] * pulse_train(t, pp[P_EXT_ONSET], pp[P_EXT_WIDTH],
-                                                   pp[P_EXT_PERIOD], pp[P_EXT_COUNT])
-        i2t = x[X_I2T] + (i_mean * i_mean - icont2) * h
-        x[X_I2T] = i2t if i2t > 0.0 else 0.0
-        qm_old = state[0]
-        plant_substep(state, f_drive, t, h, pp)
-
-        if index_t < 0.0:
-            frac = index_crossing(qm_old, state[0], pd[D_INDEX_OFFSET], pd[D_INDEX_PERIOD])
-            if frac >= 0.0:
-                index_t = (t - t0) + frac * h
-                index_pos = qm_old + frac * (state[0] - qm_old)
-        if home_seen == 0.0:
-            home_now = switch_bits(state[2], pd[D_NEG_LIMIT], pd[D_POS_LIMIT], pd[D_HOME_LO],
-                                   pd[D_HOME_HI]) & 4
-            if home_now != home_prev:
-                home_seen = 1.0 if home_now else -1.0
-                home_pos = state[2]
-        if tracing:
-            trace[j, T_T] = t + h
-            trace[j, T_I] = x[X_I]
-            trace[j, T_U] = x[X_U_APPLIED] if enabled else 0.0
-            trace[j, T_QM] = state[0]
-            trace[j, T_VM] = state[1]
-            trace[j, T_QL] = state[2]
-            trace[j, T_VL] = state[3]
-            trace[j, T_F] = f_drive
-            trace[j, T_I_DEMAND] = x[X_I_DEMAND]
-            trace[j, T_V_DEMAND] = x[X_V_DEMAND]
-
-    x[X_TICK] = float(k0 + n_steps)
-    x[X_Q_PREV_TARGET] = q_target
-
-    # actuals at the end of the call (what the next SYNC's TPDO carries)
-    out[O_T] = (k0 + n_steps) * h
-    qe = state[0] + (pos_noise * gaussian(rng) if pos_noise > 0.0 else 0.0)
-    out[O_QM_COUNTS] = encoder_counts(qe, cpm)
-    if cpm_load > 0.0:
-        ql = state[2] + (pos_noise * gaussian(rng) if pos_noise > 0.0 else 0.0)
-        out[O_QL_COUNTS] = encoder_counts(ql, cpm_load)
-    else:
-        out[O_QL_COUNTS] = 0.0
-    out[O_V_EST] = x[X_V_EST]
-    out[O_CURRENT] = x[X_I_MEAS] if enabled else 0.0
-    out[O_FORCE] = kf * out[O_CURRENT]
-    out[O_VOLTAGE] = x[X_U_APPLIED] if enabled else 0.0
-    out[O_FE] = x[X_FE]
-    out[O_Q_DEMAND] = x[X_Q_DEMAND]
-    out[O_V_DEMAND] = x[X_V_DEMAND]
-    out[O_F_DEMAND] = x[X_F_DEMAND]
-    out[O_SWITCHES] = switch_bits(state[2], pd[D_NEG_LIMIT], pd[D_POS_LIMIT], pd[D_HOME_LO],
-                                  pd[D_HOME_HI])
-    out[O_INDEX_FRAC] = index_t
-    out[O_INDEX_POS] = index_pos
-    out[O_HOME_EDGE_POS] = home_pos
-    out[O_HOME_EDGE_SEEN] = home_seen
-    out[O_LIMIT_ACTIVE] = limit_active
-    out[O_VOLT_SAT] = volt_sat
-    out[O_I2T] = x[X_I2T]
-    out[O_RAMP_DONE] = x[X_RAMP_DONE]
+    run_drives(n_steps, 1, x, rng, pp, pd, cmd, out, trace, own_mechanics, pp, pp, trace)
 
 
 @njit(cache=True)
@@ -505,4 +597,5 @@ def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
             cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
 
 
-_stamp_cache_with_dependencies(advance_cycle, run_plant, _sample_position, _enter_mode)
+_stamp_cache_with_dependencies(advance_cycle, run_drives, own_mechanics, run_plant, _sample_position,
+                               _enter_mode)

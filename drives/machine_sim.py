@@ -1,0 +1,322 @@
+"""A gantry of three servo drives on one coupled mechanics, a bus cycle per call.
+
+:class:`GantrySim` is the Python side of :mod:`drives.plant.machine`: X1 and X2 drive the two
+ends of a beam, Y carries the slider along it. Each member is a full drive (its motor, its
+loops, its sensors and its axis effects, from its :class:`drives.axis_sim.AxisConfig`); the
+beam, the yaw compliance and the load split between X1 and X2 are the machine's. One call
+advances all three drives in a single compiled call::
+
+    gantry = GantrySim(x1_config, x2_config, y_config, GantryParams(...))
+    actuals = gantry.advance(0.001, [cmd_x1, cmd_x2, cmd_y])  # -> [Actuals X1, X2, Y]
+
+For the CiA 402 nodes each member is also a :class:`GantryMember` (``gantry.members[i]``),
+a :class:`drives.axis_sim.ServoAxisSim` whose arrays live in the machine: the run-time
+settings (current limit, velocity limit, gains), ``truth()``, ``time_s`` and ``plant_step_s``
+work as on a single drive; only advancing goes through the machine.
+
+Masses: the carriages and the slider are :class:`GantryParams`'; each motor adds its reflected
+inertia to its own axis. A member's ``AxisConfig.load_mass_kg`` is then used only to design
+that drive's default gains (give the X axes their share of beam and slider, as
+``master/machines/default_gantry.toml`` does).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from drives.axis_sim import Actuals, AxisCommand, AxisConfig, ServoAxisSim
+from drives.plant import kernel as K
+from drives.plant import machine as MK
+from drives.plant.effects import N_FLAT, Backlash, Effect, LuGreFriction, Resonance, model_to_flat
+
+MEMBER_NAMES = ("X1", "X2", "Y")
+
+
+@dataclass(frozen=True)
+class GantryParams:
+    """The gantry's own mechanics (names as ``[gantry]`` in the machine TOML).
+
+    Attributes:
+        beam_length_m: distance between the two carriages' joints, m.
+        m1_kg, m2_kg: X1 and X2 carriages (the X motors' reflected inertia comes on top), kg.
+        beam_mass_kg: the beam, kg.
+        slider_mass_kg: the Y slider and its payload, kg (moves with the beam in x and along it
+            in y; the Y motor's reflected inertia comes on top along the beam only).
+        yaw_stiffness_n_m_rad: torsional stiffness between beam yaw and the carriages'
+            differential position (x1 - x2)/l, N m/rad.
+        yaw_damping_n_m_s_rad: damping of the same, N m s/rad.
+        beam_yaw_inertia_kg_m2: yaw inertia of the beam about its centre, kg m^2 (None: a
+            uniform rod, beam_mass_kg * beam_length_m^2 / 12).
+        slider_centre_m: the Y axis position at which the slider is at the beam centre, m.
+    """
+
+    beam_length_m: float = 0.6
+    m1_kg: float = 15.0
+    m2_kg: float = 15.0
+    beam_mass_kg: float = 10.0
+    slider_mass_kg: float = 5.0
+    yaw_stiffness_n_m_rad: float = 1.0e4
+    yaw_damping_n_m_s_rad: float = 5.0
+    beam_yaw_inertia_kg_m2: float | None = None
+    slider_centre_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("beam_length_m", "m1_kg", "m2_kg", "beam_mass_kg", "slider_mass_kg",
+                     "yaw_stiffness_n_m_rad"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"GantryParams.{name} must be positive, got {getattr(self, name)}")
+        if self.yaw_damping_n_m_s_rad < 0.0:
+            raise ValueError("GantryParams.yaw_damping_n_m_s_rad must be >= 0, got "
+                             f"{self.yaw_damping_n_m_s_rad}")
+        if self.beam_yaw_inertia_kg_m2 is not None and not self.beam_yaw_inertia_kg_m2 > 0.0:
+            raise ValueError("GantryParams.beam_yaw_inertia_kg_m2 must be positive, got "
+                             f"{self.beam_yaw_inertia_kg_m2}")
+
+    @property
+    def beam_inertia_kg_m2(self) -> float:
+        if self.beam_yaw_inertia_kg_m2 is not None:
+            return self.beam_yaw_inertia_kg_m2
+        return self.beam_mass_kg * self.beam_length_m**2 / 12.0
+
+    @classmethod
+    def from_config(cls, gantry: object, *, slider_centre_m: float | None = None) -> GantryParams:
+        """From a ``master.config.GantryConfig`` (duck-typed: the drive does not import the
+        master). ``slider_centre_m`` defaults to the config's own, else 0."""
+        def get(name: str) -> float:
+            return float(getattr(gantry, name))
+
+        centre = slider_centre_m
+        if centre is None:
+            centre = float(getattr(gantry, "slider_centre_m", 0.0))
+        inertia = getattr(gantry, "beam_yaw_inertia_kg_m2", None)
+        return cls(beam_length_m=get("beam_length_m"), m1_kg=get("m1_kg"), m2_kg=get("m2_kg"),
+                   beam_mass_kg=get("beam_mass_kg"), slider_mass_kg=get("slider_mass_kg"),
+                   yaw_stiffness_n_m_rad=get("yaw_stiffness_n_m_rad"),
+                   yaw_damping_n_m_s_rad=get("yaw_damping_n_m_s_rad"),
+                   beam_yaw_inertia_kg_m2=None if inertia is None else float(inertia),
+                   slider_centre_m=centre)
+
+    @classmethod
+    def from_machine_config(cls, machine: object) -> GantryParams:
+        """From a ``master.config.MachineConfig`` with a ``[gantry]``; without a
+        ``slider_centre_m`` key the beam centre is taken at the middle of the slider axis's
+        travel limits."""
+        gantry = getattr(machine, "gantry", None)
+        if gantry is None:
+            raise ValueError("the machine configuration has no [gantry] section")
+        centre = getattr(gantry, "slider_centre_m", None)
+        if centre is None:
+            limits = machine.axis(gantry.slider_axis).limits  # type: ignore[attr-defined]
+            centre = 0.5 * (limits.position_min_m + limits.position_max_m)
+        return cls.from_config(gantry, slider_centre_m=float(centre))
+
+
+@dataclass(frozen=True, slots=True)
+class GantryTruth:
+    """The gantry's physical state (not visible to the drives), SI.
+
+    ``skew_m = x1 - x2``; ``yaw_rad`` the beam's own yaw (positive when X1 leads);
+    ``yaw_twist_rad = yaw_rad - skew_m / beam_length`` the deflection of the yaw compliance;
+    ``slider_position_m`` the Y axis coordinate, ``slider_offset_m`` its distance from the beam
+    centre (towards X2), ``slider_x_m`` the slider's position along x.
+    """
+
+    time_s: float
+    x1_m: float
+    x1_velocity_m_s: float
+    x2_m: float
+    x2_velocity_m_s: float
+    beam_x_m: float
+    yaw_rad: float
+    yaw_rate_rad_s: float
+    slider_position_m: float
+    slider_velocity_m_s: float
+    slider_offset_m: float
+    slider_x_m: float
+    skew_m: float
+    yaw_twist_rad: float
+    yaw_torque_n_m: float
+    currents_a: tuple[float, float, float]
+
+
+class GantryMember(ServoAxisSim):
+    """One drive of a :class:`GantrySim`: a :class:`ServoAxisSim` whose kernel arrays are
+    views into the machine's, so its settings and ``truth()`` work as on a single drive.
+    It is advanced only by the machine."""
+
+    def __init__(self, config: AxisConfig, machine: GantrySim, index: int, *,
+                 position_m: float = 0.0) -> None:
+        super().__init__(config, position_m=position_m)
+        self.machine = machine
+        self.index = index
+        self.name = MEMBER_NAMES[index]
+        i = index
+        for attr, flat, n in (("_x", machine._x, K.N_STATE), ("_pp", machine._pp, N_FLAT),
+                              ("_pd", machine._pd, K.N_DRIVE), ("_cmd", machine._cmd, K.N_CMD),
+                              ("_out", machine._out, K.N_OUT), ("_rng", machine._rng, 1)):
+            view = flat[i * n:(i + 1) * n]
+            view[:] = getattr(self, attr)
+            setattr(self, attr, view)
+        self._bound = True
+
+    def reset(self, position_m: float = 0.0, velocity_m_s: float = 0.0) -> None:
+        """This drive at ``position_m`` (moving at ``velocity_m_s``), disabled, and its axis of
+        the machine with it (an X axis keeps the beam's yaw spring relaxed)."""
+        super().reset(position_m, velocity_m_s)
+        if getattr(self, "_bound", False):
+            self.machine._place_member(self.index, position_m, velocity_m_s)
+
+    def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
+        raise RuntimeError(f"gantry member {self.name} is advanced by its machine: "
+                           "GantrySim.advance(cycle_s, [X1, X2, Y commands])")
+
+    def advance_traced(self, cycle_s: float, command: AxisCommand) -> tuple[Actuals, np.ndarray]:
+        raise RuntimeError(f"gantry member {self.name} is advanced by its machine: "
+                           "GantrySim.advance_traced(cycle_s, commands)")
+
+    def set_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> None:
+        """Replace this axis's load effects (in the machine's arrays); the state is kept."""
+        _check_member_effects(self.name, effects)
+        self._pp[:] = model_to_flat(self.config.moving_mass_kg, list(effects))
+
+
+def _check_member_effects(name: str, effects: Sequence[Effect]) -> None:
+    for e in effects:
+        if isinstance(e, (Resonance, Backlash, LuGreFriction)):
+            raise ValueError(f"gantry member {name}: effect {e.name!r} is not available on a "
+                             "gantry axis (its mechanics are the machine's rigid axes)")
+
+
+class GantrySim:
+    """X1, X2 and Y drives on the gantry mechanics of :mod:`drives.plant.machine`."""
+
+    def __init__(self, x1: AxisConfig, x2: AxisConfig, y: AxisConfig, gantry: GantryParams,
+                 *, positions_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        self.gantry = gantry
+        self.member_configs: tuple[AxisConfig, AxisConfig, AxisConfig] = (x1, x2, y)
+        for name, cfg in zip(MEMBER_NAMES, self.member_configs, strict=True):
+            _check_member_effects(name, cfg.effects)
+        n = MK.N_MEMBERS
+        self._x = np.zeros(n * K.N_STATE)
+        self._pp = np.zeros(n * N_FLAT)
+        self._pd = np.zeros(n * K.N_DRIVE)
+        self._cmd = np.zeros(n * K.N_CMD)
+        self._out = np.zeros(n * K.N_OUT)
+        self._rng = np.zeros(n, dtype=np.uint64)
+        self.members = tuple(GantryMember(cfg, self, i)
+                             for i, cfg in enumerate(self.member_configs))
+        steps = {m.name: m.plant_step_s for m in self.members}
+        if len(set(steps.values())) != 1:
+            raise ValueError("the gantry's drives need one plant step (loop rates and "
+                             f"plant_steps_per_current alike), got {steps}")
+        self.plant_step_s = self.members[0].plant_step_s
+        self._xm = np.zeros(MK.N_MSTATE)
+        self._pm = self._gantry_flat()
+        self._no_trace = np.zeros((0, MK.N_MTRACE))
+        self._cycle_s = -1.0
+        self._n = 0
+        self.reset(positions_m)
+
+    def _gantry_flat(self) -> np.ndarray:
+        g = self.gantry
+        x1, x2, y = self.member_configs
+        pm = np.zeros(MK.N_GANTRY)
+        pm[MK.G_L] = g.beam_length_m
+        pm[MK.G_M1] = g.m1_kg + x1.motor.reflected_mass_kg
+        pm[MK.G_M2] = g.m2_kg + x2.motor.reflected_mass_kg
+        pm[MK.G_MB] = g.beam_mass_kg
+        pm[MK.G_JB] = g.beam_inertia_kg_m2
+        pm[MK.G_MS] = g.slider_mass_kg
+        pm[MK.G_MRY] = y.motor.reflected_mass_kg
+        pm[MK.G_K] = g.yaw_stiffness_n_m_rad
+        pm[MK.G_C] = g.yaw_damping_n_m_s_rad
+        pm[MK.G_Y0] = g.slider_centre_m
+        return pm
+
+    @property
+    def params_flat(self) -> np.ndarray:
+        """The gantry parameter vector (``drives.plant.machine.G_*``), for its closed forms."""
+        return self._pm.copy()
+
+    def yaw_mode_hz(self, slider_position_m: float | None = None, *,
+                    carriages_held: bool = False) -> float:
+        """Undamped yaw-mode frequency at a slider position (default: where it is now), Hz
+        (:func:`drives.plant.machine.yaw_mode_hz`)."""
+        y = float(self._xm[MK.M_Y]) if slider_position_m is None else slider_position_m
+        return MK.yaw_mode_hz(self._pm, y, carriages_held=carriages_held)
+
+    # -- state ---------------------------------------------------------------------------------
+    def reset(self, positions_m: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
+              yaw_rad: float | None = None) -> None:
+        """All axes at rest at (x1, x2, y), drives disabled, time 0; the yaw spring relaxed
+        unless ``yaw_rad`` is given."""
+        self._xm[:] = 0.0
+        for m, q in zip(self.members, positions_m, strict=True):
+            m.reset(float(q))
+        if yaw_rad is not None:
+            self._xm[MK.M_TH] = yaw_rad
+
+    def _place_member(self, index: int, position_m: float, velocity_m_s: float) -> None:
+        xm = self._xm
+        q_slot, v_slot = ((MK.M_X1, MK.M_V1), (MK.M_X2, MK.M_V2), (MK.M_Y, MK.M_VY))[index]
+        xm[q_slot] = position_m
+        xm[v_slot] = velocity_m_s
+        if index != MK.MEMBER_Y:
+            xm[MK.M_TH] = (xm[MK.M_X1] - xm[MK.M_X2]) / self.gantry.beam_length_m
+            xm[MK.M_W] = (xm[MK.M_V1] - xm[MK.M_V2]) / self.gantry.beam_length_m
+
+    @property
+    def time_s(self) -> float:
+        return self.members[0].time_s
+
+    def truth(self) -> GantryTruth:
+        xm = self._xm
+        x1, x2, th = float(xm[MK.M_X1]), float(xm[MK.M_X2]), float(xm[MK.M_TH])
+        y = float(xm[MK.M_Y])
+        d = y - self.gantry.slider_centre_m
+        xc = 0.5 * (x1 + x2)
+        skew = x1 - x2
+        return GantryTruth(
+            self.time_s, x1, float(xm[MK.M_V1]), x2, float(xm[MK.M_V2]), xc, th,
+            float(xm[MK.M_W]), y, float(xm[MK.M_VY]), d, xc - d * th, skew,
+            th - skew / self.gantry.beam_length_m, float(xm[MK.M_TAU]),
+            tuple(float(self._x[i * K.N_STATE + K.X_I]) for i in range(MK.N_MEMBERS)),  # type: ignore[arg-type]
+        )
+
+    def steps_per_cycle(self, cycle_s: float) -> int:
+        return self.members[0].steps_per_cycle(cycle_s)
+
+    # -- the hot path --------------------------------------------------------------------------
+    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]:
+        """Run all three drives and the gantry for one bus cycle; actuals in member order."""
+        if cycle_s != self._cycle_s:
+            self._n = self.steps_per_cycle(cycle_s)
+            self._cycle_s = cycle_s
+        self._load(commands)
+        MK.advance_gantry(self._n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
+                          self._xm, self._pm, self._no_trace)
+        return [m._actuals(cycle_s) for m in self.members]
+
+    def advance_traced(self, cycle_s: float,
+                       commands: Sequence[AxisCommand]) -> tuple[list[Actuals], np.ndarray]:
+        """:meth:`advance`, also returning the mechanics of every plant step (columns
+        ``drives.plant.machine.MT_*``)."""
+        n = self.steps_per_cycle(cycle_s)
+        trace = np.zeros((n, MK.N_MTRACE))
+        self._load(commands)
+        MK.advance_gantry(n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
+                          self._xm, self._pm, trace)
+        return [m._actuals(cycle_s) for m in self.members], trace
+
+    def _load(self, commands: Sequence[AxisCommand]) -> None:
+        if len(commands) != MK.N_MEMBERS:
+            raise ValueError(f"GantrySim.advance needs {MK.N_MEMBERS} commands (X1, X2, Y), "
+                             f"got {len(commands)}")
+        for m, c in zip(self.members, commands, strict=True):
+            m._load_command(c)
+
+
+__all__ = ["MEMBER_NAMES", "GantryMember", "GantryParams", "GantrySim", "GantryTruth"]
