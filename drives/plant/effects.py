@@ -27,6 +27,8 @@ by the twin's replay (``twin/replay.py``) and, later, by the drive's compiled pl
   mode ``omega^2 = k (1/m1 + 1/m2)`` and its damping ratio; ``backlash`` turns the spring into a
   dead zone of total width ``gap_m`` (damping only acts in contact). Backlash without resonance
   uses its own contact frequency and mass fraction.
+- ``lugre_friction``: a bristle state (state[4]) integrated exactly for frozen velocity; rigid
+  mechanics only. Use it instead of Coulomb/Stribeck (both would count the dry friction twice).
 - ``external_force``: a pulse train. With ``at_drive = 1`` it is added to the drive output
   voltage (``amplitude_n / gtau`` volts), so it is part of the measured voltage, as the EMPS
   pulses are; with ``at_drive = 0`` it is a force on the load, not seen in the voltage.

@@ -1,0 +1,90 @@
+"""The twin on the real EMPS recordings (Janot, Gautier, Brunot 2019), against the published figures.
+
+The data live beside the repository in ``shared/data/emps`` (``<repo>/../shared/data/emps``).
+Published anchors (README of the data set): IDIM-LS M = 95.1089 kg, Fv = 203.5034 N s/m,
+Fc = 20.3935 N, offset = -3.1648 N; closed-loop simulation errors on the validation set
+position 0.0080 %, velocity 0.479 %, acceleration 19.8 %, force 8.94 %.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from twin.datasets import Experiment, load
+from twin.diagnose import Identification, identify
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "emps"
+PUBLISHED_VALIDATION = {"q": 0.0080, "v": 0.479, "a": 19.8, "u": 8.94}
+
+
+@pytest.fixture(scope="module")
+def estimation() -> Experiment:
+    return load(DATA / "DATA_EMPS.mat")
+
+
+@pytest.fixture(scope="module")
+def validation() -> Experiment:
+    return load(DATA / "DATA_EMPS_PULSES.mat")
+
+
+@pytest.fixture(scope="module")
+def validated(estimation: Experiment, validation: Experiment) -> Identification:
+    return identify(estimation, validation)
+
+
+@pytest.fixture(scope="module")
+def hidden_pulses(validation: Experiment) -> Identification:
+    return identify(validation.without_known_disturbance())
+
+
+def test_emps_layout_is_read(estimation: Experiment, validation: Experiment) -> None:
+    assert estimation.n == validation.n == 24841
+    assert estimation.ts == pytest.approx(1e-3, rel=1e-4)
+    assert estimation.kp == pytest.approx(160.18) and estimation.kv == pytest.approx(243.45)
+    assert estimation.gtau == pytest.approx(35.15, rel=1e-3)
+    assert estimation.known_v is None
+    assert validation.known_v is not None and validation.known_v.max() == 5
+
+
+def test_emps_estimation_finds_coulomb_and_offset_near_idim_ls(validated: Identification) -> None:
+    """From DATA_EMPS.mat alone (the estimation set), Coulomb then the offset are named."""
+    found = [s.effect for s in validated.steps]
+    assert found[:2] == ["coulomb_friction", "force_offset"]
+    p = validated.steps[1].model.params()  # the symmetric rigid model, as published
+    assert p["mass_kg"] == pytest.approx(95.1089, rel=0.02)
+    assert p["viscous_friction.fv_n_s_m"] == pytest.approx(203.5034, rel=0.05)
+    assert p["coulomb_friction.fc_n"] == pytest.approx(20.3935, rel=0.1)
+    assert p["force_offset.offset_n"] == pytest.approx(-3.1648, rel=0.25)
+    # the IDIM-LS of the same structure reproduces the published estimates closely
+    idim = validated.steps[1].idim_values
+    assert idim["mass_kg"] == pytest.approx(95.1089, rel=0.005)
+    assert idim["viscous_friction.fv_n_s_m"] == pytest.approx(203.5034, rel=0.01)
+    assert idim["coulomb_friction.fc_n"] == pytest.approx(20.3935, rel=0.02)
+    assert idim["force_offset.offset_n"] == pytest.approx(-3.1648, rel=0.05)
+    assert all(v > 0 for v in validated.steps[1].idim_std.values())
+
+
+def test_emps_validation_beats_the_published_simulation(validated: Identification) -> None:
+    """Validated on DATA_EMPS_PULSES.mat with the pulses as a known input."""
+    v = validated.final_validation_relerr
+    assert v is not None
+    for key, published in PUBLISHED_VALIDATION.items():
+        assert v[key] < published, (key, v[key], published)
+
+
+def test_emps_asymmetric_friction_is_reported(validated: Identification) -> None:
+    """The authors report asymmetric friction (screw fatigue): Fv+ < Fv-."""
+    assert "asymmetric_friction" in validated.final.names
+    assert validated.final.params()["asymmetric_friction.dfv_n_s_m"] < 0
+
+
+def test_emps_hidden_pulses_are_named_external_force(hidden_pulses: Identification) -> None:
+    """pulses_N removed: 5 V for 0.5 s every second, on the drive output (about 176 N)."""
+    assert "external_force" in [s.effect for s in hidden_pulses.steps]
+    p = hidden_pulses.final.params()
+    assert p["external_force.period_s"] == pytest.approx(1.0, rel=0.02)
+    assert p["external_force.width_s"] == pytest.approx(0.5, rel=0.05)
+    assert p["external_force.amplitude_n"] == pytest.approx(5.0 * 35.15, rel=0.1)
+    assert p["external_force.at_drive"] == 1.0

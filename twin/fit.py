@@ -1,0 +1,333 @@
+"""Fitting: inverse-dynamic linear least squares (IDIM-LS), then a simulation-error fit.
+
+IDIM-LS follows the EMPS reference: zero-phase 4th-order Butterworth at 100 Hz on qm, central
+differences for velocity and acceleration, then parallel decimation (``scipy.signal.decimate``,
+zero-phase IIR) of the force and of every regressor column, and ordinary least squares on
+``gtau*vir = M*ddq + sum(theta_j * column_j)``. Standard deviations come from
+``sigma^2 (X^T X)^-1`` with ``sigma^2 = ||r||^2 / (N - p)``.
+
+The simulation-error fit then minimises the replayed voltage error ``u_sim - vir`` with
+``scipy.optimize.least_squares`` over the chosen parameters (scaled, bounded), starting from the
+IDIM estimate; it is the only way to reach parameters that enter non-linearly (delay, resonance,
+backlash gap, Stribeck velocity, cogging period, external-force amplitude).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import decimate
+
+from drives.plant.effects import (
+    DEFAULT_UMAX_V,
+    Cogging,
+    Effect,
+    ViscousFriction,
+    model_to_flat,
+)
+from twin.datasets import Experiment
+from twin.metrics import kinematics, relative_errors
+from twin.replay import DEFAULT_NSUB, Simulation, simulate_batch_u, simulate_flat
+
+IDIM_DECIMATION = 5
+
+INF = np.inf
+#: free parameters of the simulation-error fit: (field, scale, lower, upper); scale None means
+#: 10 % of the current value (for strictly positive shape parameters)
+FREE: dict[str, list[tuple[str, float | None, float, float]]] = {
+    "mass": [("mass_kg", 5.0, 1e-3, INF)],
+    "viscous_friction": [("fv_n_s_m", 10.0, -INF, INF)],
+    "coulomb_friction": [("fc_n", 2.0, -INF, INF)],
+    "force_offset": [("offset_n", 1.0, -INF, INF)],
+    "asymmetric_friction": [("dfc_n", 1.0, -INF, INF), ("dfv_n_s_m", 5.0, -INF, INF)],
+    "stribeck_friction": [("dfs_n", 2.0, 0.0, INF), ("vs_m_s", None, 1e-5, 1.0)],
+    "cogging": [("amplitude_n", 1.0, -INF, INF), ("period_m", None, 1e-5, INF),
+                ("phase_rad", 0.3, -INF, INF)],
+    "position_spring": [("k_n_m", 10.0, -INF, INF)],
+    "external_force": [("amplitude_n", 10.0, -INF, INF)],
+    "time_delay": [("delay_samples", 0.3, 0.0, 50.0)],
+    "backlash": [("gap_m", None, 1e-8, 0.05), ("load_mass_fraction", 0.05, 0.05, 0.95)],
+    "resonance": [("frequency_hz", None, 1.0, 400.0), ("damping_ratio", 0.02, 0.002, 1.0),
+                  ("load_mass_fraction", 0.05, 0.05, 0.95)],
+    "saturation": [("umax_v", 0.05, 0.05, INF)],
+    "lugre_friction": [],
+    "quantisation": [],
+}
+
+
+@dataclass
+class Model:
+    """A rigid mass plus a list of effects (the drive's plant vocabulary)."""
+
+    mass_kg: float = 1.0
+    effects: dict[str, Effect] = field(default_factory=dict)
+    umax_v: float = DEFAULT_UMAX_V
+    #: qualified parameter keys held at their value (e.g. dropped as collinear by IDIM-LS)
+    fixed: set[str] = field(default_factory=set)
+
+    @classmethod
+    def baseline(cls, umax_v: float = DEFAULT_UMAX_V) -> Model:
+        return cls(1.0, {"viscous_friction": ViscousFriction()}, umax_v)
+
+    def copy(self) -> Model:
+        return copy.deepcopy(self)
+
+    def with_effect(self, eff: Effect) -> Model:
+        m = self.copy()
+        m.effects[eff.name] = copy.deepcopy(eff)
+        return m
+
+    def flat(self) -> np.ndarray:
+        return model_to_flat(self.mass_kg, list(self.effects.values()), self.umax_v)
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.effects)
+
+    def params(self) -> dict[str, float]:
+        """Flat parameter dict with qualified keys ``<effect>.<field>`` plus ``mass_kg``."""
+        out = {"mass_kg": float(self.mass_kg)}
+        for name, e in self.effects.items():
+            for k, v in e.params().items():
+                out[f"{name}.{k}"] = v
+        return out
+
+    def effect_params(self, name: str) -> dict[str, float]:
+        return {f"{name}.{k}": v for k, v in self.effects[name].params().items()}
+
+    def to_dict(self) -> dict:
+        return {
+            "mass_kg": self.mass_kg,
+            "umax_v": self.umax_v,
+            "effects": [e.to_dict() for e in self.effects.values()],
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# IDIM-LS
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class IdimData:
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    tau: np.ndarray  # gtau * vir, N
+    t: np.ndarray
+
+
+def idim_data(exp: Experiment) -> IdimData:
+    q, dq, ddq = kinematics(exp.qm, exp.ts)
+    return IdimData(q, dq, ddq, exp.gtau * exp.vir, exp.t)
+
+
+def regressor_matrix(model: Model, d: IdimData) -> tuple[list[tuple[str, str]], np.ndarray]:
+    """Columns of the inverse-dynamic model; labels are (effect or 'mass', parameter)."""
+    labels: list[tuple[str, str]] = [("mass", "mass_kg")]
+    cols = [d.ddq]
+    for name, e in model.effects.items():
+        for k, c in e.regressors(d.q, d.dq, d.ddq, d.t).items():
+            labels.append((name, k))
+            cols.append(c)
+    return labels, np.column_stack(cols)
+
+
+def _independent_columns(x: np.ndarray, tol: float = 1e-3) -> list[int]:
+    """Columns kept in order, dropping any that the previous ones explain to 1 - tol.
+
+    E.g. the constant part of the asymmetric dry friction, |sign(dq)|, is the offset column
+    whenever the axis never rests: the data cannot tell them apart, so it is held at 0.
+    """
+    keep: list[int] = []
+    for j in range(x.shape[1]):
+        c = x[:, j]
+        cn = float(c @ c)
+        if cn == 0.0:
+            continue
+        if keep:
+            b = x[:, keep]
+            coef, *_ = np.linalg.lstsq(b, c, rcond=None)
+            rest = c - b @ coef
+            if float(rest @ rest) < tol * cn:
+                continue
+        keep.append(j)
+    return keep
+
+
+def _decimate(x: np.ndarray, nd: int) -> np.ndarray:
+    if nd <= 1:
+        return x
+    return decimate(x, nd, ftype="iir", zero_phase=True, axis=0)
+
+
+@dataclass
+class IdimResult:
+    values: dict[str, float]
+    std: dict[str, float]
+    relerr: float  # force relative error of the decimated LS problem, %
+    residual: np.ndarray  # full-rate residual tau - X theta, N
+
+
+def rest_speed(dq: np.ndarray) -> float:
+    """Speed below which the axis counts as resting for friction purposes (m/s)."""
+    return 2e-3 * float(np.max(np.abs(dq)))
+
+
+def inverse_residual(model: Model, d: IdimData) -> np.ndarray:
+    """tau - (M ddq + sum of the effects' load forces) with the model's current values (N)."""
+    f = model.mass_kg * d.ddq
+    for e in model.effects.values():
+        f = f + e.force(d.q, d.dq, d.t)
+    return d.tau - f
+
+
+def idim_fit(model: Model, exp: Experiment, d: IdimData | None = None,
+             nd: int = IDIM_DECIMATION) -> IdimResult:
+    """Fit every linear parameter of ``model`` by IDIM-LS, in place; return the estimates."""
+    d = d or idim_data(exp)
+    labels, x = regressor_matrix(model, d)
+    # the record ends are spoiled by the filter transients
+    edge = 20
+    xd = _decimate(x[edge:-edge], nd)
+    yd = _decimate(d.tau[edge:-edge], nd)
+    # at rest dry friction is anything below breakaway: those samples carry no friction law
+    dqd = _decimate(d.dq[edge:-edge], nd)
+    moving = np.abs(dqd) > rest_speed(d.dq)
+    xd, yd = xd[moving], yd[moving]
+    keep = _independent_columns(xd)
+    keep = [j for j in keep if labels[j][0] == "mass"
+            or f"{labels[j][0]}.{labels[j][1]}" not in model.fixed]
+    for j, (name, key) in enumerate(labels):
+        if j not in keep and name != "mass":
+            model.fixed.add(f"{name}.{key}")
+            if not isinstance(model.effects[name], Cogging):
+                setattr(model.effects[name], key, 0.0)
+    labels = [labels[j] for j in keep]
+    x = x[:, keep]
+    xd = xd[:, keep]
+    theta, *_ = np.linalg.lstsq(xd, yd, rcond=None)
+    r = yd - xd @ theta
+    dof = max(len(yd) - len(theta), 1)
+    sigma2 = float(r @ r) / dof
+    try:
+        cov = sigma2 * np.linalg.inv(xd.T @ xd)
+        std = np.sqrt(np.abs(np.diag(cov)))
+    except np.linalg.LinAlgError:
+        std = np.full(len(theta), np.nan)
+    values: dict[str, float] = {}
+    stds: dict[str, float] = {}
+    cog: dict[str, float] = {}
+    for (name, key), v, s in zip(labels, theta, std, strict=True):
+        qual = "mass_kg" if name == "mass" else f"{name}.{key}"
+        values[qual] = float(v)
+        stds[qual] = float(s)
+        if name == "mass":
+            model.mass_kg = float(v)
+        elif isinstance(model.effects[name], Cogging):
+            cog[key] = float(v)
+        else:
+            setattr(model.effects[name], key, float(v))
+    if cog and "cogging" in model.effects:
+        eff = model.effects["cogging"]
+        assert isinstance(eff, Cogging)
+        eff.set_linear(cog.get("a_sin_n", 0.0), cog.get("a_cos_n", 0.0))
+    return IdimResult(values, stds, 100 * float(np.linalg.norm(r) / np.linalg.norm(yd)),
+                      d.tau - x @ theta)
+
+
+# ----------------------------------------------------------------------------------------------
+# Simulation-error fit
+# ----------------------------------------------------------------------------------------------
+def free_parameters(model: Model, names: list[str] | None = None) -> list[tuple[str, str, float, float, float]]:
+    """(effect, field, scale, lower, upper) for the effects in ``names`` (default: all + mass)."""
+    names = names if names is not None else ["mass", *model.effects]
+    out = []
+    for name in names:
+        for fld, scale, lo, hi in FREE.get(name, []):
+            if f"{name}.{fld}" in model.fixed:
+                continue
+            cur = model.mass_kg if name == "mass" else getattr(model.effects[name], fld)
+            s = scale if scale is not None else max(abs(cur) * 0.1, 1e-9)
+            out.append((name, fld, s, lo, hi))
+    return out
+
+
+def _set(model: Model, name: str, fld: str, v: float) -> None:
+    if name == "mass":
+        model.mass_kg = float(v)
+    else:
+        setattr(model.effects[name], fld, float(v))
+
+
+def _get(model: Model, name: str, fld: str) -> float:
+    return model.mass_kg if name == "mass" else float(getattr(model.effects[name], fld))
+
+
+def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_nfev: int = 40,
+            nsub: int = DEFAULT_NSUB, use_known: bool = True) -> Model:
+    """Minimise the replayed voltage error over the free parameters; returns a new model."""
+    model = model.copy()
+    spec = free_parameters(model, names)
+    if not spec:
+        return model
+    scale = np.array([p[2] for p in spec])
+    lo = np.array([p[3] for p in spec]) / scale
+    hi = np.array([p[4] for p in spec]) / scale
+    x0 = np.array([_get(model, n, f) for n, f, *_ in spec]) / scale
+    span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    x0 = np.minimum(np.maximum(x0, lo + 1e-6 * span), hi - 1e-6 * span)
+    norm = float(np.linalg.norm(exp.vir))
+    base = model.flat()
+    index = _flat_index(model, spec)
+
+    def flat_of(x: np.ndarray) -> np.ndarray:
+        p = base.copy()
+        if all(i >= 0 for i in index):
+            p[index] = x * scale
+            return p
+        work = model.copy()
+        for (n, f, *_), xi, s in zip(spec, x, scale, strict=True):
+            _set(work, n, f, xi * s)
+        return work.flat()
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        return (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        # forward differences, all perturbed replays in one parallel call
+        h = 1e-3 * np.maximum(1.0, np.abs(x))
+        h = np.where(x + h <= hi, h, -h)  # step inwards at an upper bound
+        xs = [x] + [x + h[i] * (np.arange(len(x)) == i) for i in range(len(x))]
+        u = simulate_batch_u(exp, np.array([flat_of(xi) for xi in xs]), nsub, use_known)
+        return np.column_stack([(u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
+
+    res = least_squares(resid, x0, jac=jac, bounds=(lo, hi), max_nfev=max_nfev,
+                        x_scale=1.0, method="trf")
+    for (n, f, *_), xi, s in zip(spec, res.x, scale, strict=True):
+        _set(model, n, f, xi * s)
+    return model
+
+
+def _flat_index(model: Model, spec: list[tuple[str, str, float, float, float]]) -> list[int]:
+    """Slot of each free parameter in the flat vector (-1 when not a one-to-one slot)."""
+    out = []
+    for name, fld, *_ in spec:
+        m1 = model.copy()
+        p0 = m1.flat()
+        _set(m1, name, fld, _get(m1, name, fld) + 1.2345)
+        diff = np.nonzero(m1.flat() != p0)[0]
+        out.append(int(diff[0]) if len(diff) == 1 else -1)
+    return out
+
+
+def replay(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
+           use_known: bool = True) -> Simulation:
+    return simulate_flat(exp, model.flat(), nsub, use_known)
+
+
+def errors(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
+           use_known: bool = True) -> dict[str, float]:
+    sim = replay(model, exp, nsub, use_known)
+    return relative_errors(exp.qm, exp.vir, sim.q, sim.u, exp.ts)

@@ -1,0 +1,279 @@
+"""Closed-loop replay of an experiment: the EMPS controller driving the effect-library plant.
+
+Per sample k (period Ts, 1 kHz for EMPS), in this order:
+
+1. the encoder reads ``qm(k) = quantise(q_motor)``;
+2. the controller computes ``u = kp*kv*(qg(k) - qm(k)) - kv*dq_f`` with
+   ``dq_f = (qf(k) - qf(k-1)) / Ts``, ``qf(k) = 0.5 qm(k) + 0.5 qm(k-1)``;
+3. the known disturbance (volts, e.g. EMPS ``pulses_N``) and an at-drive external force are
+   added and the sum is clipped to ``+/- umax`` (:func:`drives.plant.effects.drive_voltage`);
+   this total is what the recording calls ``vir``;
+4. the drive force ``gtau * u(k - delay)`` is held for one sample (zero-order hold) while the
+   mechanics advance in ``nsub`` fixed sub-steps (:func:`drives.plant.effects.plant_substep`).
+   On the rigid body each sub-step is the exact solution of ``M dv/dt = F - Fv v - F_dry``
+   with the position-dependent forces held, plus a stick/slip switch for dry friction; so the
+   default of 5 sub-steps per 1 kHz sample matches 50 sub-steps to 0.1 % of the errors. The
+   two-mass structures (resonance, backlash) raise the sub-step count so that
+   ``omega * h <= 0.1``.
+
+Everything is fixed-step and deterministic; the whole record runs in one compiled call, and
+:func:`replay_batch` runs many parameter vectors in parallel (finite-difference Jacobians and
+scans of the fit).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from drives.plant.effects import (
+    DEFAULT_UMAX_V,
+    P_BL_FREQ,
+    P_BL_GAP,
+    P_DELAY,
+    P_QUANT,
+    P_RES_FREQ,
+    Effect,
+    drive_voltage,
+    model_to_flat,
+    plant_substep,
+    quantise,
+)
+from twin.datasets import Experiment
+
+DEFAULT_NSUB = 5
+
+
+@njit(cache=True)
+def replay_kernel(
+    qg: np.ndarray,
+    known_v: np.ndarray,
+    ts: float,
+    kp: float,
+    kv: float,
+    gtau: float,
+    p: np.ndarray,
+    nsub: int,
+    q0: float,
+    v0: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    n = qg.shape[0]
+    qm_out = np.empty(n)
+    u_out = np.empty(n)
+    state = np.zeros(5)
+    state[0] = q0
+    state[1] = v0
+    state[2] = q0
+    state[3] = v0
+    h = ts / nsub
+    qm1 = quantise(q0 - v0 * ts, p[P_QUANT])
+    qm2 = quantise(q0 - 2.0 * v0 * ts, p[P_QUANT])
+    # the explicit spring coupling of the two-mass model wants omega*h <= 0.1
+    w = 0.0
+    if p[P_RES_FREQ] > 0.0:
+        w = 2.0 * math.pi * p[P_RES_FREQ]
+    elif p[P_BL_GAP] > 0.0:
+        w = 2.0 * math.pi * p[P_BL_FREQ]
+    nsub = max(nsub, int(math.ceil(10.0 * w * ts)))
+    h = ts / nsub
+    d = max(p[P_DELAY], 0.0)
+    d0 = int(math.floor(d))
+    frac = d - d0
+    for k in range(n):
+        t = k * ts
+        qmk = quantise(state[0], p[P_QUANT])
+        dqf = 0.5 * (qmk - qm2) / ts
+        u_ctrl = kp * kv * (qg[k] - qmk) - kv * dqf
+        u = drive_voltage(u_ctrl, t, known_v[k], gtau, p)
+        qm_out[k] = qmk
+        u_out[k] = u
+        ia = k - d0
+        ib = ia - 1
+        ua = u_out[ia] if ia >= 0 else u_out[0]
+        ub = u_out[ib] if ib >= 0 else u_out[0]
+        f = gtau * ((1.0 - frac) * ua + frac * ub)
+        for j in range(nsub):
+            plant_substep(state, f, t + j * h, h, p)
+        qm2 = qm1
+        qm1 = qmk
+    return qm_out, u_out
+
+
+@njit(cache=True, parallel=True)
+def replay_batch(
+    qg: np.ndarray,
+    known_v: np.ndarray,
+    ts: float,
+    kp: float,
+    kv: float,
+    gtau: float,
+    ps: np.ndarray,
+    nsub: int,
+    q0: float,
+    v0: float,
+) -> np.ndarray:
+    """Replay one record under many parameter vectors (rows of ps) in parallel: voltages."""
+    m = ps.shape[0]
+    out = np.empty((m, qg.shape[0]))
+    for i in prange(m):
+        _, u = replay_kernel(qg, known_v, ts, kp, kv, gtau, ps[i], nsub, q0, v0)
+        out[i] = u
+    return out
+
+
+@dataclass
+class Simulation:
+    t: np.ndarray
+    q: np.ndarray  # simulated measured position, m
+    u: np.ndarray  # simulated applied voltage (comparable with vir), V
+
+
+def initial_velocity(exp: Experiment) -> float:
+    """Velocity at the start of the record from a short line fit (m/s)."""
+    m = min(5, exp.n)
+    if m < 2:
+        return 0.0
+    return float(np.polyfit(exp.t[:m] - exp.t[0], exp.qm[:m], 1)[0])
+
+
+def simulate_flat(
+    exp: Experiment, p: np.ndarray, nsub: int = DEFAULT_NSUB, use_known: bool = True
+) -> Simulation:
+    known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
+    q, u = replay_kernel(
+        np.ascontiguousarray(exp.qg, dtype=np.float64),
+        np.ascontiguousarray(known, dtype=np.float64),
+        exp.ts,
+        exp.kp,
+        exp.kv,
+        exp.gtau,
+        np.ascontiguousarray(p, dtype=np.float64),
+        int(nsub),
+        float(exp.qm[0]),
+        initial_velocity(exp),
+    )
+    return Simulation(exp.t, q, u)
+
+
+def simulate_batch_u(
+    exp: Experiment, ps: np.ndarray, nsub: int = DEFAULT_NSUB, use_known: bool = True
+) -> np.ndarray:
+    """Simulated voltages for each row of ps (parameter vectors), computed in parallel."""
+    known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
+    return replay_batch(
+        np.ascontiguousarray(exp.qg, dtype=np.float64),
+        np.ascontiguousarray(known, dtype=np.float64),
+        exp.ts,
+        exp.kp,
+        exp.kv,
+        exp.gtau,
+        np.ascontiguousarray(np.atleast_2d(ps), dtype=np.float64),
+        int(nsub),
+        float(exp.qm[0]),
+        initial_velocity(exp),
+    )
+
+
+def simulate(
+    exp: Experiment,
+    mass_kg: float,
+    effects: list[Effect],
+    umax_v: float = DEFAULT_UMAX_V,
+    nsub: int = DEFAULT_NSUB,
+    use_known: bool = True,
+) -> Simulation:
+    """Replay ``exp`` closed-loop with a plant of ``mass_kg`` and ``effects``."""
+    return simulate_flat(exp, model_to_flat(mass_kg, effects, umax_v), nsub, use_known)
+
+
+def bang_bang_reference(
+    duration_s: float,
+    seed: int,
+    ts: float = 1e-3,
+    stroke_m: float = 0.2,
+    accel_m_s2: tuple[float, float] = (0.3, 2.5),
+    dwell_s: tuple[float, float] = (0.05, 0.25),
+) -> tuple[np.ndarray, np.ndarray]:
+    """An EMPS-like excitation: point-to-point moves with bang-bang acceleration and dwells.
+
+    Returns (t, qg). Each move has a random length inside the stroke and a random
+    acceleration (log-uniform, so slow and fast moves alike), then a random dwell.
+    """
+    rng = np.random.default_rng(seed)
+    n = int(round(duration_s / ts))
+    t = np.arange(n) * ts
+    acc = np.zeros(n)
+    pos = 0.0
+    k = 0
+    while k < n:
+        target = rng.uniform(0.0, stroke_m)
+        dist = target - pos
+        if abs(dist) < 0.02 * stroke_m:
+            continue
+        a = float(np.exp(rng.uniform(*np.log(accel_m_s2))))
+        half = int(round(np.sqrt(abs(dist) / a) / ts))
+        a_eff = abs(dist) / (half * ts) ** 2 if half > 0 else 0.0
+        s = np.sign(dist)
+        acc[k : k + half] = s * a_eff
+        acc[k + half : k + 2 * half] = -s * a_eff
+        k += 2 * half + int(round(rng.uniform(*dwell_s) / ts))
+        pos = target
+    # exact double integration of the piecewise-constant acceleration
+    v = np.concatenate([[0.0], np.cumsum(acc[:-1]) * ts])
+    q = np.concatenate([[0.0], np.cumsum(v[:-1] * ts + 0.5 * acc[:-1] * ts * ts)])
+    return t, q
+
+
+def synthesize(
+    t: np.ndarray,
+    qg: np.ndarray,
+    mass_kg: float,
+    effects: list[Effect],
+    seed: int,
+    kp: float = 160.18,
+    kv: float = 243.45,
+    gtau: float = 35.15,
+    umax_v: float = DEFAULT_UMAX_V,
+    voltage_noise_v: float = 0.02,
+    counts_per_m: float = 2e7,
+    known_v: np.ndarray | None = None,
+    nsub: int = 20,
+    name: str = "synthetic",
+) -> Experiment:
+    """A 'measured' experiment from a known plant: quantised encoder, noisy voltage record."""
+    p = model_to_flat(mass_kg, effects, umax_v)
+    if counts_per_m > 0:
+        p[P_QUANT] = counts_per_m
+    exp = Experiment(t, qg, np.zeros_like(qg), np.zeros_like(qg), kp, kv, gtau, known_v, name)
+    known = known_v if known_v is not None else np.zeros_like(qg)
+    q, u = replay_kernel(qg, known, float(t[1] - t[0]), kp, kv, gtau, p, nsub, 0.0, 0.0)
+    rng = np.random.default_rng(seed)
+    exp.qm = q
+    exp.vir = u + rng.normal(0.0, voltage_noise_v, len(u))
+    return exp
+
+
+def _stamp_cache_with_effects(*dispatchers: object) -> None:
+    """Make the on-disk numba cache of these kernels depend on drives/plant/effects.py too.
+
+    numba's ``cache=True`` only checks the source file of the cached function, so an edit of
+    the inlined effect laws would load stale machine code (numba issue #1833). Folding a digest
+    of effects.py into the cache's source stamp turns such an edit into a cache miss. This uses
+    numba's private cache attributes; if they move, caching falls back to numba's own rule.
+    """
+    import hashlib
+    from pathlib import Path
+
+    from drives.plant import effects as effects_module
+
+    digest = hashlib.sha256(Path(str(effects_module.__file__)).read_bytes()).hexdigest()
+    for d in dispatchers:
+        cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
+        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
+            cache_file._source_stamp = (cache_file._source_stamp, digest)
+
+
+_stamp_cache_with_effects(replay_kernel, replay_batch)
