@@ -23,6 +23,7 @@ encoder and screw so that the OD and the physics agree.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -158,14 +159,18 @@ def build_drive_od(node_id: int, config: DriveConfig | None = None) -> ObjectDic
 class DriveNode:
     """A CiA 402 servo drive on a CANopen network (the emulated embedded controller)."""
 
-    def __init__(self, node_id: int, config: DriveConfig | None = None) -> None:
+    def __init__(self, node_id: int, config: DriveConfig | None = None, *,
+                 sim: ServoAxisSim | None = None, machine: MachineLink | None = None) -> None:
         self.config = config = config or DriveConfig()
         self.node_id = node_id
+        #: Mechanics shared with other drives (a gantry beam): advanced by the machine, once
+        #: per interval for all its members, with each member's command of that interval.
+        self.machine = machine
         self.od = build_drive_od(node_id, config)
         self.device = CanopenDevice(self.od, node_id, sync_loss_periods=config.sync_loss_periods,
                                      consume_emcy=False)
         self.scaling = ScalingFactors.from_od(self.od)
-        self.sim = ServoAxisSim(config.axis, position_m=config.start_position_m)
+        self.sim = sim if sim is not None else ServoAxisSim(config.axis, position_m=config.start_position_m)
         self.cpm = self.scaling.counts_per_m
         self.sm = DeviceStateMachine()
         attach_state_machine_options(self.od, self.sm)
@@ -289,8 +294,11 @@ class DriveNode:
         dt = dt_ns / NS_PER_S
         sm = self.sm
         stop = sm.stop_action
-        command = self._command(dt, stop)
-        act = self.sim.advance(dt, command)
+        if self.machine is not None:
+            command, act = self.machine.advance_member(self, self.t_ns, dt_ns)
+        else:
+            command = self._command(dt, stop)
+            act = self.sim.advance(dt, command)
         self.actuals = act
         self.t_ns += dt_ns
         if stop is not None and sm.stop_action is stop:
@@ -298,6 +306,10 @@ class DriveNode:
                 self._stop_complete()
         self._check_faults(dt, act)
         self._publish(act)
+
+    def machine_command(self, dt_ns: int) -> AxisCommand:
+        """This cycle's command, for a machine that advances all its members together."""
+        return self._command(dt_ns / NS_PER_S, self.sm.stop_action)
 
     def _command(self, dt: float, stop: StopAction | None) -> AxisCommand:
         sm = self.sm
@@ -566,3 +578,54 @@ def _i32(v: int) -> int:
 
 def _i16(v: int) -> int:
     return max(-(2**15), min(2**15 - 1, int(v)))
+
+
+class MachineLink:
+    """Drives whose plants are one mechanism (``drives.machine_sim.GantrySim``).
+
+    Each member drive runs its own firmware cycle. The mechanism has one time line: when a
+    member's cycle ends later than the mechanism has got to, every member is asked for its
+    command and the mechanism advances all of them together, in one compiled call, by the
+    whole plant steps up to that instant. A member whose cycle is already covered gets the
+    latest actuals. Events that happened in an advance a member has not seen yet (an index
+    crossing, a home-switch edge) are carried into the actuals it gets next, so none is lost
+    when the members' cycles are not aligned with each other (a drive that lost SYNC keeps
+    running on its own clock, and the beam still couples it to the others).
+    """
+
+    def __init__(self, machine: object, members: list[DriveNode] | None = None) -> None:
+        self.sim = machine
+        self.members: list[DriveNode] = list(members or [])
+        self.t_ns: int | None = None
+        self._latest: dict[int, tuple[AxisCommand, Actuals]] = {}
+        self._unseen: set[int] = set()
+
+    def advance_member(self, member: DriveNode, t_ns: int, dt_ns: int) -> tuple[AxisCommand, Actuals]:
+        step_ns = member.step_ns
+        if self.t_ns is None:
+            self.t_ns = t_ns
+        steps = (t_ns + dt_ns - self.t_ns + step_ns // 2) // step_ns
+        if steps > 0 or id(member) not in self._latest:
+            span_ns = max(1, steps) * step_ns
+            commands = [m.machine_command(span_ns) for m in self.members]
+            actuals = self.sim.advance(span_ns / NS_PER_S, commands)  # type: ignore[attr-defined]
+            self.t_ns += span_ns
+            for m, c, a in zip(self.members, commands, actuals, strict=True):
+                key = id(m)
+                if key in self._unseen:
+                    a = _carry_events(self._latest[key][1], a)
+                self._latest[key] = (c, a)
+                self._unseen.add(key)
+        self._unseen.discard(id(member))
+        return self._latest[id(member)]
+
+
+def _carry_events(old: Actuals, new: Actuals) -> Actuals:
+    """``new`` with the index crossing / home edge of ``old`` if ``new`` has none of its own."""
+    changes: dict[str, object] = {}
+    if new.index_position_m is None and old.index_position_m is not None:
+        changes.update(index_position_m=old.index_position_m, index_counts=old.index_counts,
+                       index_time_s=old.index_time_s)
+    if new.home_edge_position_m is None and old.home_edge_position_m is not None:
+        changes.update(home_edge_position_m=old.home_edge_position_m, home_edge_rising=old.home_edge_rising)
+    return dataclasses.replace(new, **changes) if changes else new

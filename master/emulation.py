@@ -13,7 +13,8 @@ import math
 
 from drives.axis_sim import AxisConfig as DriveAxisConfig
 from drives.axis_sim import LoopConfig as DriveLoopConfig
-from drives.node import DriveConfig, DriveNode
+from drives.machine_sim import GantryParams, GantrySim
+from drives.node import DriveConfig, DriveNode, MachineLink
 from drives.plant.sensors import SensorConfig
 from master.config import AxisConfig, MachineConfig
 
@@ -73,14 +74,34 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
 
 
 def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] | None = None,
-                 master_heartbeat: tuple[int, int] | None = None) -> dict[str, DriveNode]:
-    """One drive node per configured axis, by axis name."""
+                 master_heartbeat: tuple[int, int] | None = None,
+                 coupled: bool = True) -> dict[str, DriveNode]:
+    """One drive node per configured axis, by axis name.
+
+    With a ``[gantry]`` (and ``coupled``), the two gantry axes and the slider axis share one
+    mechanism (:class:`drives.machine_sim.GantrySim`): the beam couples the carriages and the
+    slider's position sets the load split; each drive keeps its own motor, loops and sensors.
+    """
     starts = start_positions_m or {}
+    configs = {axis.name: drive_config(axis, config.cycle_s, start_position_m=starts.get(axis.name, _default_start(axis)),
+                                       master_heartbeat=master_heartbeat, seed=k + 1)
+               for k, axis in enumerate(config.axes)}
+    sims: dict[str, object] = {}
+    link: MachineLink | None = None
+    g = config.gantry
+    if g is not None and coupled:
+        names = (g.axes[0], g.axes[1], g.slider_axis)
+        gantry = GantrySim(*(configs[n].axis for n in names), GantryParams.from_machine_config(config),
+                           positions_m=tuple(configs[n].start_position_m for n in names))
+        sims = dict(zip(names, gantry.members, strict=True))
+        link = MachineLink(gantry)
     drives: dict[str, DriveNode] = {}
-    for k, axis in enumerate(config.axes):
-        start = starts.get(axis.name, _default_start(axis))
-        drives[axis.name] = DriveNode(axis.node_id, drive_config(
-            axis, config.cycle_s, start_position_m=start, master_heartbeat=master_heartbeat, seed=k + 1))
+    for axis in config.axes:
+        member = sims.get(axis.name)
+        drives[axis.name] = DriveNode(axis.node_id, configs[axis.name], sim=member,  # type: ignore[arg-type]
+                                      machine=link if member is not None else None)
+    if link is not None and g is not None:
+        link.members = [drives[n] for n in (g.axes[0], g.axes[1], g.slider_axis)]
     return drives
 
 

@@ -435,25 +435,29 @@ class MachineController:
         ax.homed = True
 
     async def _square_gantry(self) -> None:
-        """Both carriages at their own home; bring them to one coordinate, then a common zero.
+        """Both carriages homed to their own reference; make one frame of the two, then square.
 
-        The switches of X1 and X2 may not sit square to each other; ``gantry.home_skew_m`` (the
-        measured position of X2's home reference relative to X1's, from commissioning) is the
-        correction. Then homing method 35 (current position) gives both the same zero.
+        The references of X1 and X2 may not sit square to each other; ``gantry.home_skew_m``
+        (where X2's reference lies relative to X1's, measured once at commissioning) is the
+        correction. X2's frame is shifted by it, exactly, with homing method 35 and a home
+        offset of its present reading plus the skew, so both frames stay tied to their index
+        marks (whatever the carriages' hold errors). Then both go to one coordinate: square.
         """
         g = self.gantry
         assert g is not None
         a1, a2 = self.axes[g.axes[0]], self.axes[g.axes[1]]
-        skew = g.home_skew_m
-        meet = max(a1.position_m, a2.position_m + skew)
-        await self._move_to({a1.name: meet, a2.name: meet - skew}, gantry_scheme=False)
+        skew_counts = round(g.home_skew_m * a2.cpm)
+        if skew_counts:
+            reading = a2.position_counts
+            await self.net.write(a2.node_id, 0x607C, 0, "<i", reading + skew_counts)
+            await self._home_axis(a2, 35)
+            await self.net.write(a2.node_id, 0x6098, 0, "<b", a2.config.homing.method)
+            await self.net.write(a2.node_id, 0x607C, 0, "<i", round(a2.config.homing.home_offset_m * a2.cpm))
+        meet = max(a1.position_m, a2.position_m)
+        await self._move_to({a1.name: meet, a2.name: meet}, gantry_scheme=False)
         await self.wait_for_cycles(50)
-        for ax in (a1, a2):
-            await self.net.write(ax.node_id, 0x607C, 0, "<i", round(ax.config.homing.home_offset_m * ax.cpm))
-        await asyncio.gather(self._home_axis(a1, 35), self._home_axis(a2, 35))
-        for ax in (a1, a2):
-            await self.net.write(ax.node_id, 0x6098, 0, "<b", ax.config.homing.method)
-        self._event(f"gantry squared: {a1.name}/{a2.name} offset {(a1.position_m - a2.position_m) * 1e6:.1f} um")
+        self._event(f"gantry squared: {a1.name}/{a2.name} at {meet * 1e3:.3f} mm, offset "
+                    f"{(a1.position_m - a2.position_m) * 1e6:.1f} um")
 
     async def move(self, targets_m: dict[str, float], *, v_max: float | None = None,
                    a_max: float | None = None, record: bool = True) -> None:

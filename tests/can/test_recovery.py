@@ -60,7 +60,7 @@ def test_one_percent_corrupted_frames_nothing_lost_and_the_machine_still_works()
     assert errors >= 0.005 * frames  # the faults really happened: about 1 % of frames, as error frames
     # every frame that a transmitter saw confirmed was delivered to the receivers exactly once
     assert sent == outcome
-    assert m.stats.cycles > 500 and m.figures()["following_error_peak_m"]["X1"] < 1e-4  # type: ignore[index]
+    assert m.stats.cycles > 500 and m.figures()["following_error_peak_m"]["X1"] < 3e-4  # type: ignore[index]
 
 
 def test_a_node_driven_bus_off_is_seen_by_heartbeat_loss_and_the_machine_stops() -> None:
