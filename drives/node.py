@@ -198,6 +198,12 @@ class DriveNode:
         self._cache_objects()
         self._interp_period_s = interpolation_period_s(self.od)
         self._install_hooks()
+        # Fixed for the node's life (the factor group is read once, above): cached for the cycle.
+        self._n_per_mille = self.scaling.newton_per_mille
+        self._rated_current_a = config.axis.motor.continuous_current_a
+        self._state_after_cw: PdsState | None = None
+        # The host asks the acceptance filter for every frame on the bus: hand it the device's own.
+        self.accepts = self.device.accepts  # type: ignore[method-assign]
         self._publish_status()
 
     # --- OD wiring ---------------------------------------------------------------------------
@@ -224,6 +230,8 @@ class DriveNode:
         self._v_torque_offset = f(0x60B2)
         self._v_swlim_min = f(0x607D, 1)
         self._v_swlim_max = f(0x607D, 2)
+        self._v_fe_window = f(0x6065)
+        self._v_fe_timeout = f(0x6066)
         self._v_vff_gain = f(CSP_VELOCITY_FEEDFORWARD)
 
     def _install_hooks(self) -> None:
@@ -245,14 +253,20 @@ class DriveNode:
         # No plant step here: like firmware, the drive acts on new commands at its next cycle
         # (or at the SYNC, for synchronous RPDOs), and what it reports is the last cycle's.
         out = self.device.on_frame(msg, now_s)
-        self._react(now_s)
-        return out + self._take_outbox()
+        if self.device.app_events:
+            self._react(now_s)
+        if self._outbox:
+            out += self._take_outbox()
+        return out
 
     def process(self, now_s: float) -> list[can.Message]:
         self.advance_to(now_s)
         out = self.device.process(now_s)
-        self._react(now_s)
-        return out + self._take_outbox()
+        if self.device.app_events:
+            self._react(now_s)
+        if self._outbox:
+            out += self._take_outbox()
+        return out
 
     def accepts(self, cob_id: int) -> bool:
         return self.device.accepts(cob_id)
@@ -275,7 +289,7 @@ class DriveNode:
         """Run whole drive cycles up to ``now_s``; with ``partial``, also the part-cycle left."""
         if not self._booted:
             return
-        now_ns = s_to_ns(now_s)
+        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
         cycle_ns = self.cycle_ns
         while now_ns - self.t_ns >= cycle_ns:
             self._cycle(cycle_ns)
@@ -327,15 +341,15 @@ class DriveNode:
             target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
             return AxisCommand(LoopMode.POSITION, target_m, self._csp_velocity_ff_m_s, 0.0,
                                self._v_vel_offset.value / self.cpm,
-                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+                               self._v_torque_offset.value * self._n_per_mille)
         if mode == _CSV:
             return AxisCommand(LoopMode.VELOCITY, 0.0, self._v_target_vel.value / self.cpm, 0.0,
                                self._v_vel_offset.value / self.cpm,
-                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+                               self._v_torque_offset.value * self._n_per_mille)
         if mode == _CST:
             return AxisCommand(LoopMode.TORQUE, 0.0, 0.0,
                                self.scaling.per_mille_to_force(self._v_target_torque.value), 0.0,
-                               self.scaling.per_mille_to_force(self._v_torque_offset.value))
+                               self._v_torque_offset.value * self._n_per_mille)
         if mode == _PP and self._pp is not None:
             demand = self._pp.step(dt, raw_counts / self.cpm)
             return AxisCommand(LoopMode.POSITION, demand.position, demand.velocity,
@@ -417,10 +431,10 @@ class DriveNode:
             self.fault(EmcyCode.CONTINUOUS_OVER_CURRENT, ErrorRegister.CURRENT)
             return
         if self.mode in (_CSP, _PP):
-            window = float(self.od.get(0x6065))
+            window = float(self._v_fe_window.get())
             if window != 0xFFFFFFFF:
                 fe = self._fe
-                fe.window, fe.timeout_s = window, float(self.od.get(0x6066)) * 1e-3
+                fe.window, fe.timeout_s = window, float(self._v_fe_timeout.get()) * 1e-3
                 if fe.step(dt, act.position_demand_m * self.cpm, act.position_m * self.cpm):
                     self.fault(EmcyCode.FOLLOWING_ERROR, ErrorRegister.DEVICE_PROFILE)
 
@@ -441,6 +455,12 @@ class DriveNode:
     # --- OD hooks ----------------------------------------------------------------------------
     def _on_controlword(self, var: Variable) -> None:
         cw = int(var.value)
+        # A cyclic master writes the same controlword every cycle (RPDO). In a cyclic-sync mode,
+        # the same word in the same state as right after the last one changes nothing: the
+        # state machine takes no transition (only bit 7's rising edge is an edge), and the
+        # statusword was published since.
+        if cw == self._prev_cw and self.sm.state is self._state_after_cw and self.mode in _CYCLIC_MODES:
+            return
         before = self.sm.state
         after = self.sm.apply(cw)
         if before is PdsState.FAULT and after is not PdsState.FAULT:
@@ -455,6 +475,7 @@ class DriveNode:
         elif self.mode == _HM:
             self._homing_controlword(cw)
         self._prev_cw = cw
+        self._state_after_cw = self.sm.state
         self._publish_status()
 
     def _on_mode(self, var: Variable) -> None:
@@ -525,16 +546,25 @@ class DriveNode:
 
     # --- outputs -----------------------------------------------------------------------------
     def _publish(self, act: Actuals) -> None:
+        # _i32/_i16 written out: nine values per cycle.
         cpm, off = self.cpm, self.position_offset_counts
-        self._v_pos_internal.value = _i32(act.position_counts)
-        self._v_pos.value = _i32(round(act.position_counts + off))
-        self._v_pos_demand.value = _i32(round(act.position_demand_m * cpm + off))
-        self._v_vel.value = _i32(round(act.velocity_m_s * cpm))
-        self._v_vel_demand.value = _i32(round(act.velocity_demand_m_s * cpm))
-        self._v_torque.value = _i16(round(act.force_n / self.scaling.newton_per_mille))
-        rated_a = self.config.axis.motor.continuous_current_a
-        self._v_current.value = _i16(round(1000.0 * act.current_a / rated_a))
-        self._v_fe.value = _i32(round(act.following_error_m * cpm))
+        lo32, hi32, lo16, hi16 = _I32_MIN, _I32_MAX, _I16_MIN, _I16_MAX
+        v = int(act.position_counts)
+        self._v_pos_internal.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        v = round(act.position_counts + off)
+        self._v_pos.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        v = round(act.position_demand_m * cpm + off)
+        self._v_pos_demand.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        v = round(act.velocity_m_s * cpm)
+        self._v_vel.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        v = round(act.velocity_demand_m_s * cpm)
+        self._v_vel_demand.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        v = round(act.force_n / self._n_per_mille)
+        self._v_torque.value = lo16 if v < lo16 else hi16 if v > hi16 else v
+        v = round(1000.0 * act.current_a / self._rated_current_a)
+        self._v_current.value = lo16 if v < lo16 else hi16 if v > hi16 else v
+        v = round(act.following_error_m * cpm)
+        self._v_fe.value = lo32 if v < lo32 else hi32 if v > hi32 else v
         self._v_inputs.value = act.digital_inputs
         self._publish_status()
 
@@ -570,6 +600,11 @@ class DriveNode:
     def position_m(self) -> float:
         """0x6064 in metres (after homing, the homed frame)."""
         return int(self._v_pos.value) / self.cpm
+
+
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+_I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
+_CYCLIC_MODES = (_CSP, _CSV, _CST)
 
 
 def _i32(v: int) -> int:

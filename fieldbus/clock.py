@@ -107,10 +107,21 @@ class SimClock(Clock):
     def now_ns(self) -> int:
         return self._now_ns
 
+    # now(), call_at() and the firing loop are written out here rather than going
+    # through the generic Clock methods: every simulated frame and node cycle passes
+    # through them several times, and each saved call is measurable in a whole run.
+    def now(self) -> float:
+        return self._now_ns / NS_PER_S
+
     def call_at_ns(self, when_ns: int, callback: Callable[..., Any], *args: Any) -> Timer:
-        timer = Timer(max(when_ns, self._now_ns), callback, args)
-        heapq.heappush(self._heap, (timer.when_ns, next(self._seq), timer))
+        if when_ns < self._now_ns:
+            when_ns = self._now_ns
+        timer = Timer(when_ns, callback, args)
+        heapq.heappush(self._heap, (when_ns, next(self._seq), timer))
         return timer
+
+    def call_at(self, when_s: float, callback: Callable[..., Any], *args: Any) -> Timer:
+        return self.call_at_ns(round(when_s * NS_PER_S), callback, *args)
 
     def next_timer_ns(self) -> int | None:
         while self._heap and self._heap[0][2].cancelled:
@@ -122,12 +133,14 @@ class SimClock(Clock):
         if until_ns < self._now_ns:
             raise ValueError(f"cannot go back in time: {until_ns} ns < now {self._now_ns} ns")
         heap = self._heap
+        pop = heapq.heappop
         while heap and heap[0][0] <= until_ns:
-            when_ns, _, timer = heapq.heappop(heap)
+            when_ns, _, timer = pop(heap)
             if timer.cancelled:
                 continue
             self._now_ns = when_ns
-            timer._fire()
+            timer.cancelled = True  # one-shot (Timer._fire, inline)
+            timer.callback(*timer.args)
         self._now_ns = until_ns
 
     def advance_to(self, until_s: float) -> None:

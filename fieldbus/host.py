@@ -48,8 +48,10 @@ class NodeHost:
             self._timer = None
 
     def _send_all(self, frames: list[can.Message]) -> None:
-        for msg in frames:
-            self.transport.send(msg)
+        if frames:
+            send = self.transport.send
+            for msg in frames:
+                send(msg)
 
     def emit(self, frames: list[can.Message]) -> None:
         """Send frames the object produced outside on_frame/process (boot-up, an application call)."""
@@ -61,7 +63,9 @@ class NodeHost:
         # reach its software (and cost no deadline bookkeeping).
         if not self.running or (self._accepts is not None and not self._accepts(msg.arbitration_id)):
             return
-        self._send_all(self.obj.on_frame(msg, self.clock.now()))
+        frames = self.obj.on_frame(msg, self.clock.now())
+        if frames:
+            self._send_all(frames)
         self._rearm()
 
     def _tick(self) -> None:
@@ -69,7 +73,9 @@ class NodeHost:
         self._armed_for = None
         if not self.running:
             return
-        self._send_all(self.obj.process(self.clock.now()))
+        frames = self.obj.process(self.clock.now())
+        if frames:
+            self._send_all(frames)
         self._rearm()
 
     def _rearm(self) -> None:

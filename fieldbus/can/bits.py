@@ -199,6 +199,11 @@ def _build_crc_table() -> list[int]:
 _STUFF_TABLE = _build_stuff_table()
 _STUFF_TABLE_7 = _build_stuff_table(7)  # the top 7 bits of the CRC sequence
 _CRC_TABLE = _build_crc_table()
+# The same tables with the state already scaled to a row offset (state * 256), so the
+# per-byte step is one index and one tuple unpack (this loop runs for every data frame
+# whose payload has not been seen: with changing set-points and actual values, most).
+_STUFF_ROWS = [(k, s * 256) for k, s in _STUFF_TABLE]
+_STUFF_ROWS_7 = [(k, s * 256) for k, s in _STUFF_TABLE_7]
 
 
 @lru_cache(maxsize=4096)
@@ -213,21 +218,26 @@ def _header_state(can_id: int, extended: bool, remote: bool, dlc: int) -> tuple[
     return stuffed, state, crc15(bits), len(bits)
 
 
-@lru_cache(maxsize=8192)
-def _frame_bits_cached(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> FrameBits:
-    stuffed, state, crc, n_unstuffed = _header_state(can_id, extended, remote, dlc)
-    stuff_table = _STUFF_TABLE
+def _stuff_and_crc(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int]:
+    """(stuff bits, CRC, unstuffed length) of SOF..CRC sequence, by the byte-wise tables."""
+    stuffed, state, crc, n_header = _header_state(can_id, extended, remote, dlc)
+    rows = _STUFF_ROWS
     crc_table = _CRC_TABLE
+    row = state * 256
     for byte in data:
-        k, state = stuff_table[state * 256 + byte]
+        k, row = rows[row + byte]
         stuffed += k
         crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
     # CRC sequence: 15 bits = the 7 high bits, then the low byte.
-    k, state = _STUFF_TABLE_7[state * 128 + (crc >> 8)]
+    k, row = _STUFF_ROWS_7[(row >> 1) + (crc >> 8)]  # row >> 1 = state * 128
     stuffed += k
-    k, state = stuff_table[state * 256 + (crc & 0xFF)]
-    stuffed += k
-    n_unstuffed += 8 * len(data) + 15
+    k, row = rows[row + (crc & 0xFF)]
+    return stuffed + k, crc, n_header + 8 * len(data) + 15
+
+
+@lru_cache(maxsize=8192)
+def _frame_bits_cached(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> FrameBits:
+    stuffed, crc, n_unstuffed = _stuff_and_crc(can_id, data, extended, remote, dlc)
     n_stuffed = n_unstuffed + stuffed
     without = n_stuffed + TAIL_BITS
     return FrameBits(
@@ -277,3 +287,20 @@ def frame_bits_reference(
 def bus_bits(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> FrameBits:
     """Hot-path entry for the link layer: no validation beyond the cache key (already-valid frames)."""
     return _frame_bits_cached(can_id, data, extended, remote, dlc)
+
+
+@lru_cache(maxsize=8192)
+def stuffed_bits(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> int:
+    """``FrameBits.stuffed_bits`` (SOF..CRC sequence after stuffing) of a frame, validated.
+
+    The link layer's per-frame entry: everything else about a frame's length follows
+    from this one number (+ :data:`TAIL_BITS`, + :data:`INTERMISSION_BITS`), and an int
+    is much cheaper to make than a :class:`FrameBits`. ``data`` is b"" for a remote
+    frame. Raises ValueError like :func:`frame_bits` (errors are never cached).
+    """
+    # The checks of _check(), for the usual valid base data frame inline; anything else gets
+    # the full check (and its error).
+    if extended or remote or not 0 <= can_id <= MAX_STANDARD_ID or dlc != len(data) or dlc > 8:
+        dlc = _check(can_id, data, extended, remote, dlc)
+    stuffed, _, n_unstuffed = _stuff_and_crc(can_id, data, extended, remote, dlc)
+    return n_unstuffed + stuffed

@@ -57,7 +57,7 @@ from typing import Any, Protocol
 
 import can
 
-from fieldbus.can.bits import INTERMISSION_BITS, FrameBits, frame_bits
+from fieldbus.can.bits import INTERMISSION_BITS, TAIL_BITS, stuffed_bits
 from fieldbus.can.confinement import (
     ERROR_FLAG_BITS,
     ERROR_FRAME_BITS,
@@ -168,19 +168,33 @@ def arbitration_key(can_id: int, extended: bool, remote: bool) -> int:
     return (can_id << 21) | (rtr << 20)  # IDE (bit 19) dominant
 
 
-class _Pending:
-    __slots__ = ("key", "seq", "send_ns", "msg", "fb", "attempts")
+_BUS_OFF = ErrorState.BUS_OFF
+_Message = can.Message
+_ERROR_PASSIVE = ErrorState.ERROR_PASSIVE
 
-    def __init__(self, key: int, seq: int, send_ns: int, msg: can.Message, fb: FrameBits) -> None:
+
+class _Pending:
+    """A frame in a controller's TX queue.
+
+    The queue is a heap of ``(key, seq, pending)`` tuples rather than of these objects,
+    so heap operations compare ints in C instead of calling a Python ``__lt__``.
+    ``stuffed`` is the frame's stuffed length SOF..CRC sequence; every other length
+    follows from it (``+ TAIL_BITS``, ``+ INTERMISSION_BITS``; :func:`frame_bits` has them all).
+    """
+
+    __slots__ = ("key", "seq", "send_ns", "msg", "stuffed", "attempts")
+
+    def __init__(self, key: int, seq: int, send_ns: int, msg: can.Message, stuffed: int) -> None:
         self.key = key
         self.seq = seq
         self.send_ns = send_ns
         self.msg = msg
-        self.fb = fb
+        self.stuffed = stuffed
         self.attempts = 0
 
-    def __lt__(self, other: _Pending) -> bool:
-        return (self.key, self.seq) < (other.key, other.seq)
+    @property
+    def entry(self) -> tuple[int, int, _Pending]:
+        return (self.key, self.seq, self)
 
 
 class SimCanPort:
@@ -200,7 +214,7 @@ class SimCanPort:
         self.tx_overflows = 0
         self.frames_sent = 0
         self.frames_received = 0
-        self._queue: list[_Pending] = []
+        self._queue: list[tuple[int, int, _Pending]] = []  # heap, see _Pending
         self._receivers: list[FrameCallback] = []
         self._tx_listeners: list[FrameCallback] = []
         self._earliest_sof_ns = 0  # suspend transmission of an error-passive transmitter
@@ -294,6 +308,9 @@ class SimCanNetwork:
         self.busy_ns = 0
         self._history: deque[tuple[int, int]] = deque(maxlen=history)
         self._latency: dict[tuple[int, bool], list[int]] = {}
+        # Fixed durations, in ns, that every frame needs (bit_ns does not change).
+        self._intermission_ns = self._ns(INTERMISSION_BITS)
+        self._suspend_ns = self._ns(SUSPEND_TRANSMISSION_BITS)
 
     # --- wiring ------------------------------------------------------------------------------
     def attach(self, name: str, *, listen_only: bool = False, tx_queue_limit: int | None = None) -> SimCanPort:
@@ -390,84 +407,98 @@ class SimCanNetwork:
             self._fault_event(port, f"TX queue full ({port.tx_queue_limit}): frame rejected", msg)
             return
         remote = msg.is_remote_frame
-        fb = frame_bits(
-            msg.arbitration_id,
-            b"" if remote else bytes(msg.data),
-            extended=msg.is_extended_id,
-            remote=remote,
-            dlc=msg.dlc,
-        )
+        can_id = msg.arbitration_id
+        extended = msg.is_extended_id
+        stuffed = stuffed_bits(can_id, b"" if remote else bytes(msg.data), extended, remote, msg.dlc)
         self._seq += 1
-        heapq.heappush(
-            port._queue,
-            _Pending(arbitration_key(msg.arbitration_id, msg.is_extended_id, remote), self._seq, send_ns, msg, fb),
-        )
-        self._request_arbitration()
+        seq = self._seq
+        # arbitration_key() of a base frame, inline (the usual case)
+        key = arbitration_key(can_id, True, remote) if extended else (can_id << 21) | (remote << 20)
+        heapq.heappush(port._queue, (key, seq, _Pending(key, seq, send_ns, msg, stuffed)))
+        if not self._in_frame and self._arb_timer is None:
+            self._request_arbitration()
 
     def _request_arbitration(self) -> None:
         if self._in_frame or self._arb_timer is not None:
             return
-        self._arb_timer = self.clock.call_at_ns(max(self.clock.now_ns(), self._busy_until_ns), self._arbitrate)
+        now_ns = self.clock.now_ns()
+        busy = self._busy_until_ns
+        self._arb_timer = self.clock.call_at_ns(busy if busy > now_ns else now_ns, self._arbitrate)
 
     def _arbitrate(self) -> None:
         self._arb_timer = None
         if self._in_frame:
             return
-        t0 = self.clock.now_ns()
+        clock = self.clock
+        t0 = clock.now_ns()
+        ports = self.ports
         winner: SimCanPort | None = None
-        head: _Pending | None = None
+        head_key = 0
         suspended_until: int | None = None
-        for p in self.ports:
+        bus_off = False  # a bus-off controller counts recessive sequences (_start_of_frame)
+        for p in ports:
+            if p.counters.state is _BUS_OFF:
+                bus_off = bus_off or not p.killed
+                continue
             q = p._queue
-            if not q or p.killed or p.frozen or p.counters.state is ErrorState.BUS_OFF:
+            if not q or p.killed or p.frozen:
                 continue
             if p._earliest_sof_ns > t0:
                 if suspended_until is None or p._earliest_sof_ns < suspended_until:
                     suspended_until = p._earliest_sof_ns
                 continue
-            if head is None or q[0].key < head.key:
-                winner, head = p, q[0]
-        if winner is None or head is None:
+            key = q[0][0]
+            if winner is None or key < head_key:
+                winner, head_key = p, key
+        if winner is None:
             if suspended_until is not None:
-                self._arb_timer = self.clock.call_at_ns(suspended_until, self._arbitrate)
+                self._arb_timer = clock.call_at_ns(suspended_until, self._arbitrate)
             return
-        heapq.heappop(winner._queue)
+        head = heapq.heappop(winner._queue)[2]
         head.attempts += 1
-        self._start_of_frame(t0)
-        msg = head.msg
+        if bus_off or self._recovery_timer is not None:
+            self._start_of_frame(t0)
+        else:
+            self._in_frame = True  # all _start_of_frame has to do
         fault: TxFault | None = None
         if self.faults is not None:
-            fault = self.faults.on_transmit(msg, winner.name, t0 / NS_PER_S)
-        receivers = [
-            p for p in self.ports if p is not winner and not p.killed and p.counters.state is not ErrorState.BUS_OFF
-        ]
-        if (fault is None or fault.error is None) and self.require_ack:
-            if not any(not p.listen_only for p in receivers):
-                fault = TxFault(ErrorKind.ACK, text="no acknowledgement: no other node on the bus")
-        fb = head.fb
+            fault = self.faults.on_transmit(head.msg, winner.name, t0 / NS_PER_S)
+        # Receivers: every other port that is not killed and not bus-off; one of them
+        # that is not listen-only is enough to acknowledge.
+        receivers: list[SimCanPort] = []
+        acknowledged = False
+        for p in ports:
+            if p is winner or p.killed or p.counters.state is _BUS_OFF:
+                continue
+            receivers.append(p)
+            if not p.listen_only:
+                acknowledged = True
+        if (fault is None or fault.error is None) and self.require_ack and not acknowledged:
+            fault = TxFault(ErrorKind.ACK, text="no acknowledgement: no other node on the bus")
+        bits_without_intermission = head.stuffed + TAIL_BITS
         if fault is None or fault.error is None:
-            self.clock.call_at_ns(
-                t0 + self._ns(fb.bits_without_intermission), self._deliver, winner, head, receivers, t0, fault
+            clock.call_at_ns(
+                t0 + round(bits_without_intermission * self.bit_ns), self._deliver, winner, head, receivers, t0, fault
             )
             return
         kind = fault.error
-        flag_bit = error_flag_start_bit(kind, fb.stuffed_bits, fault.bit_position)
+        flag_bit = error_flag_start_bit(kind, head.stuffed, fault.bit_position)
         if kind is ErrorKind.EOF_LAST_BIT:
             # Receivers accept at the last-but-one EOF bit; only the transmitter sees the error.
-            self.clock.call_at_ns(t0 + self._ns(fb.bits_without_intermission - 1), self._receive_only, winner, head, receivers)
+            clock.call_at_ns(t0 + self._ns(bits_without_intermission - 1), self._receive_only, winner, head, receivers)
         elif kind is ErrorKind.ACK and winner.counters.state is ErrorState.ERROR_PASSIVE and receivers:
             # A passive transmitter's recessive error flag is invisible: receivers accept the frame.
-            self.clock.call_at_ns(t0 + self._ns(fb.bits_without_intermission), self._receive_only, winner, head, receivers)
-        self.clock.call_at_ns(t0 + self._ns(flag_bit), self._on_error, winner, head, receivers, t0, fault)
+            clock.call_at_ns(t0 + self._ns(bits_without_intermission), self._receive_only, winner, head, receivers)
+        clock.call_at_ns(t0 + self._ns(flag_bit), self._on_error, winner, head, receivers, t0, fault)
 
     def _start_of_frame(self, t0: int) -> None:
         self._in_frame = True
         if self._recovery_timer is not None:
             self._recovery_timer.cancel()
             self._recovery_timer = None
-        seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
         for p in self.ports:
-            if p.counters.state is ErrorState.BUS_OFF and not p.killed:
+            if p.counters.state is _BUS_OFF and not p.killed:
+                seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
                 start = max(self._recessive_since_ns, p._boff_from_ns)
                 n = (t0 - start) // seq_ns if t0 > start else 0
                 p.counters.recessive_sequences(n)
@@ -482,8 +513,10 @@ class SimCanNetwork:
         self._recessive_since_ns = recessive_since_ns
         self.busy_ns += idle_ns - t_start
         self._history.append((t_start, idle_ns))
-        if any(p.counters.state is ErrorState.BUS_OFF and not p.killed for p in self.ports):
-            self._arm_recovery()
+        for p in self.ports:
+            if p.counters.state is _BUS_OFF and not p.killed:
+                self._arm_recovery()
+                return
 
     def _arm_recovery(self) -> None:
         seq_ns = self._ns(RECOVERY_SEQUENCE_BITS)
@@ -516,16 +549,11 @@ class SimCanNetwork:
 
     # --- outcomes ----------------------------------------------------------------------------
     def _received_copy(self, sender: SimCanPort, msg: can.Message, t_s: float) -> can.Message:
-        return can.Message(
-            timestamp=t_s,
-            arbitration_id=msg.arbitration_id,
-            is_extended_id=msg.is_extended_id,
-            is_remote_frame=msg.is_remote_frame,
-            dlc=msg.dlc,
-            data=msg.data,
-            channel=sender.name,
-            is_rx=True,
-        )
+        # Positional arguments (timestamp, arbitration_id, is_extended_id, is_remote_frame,
+        # is_error_frame, channel, dlc, data, is_fd, is_rx): half the cost of keywords, and
+        # one copy is made per frame on the bus.
+        return _Message(t_s, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, False,
+                        sender.name, msg.dlc, msg.data, False, True)
 
     def _hand_to_receivers(
         self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], fault: TxFault | None, now_ns: int
@@ -534,11 +562,10 @@ class SimCanNetwork:
         msg = pend.msg
         rx = self._received_copy(sender, msg, t_s)
         self.frames += 1
-        key = (msg.arbitration_id, msg.is_extended_id)
         lat = now_ns - pend.send_ns
-        entry = self._latency.get(key)
+        entry = self._latency.get((msg.arbitration_id, msg.is_extended_id))
         if entry is None:
-            self._latency[key] = [1, lat, lat, lat]
+            self._latency[(msg.arbitration_id, msg.is_extended_id)] = [1, lat, lat, lat]
         else:
             entry[0] += 1
             entry[1] += lat
@@ -562,13 +589,15 @@ class SimCanNetwork:
                     )
                 )
         for p in receivers:
-            old = p.counters.state
-            if p.counters.rec:
-                p.counters.receive_success()
-                if p.counters.state is not old:
+            c = p.counters
+            if c.rec:
+                old = c.state
+                c.receive_success()
+                if c.state is not old:
                     self._state_event(p, old, t_s)
         for p in receivers:
-            if not p.receiving or silent_all or (silent and p.name in silent):
+            # `receiving`, inline: a callback earlier in this loop may have killed a port.
+            if p.killed or p.counters.state is _BUS_OFF or silent_all or (silent and p.name in silent):
                 continue
             p.frames_received += 1
             for cb in p._receivers:
@@ -578,25 +607,37 @@ class SimCanNetwork:
         self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault | None
     ) -> None:
         now_ns = self.clock.now_ns()
-        fb = pend.fb
-        self.bits += fb.total_bits
+        stuffed = pend.stuffed
+        self.bits += stuffed + TAIL_BITS + INTERMISSION_BITS
         c = sender.counters
         old = c.state
-        passive = old is ErrorState.ERROR_PASSIVE
+        passive = old is _ERROR_PASSIVE
         if c.tec:
             c.transmit_success()
             if c.state is not old:
                 self._state_event(sender, old, now_ns / NS_PER_S)
         sender.frames_sent += 1
-        idle_ns = now_ns + self._ns(INTERMISSION_BITS)
+        idle_ns = now_ns + self._intermission_ns
         if passive:
-            sender._earliest_sof_ns = idle_ns + self._ns(SUSPEND_TRANSMISSION_BITS)
-        self._end_of_frame(t0, idle_ns, t0 + self._ns(fb.stuffed_bits + 2))
+            sender._earliest_sof_ns = idle_ns + self._suspend_ns
+        # _end_of_frame, inline
+        self._in_frame = False
+        self._busy_until_ns = idle_ns
+        self._recessive_since_ns = t0 + round((stuffed + 2) * self.bit_ns)
+        self.busy_ns += idle_ns - t0
+        self._history.append((t0, idle_ns))
+        for p in self.ports:
+            if p.counters.state is _BUS_OFF and not p.killed:
+                self._arm_recovery()
+                break
         self._hand_to_receivers(sender, pend, receivers, fault, now_ns)
         for cb in sender._tx_listeners:
             cb(pend.msg)
-        if self._arb_timer is None and any(p._queue for p in self.ports):
-            self._request_arbitration()
+        if self._arb_timer is None:
+            for p in self.ports:
+                if p._queue:
+                    self._request_arbitration()
+                    break
 
     def _receive_only(self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort]) -> None:
         self._hand_to_receivers(sender, pend, receivers, None, self.clock.now_ns())
@@ -644,7 +685,7 @@ class SimCanNetwork:
                     p._boff_from_ns = now_ns + self._ns(ERROR_FLAG_BITS)
                 self._state_event(p, before[p.name], t_s)
         if not sender.killed:
-            heapq.heappush(sender._queue, pend)  # automatic retransmission
+            heapq.heappush(sender._queue, pend.entry)  # automatic retransmission
         self._end_of_frame(t0, idle_ns, now_ns + self._ns(ERROR_FLAG_BITS))
         self._request_arbitration()
 
@@ -685,7 +726,7 @@ class SimCanNetwork:
         port.killed = True
         lost, port._queue = port._queue, []
         self._fault_event(port, f"{reason}: {len(lost)} pending frame(s) lost")
-        for pend in sorted(lost):
+        for _, _, pend in sorted(lost):
             self._fault_event(port, f"{reason}: pending frame lost", pend.msg)
 
     def _revive(self, port: SimCanPort) -> None:

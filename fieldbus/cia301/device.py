@@ -19,6 +19,7 @@ from collections.abc import Callable
 
 import can
 
+from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.cobid import COB_ID_NMT, FunctionCode, check_node_id
 from fieldbus.cia301.emcy import (
     EmcyCode,
@@ -43,9 +44,15 @@ from fieldbus.cia301.nmt import (
 )
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import PdoService, RpdoLengthError, RpdoTimeout, add_pdo_objects
-from fieldbus.cia301.sdo_server import SdoServer, add_sdo_server_objects
+from fieldbus.cia301.sdo_server import SDO_SERVER_PARAMETER, SdoServer, add_sdo_server_objects
 from fieldbus.cia301.service import Event
-from fieldbus.cia301.sync import SyncConsumer, SyncLengthError, SyncReceived, add_sync_objects
+from fieldbus.cia301.sync import (
+    COB_ID_SYNC_MESSAGE,
+    SyncConsumer,
+    SyncLengthError,
+    SyncReceived,
+    add_sync_objects,
+)
 
 SyncHook = Callable[[int | None, float], None]
 
@@ -56,6 +63,12 @@ MANUFACTURER_SOFTWARE_VERSION = 0x100A
 IDENTITY = 0x1018
 
 SERVONET_VENDOR_ID = 0x00000000  # unassigned: we are an emulator, not a CiA member product
+
+_MAX_BASE_ID = 0x7FF
+_HEARTBEAT_FIRST = FunctionCode.NMT_ERROR_CONTROL + 1  # 0x701..0x77F: heartbeats of nodes 1..127
+_HEARTBEAT_LAST = FunctionCode.NMT_ERROR_CONTROL + 0x7F
+_EMCY_FIRST = FunctionCode.EMCY + 1  # 0x081..0x0FF: EMCY of nodes 1..127
+_EMCY_LAST = FunctionCode.EMCY + 0x7F
 
 
 def add_communication_profile(
@@ -120,8 +133,30 @@ class CanopenDevice:
         self._reset_hooks: list[Callable[[ResetKind], None]] = []
         self._booted = False
         self.now_s = 0.0
-        #: Whether EMCY frames of other nodes are consumed (reported in ``app_events``).
-        self.consume_emcy = consume_emcy
+        self._consume_emcy = consume_emcy
+        # The acceptance filter as a set of 11-bit CAN-IDs, built on first use and dropped
+        # whenever what it is made of may have changed: the PDO CAN-IDs (PdoService tells),
+        # 0x1005 and the SDO server's 0x1200:01 (change hooks; an OD reset runs them too),
+        # and consume_emcy. A host asks it for every frame on the bus, so the rule itself
+        # (_accepts_by_rule, which reads the OD) only runs to build the set. The SDO
+        # server's receive COB-ID, which on_frame routes by, is read along with it.
+        self._acceptance: frozenset[int] | None = None
+        self._sdo_rx_cob: int | None = None
+        self.pdo.dispatch_listeners.append(self._invalidate_acceptance)
+        for index, sub in ((COB_ID_SYNC_MESSAGE, 0), (SDO_SERVER_PARAMETER, 1)):
+            entry = od.entries.get(index)
+            if entry is not None and sub in entry:
+                entry[sub].change_hooks.append(self._on_routing_object_written)
+
+    @property
+    def consume_emcy(self) -> bool:
+        """Whether EMCY frames of other nodes are consumed (reported in ``app_events``)."""
+        return self._consume_emcy
+
+    @consume_emcy.setter
+    def consume_emcy(self, value: bool) -> None:
+        self._consume_emcy = value
+        self._acceptance = None
 
     # --- application side ---------------------------------------------------
     def _state(self) -> NmtState:
@@ -162,24 +197,26 @@ class CanopenDevice:
             return []
         cob = msg.arbitration_id
         nmt = self.nmt
+        pdo = self.pdo
         out: list[can.Message] = []
         if cob == COB_ID_NMT:
             out += nmt.on_frame(msg, now_s)
-        elif cob in self.pdo.rpdo_cob_ids() or (msg.is_remote_frame and cob in self.pdo.tpdo_cob_ids()):
+        elif cob in pdo.rpdo_cob_ids() or (msg.is_remote_frame and cob in pdo.tpdo_cob_ids()):
             if nmt.allows(CommObject.PDO):
-                out += self.pdo.on_frame(msg, now_s)
-        elif cob == self.sdo.cob_id_rx:
+                out += pdo.on_frame(msg, now_s)
+        elif cob == self._sdo_rx():
             if nmt.allows(CommObject.SDO):
                 out += self.sdo.on_frame(msg, now_s)
-        elif FunctionCode.NMT_ERROR_CONTROL < cob <= FunctionCode.NMT_ERROR_CONTROL + 0x7F:
+        elif _HEARTBEAT_FIRST <= cob <= _HEARTBEAT_LAST:
             if nmt.allows(CommObject.ERROR_CONTROL):
                 out += self.heartbeat_consumer.on_frame(msg, now_s)
         else:
             out += self.sync.on_frame(msg, now_s)
-            if (self.consume_emcy and FunctionCode.EMCY < cob <= FunctionCode.EMCY + 0x7F
+            if (self._consume_emcy and _EMCY_FIRST <= cob <= _EMCY_LAST
                     and cob != self.node_id + 0x80):
                 out += self.emcy_consumer.on_frame(msg, now_s)
-        out += self._handle_events(now_s)
+        if self._events_pending():
+            out += self._handle_events(now_s)
         return out
 
     def process(self, now_s: float) -> list[can.Message]:
@@ -187,19 +224,52 @@ class CanopenDevice:
         if not self._booted:
             return []
         out = self.nmt.process(now_s)
-        out += self._handle_events(now_s)
+        if self._events_pending():
+            out += self._handle_events(now_s)
         out += self.sdo.process(now_s)
         out += self.heartbeat.process(now_s)
         out += self.heartbeat_consumer.process(now_s)
         out += self.sync.process(now_s)
         if self.nmt.allows(CommObject.PDO):
             out += self.pdo.process(now_s)
-        out += self._handle_events(now_s)
+        if self._events_pending():
+            out += self._handle_events(now_s)
         out += self.emcy.process(now_s)
         return out
 
     def accepts(self, cob_id: int) -> bool:
         """The acceptance filter: NMT, SYNC, our SDO channel, our RPDOs, heartbeats, EMCY."""
+        if cob_id > _MAX_BASE_ID:
+            return self._accepts_by_rule(cob_id)
+        acceptance = self._acceptance
+        if acceptance is None:
+            try:
+                acceptance = self._build_acceptance()
+            except SdoAbortError:
+                # A dictionary without the objects the rule reads (no 0x1005, say): no set,
+                # the rule answers for each frame, as it would without the cache.
+                return self._accepts_by_rule(cob_id)
+        return cob_id in acceptance
+
+    def _build_acceptance(self) -> frozenset[int]:
+        self._sdo_rx_cob = self.sdo.cob_id_rx
+        self._acceptance = frozenset(c for c in self._acceptance_candidates() if self._accepts_by_rule(c))
+        return self._acceptance
+
+    def _acceptance_candidates(self) -> set[int]:
+        """Every 11-bit CAN-ID the rule could accept (the rule then decides), far fewer than 2048."""
+        candidates = {COB_ID_NMT, *self.pdo.rpdo_cob_ids(), *self.pdo.tpdo_cob_ids(),
+                      *range(FunctionCode.NMT_ERROR_CONTROL, FunctionCode.NMT_ERROR_CONTROL + 0x80),
+                      *range(FunctionCode.EMCY, FunctionCode.EMCY + 0x80)}
+        sdo_rx = self.sdo.cob_id_rx
+        if sdo_rx is not None:
+            candidates.add(sdo_rx)
+        sync_id = self.sync.can_id
+        if sync_id <= _MAX_BASE_ID:
+            candidates.add(sync_id)
+        return candidates
+
+    def _accepts_by_rule(self, cob_id: int) -> bool:
         if cob_id == COB_ID_NMT or cob_id in self.pdo.rpdo_cob_ids() or cob_id in self.pdo.tpdo_cob_ids():
             return True
         if cob_id == self.sdo.cob_id_rx:
@@ -207,28 +277,49 @@ class CanopenDevice:
         function = cob_id & 0x780
         if function == FunctionCode.NMT_ERROR_CONTROL:
             return True
-        if function == FunctionCode.EMCY and self.consume_emcy and cob_id != FunctionCode.EMCY:
+        if function == FunctionCode.EMCY and self._consume_emcy and cob_id != FunctionCode.EMCY:
             return True
         return self.sync.accepts(cob_id)
+
+    def _sdo_rx(self) -> int | None:
+        """0x1200:01 as the SDO server reads it: cached while the acceptance set is."""
+        if self._acceptance is None:
+            return self.sdo.cob_id_rx
+        return self._sdo_rx_cob
+
+    def _invalidate_acceptance(self) -> None:
+        self._acceptance = None
+
+    def _on_routing_object_written(self, var: object) -> None:
+        self._acceptance = None
 
     def next_deadline_s(self) -> float | None:
         if not self._booted:
             return None
-        best: float | None = None
-        for service in (self.nmt, self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy):
+        # Asked after every frame and every process call; the services' own answers are
+        # cheap when idle (the usual case), so the cost is in this loop: keep it plain.
+        nmt = self.nmt
+        best = nmt.next_deadline_s()
+        for service in (self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy):
             d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        if self.nmt.allows(CommObject.PDO):
+        if nmt.allows(CommObject.PDO):
             d = self.pdo.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
         return best
 
     # --- reactions ------------------------------------------------------------
+    def _events_pending(self) -> bool:
+        # Most calls leave every service's event list empty: checking is far cheaper than draining.
+        return bool(self.nmt.events or self.sync.events or self.pdo.events or self.heartbeat_consumer.events
+                    or self.emcy_consumer.events or self.sdo.events)
+
     def _handle_events(self, now_s: float) -> list[can.Message]:
+        # Each list is drained only when it holds something (draining an empty one is a no-op).
         out: list[can.Message] = []
-        for ev in self.nmt.drain_events():
+        for ev in self.nmt.drain_events() if self.nmt.events else ():
             if isinstance(ev, NmtResetRequested):
                 out += self._reset(ev.kind, now_s)
             elif isinstance(ev, NmtStateChanged):
@@ -236,7 +327,7 @@ class CanopenDevice:
                     # CiA 301: PDO timers (event timer, RPDO deadline) start on entering operational.
                     self.pdo.reset(now_s)
                 self.app_events.append(ev)
-        for ev in self.sync.drain_events():
+        for ev in self.sync.drain_events() if self.sync.events else ():
             if isinstance(ev, SyncReceived):
                 for hook in self._sync_hooks:
                     hook(ev.counter, now_s)
@@ -248,7 +339,7 @@ class CanopenDevice:
                                              now_s=now_s)
             else:
                 self.app_events.append(ev)
-        for ev in self.pdo.drain_events():
+        for ev in self.pdo.drain_events() if self.pdo.events else ():
             if isinstance(ev, RpdoLengthError):
                 out += self.emcy.raise_error(ev.emcy_code, ErrorRegister.COMMUNICATION,
                                              bytes((ev.pdo,)), now_s=now_s)
@@ -258,13 +349,15 @@ class CanopenDevice:
                 self.app_events.append(ev)
             else:
                 self.app_events.append(ev)
-        for ev in self.heartbeat_consumer.drain_events():
+        for ev in self.heartbeat_consumer.drain_events() if self.heartbeat_consumer.events else ():
             if isinstance(ev, HeartbeatTimeout):
                 out += self.emcy.raise_error(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION,
                                              bytes((ev.node_id,)), now_s=now_s)
             self.app_events.append(ev)
-        self.app_events.extend(self.emcy_consumer.drain_events())
-        self.sdo.drain_events()
+        if self.emcy_consumer.events:
+            self.app_events.extend(self.emcy_consumer.drain_events())
+        if self.sdo.events:
+            self.sdo.drain_events()
         return out
 
     def _reset(self, kind: ResetKind, now_s: float) -> list[can.Message]:

@@ -138,8 +138,10 @@ class HeartbeatProducer(Service):
         if self._restart or int(self._var.get()) != self._period_ms:
             self.start(now_s)
             return []
+        if self._next_ns is None:
+            return []
         now_ns = s_to_ns(now_s)
-        if self._next_ns is None or now_ns < self._next_ns:
+        if now_ns < self._next_ns:
             return []
         period_ns = self._period_ms * _NS_PER_MS
         # one heartbeat however late we are; the schedule stays on its grid
@@ -283,7 +285,10 @@ class HeartbeatConsumer(Service):
         return []
 
     def process(self, now_s: float) -> list[can.Message]:
-        self._sync_config()
+        if self._dirty:
+            self._sync_config()
+        if not self._monitors:
+            return []
         now_ns = s_to_ns(now_s)
         for node_id, mon in self._monitors.items():
             if mon.deadline_ns is not None and not mon.timed_out and now_ns >= mon.deadline_ns:
@@ -292,7 +297,10 @@ class HeartbeatConsumer(Service):
         return []
 
     def next_deadline_s(self) -> float | None:
-        self._sync_config()
+        if self._dirty:
+            self._sync_config()
+        if not self._monitors:
+            return None
         deadlines = [m.deadline_ns for m in self._monitors.values()
                      if m.deadline_ns is not None and not m.timed_out]
         return min(deadlines) / NS_PER_S if deadlines else None

@@ -74,8 +74,21 @@ _ALLOWED: dict[CommObject, frozenset[NmtState]] = {
 }
 
 
+# The same table by state: the services usable in it. Asked for every frame and every
+# deadline query, so it is keyed by the state's int value and held as tuples: a lookup
+# then needs no NmtState(...) conversion and no hash of a CommObject (a plain Enum,
+# whose hash runs Python code).
+_SERVICES_IN_STATE: dict[int, tuple[CommObject, ...]] = {
+    int(state): tuple(obj for obj, states in _ALLOWED.items() if state in states) for state in NmtState
+}
+
+
 def service_allowed(state: NmtState, service: CommObject) -> bool:
     """Whether ``service`` may be used in NMT ``state`` (CiA 301, 7.3.2.2)."""
+    services = _SERVICES_IN_STATE.get(state)
+    if services is not None and service in services:
+        return True
+    # Not allowed, or not a valid state/service: the table proper (and its errors).
     return NmtState(state) in _ALLOWED[service]
 
 
@@ -145,6 +158,10 @@ class NmtSlave(Service):
         self._boot_due_s: float | None = None
 
     def allows(self, service: CommObject) -> bool:
+        # service_allowed's fast path, inline: the device asks this for every frame and deadline.
+        services = _SERVICES_IN_STATE.get(self.state)
+        if services is not None and service in services:
+            return True
         return service_allowed(self.state, service)
 
     def _set_state(self, new: NmtState) -> None:

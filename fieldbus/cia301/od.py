@@ -223,13 +223,15 @@ class Variable:
             if int(value) not in (0, 1):
                 raise SdoAbortError(SdoAbortCode.INVALID_VALUE, f"{self.ref()} is BOOLEAN")
             return
-        if dt.is_float:
-            if isinstance(value, float) and math.isnan(value):
-                return
-        elif dt.is_integer:
-            lo, hi = dt.range  # type: ignore[misc]
+        # The module tables directly, not the DataType properties: every RPDO value passes here.
+        int_range = _INT_RANGE.get(dt)
+        if int_range is not None:
+            lo, hi = int_range
             if not lo <= int(value) <= hi:
                 raise SdoAbortError(SdoAbortCode.INVALID_VALUE, f"{value} does not fit {dt.name}")
+        elif dt is DataType.REAL32 or dt is DataType.REAL64:
+            if isinstance(value, float) and math.isnan(value):
+                return
         else:
             return
         if self.high_limit is not None and value > self.high_limit:
@@ -389,6 +391,12 @@ class ObjectDictionary:
 
     def find(self, index: int, subindex: int = 0) -> Variable:
         """The variable at index:sub, or the SDO abort that names what is missing."""
+        # Plain dict lookups first: services and drives call this per frame and per cycle.
+        entry = self.entries.get(index)
+        if entry is not None:
+            var = entry.subs.get(subindex)
+            if var is not None:
+                return var
         return self[index][subindex]
 
     def get(self, index: int, subindex: int = 0) -> Any:

@@ -44,7 +44,7 @@ from fieldbus.cia301.pdo_map import (
     compile_map,
     mapping_entry,
 )
-from fieldbus.cia301.service import Event, Service, frame
+from fieldbus.cia301.service import Event, Service
 
 RPDO_COMMUNICATION = 0x1400
 RPDO_MAPPING = 0x1600
@@ -560,9 +560,11 @@ class Tpdo(_Pdo):
         self.sampled = None
 
     def build(self, now_s: float, data: bytes | None = None) -> can.Message:
-        msg = frame(self.can_id, self.map.pack() if data is None else data)
-        msg.timestamp = now_s
-        return msg
+        if data is None:
+            data = self.map.pack()
+        # frame(), with the timestamp, positionally (one per TPDO sent):
+        # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data)
+        return can.Message(now_s, self.can_id, False, False, False, None, len(data), data)
 
     def trigger(self) -> None:
         tt = self.transmission_type
@@ -632,6 +634,9 @@ class PdoService(Service):
         self._event_tpdos: list[Tpdo] = []
         self._monitored_rpdos: list[Rpdo] = []
         self._rpdo_ids: frozenset[int] = frozenset()
+        self._tpdo_ids: frozenset[int] = frozenset()
+        #: Called after the CAN-IDs in use may have changed (a device's acceptance filter follows them).
+        self.dispatch_listeners: list[Callable[[], None]] = []
         self.rpdos: dict[int, Rpdo] = {}
         self.tpdos: dict[int, Tpdo] = {}
         for number in range(1, PDO_COUNT_MAX + 1):
@@ -660,6 +665,7 @@ class PdoService(Service):
         for tpdo in self.tpdos.values():
             if tpdo.valid:
                 self._tpdo_by_id.setdefault(tpdo.can_id, tpdo)
+        self._tpdo_ids = frozenset(self._tpdo_by_id)
         valid_rx = [p for p in self.rpdos.values() if p.valid]
         valid_tx = [p for p in self.tpdos.values() if p.valid]
         self._sync_rpdos = [p for p in valid_rx if p.synchronous]
@@ -667,6 +673,8 @@ class PdoService(Service):
         self._sync_tpdos = [p for p in valid_tx if p.transmission_type <= 240
                             or p.transmission_type == TransmissionType.RTR_SYNC]
         self._event_tpdos = [p for p in valid_tx if is_event_driven(p.transmission_type)]
+        for listener in self.dispatch_listeners:
+            listener()
 
     def rpdo_cob_ids(self) -> frozenset[int]:
         """CAN-IDs of the valid RPDOs, for the device's dispatch."""
@@ -674,7 +682,7 @@ class PdoService(Service):
 
     def tpdo_cob_ids(self) -> frozenset[int]:
         """CAN-IDs of the valid TPDOs (a remote frame there asks for an RTR-only TPDO)."""
-        return frozenset(self._tpdo_by_id)
+        return self._tpdo_ids
 
     def on_rpdo(self, number: int, callback: RpdoCallback) -> None:
         """Call ``callback(pdo_number, now_s)`` whenever RPDO ``number``'s data took effect."""

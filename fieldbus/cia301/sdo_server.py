@@ -161,10 +161,16 @@ class SdoServer(Service):
         return self._cob_id(2)
 
     def _cob_id(self, sub: int) -> int | None:
-        try:
-            value = int(self.od.find(SDO_SERVER_PARAMETER, sub).get())
-        except (SdoAbortError, TypeError, ValueError):
+        # Read for every request, so the entry is looked up by plain dict access; it is
+        # still read each time, so any write to 0x1200 takes effect.
+        entry = self.od.entries.get(SDO_SERVER_PARAMETER)
+        var = None if entry is None else entry.subs.get(sub)
+        if var is None:
             return None  # a dismantled 0x1200 disables the channel rather than crash the node
+        try:
+            value = int(var.get())
+        except (SdoAbortError, TypeError, ValueError):
+            return None
         if value & COB_ID_INVALID:
             return None
         return value & 0x7FF

@@ -48,10 +48,9 @@ class Service:
 
 def frame(cob_id: int, data: bytes | bytearray = b"", *, remote: bool = False, dlc: int | None = None) -> can.Message:
     """A base-frame (11-bit) CAN message as CANopen sends it."""
-    return can.Message(
-        arbitration_id=cob_id,
-        data=bytes(data),
-        is_extended_id=False,
-        is_remote_frame=remote,
-        dlc=len(data) if dlc is None else dlc,
-    )
+    # Positional: (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame,
+    # channel, dlc, data); keyword arguments double the cost of the most-made object here.
+    return _Message(0.0, cob_id, False, remote, False, None, len(data) if dlc is None else dlc, bytes(data))
+
+
+_Message = can.Message

@@ -82,9 +82,43 @@ def add_sync_objects(od: ObjectDictionary) -> None:
     overflow.write_hooks.append(check_overflow)
 
 
-def _overflow(od: ObjectDictionary) -> int:
-    # 0x1019 is optional in CiA 301: without it the SYNC has no counter.
-    return int(od.get(SYNC_COUNTER_OVERFLOW)) if SYNC_COUNTER_OVERFLOW in od else 0
+class _SyncObjects:
+    """0x1005, 0x1006 and 0x1019 of one dictionary, each looked up once, on first use.
+
+    Producer and consumer read them at every SYNC; holding the ``Variable`` saves the
+    dictionary lookups while every read still goes through ``Variable.get`` (so a write
+    by any path, hook or not, is seen). A missing 0x1005/0x1006 raises the SDO abort
+    ``od.get`` would. 0x1019 is optional in CiA 301 (without it the SYNC has no
+    counter): a missing one reads as 0 and is looked for again next time.
+    """
+
+    __slots__ = ("od", "_cob", "_period", "_overflow")
+
+    def __init__(self, od: ObjectDictionary) -> None:
+        self.od = od
+        self._cob: Variable | None = None
+        self._period: Variable | None = None
+        self._overflow: Variable | None = None
+
+    def cob_id(self) -> int:
+        var = self._cob
+        if var is None:
+            var = self._cob = self.od.find(COB_ID_SYNC_MESSAGE)
+        return int(var.get())
+
+    def period_us(self) -> int:
+        var = self._period
+        if var is None:
+            var = self._period = self.od.find(COMMUNICATION_CYCLE_PERIOD)
+        return int(var.get())
+
+    def overflow(self) -> int:
+        var = self._overflow
+        if var is None:
+            if SYNC_COUNTER_OVERFLOW not in self.od:
+                return 0
+            var = self._overflow = self.od.find(SYNC_COUNTER_OVERFLOW)
+        return int(var.get())
 
 
 @dataclass(frozen=True)
@@ -154,6 +188,7 @@ class SyncProducer(Service):
         elif period_s is not None:
             raise ValueError("give the SYNC period in 0x1006 of the od, or period_s without an od")
         self.od = od
+        self._objects = _SyncObjects(od)
         self.state_source = state_source
         for index in (COB_ID_SYNC_MESSAGE, COMMUNICATION_CYCLE_PERIOD, SYNC_COUNTER_OVERFLOW):
             if index in od:
@@ -169,7 +204,8 @@ class SyncProducer(Service):
         return False  # a producer listens to nothing
 
     def _read_config(self) -> tuple[int, int, int]:
-        return int(self.od.get(COB_ID_SYNC_MESSAGE)), int(self.od.get(COMMUNICATION_CYCLE_PERIOD)), _overflow(self.od)
+        objects = self._objects
+        return objects.cob_id(), objects.period_us(), objects.overflow()
 
     def _on_config_written(self, var: Variable) -> None:
         self._restart = True
@@ -220,7 +256,8 @@ class SyncProducer(Service):
         ident, extended = _id_of(cob)
         if self.report_sent:
             self.events.append(SyncSent(counter, now_s))
-        return [can.Message(arbitration_id=ident, data=data, is_extended_id=extended, dlc=len(data))]
+        # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data)
+        return [can.Message(0.0, ident, extended, False, False, None, len(data), data)]
 
     def next_deadline_s(self) -> float | None:
         if self._restart:
@@ -248,6 +285,7 @@ class SyncConsumer(Service):
         if loss_periods is not None and loss_periods <= 0:
             raise ValueError(f"SYNC loss_periods={loss_periods} must be > 0")
         self.od = od
+        self._objects = _SyncObjects(od)
         self.loss_periods = loss_periods
         self.state_source = state_source
         self._last_sync_ns: int | None = None
@@ -256,31 +294,39 @@ class SyncConsumer(Service):
     def _loss_deadline_ns(self) -> int | None:
         if self.loss_periods is None or self._last_sync_ns is None or self._lost:
             return None
-        period_us = int(self.od.get(COMMUNICATION_CYCLE_PERIOD))
+        period_us = self._objects.period_us()
         if period_us == 0:
             return None
         return self._last_sync_ns + round(self.loss_periods * period_us * _NS_PER_US)
 
+    @property
+    def can_id(self) -> int:
+        """The identifier SYNC is received on (0x1005 bits 0..10, or 0..28 with bit 29)."""
+        return _id_of(self._objects.cob_id())[0]
+
     def accepts(self, cob_id: int) -> bool:
-        return cob_id == _id_of(int(self.od.get(COB_ID_SYNC_MESSAGE)))[0]
+        return cob_id == self.can_id
 
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
-        ident, extended = _id_of(int(self.od.get(COB_ID_SYNC_MESSAGE)))
+        ident, extended = _id_of(self._objects.cob_id())
         if msg.arbitration_id != ident or bool(msg.is_extended_id) != extended or msg.is_remote_frame:
             return []
-        if self.state_source is not None and not service_allowed(self.state_source(), CommObject.SYNC):
+        state_source = self.state_source
+        if state_source is not None and not service_allowed(state_source(), CommObject.SYNC):
             return []
-        expected = 1 if _overflow(self.od) >= SYNC_COUNTER_MIN else 0
+        expected = 1 if self._objects.overflow() >= SYNC_COUNTER_MIN else 0
         length = len(msg.data)
         if length != expected:
             self.events.append(SyncLengthError(expected, length, now_s))
             return []
-        self._last_sync_ns = s_to_ns(now_s)
+        self._last_sync_ns = round(now_s * NS_PER_S)  # s_to_ns, inline: every SYNC received
         self._lost = False
         self.events.append(SyncReceived(msg.data[0] if expected else None, now_s))
         return []
 
     def process(self, now_s: float) -> list[can.Message]:
+        if self.loss_periods is None:
+            return []
         deadline = self._loss_deadline_ns()
         if deadline is not None and s_to_ns(now_s) >= deadline:
             self._lost = True
@@ -288,5 +334,7 @@ class SyncConsumer(Service):
         return []
 
     def next_deadline_s(self) -> float | None:
+        if self.loss_periods is None:
+            return None  # not watching (the usual case): no need to read 0x1006
         deadline = self._loss_deadline_ns()
         return None if deadline is None else deadline / NS_PER_S
