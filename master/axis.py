@@ -53,17 +53,19 @@ class Figures:
 
 
 class Axis:
-    def __init__(self, config: AxisConfig) -> None:
+    def __init__(self, config: AxisConfig, cycle_s: float = 0.001) -> None:
         self.config = config
+        self.cycle_s = cycle_s
         self.name = config.name
         self.node_id = config.node_id
         self.scaling = config.scaling.factors()
         self.cpm = self.scaling.counts_per_m
         self.feedforward = FeedForward(config, scaling=self.scaling)
         self.shaper: CausalShaper | None = None
-        if config.shaping.kind != "none":
-            shaper = make_shaper(config.shaping.kind, config.shaping.frequency_hz, config.shaping.damping_ratio)
-            self.shaper_spec = shaper
+        #: The configured input shaper (ZV/ZVD against a load mode), active from the first hold.
+        self.shaper_spec = (make_shaper(config.shaping.kind, config.shaping.frequency_hz,
+                                        config.shaping.damping_ratio)
+                            if config.shaping.kind != "none" else None)
         self.mode = config.mode
         # process data
         self.controlword = 0
@@ -79,6 +81,7 @@ class Axis:
         self.correction_force_n = 0.0  # from the gantry co-ordination
         self.correction_position_m = 0.0
         self.homed = False
+        self._shaping_off = False
         self.recording = False
         self.figures = Figures()
         self._sent: deque[float] = deque(maxlen=FOLLOWING_ERROR_DELAY_CYCLES)
@@ -114,9 +117,11 @@ class Axis:
     def set_terms(self, terms: FeedForwardTerms) -> None:
         self.feedforward.terms = terms
 
-    def enable_shaping(self, on: bool, cycle_s: float) -> None:
-        if on and getattr(self, "shaper_spec", None) is not None:
-            self.shaper = CausalShaper(self.shaper_spec, cycle_s, self.target_m or self.position_m)
+    def enable_shaping(self, on: bool) -> None:
+        """Switch the configured shaper on or off (e.g. to measure what it buys)."""
+        self._shaping_off = not on
+        if on and self.shaper_spec is not None:
+            self.shaper = CausalShaper(self.shaper_spec, self.cycle_s, self.target_m or self.position_m)
         else:
             self.shaper = None
 
@@ -126,8 +131,9 @@ class Axis:
         self.target_m = self.position_m
         self.velocity_m_s = self.acceleration_m_s2 = 0.0
         self._sent.clear()
-        if self.shaper is not None:
-            self.shaper = CausalShaper(self.shaper.shaper, self.shaper.cycle_s, self.target_m)
+        if self.shaper is not None or (self.shaper_spec is not None and not self._shaping_off):
+            spec = self.shaper.shaper if self.shaper is not None else self.shaper_spec
+            self.shaper = CausalShaper(spec, self.cycle_s, self.target_m)
 
     def rpdo1(self) -> can.Message:
         """controlword, target position (counts), torque offset (per mille): CiA 402 default RPDO1."""

@@ -93,7 +93,7 @@ class MachineController:
         self.cycle_s = config.cycle_s
         self.phase = phase
         self.net = MasterNetwork(transport, clock)
-        self.axes: dict[str, Axis] = {a.name: Axis(a) for a in config.axes}
+        self.axes: dict[str, Axis] = {a.name: Axis(a, config.cycle_s) for a in config.axes}
         self.by_node = {ax.node_id: ax for ax in self.axes.values()}
         self.state = MachineState.DISABLED
         self.homed = False

@@ -301,3 +301,26 @@ def test_feedforward_cuts_the_following_error_at_least_fivefold() -> None:
     all_terms = run_row(ROWS[-1][1])["following_error_rms_m"]
     for axis, rms in feedback_only.items():
         assert all_terms[axis] < rms / 5, (axis, all_terms[axis], rms)
+
+
+def test_a_configured_input_shaper_shapes_the_axis_set_points() -> None:
+    """[axes.Y.shaping] zv at 9.2 Hz: a set-point step reaches the drive as the ZV staircase."""
+    from master.axis import Axis
+
+    cfg = config_with(axes__Y__shaping__kind="zv")
+    ax = Axis(cfg.axis("Y"), cfg.cycle_s)
+    ax.position_counts = 0
+    ax.hold()
+    ax.target_m = 0.01
+    targets = [struct.unpack_from("<i", bytes(ax.rpdo1().data), 2)[0] for _ in range(80)]
+    import math
+
+    # amplitudes of ZV: 1/(1+K) and K/(1+K), K = exp(-zeta pi / sqrt(1 - zeta^2))
+    kz = math.exp(-0.02 * math.pi / math.sqrt(1 - 0.02**2))
+    first = 1 / (1 + kz)
+    assert targets[0] == pytest.approx(first * 10_000, abs=2) and targets[-1] == 10_000
+    assert targets[40] == pytest.approx(first * 10_000, abs=2)  # before half the 109 ms period
+    ax.enable_shaping(False)
+    ax.hold()
+    ax.target_m = 0.02
+    assert struct.unpack_from("<i", bytes(ax.rpdo1().data), 2)[0] == 20_000
