@@ -19,12 +19,14 @@ def main() -> None:
 def _mount() -> None:
     # Each module owns its sub-commands; the root only mounts them.
     from fieldbus.can.cli import app as bus_app
+    from master.daemon import run
     from master.demo import demo
     from master.dump import dump
     from twin.cli import app as twin_app
 
     app.command("demo")(demo)
     app.command("dump")(dump)
+    app.command("run")(run)
     app.add_typer(bus_app, name="bus", help="CAN physical and link layer: frame bits, bus capacity.")
     app.add_typer(twin_app, name="twin", help="Measured data in: replay, diagnose, extend the model, measure the gain.")
 

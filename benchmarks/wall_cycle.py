@@ -1,0 +1,224 @@
+"""The daemon's 1 kHz cycle on wall time: SYNC jitter, overruns and the loop's work per cycle.
+
+Runs the machine as ``servonet run`` wires it (:class:`master.daemon.Daemon`: the drives
+on a :class:`master.local_bus.LocalBus` under one :class:`~master.local_bus.LockstepHost`,
+the master, the python-can uplink) with the default gantry, homing by method 37 so the
+measurement starts at once, and moves the axes back and forth for ``--duration`` seconds.
+
+Printed: p50/p99/max of ``|SYNC period - cycle_s|`` (SYNC times as the loop sent them),
+the overruns and late TPDOs of the measured span, and the loop's work per cycle (frame
+delivery, drive firmware and plant, the master's step; the spin of ``WallClock`` excluded).
+
+``--bus virtual`` measures the alternative the daemon does not use: one python-can
+``virtual`` bus per node (each with a ``PythonCanTransport`` and its ``Notifier`` thread
+handing frames to the loop), gantry mechanics uncoupled (the coupled drives need one
+frame time for all, which separate notifier threads cannot give).
+
+    .venv/bin/python -m benchmarks.wall_cycle --duration 60
+    .venv/bin/python -m benchmarks.wall_cycle --duration 20 --bus virtual
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import statistics
+import time
+from typing import Any
+
+import can
+
+from fieldbus.clock import WallClock
+from fieldbus.transport import PythonCanTransport
+from master import local_bus
+from master.config import default_config_path, load_config, parse_config
+from master.daemon import SYNC_COB_ID, Daemon, DaemonOptions
+from master.emulation import build_drives
+from master.machine import MachineController, MachineFault
+
+MOVES = ({"X1": 0.30, "Y": 0.20}, {"X1": 0.05, "Y": 0.02})
+
+
+def fast_homing_config() -> Any:
+    import tomllib
+
+    with open(default_config_path(), "rb") as fh:
+        data = tomllib.load(fh)
+    for axis in data["axes"].values():
+        axis["homing"]["method"] = 37
+    return parse_config(data, "default_gantry (homing method 37)")
+
+
+class WorkMeter:
+    """Wall time spent inside the wrapped callables (the loop's real work)."""
+
+    def __init__(self) -> None:
+        self.total_s = 0.0
+        self._depth = 0
+
+    def wrap(self, fn: Any) -> Any:
+        def timed(*args: Any, **kw: Any) -> Any:
+            if self._depth:
+                return fn(*args, **kw)
+            self._depth += 1
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kw)
+            finally:
+                self.total_s += time.perf_counter() - t0
+                self._depth -= 1
+        return timed
+
+
+async def _exercise(master: MachineController, duration_s: float, periods: list[float],
+                    meter: WorkMeter) -> dict[str, Any]:
+    s0 = (master.stats.cycles, master.stats.overruns, master.stats.late_tpdos, meter.total_s)
+    periods.clear()
+    end = time.perf_counter() + duration_s
+    k = 0
+    fault = ""
+    while time.perf_counter() < end:
+        try:
+            await master.move(MOVES[k % 2], record=False)
+        except MachineFault as exc:
+            fault = str(exc)
+            break
+        k += 1
+    s1 = (master.stats.cycles, master.stats.overruns, master.stats.late_tpdos, meter.total_s)
+    cycles = s1[0] - s0[0]
+    return {"cycles": cycles, "overruns": s1[1] - s0[1], "late_tpdos": s1[2] - s0[2], "moves": k,
+            "work_us_per_cycle": 1e6 * (s1[3] - s0[3]) / max(1, cycles), "fault": fault}
+
+
+def _report(name: str, cycle_s: float, periods: list[float], r: dict[str, Any], wall_s: float) -> None:
+    dev = sorted(abs(p - cycle_s) for p in periods)
+    q = (lambda f: dev[min(len(dev) - 1, int(f * len(dev)))] * 1e6) if dev else (lambda f: float("nan"))
+    print(f"{name}: {wall_s:.1f} s wall, {r['cycles']} cycles ({r['cycles'] / wall_s:.0f}/s), {r['moves']} moves")
+    print(f"  SYNC period jitter |T - {cycle_s * 1e6:.0f} us|: p50 {q(0.5):.0f} us  p99 {q(0.99):.0f} us  "
+          f"max {dev[-1] * 1e6 if dev else float('nan'):.0f} us  (mean period "
+          f"{statistics.fmean(periods) * 1e6 if periods else float('nan'):.1f} us)")
+    print(f"  overruns {r['overruns']}   late TPDOs {r['late_tpdos']}   "
+          f"loop work {r['work_us_per_cycle']:.0f} us/cycle")
+    if r["fault"]:
+        print(f"  stopped early by a FAULT: {r['fault']}")
+    ok = not r["fault"] and r["overruns"] == 0 and dev and q(0.99) <= 250
+    print(f"  target (0 overruns, p99 <= 250 us): {'met' if ok else 'NOT met'}")
+
+
+async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
+    config = fast_homing_config()
+    meter = WorkMeter()
+    local_bus.LocalBus.transmit = meter.wrap(local_bus.LocalBus.transmit)  # type: ignore[method-assign]
+    local_bus.LockstepHost._tick = meter.wrap(local_bus.LockstepHost._tick)  # type: ignore[method-assign]
+    MachineController._step = meter.wrap(MachineController._step)  # type: ignore[method-assign]
+    daemon = Daemon(config, DaemonOptions(quiet=True, socketcand_port=None, uplink=True,
+                                          stall_gap_cycles=stall_gap_cycles))
+    periods: list[float] = []
+    last: list[float] = []
+
+    def on_frame(msg: can.Message, t_s: float) -> None:
+        if msg.arbitration_id == SYNC_COB_ID:
+            if last:
+                periods.append(t_s - last[0])
+            last[:] = [t_s]
+
+    daemon.bus.add_monitor(on_frame)
+    await daemon.start()
+    await asyncio.wait_for(daemon.ready.wait(), 60)
+    assert daemon.master is not None
+    t0 = time.perf_counter()
+    r = await _exercise(daemon.master, duration_s, periods, meter)
+    dc = daemon.drive_clock
+    assert dc is not None
+    print(f"host stalls the drives slipped over: {dc.stalls} ({dc.slipped_s * 1e3:.1f} ms)")
+    _report("daemon wiring (LocalBus + LockstepHost, uplink to python-can virtual)", config.cycle_s,
+            periods, r, time.perf_counter() - t0)
+    await daemon.stop()
+
+
+async def run_virtual(duration_s: float) -> None:
+    config = fast_homing_config()
+    loop = asyncio.get_running_loop()
+    clock = WallClock()
+    meter = WorkMeter()
+    channel = f"wall_cycle_{time.monotonic_ns()}"
+    buses: list[can.BusABC] = []
+    transports: list[PythonCanTransport] = []
+
+    def port() -> PythonCanTransport:
+        bus = can.Bus(interface="virtual", channel=channel)
+        buses.append(bus)
+        t = PythonCanTransport(bus, loop)
+        transports.append(t)
+        return t
+
+    drives = build_drives(config, coupled=False)
+    host = local_bus.LockstepHost(clock, [(d, port()) for d in drives.values()])  # type: ignore[misc]
+    local_bus.LockstepHost._tick = meter.wrap(local_bus.LockstepHost._tick)  # type: ignore[method-assign]
+    MachineController._step = meter.wrap(MachineController._step)  # type: ignore[method-assign]
+    t0_s = clock.now()
+    boots = {d: d.boot(t0_s) for d in drives.values()}
+    host.start()
+    for d, frames in boots.items():
+        host.emit(d, frames)
+    master_port = port()
+    periods: list[float] = []
+    last: list[float] = []
+    sync_port = port()
+
+    def on_sync(msg: can.Message) -> None:
+        if msg.arbitration_id == SYNC_COB_ID:
+            now = clock.now()
+            if last:
+                periods.append(now - last[0])
+            last[:] = [now]
+
+    sync_port.add_receiver(on_sync)
+    master = MachineController(config, master_port, clock)
+    t0 = time.perf_counter()
+    try:
+        await master.boot()
+        await master.enable()
+        await master.home()
+    except (MachineFault, TimeoutError) as exc:
+        # Reported as a result: this wiring may not even get through homing on wall time.
+        s = master.stats
+        dev = sorted(abs(p - config.cycle_s) for p in periods)
+        print(f"one python-can virtual bus per node: FAULT before the measurement ({exc}); "
+              f"{s.cycles} cycles, {s.overruns} overruns in {time.perf_counter() - t0:.1f} s; "
+              f"SYNC jitter p99 {dev[int(0.99 * len(dev))] * 1e6 if dev else float('nan'):.0f} us")
+        await master.stop_cycle()
+        host.stop()
+        for t in transports:
+            t.stop()
+        for b in buses:
+            b.shutdown()
+        return
+    t0 = time.perf_counter()
+    r = await _exercise(master, duration_s, periods, meter)
+    _report("one python-can virtual bus per node (Notifier threads)", config.cycle_s, periods, r,
+            time.perf_counter() - t0)
+    await master.shutdown()
+    host.stop()
+    for t in transports:
+        t.stop()
+    for b in buses:
+        b.shutdown()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="measured seconds (default 60)")
+    ap.add_argument("--bus", choices=("local", "virtual"), default="local")
+    ap.add_argument("--stall-gap-cycles", type=float, default=DaemonOptions.stall_gap_cycles,
+                    help="drives slip over host stalls longer than this (0: never)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("servonet.master").setLevel(logging.INFO)
+    load_config(default_config_path())  # the shipped file must load
+    asyncio.run(run_local(args.duration, args.stall_gap_cycles) if args.bus == "local" else run_virtual(args.duration))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,604 @@
+"""``servonet run``: the machine on wall time, until SIGINT/SIGTERM.
+
+One asyncio loop on one thread carries everything: the emulated drives (one
+:class:`fieldbus.host.NodeHost` each), the master (:class:`MachineController`, which
+boots, enables and homes the machine, unless ``--drives-only``), the socketcand
+server, the MQTT bridge, the trace flusher and the status view. They meet on a
+:class:`master.local_bus.LocalBus` (synchronous delivery on the loop thread; see that
+module for why not one python-can ``virtual`` bus per node), which is bridged to one
+python-can bus of the configured ``[bus]`` interface for the world outside.
+
+On SIGINT/SIGTERM the daemon stops motion in a controlled way: the trajectory
+is dropped, every enabled drive gets the CiA 402 quick-stop command and ramps down on
+0x6085 to standstill, then :meth:`MachineController.shutdown` (NMT stop), the bridges
+stop, and the traces are flushed and closed; the exit code is 0.
+
+The status view shows, per axis, the CiA 402 state, position, following error and
+homed flag; the SYNC jitter (p99 of ``|period - cycle_s|`` over the last second of
+SYNCs, as the loop sent them) and the bus load (frames/s, and bits/s from the exact
+stuffed frame lengths of :func:`fieldbus.can.bits.frame_bits`, against the bit rate).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import logging
+import math
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import can
+import typer
+
+from drives.cia402.state_machine import PdsState
+from drives.node import DriveNode
+from fieldbus.can.bits import frame_bits
+from fieldbus.clock import WallClock
+from fieldbus.trace import Trace
+from fieldbus.trace_rotation import (
+    FLUSH_EVERY_FRAMES,
+    FLUSH_INTERVAL_S,
+    SUPPORTED_SUFFIXES,
+    RotatingTrace,
+    flush_periodically,
+)
+from master.commands import MachineState
+from master.config import ConfigError, MachineConfig, MqttConfig, default_config_path, load_config
+from master.emulation import build_drives
+from master.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
+from master.machine import MASTER_NODE_ID, MachineController, MachineFault
+from master.machine_view import ControllerView, pds_name
+from master.mqtt import MachineEvent, MqttBridge, TlsOptions
+from master.socketcand import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandBridge
+
+log = logging.getLogger("servonet.daemon")
+
+READY_TEXT = "servonet ready"
+SYNC_COB_ID = 0x080
+#: At rest: every axis within this many counts (a resting beam's last vibration still
+#: flips the encoder's last count) ...
+STANDSTILL_COUNTS = 1
+#: ... for this many cycles in a row.
+STANDSTILL_CYCLES = 10
+#: A full garbage collection (the old generation too) this often.
+FULL_GC_INTERVAL_S = 60.0
+#: The suffix of a trace file for each ``[trace] formats`` name.
+FORMAT_SUFFIX = {"candump": ".log", "asc": ".asc", "blf": ".blf", "pcap": ".pcap"}
+
+
+@dataclass(frozen=True)
+class DaemonOptions:
+    drives_only: bool = False
+    quiet: bool = False
+    allow_commands: bool = False
+    traces: tuple[Path, ...] = ()
+    trace_max_bytes: int = 0
+    socketcand_port: int | None = DEFAULT_PORT  # None: no socketcand server
+    socketcand_host: str = DEFAULT_HOST
+    socketcand_channel: str = DEFAULT_CHANNEL
+    mqtt: MqttConfig | None = None  # None or not enabled: no MQTT
+    uplink: bool = True  # bridge the local bus to the configured python-can interface
+    status_hz: float = 5.0
+    #: Garbage collection by the daemon, every this many seconds after a cycle (0: Python's own).
+    gc_interval_s: float = 0.1
+    #: Host stalls longer than this many cycles are slipped over by the drives, and late
+    #: SYNCs (up to 4.5 cycles) are on time for them (0: neither; see FrameTimeClock).
+    stall_gap_cycles: float = 1.5
+    log_interval_s: float = 1.0
+
+
+def trace_paths(config: MachineConfig) -> tuple[Path, ...]:
+    """The trace files of a ``[trace]`` section: ``<directory>/<machine name><suffix>``."""
+    if not config.trace.enabled:
+        return ()
+    directory = Path(config.trace.directory)
+    return tuple(directory / f"{config.name}{FORMAT_SUFFIX[f]}" for f in config.trace.formats)
+
+
+# ----------------------------------------------------------------------------------------------
+# Bus statistics: SYNC jitter and load
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class BusStats:
+    """A :class:`LocalBus` monitor: frame and bit counts, and the recent SYNC periods."""
+
+    cycle_s: float
+    bitrate: int
+    frames: int = 0
+    bits: int = 0
+    syncs: int = 0
+    periods_s: deque[float] = field(default_factory=deque)
+    _last_sync_s: float | None = None
+    _mark: tuple[float, int, int] | None = None
+    frames_per_s: float = 0.0
+    bits_per_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        # the last second of SYNCs
+        self.periods_s = deque(maxlen=max(1, round(1.0 / self.cycle_s)))
+
+    def monitor(self, msg: can.Message, t_s: float) -> None:
+        self.frames += 1
+        if msg.is_error_frame or msg.is_fd:
+            return
+        self.bits += frame_bits(msg.arbitration_id, b"" if msg.is_remote_frame else bytes(msg.data),
+                                extended=msg.is_extended_id, remote=msg.is_remote_frame,
+                                dlc=msg.dlc).total_bits
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
+            self.syncs += 1
+            if self._last_sync_s is not None:
+                self.periods_s.append(t_s - self._last_sync_s)
+            self._last_sync_s = t_s
+
+    def sample_rates(self, now_s: float) -> None:
+        """Frames/s and bits/s since the previous call."""
+        if self._mark is not None:
+            t0, f0, b0 = self._mark
+            dt = now_s - t0
+            if dt > 0:
+                self.frames_per_s = (self.frames - f0) / dt
+                self.bits_per_s = (self.bits - b0) / dt
+        self._mark = (now_s, self.frames, self.bits)
+
+    @property
+    def load(self) -> float:
+        return self.bits_per_s / self.bitrate
+
+    def jitter_s(self, quantile: float = 0.99) -> float:
+        """The ``quantile`` of ``|SYNC period - cycle_s|`` over the last second (NaN: no SYNC)."""
+        if not self.periods_s:
+            return math.nan
+        dev = sorted(abs(p - self.cycle_s) for p in self.periods_s)
+        return dev[min(len(dev) - 1, int(quantile * len(dev)))]
+
+
+def _log_failure(task: asyncio.Task[Any]) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.error("task %s failed", task.get_name(), exc_info=task.exception())
+
+
+def _freeze_heap() -> None:
+    """Take the garbage collector off the cycle's path (see :meth:`Daemon.collect_garbage`).
+
+    The heap after start-up (numba, numpy, the drives' object dictionaries) lives for the
+    whole run: ``gc.freeze`` moves it out of the collector's reach. The automatic
+    collections are then switched off: triggered by allocation counts, they start in the
+    middle of a cycle, and measured on the daemon they cost 90 overruns in 10 s of moves
+    against 6 without them (``benchmarks/wall_cycle.py``). Reference counting frees all
+    but cyclic garbage at once; :meth:`Daemon.collect_garbage` collects that, right after
+    a cycle's work.
+    """
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
+# ----------------------------------------------------------------------------------------------
+# The daemon
+# ----------------------------------------------------------------------------------------------
+class Daemon:
+    """Everything ``servonet run`` runs; :meth:`start` inside the loop, then :meth:`stop`."""
+
+    def __init__(self, config: MachineConfig, options: DaemonOptions | None = None) -> None:
+        self.config = config
+        self.options = options or DaemonOptions()
+        self.clock = WallClock()
+        #: Unix time of the clock's zero, for trace and socketcand timestamps.
+        self.epoch_offset_s = time.time() - self.clock.now()
+        self.bus = LocalBus(self.clock)
+        self.stats = BusStats(config.cycle_s, config.bus.bitrate)
+        self.bus.add_monitor(self.stats.monitor)
+        self.drives: dict[str, DriveNode] = {}
+        self.drive_host: LockstepHost | None = None
+        self.drive_clock: FrameTimeClock | None = None
+        self.master: MachineController | None = None
+        self.view: ControllerView | None = None
+        self.uplink: PythonCanUplink | None = None
+        self.socketcand: SocketcandBridge | None = None
+        self.mqtt: MqttBridge | None = None
+        self.traces: list[Trace] = []
+        self.ready = asyncio.Event()
+        self.bring_up_error: BaseException | None = None
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._bring_up: asyncio.Task[None] | None = None
+
+    # --- start ---------------------------------------------------------------------------------
+    async def start(self) -> None:
+        opts, config, clock = self.options, self.config, self.clock
+        loop = asyncio.get_running_loop()
+        for path in opts.traces:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            trace = RotatingTrace(path, max_bytes=opts.trace_max_bytes, channel=opts.socketcand_channel,
+                                  clock=clock, epoch_offset_s=self.epoch_offset_s)
+            self.traces.append(trace)
+            self.bus.add_monitor(lambda msg, t_s, trace=trace: trace.record(msg, t_s))
+            log.info("tracing to %s (flushed every %d frames or %.0f ms)", trace.name,
+                     FLUSH_EVERY_FRAMES, FLUSH_INTERVAL_S * 1e3)
+        if self.traces:
+            self._spawn(flush_periodically(self.traces, clock), "trace-flush")
+        if opts.uplink:
+            b = config.bus
+            bus = can.Bus(interface=b.interface, channel=b.channel, bitrate=b.bitrate)
+            self.uplink = PythonCanUplink(self.bus, bus, loop)
+            log.info("bus bridged to python-can %s channel %s", b.interface, b.channel)
+        self.drives = build_drives(config)
+        # One host for all drives, on the frames' time: coupled drives (a gantry) run in step.
+        absorb = opts.stall_gap_cycles > 0
+        self.drive_clock = FrameTimeClock(
+            clock, self.bus, max_gap_s=opts.stall_gap_cycles * config.cycle_s if absorb else None,
+            sync_period_s=config.cycle_s if absorb else None)
+        self.drive_host = LockstepHost(self.drive_clock,
+                                       [(d, self.bus.attach(n)) for n, d in self.drives.items()])
+        t0_s = clock.now()
+        boots = {name: drive.boot(t0_s) for name, drive in self.drives.items()}
+        self.drive_host.start()
+        for name, drive in self.drives.items():
+            self.drive_host.emit(drive, boots[name])
+        if opts.socketcand_port is not None:
+            self.socketcand = SocketcandBridge(
+                self.bus.attach("socketcand"), clock, host=opts.socketcand_host,
+                port=opts.socketcand_port, channel=opts.socketcand_channel,
+                epoch_offset_s=self.epoch_offset_s)
+            await self.socketcand.start()
+            log.info("socketcand on %s:%d, bus %s", opts.socketcand_host, self.socketcand.port,
+                     opts.socketcand_channel)
+        if not opts.drives_only:
+            self.master = MachineController(config, self.bus.attach("master"), clock,
+                                            master_node_id=MASTER_NODE_ID)
+            self.view = ControllerView(self.master)
+            self.master.on_event.append(self._on_machine_event)
+            mq = opts.mqtt
+            if mq is not None and mq.enabled:
+                tls = TlsOptions(mq.cafile, mq.certfile or None, mq.keyfile or None,
+                                 mq.insecure) if mq.tls else None
+                self.mqtt = MqttBridge(
+                    self.view, host=mq.host, port=mq.port, machine_name=config.name,
+                    rate_hz=mq.rate_hz, allow_commands=opts.allow_commands,
+                    username=mq.username or None, password=mq.password or None, tls=tls,
+                    client_id=mq.client_id or None, keepalive_s=mq.keepalive_s,
+                    logger=logging.getLogger("servonet.mqtt"))
+                self.mqtt.start()
+            self._bring_up = loop.create_task(self._bring_up_machine(), name="bring-up")
+        else:
+            if opts.mqtt is not None and opts.mqtt.enabled:
+                log.warning("--drives-only: no master, so no MQTT telemetry or commands")
+            self._ready_now()
+            log.info("%s: %d drive(s) %s, no master (--drives-only)", READY_TEXT, len(self.drives),
+                     ", ".join(f"{n}=node {d.node_id}" for n, d in self.drives.items()))
+            self.ready.set()
+
+    async def _bring_up_machine(self) -> None:
+        m = self.master
+        assert m is not None
+        try:
+            await m.boot()
+            await m.enable()
+            await m.home()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # the daemon keeps running (and reporting) with a faulted machine
+            self.bring_up_error = exc
+            log.error("bring-up failed: %s: %s", type(exc).__name__, exc)
+            return
+        self._ready_now()
+        log.info("%s: machine %s %s, homed=%s, cycle %.0f us", READY_TEXT, self.config.name,
+                 m.state.value, m.homed, self.config.cycle_s * 1e6)
+        self.ready.set()
+
+    def _ready_now(self) -> None:
+        if self.options.gc_interval_s > 0:
+            _freeze_heap()
+            self._spawn(self.collect_garbage(self.options.gc_interval_s), "gc")
+
+    async def collect_garbage(self, interval_s: float) -> None:
+        """Collect cyclic garbage every ``interval_s``, in the half cycle after a cycle's work.
+
+        A collection of the young generations costs about 1.5 ms per second of the daemon's
+        allocations, so it runs often (0.1 s: ~0.15 ms, inside the half cycle the loop has
+        after its work); the old generation (what survived, not frozen) every
+        :data:`FULL_GC_INTERVAL_S`, which may cost one overrun.
+        """
+        n_full = max(1, round(FULL_GC_INTERVAL_S / interval_s))
+        k = 0
+        try:
+            while True:
+                await asyncio.sleep(interval_s)
+                await self._after_cycle()
+                k += 1
+                gc.collect(2 if k % n_full == 0 else 1)
+        finally:
+            gc.enable()
+
+    def _on_machine_event(self, event: dict[str, Any]) -> None:
+        if self.mqtt is not None and event.get("fault"):
+            message: MachineEvent = {"node": int(event.get("node", 0) or 0),
+                                     "code": int(event.get("code", 0) or 0),
+                                     "text": str(event["text"]), "t_s": float(event["t_s"])}
+            self.mqtt.post_event(message)
+
+    def _spawn(self, coro: Any, name: str) -> None:
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        task.add_done_callback(_log_failure)
+        self._tasks.append(task)
+
+    # --- stop ----------------------------------------------------------------------------------
+    async def stop(self) -> None:
+        """Stop motion (quick stop to standstill), NMT stop, bridges, traces: in that order."""
+        if self._bring_up is not None and not self._bring_up.done():
+            self._bring_up.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._bring_up
+        if self.view is not None:
+            await self.view.cancel()
+        if self.master is not None:
+            await self._stop_motion(self.master)
+            await self.master.shutdown()
+            log.info("machine stopped: %d cycles, %d overruns, %d late TPDOs; NMT stop sent",
+                     self.master.stats.cycles, self.master.stats.overruns,
+                     self.master.stats.late_tpdos)
+        if self.mqtt is not None:
+            await self.mqtt.stop()
+        if self.socketcand is not None:
+            await self.socketcand.stop()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        # Let the drives see the NMT stop (it is delivered at once) before their hosts stop.
+        if self.drive_host is not None:
+            self.drive_host.stop()
+        if self.uplink is not None:
+            self.uplink.stop()
+        for trace in self.traces:
+            trace.close()
+
+    async def _stop_motion(self, m: MachineController) -> None:
+        """Bring a moving machine to rest, powered and holding, before ``shutdown``.
+
+        ``MachineController.shutdown`` quick-stops every drive and waits only until none is in
+        operation enabled, which a quick stop reaches at once while its ramp is still running;
+        and a drive whose ramp has ended switches its power stage off (0x605A = 2), leaving a
+        gantry's beam to push its carriages on until friction holds them. So a machine that is
+        moving or homing is first stopped by the controller's own stop path (``fault``: the
+        trajectory dropped, every drive on its quick-stop ramp 0x6085), then, once the ramps
+        have ended, reset and enabled again holding where it stopped, until no axis has moved
+        for :data:`STANDSTILL_CYCLES` cycles. Only then does ``shutdown`` switch the drives off
+        and send NMT stop: the last TPDOs of the trace are of a machine at rest.
+        """
+        if not m.booted:
+            return
+        for ax in m.axes.values():
+            ax.recording = False  # a drive ramping down is no following error
+        if m.state in (MachineState.MOVING, MachineState.HOMING):
+            m.fault("stop for shutdown")
+            ramping = (PdsState.OPERATION_ENABLED, PdsState.QUICK_STOP_ACTIVE,
+                       PdsState.FAULT_REACTION_ACTIVE)
+            try:
+                await m.wait_cycles(lambda: all(ax.state not in ramping for ax in m.axes.values()),
+                                    2.0, "end of the quick-stop ramps")
+                await m.reset()
+            except (TimeoutError, MachineFault) as exc:
+                log.warning("controlled stop: %s", exc)
+                return
+        if not all(ax.state is PdsState.OPERATION_ENABLED for ax in m.axes.values()):
+            return
+        windows = {n: deque[int](maxlen=STANDSTILL_CYCLES) for n in m.axes}
+
+        def at_rest() -> bool:
+            for n, ax in m.axes.items():
+                windows[n].append(ax.position_counts)
+            return all(len(w) == STANDSTILL_CYCLES and max(w) - min(w) <= STANDSTILL_COUNTS
+                       for w in windows.values())
+
+        try:
+            await m.wait_cycles(at_rest, 2.0, "standstill of every axis")
+        except TimeoutError as exc:
+            log.warning("%s", exc)
+
+    # --- status ----------------------------------------------------------------------------------
+    def status_rows(self) -> list[dict[str, Any]]:
+        rows: list[dict[str, Any]] = []
+        if self.master is not None:
+            for name, ax in self.master.axes.items():
+                rows.append({"axis": name, "node": ax.node_id, "state": pds_name(ax.state),
+                             "position_m": ax.position_m, "following_error_m": ax.last_following_error_m,
+                             "homed": ax.homed})
+        else:
+            for name, drive in self.drives.items():
+                rows.append({"axis": name, "node": drive.node_id, "state": pds_name(drive.state),
+                             "position_m": drive.position_m(), "following_error_m": math.nan,
+                             "homed": drive.homed})
+        return rows
+
+    def status_line(self) -> str:
+        s = self.stats
+        parts = []
+        if self.master is not None:
+            m = self.master
+            parts.append(f"machine {m.state.value} homed={m.homed} cycles={m.stats.cycles} "
+                         f"overruns={m.stats.overruns} late_tpdos={m.stats.late_tpdos}")
+        for r in self.status_rows():
+            parts.append(f"{r['axis']}[{r['state']}] {r['position_m'] * 1e3:.3f} mm "
+                         f"fe {r['following_error_m'] * 1e6:.1f} um")
+        parts.append(f"jitter p99 {s.jitter_s() * 1e6:.0f} us" if s.periods_s else "no SYNC")
+        if self.drive_clock is not None:
+            parts.append(f"host stalls {self.drive_clock.stalls} ({self.drive_clock.slipped_s * 1e3:.1f} ms slipped)")
+        parts.append(f"bus {s.frames_per_s:.0f} frames/s {s.bits_per_s / 1e3:.0f} kbit/s "
+                     f"({100 * s.load:.1f} % of {s.bitrate // 1000} kbit/s)")
+        if self.mqtt is not None:
+            st = self.mqtt.stats
+            parts.append(f"mqtt {'up' if self.mqtt.connected else 'down'} cmds={st.commands_received} "
+                         f"replies={st.replies_published}")
+        if self.socketcand is not None:
+            parts.append(f"socketcand clients={len(self.socketcand.clients)}")
+        return "; ".join(parts)
+
+    def status_table(self) -> Any:
+        from rich.table import Table
+
+        s = self.stats
+        title = self.config.name
+        if self.master is not None:
+            m = self.master
+            title += f": {m.state.value}, homed={m.homed}, overruns {m.stats.overruns}"
+        table = Table(title=title, caption=(
+            f"SYNC jitter p99 {s.jitter_s() * 1e6:.0f} us over 1 s  |  bus {s.frames_per_s:.0f} frames/s, "
+            f"{s.bits_per_s / 1e3:.0f} kbit/s = {100 * s.load:.1f} % of {s.bitrate // 1000} kbit/s"))
+        for col, justify in (("axis", "left"), ("node", "right"), ("state", "left"),
+                             ("position", "right"), ("following error", "right"), ("homed", "center")):
+            table.add_column(col, justify=justify)  # type: ignore[arg-type]
+        for r in self.status_rows():
+            fe = r["following_error_m"]
+            table.add_row(r["axis"], str(r["node"]), r["state"], f"{r['position_m'] * 1e3:9.3f} mm",
+                          "-" if math.isnan(fe) else f"{fe * 1e6:8.1f} um", "yes" if r["homed"] else "no")
+        return table
+
+    async def _after_cycle(self) -> None:
+        # The status is drawn right after a cycle's work, in the half cycle the loop has left
+        # before the next SYNC, so that drawing it delays no SYNC.
+        m = self.master
+        if m is not None and m.booted and m.state is not MachineState.FAULT:
+            with contextlib.suppress(TimeoutError):
+                await m.wait_for_cycles(1)
+
+    async def run_status_log(self, interval_s: float) -> None:
+        while True:
+            await asyncio.sleep(interval_s)
+            await self._after_cycle()
+            self.stats.sample_rates(self.clock.now())
+            log.info("status: %s", self.status_line())
+
+    async def run_status_live(self, live: Any, interval_s: float) -> None:
+        while True:
+            await asyncio.sleep(interval_s)
+            await self._after_cycle()
+            self.stats.sample_rates(self.clock.now())
+            live.update(self.status_table(), refresh=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# The process: logging, signals, exit code
+# ----------------------------------------------------------------------------------------------
+def _setup_logging(quiet: bool, console: Any) -> None:
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    if quiet or console is None:
+        handler: logging.Handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    else:
+        from rich.logging import RichHandler
+
+        handler = RichHandler(console=console, show_path=False)
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+
+
+async def serve(config: MachineConfig, options: DaemonOptions) -> int:
+    """Run the daemon until SIGINT or SIGTERM; return the exit code."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    daemon = Daemon(config, options)
+    live = None
+    if not options.quiet:
+        from rich.console import Console
+        from rich.live import Live
+
+        console = Console(stderr=True)
+        _setup_logging(False, console)
+        live = Live(console=console, auto_refresh=False, transient=False)
+        live.start()
+    else:
+        _setup_logging(True, None)
+    try:
+        await daemon.start()
+        if live is not None:
+            daemon._spawn(daemon.run_status_live(live, 1.0 / options.status_hz), "status")
+        else:
+            daemon._spawn(daemon.run_status_log(options.log_interval_s), "status")
+        await stop.wait()
+        log.info("signal received: stopping")
+    finally:
+        await daemon.stop()
+        if live is not None:
+            live.stop()
+    log.info("servonet stopped")
+    return 0
+
+
+def with_mqtt_overrides(mqtt: MqttConfig, **overrides: Any) -> MqttConfig:
+    """The config's ``[mqtt]`` with the CLI's values (None: not given); a host given enables it."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if "host" in given and "enabled" not in given:
+        given["enabled"] = True
+    return replace(mqtt, **given)
+
+
+# ----------------------------------------------------------------------------------------------
+# The command
+# ----------------------------------------------------------------------------------------------
+def run(
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="The machine file (TOML); "
+                                                "default: the shipped default_gantry.toml.")] = None,
+    drives_only: Annotated[bool, typer.Option(help="Only the emulated drives (and bridges, trace): "
+                                              "an external master drives them.")] = False,
+    quiet: Annotated[bool, typer.Option(help="Plain log lines (one status line per second) "
+                                        "instead of the live table.")] = False,
+    allow_commands: Annotated[bool, typer.Option(help="Execute commands from MQTT (else each is "
+                                                 "refused with a reply).")] = False,
+    trace: Annotated[list[Path] | None, typer.Option(help="Trace the bus to FILE; the suffix picks "
+                                                     "the format: .log (candump) .asc .blf .pcap. "
+                                                     "Repeatable.")] = None,
+    trace_max_bytes: Annotated[int, typer.Option(min=0, help="Rotate a trace file at this size "
+                                                 "(0: never).")] = 0,
+    socketcand_port: Annotated[int, typer.Option(min=0, max=65535, help="TCP port of the "
+                                                 "socketcand server (0: any free port).")] = DEFAULT_PORT,
+    socketcand_host: Annotated[str, typer.Option(help="Address the socketcand server binds.")] = DEFAULT_HOST,
+    no_socketcand: Annotated[bool, typer.Option("--no-socketcand", help="No socketcand server.")] = False,
+    mqtt_host: Annotated[str | None, typer.Option(help="MQTT broker (enables MQTT; default from "
+                                                  "the \\[mqtt] table).")] = None,
+    mqtt_port: Annotated[int | None, typer.Option(min=1, max=65535)] = None,
+    mqtt_username: Annotated[str | None, typer.Option()] = None,
+    mqtt_password: Annotated[str | None, typer.Option()] = None,
+    mqtt_cafile: Annotated[str | None, typer.Option(help="CA certificate: TLS to the broker.")] = None,
+    mqtt_certfile: Annotated[str | None, typer.Option()] = None,
+    mqtt_keyfile: Annotated[str | None, typer.Option()] = None,
+    mqtt_insecure: Annotated[bool | None, typer.Option("--mqtt-insecure", help="No host-name "
+                                                       "check of the broker's certificate.")] = None,
+    mqtt_rate_hz: Annotated[float | None, typer.Option(min=0.1, max=1000.0)] = None,
+    no_mqtt: Annotated[bool, typer.Option("--no-mqtt", help="No MQTT, whatever [mqtt] says.")] = False,
+    no_uplink: Annotated[bool, typer.Option("--no-uplink", help="Do not open the [bus] python-can "
+                                            "interface (socketcand only).")] = False,
+) -> None:
+    """Run the machine on wall time: drives, master, socketcand, MQTT, trace; until SIGINT/SIGTERM."""
+    try:
+        machine = load_config(config if config is not None else default_config_path())
+        mqtt = with_mqtt_overrides(
+            machine.mqtt, host=mqtt_host, port=mqtt_port, username=mqtt_username,
+            password=mqtt_password, cafile=mqtt_cafile, certfile=mqtt_certfile,
+            keyfile=mqtt_keyfile, insecure=mqtt_insecure, rate_hz=mqtt_rate_hz)
+        if no_mqtt:
+            mqtt = replace(mqtt, enabled=False)
+        for path in trace or ():
+            if path.suffix.lower() not in SUPPORTED_SUFFIXES:
+                raise ConfigError("--trace", f"{path}: suffix {path.suffix or '(none)'} is not one "
+                                  f"of {', '.join(SUPPORTED_SUFFIXES)}")
+        if machine.bus.kind != "can":
+            raise ConfigError("bus.kind", f"{machine.bus.kind!r}: servonet run drives a CAN bus only",
+                              machine.source)
+    except ConfigError as exc:
+        typer.echo(f"servonet run: {exc}", err=True)
+        raise typer.Exit(2) from None
+    options = DaemonOptions(
+        drives_only=drives_only, quiet=quiet, allow_commands=allow_commands,
+        traces=tuple(trace) if trace else trace_paths(machine), trace_max_bytes=trace_max_bytes,
+        socketcand_port=None if no_socketcand else socketcand_port, socketcand_host=socketcand_host,
+        mqtt=mqtt, uplink=not no_uplink)
+    raise typer.Exit(asyncio.run(serve(machine, options)))

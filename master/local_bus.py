@@ -1,0 +1,350 @@
+"""An in-process CAN bus on the daemon's loop thread, and its uplink to a python-can bus.
+
+Why not one python-can ``virtual`` bus per node. On wall time the daemon runs three
+drives and the master at 1 kHz on one asyncio loop. With a ``can.Bus`` per node, every
+frame is copied into every other bus's queue and handed back to the loop by each
+bus's ``Notifier`` thread (``call_soon_threadsafe``): per cycle ~7 frames x 4 receivers,
+four threads contending for the GIL with a loop that must wake within tens of
+microseconds. ``benchmarks/wall_cycle.py --bus virtual`` measures that wiring against
+this one.
+
+:class:`LocalBus` instead delivers each frame synchronously, on the loop thread, to
+every attached port but the sender's, in the order frames were sent (a frame sent from
+inside a receiver is queued behind the one being delivered, so delivery never
+recurses). It has no bit timing: on wall time the 100 us-scale timers of
+``fieldbus.can.link.SimCanNetwork`` cannot be honoured by asyncio, and the drives do
+not need them (the SYNC-to-RPDO schedule is the master's).
+
+The outside world sees the bus through exactly one python-can bus instance
+(:class:`PythonCanUplink`, the configured ``[bus]`` interface: ``virtual``,
+``socketcan``, ``pcan``, ...) and through the socketcand bridge and traces, which
+attach to the :class:`LocalBus` as ports and monitors.
+
+TODO(lead): this module belongs next to ``fieldbus/transport.py``; it lives in
+``master/`` only because ``fieldbus/`` was being edited when it was written.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from fieldbus.clock import NS_PER_S, Clock, Timer
+from fieldbus.transport import FrameCallback, PythonCanTransport
+
+log = logging.getLogger("servonet.bus")
+
+#: A monitor sees every frame on the bus with the clock time it was sent at.
+BusMonitor = Callable[[can.Message, float], None]
+
+
+class LocalPort:
+    """One controller on a :class:`LocalBus`: a :class:`fieldbus.transport.FrameTransport`."""
+
+    def __init__(self, bus: LocalBus, name: str) -> None:
+        self.bus = bus
+        self.name = name
+        self.callbacks: list[FrameCallback] = []
+        self.frames_sent = 0
+
+    def send(self, msg: can.Message) -> None:
+        self.frames_sent += 1
+        self.bus.transmit(msg, self)
+
+    def add_receiver(self, callback: FrameCallback) -> None:
+        self.callbacks.append(callback)
+
+
+class LocalBus:
+    """Synchronous frame delivery to every attached port on one thread (see the module doc)."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self.ports: list[LocalPort] = []
+        self._monitors: list[BusMonitor] = []
+        self._queue: deque[tuple[can.Message, LocalPort | None]] = deque()
+        self._delivering = False
+        self._delivery_ns: int | None = None
+        #: The frame being delivered now (valid while :attr:`delivering_ns` is not None).
+        self.delivering: can.Message | None = None
+        self.frames = 0
+        self.receiver_errors = 0
+
+    def attach(self, name: str) -> LocalPort:
+        port = LocalPort(self, name)
+        self.ports.append(port)
+        return port
+
+    def add_monitor(self, monitor: BusMonitor) -> None:
+        self._monitors.append(monitor)
+
+    def transmit(self, msg: can.Message, sender: LocalPort | None = None) -> None:
+        self._queue.append((msg, sender))
+        if self._delivering:
+            return
+        self._delivering = True
+        try:
+            queue = self._queue
+            while queue:
+                frame, source = queue.popleft()
+                self._deliver(frame, source)
+        finally:
+            self._delivering = False
+            self._delivery_ns = None
+
+    @property
+    def delivering_ns(self) -> int | None:
+        """The clock time of the frame being delivered now, or None outside a delivery."""
+        return self._delivery_ns
+
+    def _deliver(self, msg: can.Message, sender: LocalPort | None) -> None:
+        self.frames += 1
+        now_ns = self.clock.now_ns()
+        now_s = now_ns / NS_PER_S
+        self._delivery_ns = now_ns
+        self.delivering = msg
+        for monitor in self._monitors:
+            monitor(msg, now_s)
+        for port in self.ports:
+            if port is sender:
+                continue
+            for cb in port.callbacks:
+                try:
+                    cb(msg)
+                except Exception:
+                    # One receiver's bug must not stop the frame reaching the others (on a real
+                    # bus every controller gets it regardless); logged once per hundred.
+                    self.receiver_errors += 1
+                    if self.receiver_errors % 100 == 1:
+                        log.exception("receiver on port %s failed (%d so far)", port.name,
+                                      self.receiver_errors)
+
+
+class FrameTimeClock(Clock):
+    """The emulated drives' clock: ``base``'s time, one instant per frame, slipping over stalls.
+
+    One instant per frame. On a real bus every controller sees a frame at one instant.
+    Here the receivers of one frame run one after the other on the loop thread,
+    microseconds apart; drives coupled in one mechanism (``drives.node.MachineLink``, a
+    gantry) lock their cycles to the SYNC and must agree on when it came. During a
+    delivery this clock therefore reads the frame's time.
+
+    Slipping over stalls. The emulator shares its host: when the operating system
+    preempts the process for a few milliseconds, no frame moves and no drive runs, but
+    wall time goes on. A drive catching up on its return would see the SYNCs stop for
+    that long and its set-point freeze while its motor kept going: a following-error
+    fault the machine itself never caused. Two rules keep the emulated machine out of it:
+
+    * with ``sync_period_s``, a SYNC (COB-ID 0x080) that comes between half a period and
+      ``sync_window_periods`` periods after the previous one is, for the drives, exactly
+      one period after it: a master's overrun or a stall of the host costs the machine no
+      motion (the master's trajectory advances one step per SYNC as well). A SYNC later
+      than that is a SYNC loss, and the drives see it as it is;
+    * between SYNCs, when two readings are more than ``max_gap_s`` of wall time apart (the
+      drives read the clock at least every cycle, so only a stall does that), the excess
+      is not passed on.
+
+    The drives' time slips by the difference; ``stalls`` and ``slipped_s`` count it. The
+    master's clock and the traces keep wall time, so the same events still show there as
+    SYNC jitter and overruns.
+    """
+
+    simulated = False
+
+    def __init__(self, base: Clock, bus: LocalBus, *, max_gap_s: float | None = None,
+                 sync_period_s: float | None = None, sync_window_periods: float = 4.5) -> None:
+        self.base = base
+        self.bus = bus
+        self.max_gap_ns = None if max_gap_s is None else round(max_gap_s * NS_PER_S)
+        self.sync_period_ns = None if sync_period_s is None else round(sync_period_s * NS_PER_S)
+        self.sync_window_periods = sync_window_periods
+        self.slip_ns = 0
+        self.stalls = 0
+        self._last_ns: int | None = None
+        self._last_sync_ns: int | None = None
+        self._sync_frame: can.Message | None = None
+
+    @property
+    def slipped_s(self) -> float:
+        return self.slip_ns / NS_PER_S
+
+    def now_ns(self) -> int:
+        raw = self.bus.delivering_ns
+        msg = self.bus.delivering if raw is not None else None
+        t = (self.base.now_ns() if raw is None else raw) - self.slip_ns
+        last = self._last_ns
+        period = self.sync_period_ns
+        if msg is not None and period is not None and msg.arbitration_id == 0x080 \
+                and not msg.is_extended_id:
+            if msg is not self._sync_frame:  # the first reading of this SYNC's delivery
+                self._sync_frame = msg
+                prev = self._last_sync_ns
+                if prev is not None and period // 2 < t - prev <= self.sync_window_periods * period:
+                    if t - prev > period + period // 4:
+                        self.stalls += 1
+                    self.slip_ns += t - prev - period
+                    t = prev + period
+                self._last_sync_ns = t
+            else:
+                t = self._last_sync_ns if self._last_sync_ns is not None else t
+        elif last is not None and self.max_gap_ns is not None and t - last > self.max_gap_ns:
+            excess = t - last - self.max_gap_ns
+            self.slip_ns += excess
+            self.stalls += 1
+            t -= excess
+        if last is not None and t < last:
+            t = last  # time never runs back
+        self._last_ns = t
+        return t
+
+    def call_at_ns(self, when_ns: int, callback: Callable[..., Any], *args: Any) -> Timer:
+        return self.base.call_at_ns(when_ns + self.slip_ns, callback, *args)
+
+    async def sleep_until_ns(self, when_ns: int) -> None:
+        await self.base.sleep_until_ns(when_ns + self.slip_ns)
+
+
+class PythonCanUplink:
+    """The :class:`LocalBus` bridged to one python-can bus: frames go both ways, never echoed.
+
+    A frame from the local bus is sent on ``bus``; a frame received from ``bus`` is put on
+    the local bus from the uplink's own port, so it is not sent back out. The python-can
+    ``Notifier`` hands received frames to the loop thread (``loop``).
+    """
+
+    def __init__(self, local: LocalBus, bus: can.BusABC, loop: asyncio.AbstractEventLoop) -> None:
+        self.bus = bus
+        self.port = local.attach("uplink")
+        self.transport = PythonCanTransport(bus, loop)
+        self.port.add_receiver(self.transport.send)
+        self.transport.add_receiver(self.port.send)
+
+    def stop(self) -> None:
+        self.transport.stop()
+        self.bus.shutdown()
+
+
+class LockstepHost:
+    """Hosts drive nodes on wall time so that they run their cycles in step, like one machine.
+
+    :class:`fieldbus.host.NodeHost` gives each node its own timer; on wall time a late loop
+    makes the first node to wake catch up several cycles before the others run one. Drives
+    coupled in one mechanism (``drives.node.MachineLink``: a gantry's beam advanced once for
+    all three drives) need every member to run cycle k before any runs k + 1, as they do on
+    simulated time. So here one timer serves all nodes: it catches up, deadline by
+    deadline, in time order, every node that is due, each at its own deadline (not at "now").
+    A received frame first brings every node up to the frame's time, then is handed to
+    each, so a SYNC finds them all at the same point of their cycle.
+
+    Frames the nodes produce are sent after the step that produced them, on each node's own
+    port, so a frame never re-enters the hosts half-way through a step.
+
+    TODO(lead): belongs in ``fieldbus/host.py`` next to NodeHost.
+    """
+
+    def __init__(self, clock: Clock, members: list[tuple[Any, LocalPort]]) -> None:
+        self.clock = clock
+        self.members = members
+        self.running = False
+        self._timer: Timer | None = None
+        self._armed_for: float | None = None
+        self._busy = False
+        self._out: list[tuple[LocalPort, can.Message]] = []
+        # Each member's next deadline, cached: asking every node after every frame would cost
+        # more than the frames themselves (7 frames x 3 nodes per cycle).
+        self._deadlines: list[float | None] = [None] * len(members)
+        for i, (_obj, port) in enumerate(members):
+            port.add_receiver(lambda msg, i=i: self._on_frame(i, msg))
+
+    def start(self) -> None:
+        self.running = True
+        self._tick()
+
+    def stop(self) -> None:
+        self.running = False
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def emit(self, obj: Any, frames: list[can.Message]) -> None:
+        i = next(k for k, (o, _) in enumerate(self.members) if o is obj)
+        for msg in frames:
+            self.members[i][1].send(msg)
+        self._deadlines[i] = obj.next_deadline_s()
+        self._rearm()
+
+    def _next_s(self) -> float | None:
+        ds = [d for d in self._deadlines if d is not None]
+        return min(ds) if ds else None
+
+    def _catch_up(self, now_s: float) -> None:
+        members, deadlines, out = self.members, self._deadlines, self._out
+        while True:
+            t_s = self._next_s()
+            if t_s is None or t_s > now_s:
+                return
+            for i, d in enumerate(deadlines):
+                if d == t_s:
+                    obj, port = members[i]
+                    for msg in obj.process(t_s):
+                        out.append((port, msg))
+                    deadlines[i] = obj.next_deadline_s()
+
+    def _flush(self) -> None:
+        out, self._out = self._out, []
+        for port, msg in out:
+            port.send(msg)
+
+    def _on_frame(self, i: int, msg: can.Message) -> None:
+        obj, port = self.members[i]
+        accepts = getattr(obj, "accepts", None)
+        if not self.running or (accepts is not None and not accepts(msg.arbitration_id)):
+            return
+        now_s = self.clock.now()
+        nested = self._busy
+        self._busy = True
+        try:
+            if not nested:
+                self._catch_up(now_s)
+            for reply in obj.on_frame(msg, now_s):
+                self._out.append((port, reply))
+            self._deadlines[i] = obj.next_deadline_s()
+        finally:
+            self._busy = nested
+        if not nested:
+            self._flush()
+        self._rearm()
+
+    def _tick(self) -> None:
+        self._timer = None
+        self._armed_for = None
+        if not self.running:
+            return
+        if any(d is None for d in self._deadlines):
+            self._deadlines = [obj.next_deadline_s() for obj, _ in self.members]
+        self._busy = True
+        try:
+            self._catch_up(self.clock.now())
+        finally:
+            self._busy = False
+        self._flush()
+        self._rearm()
+
+    def _rearm(self) -> None:
+        if not self.running:
+            return
+        deadline = self._next_s()
+        if deadline == self._armed_for and self._timer is not None:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+            self._armed_for = None
+        if deadline is not None:
+            self._armed_for = deadline
+            self._timer = self.clock.call_at(deadline, self._tick)
