@@ -401,6 +401,17 @@ class ServoAxisSim:
         self._torque_per_n = 1.0 / m.rad_per_m if isinstance(m, RotaryMotor) else 1.0
         self._i2t_budget = i2t_limit_a2s(m)
         self.reset(position_m)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernel now, on scratch copies of the arrays.
+
+        The first call of a numba function compiles it: seconds with a cold cache. A drive on
+        wall time must not take that stall inside its first control cycle (an SDO or SYNC would
+        go unanswered), so construction pays it instead, and the state is untouched.
+        """
+        K.advance_cycle(1, self._x.copy(), self._rng.copy(), self._pp.copy(), self._pd.copy(),
+                        self._cmd.copy(), self._out.copy(), self._no_trace)
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self, position_m: float = 0.0, velocity_m_s: float = 0.0) -> None:

@@ -219,6 +219,11 @@ class GantrySim:
         self._cycle_s = -1.0
         self._n = 0
         self.reset(positions_m)
+        # Compile (or load) the coupled kernel now, not in the first control cycle (see
+        # ServoAxisSim._warm_up): scratch copies, state untouched.
+        MK.advance_gantry(1, self._x.copy(), self._rng.copy(), self._pp.copy(), self._pd.copy(),
+                          self._cmd.copy(), self._out.copy(), self._xm.copy(), self._pm.copy(),
+                          self._no_trace)
 
     def _gantry_flat(self) -> np.ndarray:
         g = self.gantry
