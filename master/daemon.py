@@ -232,7 +232,11 @@ class Daemon:
         absorb = opts.stall_gap_cycles > 0
         self.drive_clock = FrameTimeClock(
             clock, self.bus, max_gap_s=opts.stall_gap_cycles * config.cycle_s if absorb else None,
-            sync_period_s=config.cycle_s if absorb else None)
+            sync_period_s=config.cycle_s if absorb else None,
+            # A host stall of a few ms (seen here up to 5.5 ms on a shared 2-core machine) must
+            # not reach the machine as a SYNC loss; 50 cycles is still far below the heartbeat
+            # consumer times (150..200 ms), which catch a master that really went away.
+            sync_window_periods=50.0)
         self.drive_host = LockstepHost(self.drive_clock,
                                        [(d, self.bus.attach(n)) for n, d in self.drives.items()])
         t0_s = clock.now()
