@@ -1,7 +1,7 @@
 """The daemon's 1 kHz cycle on wall time: SYNC jitter, overruns and the loop's work per cycle.
 
 Runs the machine as ``servonet run`` wires it (:class:`master.daemon.Daemon`: the drives
-on a :class:`master.local_bus.LocalBus` under one :class:`~master.local_bus.LockstepHost`,
+on a :class:`fieldbus.local_bus.LocalBus` under one :class:`~fieldbus.local_bus.LockstepHost`,
 the master, the python-can uplink) with the default gantry, homing by method 37 so the
 measurement starts at once, and moves the axes back and forth for ``--duration`` seconds.
 

@@ -4,7 +4,7 @@ One asyncio loop on one thread carries everything: the emulated drives (one
 :class:`fieldbus.host.NodeHost` each), the master (:class:`MachineController`, which
 boots, enables and homes the machine, unless ``--drives-only``), the socketcand
 server, the MQTT bridge, the trace flusher and the status view. They meet on a
-:class:`master.local_bus.LocalBus` (synchronous delivery on the loop thread; see that
+:class:`fieldbus.local_bus.LocalBus` (synchronous delivery on the loop thread; see that
 module for why not one python-can ``virtual`` bus per node), which is bridged to one
 python-can bus of the configured ``[bus]`` interface for the world outside.
 
@@ -40,6 +40,7 @@ from drives.cia402.state_machine import PdsState
 from drives.node import DriveNode
 from fieldbus.can.bits import frame_bits
 from fieldbus.clock import WallClock
+from fieldbus.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
 from fieldbus.trace import Trace
 from fieldbus.trace_rotation import (
     FLUSH_EVERY_FRAMES,
@@ -51,7 +52,6 @@ from fieldbus.trace_rotation import (
 from master.commands import MachineState
 from master.config import ConfigError, MachineConfig, MqttConfig, default_config_path, load_config
 from master.emulation import build_drives
-from master.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
 from master.machine import MASTER_NODE_ID, MachineController, MachineFault
 from master.machine_view import ControllerView, pds_name
 from master.mqtt import MachineEvent, MqttBridge, TlsOptions

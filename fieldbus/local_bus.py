@@ -19,9 +19,6 @@ The outside world sees the bus through exactly one python-can bus instance
 (:class:`PythonCanUplink`, the configured ``[bus]`` interface: ``virtual``,
 ``socketcan``, ``pcan``, ...) and through the socketcand bridge and traces, which
 attach to the :class:`LocalBus` as ports and monitors.
-
-TODO(lead): this module belongs next to ``fieldbus/transport.py``; it lives in
-``master/`` only because ``fieldbus/`` was being edited when it was written.
 """
 
 from __future__ import annotations
@@ -243,8 +240,6 @@ class LockstepHost:
 
     Frames the nodes produce are sent after the step that produced them, on each node's own
     port, so a frame never re-enters the hosts half-way through a step.
-
-    TODO(lead): belongs in ``fieldbus/host.py`` next to NodeHost.
     """
 
     def __init__(self, clock: Clock, members: list[tuple[Any, LocalPort]]) -> None:
