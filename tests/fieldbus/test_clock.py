@@ -102,7 +102,7 @@ def test_wall_clock_sleep_until_is_not_early() -> None:
 
     async def main() -> list[int]:
         lates = []
-        for k in range(1, 6):
+        for _ in range(5):
             target = clock.now_ns() + 2_000_000
             await clock.sleep_until_ns(target)
             lates.append(clock.now_ns() - target)
