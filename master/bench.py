@@ -69,6 +69,11 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
                     frames.append((ev.t_s, ev.message))
                 for trace in traces or ():
                     trace.record(ev.message, ev.t_s)
+            elif ev.kind is BusEventKind.FAULT:
+                # an injected fault that is no error frame on the wire (a delay, a silent drop,
+                # a killed node): candump has no comment line, so it is marked by an error frame
+                for trace in traces or ():
+                    trace.mark_fault(ev.t_s)
         net.add_monitor(monitor)
     drives = build_drives(config, start_positions_m=start_positions_m)
     hosts: dict[str, NodeHost] = {}

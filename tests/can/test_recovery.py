@@ -85,3 +85,30 @@ def test_a_node_driven_bus_off_is_seen_by_heartbeat_loss_and_the_machine_stops()
     assert m.state is MachineState.FAULT
     assert "heartbeat of X2 lost" in m.fault_reason or "X2" in m.fault_reason
     assert all(abs(d.sim.truth().motor_velocity_m_s) < 1e-3 for d in bench.drives.values())
+
+
+def test_every_injected_fault_is_recorded_in_the_trace(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Corruptions show as error frames on the wire; a silent drop and a delay as fault markers."""
+    import can
+
+    from fieldbus.trace import CandumpTrace
+
+    log = tmp_path / "faults.log"
+    trace = CandumpTrace(log)
+    bench = make_bench(quick_config(), traces=[trace])
+    injector = FaultInjector(seed=5).install(bench.net)
+    rules = [injector.corrupt(IdFilter.of(0x080), max_count=3),
+             injector.silent_drop(IdFilter.of(0x181), max_count=2),
+             injector.delay(IdFilter.of(0x182), delay_s=0.0002, max_count=2)]
+    m = bench.master
+
+    async def session() -> None:
+        await m.boot()
+        await m.enable()
+        await m.wait_for_cycles(20)
+
+    bench.run(session())
+    trace.close()
+    errors = [msg for msg in can.CanutilsLogReader(str(log)) if msg.is_error_frame]
+    assert [r.count for r in rules] == [3, 2, 2]
+    assert len(errors) >= 7  # each injected fault left an error frame or a fault marker
