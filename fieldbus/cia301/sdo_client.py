@@ -47,6 +47,7 @@ from fieldbus.cia301.sdo_server import (
     SCS_UPLOAD_SEGMENT,
     SEGMENT_BYTES,
     abort_frame,
+    block_sub_block,
     sdo_crc,
 )
 from fieldbus.cia301.service import Event, Service, frame
@@ -407,18 +408,10 @@ class SdoClient(Service):
     # block download
     def _block_download_sub_block(self) -> list[can.Message]:
         out: list[can.Message] = []
-        data = self._data
-        pos = self._pos
-        seqno = 0
-        while seqno < self._blksize:
-            seqno += 1
-            chunk = data[pos:pos + SEGMENT_BYTES]
-            pos += SEGMENT_BYTES
-            last = pos >= len(data)
-            out += self._send(bytes([(0x80 if last else 0) | seqno]) + chunk)
-            if last:
-                break
-        self._sent_in_block = seqno
+        segments = block_sub_block(self._data, self._pos, self._blksize)
+        for segment in segments:
+            out += self._send(segment)
+        self._sent_in_block = len(segments)
         self._state = _State.BLOCK_DOWNLOAD_ACK
         return out
 

@@ -60,6 +60,26 @@ _MUX = struct.Struct("<BHB")
 _ABORT = struct.Struct("<BHBI")
 
 
+def block_sub_block(data: bytes | bytearray, pos: int, blksize: int) -> list[bytes]:
+    """The segments of one block-transfer sub-block from ``pos`` (CiA 301, 7.2.4.3.9/.14).
+
+    Each is ``[c | seqno] + 7 bytes``, seqno 1..blksize, with c (0x80) on the segment that
+    carries the last byte of ``data``; the sub-block ends there or at ``blksize``. Client
+    (block download) and server (block upload) send sub-blocks alike.
+    """
+    segments: list[bytes] = []
+    seqno = 0
+    while seqno < blksize:
+        seqno += 1
+        chunk = data[pos:pos + SEGMENT_BYTES]
+        pos += SEGMENT_BYTES
+        last = pos >= len(data)
+        segments.append(bytes([(0x80 if last else 0) | seqno]) + chunk)
+        if last:
+            break
+    return segments
+
+
 def sdo_crc(data: bytes | bytearray) -> int:
     """The block-transfer CRC of CiA 301 7.2.4.3.16: CRC-16 CCITT, polynomial
     x^16 + x^12 + x^5 + 1 (0x1021), initial value 0, no reflection.
@@ -526,19 +546,11 @@ class SdoServer(Service):
         return self._send(_MUX.pack(cmd_out, self._index, self._sub) + struct.pack("<I", len(self._data)))
 
     def _block_upload_sub_block(self) -> list[can.Message]:
-        data = self._data
         out: list[can.Message] = []
-        pos = self._pos
-        seqno = 0
-        while seqno < self._blksize:
-            seqno += 1
-            chunk = data[pos:pos + SEGMENT_BYTES]
-            pos += SEGMENT_BYTES
-            last = pos >= len(data)
-            out += self._send(bytes([(0x80 if last else 0) | seqno]) + chunk)
-            if last:
-                break
-        self._sent_in_block = seqno
+        segments = block_sub_block(self._data, self._pos, self._blksize)
+        for segment in segments:
+            out += self._send(segment)
+        self._sent_in_block = len(segments)
         self._state = _State.BLOCK_UPLOAD_SENDING
         return out
 
