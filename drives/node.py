@@ -193,6 +193,8 @@ class DriveNode:
         self._fe = FollowingErrorMonitor(1.0, 1.0)
         self._hold_position_m: float | None = None
         self._prev_cw = 0
+        #: The last csp target was clamped by the software limits 0x607D (statusword bit 11).
+        self._limited = False
         self._csp_prev_target = 0
         self._csp_velocity_ff_m_s = 0.0
         self._cache_objects()
@@ -384,8 +386,6 @@ class DriveNode:
         self._limited = False
         return target_counts
 
-    _limited = False
-
     def _stop_deceleration(self, ramp: StopRamp) -> float:
         od = self.od
         if ramp is StopRamp.SLOW_DOWN:
@@ -515,7 +515,7 @@ class DriveNode:
             self._pp = profile_position_from_od(self.od, self.scaling, position)
         elif mode == _PV:
             self._pv = profile_velocity_from_od(self.od, self.scaling, position)
-        elif mode in (_CSP,):
+        elif mode == _CSP:
             # Take over without a jump: the target starts where the axis is.
             self._v_target_pos.value = round(position * self.cpm + self.position_offset_counts)
         self._csp_prev_target = int(self._v_target_pos.value)

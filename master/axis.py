@@ -81,7 +81,8 @@ class Axis:
         self.correction_force_n = 0.0  # from the gantry co-ordination
         self.correction_position_m = 0.0
         self.homed = False
-        self._shaping_off = False
+        #: Whether the configured shaper is applied (on by default when one is configured).
+        self.shaping = True
         self.recording = False
         self.figures = Figures()
         self._sent: deque[float] = deque(maxlen=FOLLOWING_ERROR_DELAY_CYCLES)
@@ -119,11 +120,13 @@ class Axis:
 
     def enable_shaping(self, on: bool) -> None:
         """Switch the configured shaper on or off (e.g. to measure what it buys)."""
-        self._shaping_off = not on
-        if on and self.shaper_spec is not None:
-            self.shaper = CausalShaper(self.shaper_spec, self.cycle_s, self.target_m or self.position_m)
-        else:
-            self.shaper = None
+        self.shaping = on
+        self._restart_shaper(self.target_m if self.target_m is not None else self.position_m)
+
+    def _restart_shaper(self, at_m: float) -> None:
+        """A fresh shaper at rest at ``at_m`` (its history must not carry an old position)."""
+        on = self.shaping and self.shaper_spec is not None
+        self.shaper = CausalShaper(self.shaper_spec, self.cycle_s, at_m) if on else None  # type: ignore[arg-type]
 
     # --- set-points ------------------------------------------------------------------
     def hold(self) -> None:
@@ -131,9 +134,7 @@ class Axis:
         self.target_m = self.position_m
         self.velocity_m_s = self.acceleration_m_s2 = 0.0
         self._sent.clear()
-        if self.shaper is not None or (self.shaper_spec is not None and not self._shaping_off):
-            spec = self.shaper.shaper if self.shaper is not None else self.shaper_spec
-            self.shaper = CausalShaper(spec, self.cycle_s, self.target_m)
+        self._restart_shaper(self.target_m)
 
     def rpdo1(self) -> can.Message:
         """controlword, target position (counts), torque offset (per mille): CiA 402 default RPDO1."""

@@ -9,10 +9,9 @@ cycles in which each node answers the master's RPDO with its TPDO.
 
 from __future__ import annotations
 
-import io
 import sys
 from pathlib import Path
-from typing import Annotated, TextIO
+from typing import Annotated
 
 import typer
 
@@ -118,22 +117,6 @@ def run_demo(cycles: int, traces: list[Trace]) -> dict[str, object]:
             trace.close()
 
 
-class _Unclosable(io.TextIOBase):
-    """stdout for a trace writer: python-can's writers close their file when they stop."""
-
-    def __init__(self, stream: TextIO) -> None:
-        self._stream = stream
-
-    def write(self, text: str) -> int:
-        return self._stream.write(text)
-
-    def flush(self) -> None:
-        self._stream.flush()
-
-    def close(self) -> None:
-        self.flush()
-
-
 def demo(
     trace: Annotated[Path | None, typer.Option(help="Also write the session as a candump .log file.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON.")] = None,
@@ -161,7 +144,8 @@ def _basic(trace: Path | None, cycles: int, quiet: bool) -> None:
     """The scripted session: boot, SDO reads, PDO re-mapping, an abort, an EMCY, SYNC cycles."""
     traces: list[Trace] = []
     if not quiet:
-        traces.append(CandumpTrace(_Unclosable(sys.stdout), channel="can0", flush_every=1))
+        # CandumpTrace flushes a file it did not open, and leaves it open
+        traces.append(CandumpTrace(sys.stdout, channel="can0", flush_every=1))
     if trace is not None:
         traces.append(CandumpTrace(trace, channel="can0"))
     result = run_demo(cycles, traces)

@@ -251,9 +251,8 @@ class MachineController:
 
     def _step(self, now_s: float) -> None:
         k = self._k
-        for frames in (self._hb_producer.process(now_s),):
-            for msg in frames:
-                self.net.send(msg)
+        for msg in self._hb_producer.process(now_s):
+            self.net.send(msg)
         if self._hb_consumer is not None:
             self._hb_consumer.process(now_s)
             self._drain_heartbeats()
@@ -498,12 +497,9 @@ class MachineController:
         self._move = iter(move)
         self.state = MachineState.MOVING
         try:
-            done = asyncio.ensure_future(self._move_done.wait())
-            while not done.done():
-                await asyncio.wait([done], timeout=0.05)
-                if self.state is MachineState.FAULT:
-                    done.cancel()
-                    raise MachineFault(self.fault_reason)
+            await self._move_done.wait()  # set at the move's end, and by fault()
+            if self.state is MachineState.FAULT:
+                raise MachineFault(self.fault_reason)
             # settle: a few cycles for the drives to answer the last set-point
             await self.wait_for_cycles(5)
         finally:

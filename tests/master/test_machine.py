@@ -7,6 +7,7 @@ FAULT that needs a reset. Figures of merit are asserted only as orderings.
 
 from __future__ import annotations
 
+import asyncio
 import random
 import struct
 from typing import Any
@@ -201,11 +202,7 @@ def _move_and_fault(bench: Bench, targets: dict[str, float], inject) -> None:  #
     m = bench.master
 
     async def run() -> None:
-        move = m.move(targets)
-        task = bench.clock.run  # noqa: F841 - the same loop runs below
-        import asyncio
-
-        t = asyncio.ensure_future(move)
+        t = asyncio.ensure_future(m.move(targets))
         await bench.clock.sleep(0.15)
         inject()
         with pytest.raises(MachineFault):
