@@ -536,8 +536,6 @@ class MachineController:
             ax.controlword = CW_FAULT_RESET
         await self.wait_cycles(lambda: all(ax.state in (PdsState.SWITCH_ON_DISABLED, PdsState.READY_TO_SWITCH_ON)
                                            for ax in self.axes.values()), timeout_s, "fault reset of all axes")
-        if self._hb_consumer is not None:
-            self._hb_consumer = HeartbeatConsumer(self._od)
         self.state = MachineState.DISABLED
         self.fault_reason = ""
         self._event("fault reset")

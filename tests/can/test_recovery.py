@@ -83,7 +83,7 @@ def test_a_node_driven_bus_off_is_seen_by_heartbeat_loss_and_the_machine_stops()
     bench.run(session())
     assert any(f"-> {ErrorState.BUS_OFF.value} " in text for text in states), states
     assert m.state is MachineState.FAULT
-    assert "heartbeat of X2 lost" in m.fault_reason or "X2" in m.fault_reason
+    assert "heartbeat of X2 lost" in m.fault_reason, m.fault_reason
     assert all(abs(d.sim.truth().motor_velocity_m_s) < 1e-3 for d in bench.drives.values())
 
 
