@@ -5,16 +5,26 @@ The drives run all three loops at their default rates (current 16 kHz, velocity
 4 kHz, position 1 kHz) on a rigid plant with Coulomb and viscous friction. The
 master is a plain cyclic task that sends each axis a CSP set-point per cycle.
 
-Reported: simulated seconds per wall second, on the simulated CAN link layer
-(bit-exact frame timing and arbitration, ``SimCanNetwork``), side by side with the
-drives' compiled cascade alone (the floor set by the physics).
+Reported: simulated seconds per wall second, side by side in one run, for
+
+* the simulated CAN link layer (bit-exact frame timing and arbitration,
+  ``SimCanNetwork``), each node on its own ``NodeHost``;
+* the in-process ``LocalBus`` (no bit timing: every frame delivered at the instant
+  it is sent) on the same ``SimClock``, the drives under one ``LockstepHost`` as the
+  daemon runs them and the master on a ``NodeHost``;
+* the drives' compiled cascades alone (the floor set by the physics).
+
+Each case is run ``--repeat`` times (default 3) and the median is printed.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
+import statistics
 import struct
 import time
+from collections.abc import Callable
 
 from drives.axis_sim import AxisCommand, ServoAxisSim
 from drives.node import DriveNode
@@ -24,6 +34,7 @@ from fieldbus.cia301.service import frame
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import SimClock
 from fieldbus.host import NodeHost
+from fieldbus.local_bus import LocalBus, LockstepHost
 
 NODE_IDS = (1, 2, 3)
 CYCLE_S = 0.001
@@ -57,7 +68,27 @@ class CyclicMaster:
         return self.sync.next_deadline_s()
 
 
+def _bring_up(drives: list[DriveNode]) -> None:
+    """Operational, CSP, enabled (through the OD), the way a master brings the drives up."""
+    nmt = NmtMaster()
+    for d in drives:
+        d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0.0)
+        d.od.find(0x6060).set(8)
+        for cw in (0x06, 0x07, 0x0F):
+            d.od.find(0x6040).set(cw)
+
+
+def _timed_run(clock: SimClock, drives: list[DriveNode], sim_s: float) -> float:
+    clock.advance(0.01)  # warm-up (numba cache load happens in the first advance)
+    t0 = time.perf_counter()
+    clock.advance(sim_s)
+    wall = time.perf_counter() - t0
+    assert all(d.state.name == "OPERATION_ENABLED" for d in drives), [d.state for d in drives]
+    return sim_s / wall
+
+
 def network_rtf(sim_s: float) -> tuple[float, float]:
+    """3 drives + master on ``SimCanNetwork``: (real-time factor, bus load)."""
     clock = SimClock()
     net = SimCanNetwork(clock, bitrate=1_000_000)
     drives = []
@@ -67,22 +98,29 @@ def network_rtf(sim_s: float) -> tuple[float, float]:
         host.start()
         host.emit(d.boot(0.0))
         drives.append(d)
-    nmt = NmtMaster()
-    # Bring the drives up the way a master does: operational, CSP, enable (through the OD).
-    for d in drives:
-        d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0.0)
-        d.od.find(0x6060).set(8)
-        for cw in (0x06, 0x07, 0x0F):
-            d.od.find(0x6040).set(cw)
+    _bring_up(drives)
     master = CyclicMaster(drives[0].cpm)
     mhost = NodeHost(master, clock, net.attach("master"))
     mhost.start()
-    clock.advance(0.01)  # warm-up (numba cache load happens in the first advance)
-    t0 = time.perf_counter()
-    clock.advance(sim_s)
-    wall = time.perf_counter() - t0
-    assert all(d.state.name == "OPERATION_ENABLED" for d in drives), [d.state for d in drives]
-    return sim_s / wall, net.bus_load()
+    rtf = _timed_run(clock, drives, sim_s)
+    return rtf, net.bus_load()
+
+
+def local_bus_rtf(sim_s: float) -> tuple[float, int]:
+    """3 drives (one ``LockstepHost``) + master (``NodeHost``) on ``LocalBus``: (RTF, frames)."""
+    clock = SimClock()
+    bus = LocalBus(clock)
+    drives = [DriveNode(n) for n in NODE_IDS]
+    host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
+    host.start()
+    for d in drives:
+        host.emit(d, d.boot(0.0))
+    _bring_up(drives)
+    master = CyclicMaster(drives[0].cpm)
+    mhost = NodeHost(master, clock, bus.attach("master"))
+    mhost.start()
+    rtf = _timed_run(clock, drives, sim_s)
+    return rtf, bus.frames
 
 
 def kernel_only_rtf(sim_s: float) -> float:
@@ -98,15 +136,36 @@ def kernel_only_rtf(sim_s: float) -> float:
     return sim_s / (time.perf_counter() - t0)
 
 
+def _median(run: Callable[[], float], repeat: int) -> float:
+    return statistics.median(run() for _ in range(repeat))
+
+
 def main() -> None:
-    sim_s = 5.0
-    rtf, load = network_rtf(sim_s)
-    floor = kernel_only_rtf(sim_s)
-    print(f"3 drives + master on SimCanNetwork (1 Mbit/s, SYNC + 3 RPDO + 3 TPDO per 1 ms): "
-          f"real-time factor {rtf:.1f}x (target >= 10x), bus load {100 * load:.1f} %")
-    print(f"3 drives' compiled cascades alone:                                          "
-          f"real-time factor {floor:.1f}x")
-    print(f"share of wall time in the physics: {100 * rtf / floor:.0f} %")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sim-s", type=float, default=5.0, help="simulated seconds per run")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per case (the median is printed)")
+    args = parser.parse_args()
+    sim_s, repeat = args.sim_s, args.repeat
+    loads: list[float] = []
+
+    def can_run() -> float:
+        rtf, load = network_rtf(sim_s)
+        loads.append(load)
+        return rtf
+
+    rtf_can = _median(can_run, repeat)
+    rtf_local = _median(lambda: local_bus_rtf(sim_s)[0], repeat)
+    floor = _median(lambda: kernel_only_rtf(sim_s), repeat)
+    print(f"3 drives + master, SYNC + 3 RPDO + 3 TPDO per 1 ms cycle, {sim_s:g} s simulated, "
+          f"median of {repeat}:")
+    print(f"  {'case':<52} {'RTF':>7} {'physics share':>14}")
+    for name, rtf in (
+        (f"(a) SimCanNetwork 1 Mbit/s, bit-exact (load {100 * loads[-1]:.1f} %)", rtf_can),
+        ("(b) LocalBus on SimClock, LockstepHost", rtf_local),
+        ("(c) compiled cascades alone (physics floor)", floor),
+    ):
+        print(f"  {name:<52} {rtf:>6.1f}x {100 * rtf / floor:>13.0f} %")
+    print("  target: >= 10x")
 
 
 if __name__ == "__main__":

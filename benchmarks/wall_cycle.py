@@ -5,9 +5,14 @@ on a :class:`fieldbus.local_bus.LocalBus` under one :class:`~fieldbus.local_bus.
 the master, the python-can uplink) with the default gantry, homing by method 37 so the
 measurement starts at once, and moves the axes back and forth for ``--duration`` seconds.
 
-Printed: p50/p99/max of ``|SYNC period - cycle_s|`` (SYNC times as the loop sent them),
-the overruns and late TPDOs of the measured span, and the loop's work per cycle (frame
-delivery, drive firmware and plant, the master's step; the spin of ``WallClock`` excluded).
+Printed: p50/p99/max of ``|SYNC period - cycle_s|``, twice: on wall time (SYNC times as
+the loop sent them, what a trace or an external tool sees) and on the machine's time (the
+emulated drives' and master's clock, which slips over host stalls: see
+``fieldbus.local_bus.FrameTimeClock``); the host stalls slipped over (count, total,
+longest); the overruns and late TPDOs of the measured span; and the loop's work per cycle
+(frame delivery, drive firmware and plant, the master's step; the spin of ``WallClock``
+excluded). ``--stall-probe`` also runs a bare busy loop in a second process for the same
+time, which counts the host's stalls with no emulator at all.
 
 ``--bus virtual`` measures the alternative the daemon does not use: one python-can
 ``virtual`` bus per node (each with a ``PythonCanTransport`` and its ``Notifier`` thread
@@ -23,15 +28,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import statistics
+import subprocess
+import sys
 import time
 from typing import Any
 
 import can
 
+from fieldbus import local_bus
 from fieldbus.clock import WallClock
 from fieldbus.transport import PythonCanTransport
-from master import local_bus
 from master.config import default_config_path, load_config, parse_config
 from master.daemon import SYNC_COB_ID, Daemon, DaemonOptions
 from master.emulation import build_drives
@@ -91,19 +99,31 @@ async def _exercise(master: MachineController, duration_s: float, periods: list[
             "work_us_per_cycle": 1e6 * (s1[3] - s0[3]) / max(1, cycles), "fault": fault}
 
 
-def _report(name: str, cycle_s: float, periods: list[float], r: dict[str, Any], wall_s: float) -> None:
+def _jitter(cycle_s: float, periods: list[float]) -> tuple[float, float, float, float]:
+    """p50, p99, max of |period - cycle_s| and the mean period, in us."""
     dev = sorted(abs(p - cycle_s) for p in periods)
-    q = (lambda f: dev[min(len(dev) - 1, int(f * len(dev)))] * 1e6) if dev else (lambda f: float("nan"))
+    if not dev:
+        return (math.nan,) * 4  # type: ignore[return-value]
+    q = lambda f: dev[min(len(dev) - 1, int(f * len(dev)))] * 1e6  # noqa: E731
+    return q(0.5), q(0.99), dev[-1] * 1e6, statistics.fmean(periods) * 1e6
+
+
+def _report(name: str, cycle_s: float, periods: list[float], r: dict[str, Any], wall_s: float,
+            machine_periods: list[float] | None = None) -> None:
     print(f"{name}: {wall_s:.1f} s wall, {r['cycles']} cycles ({r['cycles'] / wall_s:.0f}/s), {r['moves']} moves")
-    print(f"  SYNC period jitter |T - {cycle_s * 1e6:.0f} us|: p50 {q(0.5):.0f} us  p99 {q(0.99):.0f} us  "
-          f"max {dev[-1] * 1e6 if dev else float('nan'):.0f} us  (mean period "
-          f"{statistics.fmean(periods) * 1e6 if periods else float('nan'):.1f} us)")
+    rows = [("wall time", periods)] + ([("machine time", machine_periods)] if machine_periods is not None else [])
+    p99_wall = math.nan
+    for label, ps in rows:
+        p50, p99, mx, mean = _jitter(cycle_s, ps)
+        p99_wall = p99 if label == "wall time" else p99_wall
+        print(f"  SYNC period jitter |T - {cycle_s * 1e6:.0f} us| on {label:12s}: p50 {p50:.0f} us  "
+              f"p99 {p99:.0f} us  max {mx:.0f} us  (mean period {mean:.1f} us)")
     print(f"  overruns {r['overruns']}   late TPDOs {r['late_tpdos']}   "
           f"loop work {r['work_us_per_cycle']:.0f} us/cycle")
     if r["fault"]:
         print(f"  stopped early by a FAULT: {r['fault']}")
-    ok = not r["fault"] and r["overruns"] == 0 and dev and q(0.99) <= 250
-    print(f"  target (0 overruns, p99 <= 250 us): {'met' if ok else 'NOT met'}")
+    ok = not r["fault"] and r["overruns"] == 0 and p99_wall <= 250
+    print(f"  target (0 overruns, p99 <= 250 us on wall time): {'met' if ok else 'NOT met'}")
 
 
 async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
@@ -115,26 +135,60 @@ async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
     daemon = Daemon(config, DaemonOptions(quiet=True, socketcand_port=None, uplink=True,
                                           stall_gap_cycles=stall_gap_cycles))
     periods: list[float] = []
+    machine_periods: list[float] = []
     last: list[float] = []
 
     def on_frame(msg: can.Message, t_s: float) -> None:
         if msg.arbitration_id == SYNC_COB_ID:
+            mc = daemon.machine_clock
+            t_m = mc.now() if mc is not None else t_s  # the frame's instant on the machine's clock
             if last:
                 periods.append(t_s - last[0])
-            last[:] = [t_s]
+                machine_periods.append(t_m - last[1])
+            last[:] = [t_s, t_m]
 
     daemon.bus.add_monitor(on_frame)
     await daemon.start()
     await asyncio.wait_for(daemon.ready.wait(), 60)
-    assert daemon.master is not None
+    assert daemon.master is not None and daemon.machine_clock is not None
+    mc = daemon.machine_clock
+    s0 = (mc.stalls, mc.slip_ns)
+    mc.max_stall_ns = 0
     t0 = time.perf_counter()
+    machine_periods.clear()
     r = await _exercise(daemon.master, duration_s, periods, meter)
-    dc = daemon.drive_clock
-    assert dc is not None
-    print(f"host stalls the drives slipped over: {dc.stalls} ({dc.slipped_s * 1e3:.1f} ms)")
+    wall_s = time.perf_counter() - t0
+    print(f"host stalls slipped over by the machine: {mc.stalls - s0[0]}, "
+          f"{(mc.slip_ns - s0[1]) / 1e6:.1f} ms in all ({100 * (mc.slip_ns - s0[1]) / 1e9 / wall_s:.2f} % of "
+          f"the time), longest {mc.max_stall_s * 1e3:.1f} ms")
     _report("daemon wiring (LocalBus + LockstepHost, uplink to python-can virtual)", config.cycle_s,
-            periods, r, time.perf_counter() - t0)
+            periods, r, wall_s, machine_periods)
     await daemon.stop()
+
+
+STALL_PROBE = """
+import sys, time
+dur = float(sys.argv[1]); gaps = []
+t0 = last = time.perf_counter()
+while last - t0 < dur:
+    t = time.perf_counter()
+    if t - last > 0.001:
+        gaps.append(t - last)
+    last = t
+print(len(gaps), sum(g > 0.003 for g in gaps), max(gaps, default=0.0), sum(gaps))
+"""
+
+
+def start_stall_probe(duration_s: float) -> subprocess.Popen[str]:
+    """A bare busy loop in its own process: the host's stalls, with no emulator involved."""
+    return subprocess.Popen([sys.executable, "-c", STALL_PROBE, str(duration_s)], stdout=subprocess.PIPE, text=True)
+
+
+def report_stall_probe(proc: subprocess.Popen[str]) -> None:
+    out, _ = proc.communicate()
+    n, n3, mx, total = out.split()
+    print(f"stall probe (a bare busy loop, same span): {n} gaps > 1 ms, {n3} > 3 ms, longest "
+          f"{float(mx) * 1e3:.1f} ms, {float(total) * 1e3:.1f} ms in all")
 
 
 async def run_virtual(duration_s: float) -> None:
@@ -212,12 +266,17 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0, help="measured seconds (default 60)")
     ap.add_argument("--bus", choices=("local", "virtual"), default="local")
     ap.add_argument("--stall-gap-cycles", type=float, default=DaemonOptions.stall_gap_cycles,
-                    help="drives slip over host stalls longer than this (0: never)")
+                    help="the machine slips over host stalls longer than this (0: never)")
+    ap.add_argument("--stall-probe", action="store_true",
+                    help="also count the host's stalls with a bare busy loop in a second process")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("servonet.master").setLevel(logging.INFO)
     load_config(default_config_path())  # the shipped file must load
+    probe = start_stall_probe(args.duration + 5.0) if args.stall_probe else None
     asyncio.run(run_local(args.duration, args.stall_gap_cycles) if args.bus == "local" else run_virtual(args.duration))
+    if probe is not None:
+        report_stall_probe(probe)
 
 
 if __name__ == "__main__":

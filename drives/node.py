@@ -56,11 +56,15 @@ from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
 from fieldbus.cia301.nmt import NmtState, NmtStateChanged
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
-from fieldbus.cia301.sync import SyncLost
+from fieldbus.cia301.sync import SyncLost, SyncReceived
 from fieldbus.clock import NS_PER_S, s_to_ns
 
 #: CiA 301 0x1000: device profile 402 in bits 0..15, "servo drive" (2) in bits 16..23.
 DEVICE_TYPE_CIA402_SERVO = 0x00020192
+
+#: How long after an expected SYNC the cycle that ends there is due without it, ns (one
+#: nanosecond: only the order at the very instant changes; see DriveNode.next_deadline_ns).
+SYNC_GRACE_NS = 1
 
 #: Manufacturer-specific EMCY code for a lost SYNC (CiA 402 defines none; 0xFF00.. is ours).
 EMCY_SYNC_LOST = 0xFF03
@@ -181,6 +185,10 @@ class DriveNode:
                              f"plant steps ({self.sim.plant_step_s} s)")
         self.t_ns = 0
         self._booted = False
+        # A SYNC-locked drive's next cycle ends where the next SYNC is expected (the last SYNC
+        # plus the last SYNC interval); see next_deadline_ns.
+        self._last_sync_ns: int | None = None
+        self._sync_due_ns = -1
         self._outbox: list[can.Message] = []
         self.actuals: Actuals | None = None
         self.mode = 0
@@ -254,7 +262,15 @@ class DriveNode:
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
         # No plant step here: like firmware, the drive acts on new commands at its next cycle
         # (or at the SYNC, for synchronous RPDOs), and what it reports is the last cycle's.
-        out = self.device.on_frame(msg, now_s)
+        # A cycle that ended at or before this frame runs first, as if its deadline had come
+        # first (it is due a moment after an expected SYNC, so the SYNC usually brings it:
+        # see next_deadline_ns); what it sends goes out before the frame's replies.
+        if self._booted and round(now_s * NS_PER_S) - self.t_ns >= self.cycle_ns:
+            self.advance_to(now_s)
+            out = self._take_outbox()
+            out += self.device.on_frame(msg, now_s)
+        else:
+            out = self.device.on_frame(msg, now_s)
         if self.device.app_events:
             self._react(now_s)
         if self._outbox:
@@ -276,9 +292,34 @@ class DriveNode:
     def next_deadline_s(self) -> float | None:
         if not self._booted:
             return None
-        own = (self.t_ns + self.cycle_ns) / NS_PER_S
+        # next_deadline_ns, written out (a host asks after every frame)
+        own = self.t_ns + self.cycle_ns
+        if own == self._sync_due_ns:
+            own += SYNC_GRACE_NS
+        own_s = own / NS_PER_S
         dev = self.device.next_deadline_s()
-        return own if dev is None else min(own, dev)
+        return own_s if dev is None or own_s <= dev else dev
+
+    def next_deadline_ns(self) -> int | None:
+        """:meth:`next_deadline_s` in integer ns (the host's timer is armed in ns).
+
+        The end of the current cycle, or the device's next deadline if earlier. A cycle
+        that ends where the next SYNC is expected is due :data:`SYNC_GRACE_NS` after it: a
+        SYNC at that instant runs the cycle itself (``_on_sync``), and the host makes no
+        separate call for it. On a SYNC that does not come, the cycle runs that much later,
+        and the drive runs free on its grid from there as before (a missing SYNC costs no
+        step of the plant, and SYNC loss supervision is the device's own deadline).
+        """
+        if not self._booted:
+            return None
+        own = self.t_ns + self.cycle_ns
+        if own == self._sync_due_ns:
+            own += SYNC_GRACE_NS
+        dev = self.device.next_deadline_s()
+        if dev is None:
+            return own
+        dev_ns = round(dev * NS_PER_S)  # s_to_ns, inline
+        return own if own <= dev_ns else dev_ns
 
     def _take_outbox(self) -> list[can.Message]:
         if not self._outbox:
@@ -302,8 +343,11 @@ class DriveNode:
         self.advance_to(now_s, partial=True)
         # Lock the cycle grid to the SYNC (what is left below one plant step is dropped), and
         # the loops with it: the position loop runs at the start of every SYNC-locked cycle.
-        self.t_ns = s_to_ns(now_s)
+        now_ns = self.t_ns = s_to_ns(now_s)
         self.sim.lock_loops_to_now()
+        last = self._last_sync_ns
+        self._sync_due_ns = -1 if last is None else 2 * now_ns - last  # SYNCs keep their interval
+        self._last_sync_ns = now_ns
 
     # --- the control cycle ---------------------------------------------------------------------
     def _cycle(self, dt_ns: int) -> None:
@@ -440,6 +484,8 @@ class DriveNode:
 
     def _react(self, now_s: float) -> None:
         for ev in self.device.drain_app_events():
+            if type(ev) is SyncReceived:
+                continue  # every SYNC brings one; the drive acted on it in _on_sync
             if isinstance(ev, HeartbeatTimeout):
                 self.fault(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION)
             elif isinstance(ev, RpdoTimeout):

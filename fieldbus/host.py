@@ -4,6 +4,13 @@ This is the "main loop" of an embedded node: frames received are fed to the
 object, the object's ``process`` is called when its next deadline comes, and
 whatever it returns is sent. There is exactly one pending timer per hosted
 object, re-armed after every call, so an idle node costs nothing.
+
+An object may also offer ``next_deadline_ns() -> int | None`` (the same instant in
+integer nanoseconds, as the clock keeps it): the host then uses that, and a deadline
+is compared and armed without a round trip through float seconds. An object with an
+``accepts(cob_id)`` acceptance filter on a transport that can filter
+(``add_filtered_receiver``, as :class:`fieldbus.can.link.SimCanPort` and
+:class:`fieldbus.local_bus.LocalPort`) has the filter applied by the transport.
 """
 
 from __future__ import annotations
@@ -31,10 +38,15 @@ class NodeHost:
         self.clock = clock
         self.transport = transport
         self._timer: Timer | None = None
-        self._armed_for: float | None = None
+        self._armed_for: float | int | None = None  # what _timer was armed for (s, or ns with _deadline_ns)
         self.running = False
         self._accepts = getattr(obj, "accepts", None)
-        transport.add_receiver(self._on_frame)
+        self._deadline_ns = getattr(obj, "next_deadline_ns", None)
+        add_filtered = getattr(transport, "add_filtered_receiver", None)
+        if self._accepts is not None and add_filtered is not None:
+            add_filtered(self._on_accepted_frame, self._accepts)
+        else:
+            transport.add_receiver(self._on_frame)
 
     def start(self) -> None:
         """Call once the clock can take timers (inside the loop for a WallClock)."""
@@ -68,6 +80,15 @@ class NodeHost:
             self._send_all(frames)
         self._rearm()
 
+    def _on_accepted_frame(self, msg: can.Message) -> None:
+        # The transport applied the acceptance filter already.
+        if not self.running:
+            return
+        frames = self.obj.on_frame(msg, self.clock.now())
+        if frames:
+            self._send_all(frames)
+        self._rearm()
+
     def _tick(self) -> None:
         self._timer = None
         self._armed_for = None
@@ -81,7 +102,8 @@ class NodeHost:
     def _rearm(self) -> None:
         if not self.running:
             return
-        deadline = self.obj.next_deadline_s()
+        deadline_ns = self._deadline_ns
+        deadline = self.obj.next_deadline_s() if deadline_ns is None else deadline_ns()
         if deadline == self._armed_for and self._timer is not None:
             return
         if self._timer is not None:
@@ -90,4 +112,7 @@ class NodeHost:
             self._armed_for = None
         if deadline is not None:
             self._armed_for = deadline
-            self._timer = self.clock.call_at(deadline, self._tick)
+            if deadline_ns is None:
+                self._timer = self.clock.call_at(deadline, self._tick)
+            else:
+                self._timer = self.clock.call_at_ns(deadline, self._tick)

@@ -24,6 +24,7 @@ attach to the :class:`LocalBus` as ports and monitors.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 from collections import deque
 from collections.abc import Callable
@@ -46,7 +47,8 @@ class LocalPort:
     def __init__(self, bus: LocalBus, name: str) -> None:
         self.bus = bus
         self.name = name
-        self.callbacks: list[FrameCallback] = []
+        #: (callback, acceptance filter or None), in the order they were added.
+        self.receivers: list[tuple[FrameCallback, Callable[[int], bool] | None]] = []
         self.frames_sent = 0
 
     def send(self, msg: can.Message) -> None:
@@ -54,7 +56,11 @@ class LocalPort:
         self.bus.transmit(msg, self)
 
     def add_receiver(self, callback: FrameCallback) -> None:
-        self.callbacks.append(callback)
+        self.receivers.append((callback, None))
+
+    def add_filtered_receiver(self, callback: FrameCallback, accepts: Callable[[int], bool]) -> None:
+        """A receiver handed only the frames whose CAN ID ``accepts`` (a controller's acceptance filter)."""
+        self.receivers.append((callback, accepts))
 
 
 class LocalBus:
@@ -107,12 +113,14 @@ class LocalBus:
         self.delivering = msg
         for monitor in self._monitors:
             monitor(msg, now_s)
+        can_id = msg.arbitration_id
         for port in self.ports:
             if port is sender:
                 continue
-            for cb in port.callbacks:
+            for cb, accepts in port.receivers:
                 try:
-                    cb(msg)
+                    if accepts is None or accepts(can_id):
+                        cb(msg)
                 except Exception:
                     # One receiver's bug must not stop the frame reaching the others (on a real
                     # bus every controller gets it regardless); logged once per hundred.
@@ -123,7 +131,7 @@ class LocalBus:
 
 
 class FrameTimeClock(Clock):
-    """The emulated drives' clock: ``base``'s time, one instant per frame, slipping over stalls.
+    """The emulated machine's clock: ``base``'s time, one instant per frame, slipping over stalls.
 
     One instant per frame. On a real bus every controller sees a frame at one instant.
     Here the receivers of one frame run one after the other on the loop thread,
@@ -131,37 +139,65 @@ class FrameTimeClock(Clock):
     gantry) lock their cycles to the SYNC and must agree on when it came. During a
     delivery this clock therefore reads the frame's time.
 
-    Slipping over stalls. The emulator shares its host: when the operating system
-    preempts the process for a few milliseconds, no frame moves and no drive runs, but
-    wall time goes on. A drive catching up on its return would see the SYNCs stop for
-    that long and its set-point freeze while its motor kept going: a following-error
-    fault the machine itself never caused. Two rules keep the emulated machine out of it:
+    Slipping over stalls. The emulator shares its host: when the operating system or the
+    hypervisor stops the process for a few milliseconds (on this project's 2-core VM a
+    bare busy loop sees gaps of 3 to 50 ms a few times a minute), no frame moves and no
+    drive runs, but wall time goes on. A drive catching up on its return would see the
+    SYNCs stop for that long and its set-point freeze while its motor kept going; the
+    master would count overruns and, after a long stall, lose heartbeats: faults the
+    emulated machine itself never caused. So the machine's time stands still while its
+    host cannot run it, by three rules:
 
-    * with ``sync_period_s``, a SYNC (COB-ID 0x080) that comes between half a period and
+    * with ``master_cycle_s`` (a master whose cycle of that period sleeps on this clock):
+      a wake-up of ``sleep_until_ns`` (the master's cycle wakes at every SYNC and at every
+      step) more than ``late_wake_tolerance_s`` after its time: the excess is not passed
+      on. A late wake within the tolerance is left as it is, so the machine still sees the
+      jitter it would see on a real-time host. And while the master sleeps, no other
+      reading runs past its wake-up time: after a stall the drives' timers may fire before
+      the master resumes, and they must not run the cycle the SYNC is due to start;
+    * with ``sync_period_s``, for drives whose master is outside the process
+      (``--drives-only``): a SYNC (COB-ID 0x080) that comes between half a period and
       ``sync_window_periods`` periods after the previous one is, for the drives, exactly
-      one period after it: a master's overrun or a stall of the host costs the machine no
-      motion (the master's trajectory advances one step per SYNC as well). A SYNC later
-      than that is a SYNC loss, and the drives see it as it is;
-    * between SYNCs, when two readings are more than ``max_gap_s`` of wall time apart (the
-      drives read the clock at least every cycle, so only a stall does that), the excess
-      is not passed on.
+      one period after it. Not with an in-process master: its SYNCs are on the machine's
+      grid already, and correcting them a second time would lock in a lag;
+    * between any two readings more than ``max_gap_s`` of wall time apart (the machine
+      reads its clock several times a cycle, so only a stall does that), the excess is
+      not passed on. Inside the master's work (from a wake-up to its next sleep, where the
+      clock is read every few tens of microseconds) the gap allowed is a quarter cycle, so
+      a stall in the middle of the work is slipped over as well. What the rule would also
+      hide, an emulator too slow for its cycle, shows as the share of time slipped, which is
+      reported.
 
-    The drives' time slips by the difference; ``stalls`` and ``slipped_s`` count it. The
-    master's clock and the traces keep wall time, so the same events still show there as
-    SYNC jitter and overruns.
+    The machine's time slips behind ``base`` by the difference; ``stalls``,
+    ``slipped_s`` and ``max_stall_s`` count it. The traces, the socketcand bridge and MQTT
+    keep wall time, so a stall still shows there, as SYNC period jitter.
     """
 
     simulated = False
 
     def __init__(self, base: Clock, bus: LocalBus, *, max_gap_s: float | None = None,
-                 sync_period_s: float | None = None, sync_window_periods: float = 4.5) -> None:
+                 sync_period_s: float | None = None, sync_window_periods: float = 4.5,
+                 master_cycle_s: float | None = None, late_wake_tolerance_s: float = 0.0) -> None:
         self.base = base
         self.bus = bus
         self.max_gap_ns = None if max_gap_s is None else round(max_gap_s * NS_PER_S)
         self.sync_period_ns = None if sync_period_s is None else round(sync_period_s * NS_PER_S)
         self.sync_window_periods = sync_window_periods
+        self.late_wake_tolerance_ns = (None if master_cycle_s is None
+                                       else round(late_wake_tolerance_s * NS_PER_S))
+        # Between a wake-up of the master and its next sleep (its work: a SYNC delivered, or a
+        # step and its RPDOs), the clock is read every few tens of microseconds; a gap of a
+        # quarter cycle there is a stall inside the work, which would otherwise end as an overrun.
+        self._work_gap_ns: int | None = None
+        self._cycle_ns: int | None = None
+        if master_cycle_s is not None:
+            self._cycle_ns = round(master_cycle_s * NS_PER_S)
+            self._work_gap_ns = self._cycle_ns // 4
+        self._cycling_until_ns: int | None = None
+        self._pending_wake_ns: int | None = None
         self.slip_ns = 0
         self.stalls = 0
+        self.max_stall_ns = 0
         self._last_ns: int | None = None
         self._last_sync_ns: int | None = None
         self._sync_frame: can.Message | None = None
@@ -170,11 +206,35 @@ class FrameTimeClock(Clock):
     def slipped_s(self) -> float:
         return self.slip_ns / NS_PER_S
 
+    @property
+    def max_stall_s(self) -> float:
+        """The longest single slip: the worst stall the machine was kept out of."""
+        return self.max_stall_ns / NS_PER_S
+
+    def _slip(self, excess_ns: int) -> None:
+        self.slip_ns += excess_ns
+        self.stalls += 1
+        self.max_stall_ns = max(self.max_stall_ns, excess_ns)
+
     def now_ns(self) -> int:
         raw = self.bus.delivering_ns
         msg = self.bus.delivering if raw is not None else None
         t = (self.base.now_ns() if raw is None else raw) - self.slip_ns
         last = self._last_ns
+        wake = self._pending_wake_ns
+        gap = self.max_gap_ns
+        if wake is not None:
+            gap = None  # the master sleeps: its wake-up bounds the time (below)
+        elif self._cycling_until_ns is not None and t < self._cycling_until_ns:
+            gap = self._work_gap_ns  # inside the master's work, which reads the clock densely
+        if last is not None and gap is not None and t - last > gap:
+            excess = t - last - gap
+            self._slip(excess)
+            t -= excess
+        if wake is not None and t > wake:
+            # the master is late for its wake-up (stalled): nothing else may run past it first
+            self._slip(t - wake)
+            t = wake
         period = self.sync_period_ns
         if msg is not None and period is not None and msg.arbitration_id == 0x080 \
                 and not msg.is_extended_id:
@@ -183,27 +243,46 @@ class FrameTimeClock(Clock):
                 prev = self._last_sync_ns
                 if prev is not None and period // 2 < t - prev <= self.sync_window_periods * period:
                     if t - prev > period + period // 4:
-                        self.stalls += 1
-                    self.slip_ns += t - prev - period
+                        self._slip(t - prev - period)
+                    else:
+                        self.slip_ns += t - prev - period  # the jitter of an external master
                     t = prev + period
                 self._last_sync_ns = t
             else:
                 t = self._last_sync_ns if self._last_sync_ns is not None else t
-        elif last is not None and self.max_gap_ns is not None and t - last > self.max_gap_ns:
-            excess = t - last - self.max_gap_ns
-            self.slip_ns += excess
-            self.stalls += 1
-            t -= excess
         if last is not None and t < last:
             t = last  # time never runs back
         self._last_ns = t
         return t
 
     def call_at_ns(self, when_ns: int, callback: Callable[..., Any], *args: Any) -> Timer:
+        # Timers are not corrected for lateness: asyncio wakes them up to a millisecond late as
+        # a matter of course, and the drives' own deadlines are usually met by a SYNC first.
         return self.base.call_at_ns(when_ns + self.slip_ns, callback, *args)
 
     async def sleep_until_ns(self, when_ns: int) -> None:
-        await self.base.sleep_until_ns(when_ns + self.slip_ns)
+        base = self.base
+        if self.late_wake_tolerance_ns is not None:
+            self._pending_wake_ns = when_ns
+        try:
+            while True:
+                await base.sleep_until_ns(when_ns + self.slip_ns)
+                late = base.now_ns() - self.slip_ns - when_ns
+                if late >= 0:
+                    break  # (else the machine slipped while we slept: its time is not there yet)
+        finally:
+            self._pending_wake_ns = None
+        tol = self.late_wake_tolerance_ns
+        if tol is not None and late > tol:
+            self._slip(late - tol)
+            late = tol
+        # the wake-up is a reading of the clock: the gap rule counts from it
+        woke = when_ns + late
+        if self._last_ns is None or woke > self._last_ns:
+            self._last_ns = woke
+        if self._cycle_ns is not None:
+            # the master goes back to sleep within the cycle: until then, the work's gap rule holds
+            self._cycling_until_ns = when_ns + self._cycle_ns
 
 
 class PythonCanUplink:
@@ -253,8 +332,14 @@ class LockstepHost:
         # Each member's next deadline, cached: asking every node after every frame would cost
         # more than the frames themselves (7 frames x 3 nodes per cycle).
         self._deadlines: list[float | None] = [None] * len(members)
-        for i, (_obj, port) in enumerate(members):
-            port.add_receiver(lambda msg, i=i: self._on_frame(i, msg))
+        for i, (obj, port) in enumerate(members):
+            # The member's acceptance filter, applied by the port: a frame the node has no use
+            # for costs it nothing (of 7 frames a cycle, each drive wants 2).
+            accepts = getattr(obj, "accepts", None)
+            if accepts is None:
+                port.add_receiver(functools.partial(self._on_frame, i))
+            else:
+                port.add_filtered_receiver(functools.partial(self._on_frame, i), accepts)
 
     def start(self) -> None:
         self.running = True
@@ -274,8 +359,11 @@ class LockstepHost:
         self._rearm()
 
     def _next_s(self) -> float | None:
-        ds = [d for d in self._deadlines if d is not None]
-        return min(ds) if ds else None
+        best = None
+        for d in self._deadlines:
+            if d is not None and (best is None or d < best):
+                best = d
+        return best
 
     def _catch_up(self, now_s: float) -> None:
         members, deadlines, out = self.members, self._deadlines, self._out
@@ -296,22 +384,30 @@ class LockstepHost:
             port.send(msg)
 
     def _on_frame(self, i: int, msg: can.Message) -> None:
-        obj, port = self.members[i]
-        accepts = getattr(obj, "accepts", None)
-        if not self.running or (accepts is not None and not accepts(msg.arbitration_id)):
+        # The member's acceptance filter ran in the port already (see __init__).
+        if not self.running:
             return
+        obj, port = self.members[i]
         now_s = self.clock.now()
         nested = self._busy
         self._busy = True
+        deadlines = self._deadlines
         try:
             if not nested:
-                self._catch_up(now_s)
-            for reply in obj.on_frame(msg, now_s):
-                self._out.append((port, reply))
-            self._deadlines[i] = obj.next_deadline_s()
+                # _catch_up, entered only if some member is due (most frames find none)
+                for d in deadlines:
+                    if d is not None and d <= now_s:
+                        self._catch_up(now_s)
+                        break
+            replies = obj.on_frame(msg, now_s)
+            if replies:
+                out = self._out
+                for reply in replies:
+                    out.append((port, reply))
+            deadlines[i] = obj.next_deadline_s()
         finally:
             self._busy = nested
-        if not nested:
+        if not nested and self._out:
             self._flush()
         self._rearm()
 
@@ -333,7 +429,10 @@ class LockstepHost:
     def _rearm(self) -> None:
         if not self.running:
             return
-        deadline = self._next_s()
+        deadline = None  # _next_s(), inline
+        for d in self._deadlines:
+            if d is not None and (deadline is None or d < deadline):
+                deadline = d
         if deadline == self._armed_for and self._timer is not None:
             return
         if self._timer is not None:

@@ -1,8 +1,15 @@
-"""A machine on the bench: emulated drives, the simulated CAN bus and the master, on one SimClock.
+"""A machine on the bench: emulated drives, the simulated bus and the master, on one SimClock.
 
 The demo, the benchmarks and the tests all start from here, so they exercise
 the same wiring the daemon uses: every frame crosses the bit-timed CAN link
 layer, every drive runs its own firmware loop, and the master sees only frames.
+
+With ``[bus] kind = "ethercat"`` the same drives sit behind emulated ESCs on an
+EtherCAT-like line (:class:`fieldbus.ethercat.node_host.SlaveNodeHost`), in the
+order of the ``[axes]`` of the file, and the master reaches them through
+:class:`master.ethercat_link.EthercatLink`: the machine controller is the same
+object on both buses. A trace there is the Ethernet pcap of the line
+(:class:`fieldbus.ethercat.pcap.EthercatPcapTrace`); candump has no meaning on it.
 """
 
 from __future__ import annotations
@@ -16,24 +23,45 @@ import can
 from drives.node import DriveNode
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.clock import SimClock
+from fieldbus.ethercat.bus import EthercatBus
+from fieldbus.ethercat.dc import DcClock
+from fieldbus.ethercat.master import EthercatMaster
+from fieldbus.ethercat.node_host import SlaveNodeHost
+from fieldbus.ethercat.pcap import EthercatPcapTrace
+from fieldbus.ethercat.slave import EthercatSlave
 from fieldbus.host import NodeHost
 from fieldbus.trace import Trace
 from master.config import MachineConfig, default_config
 from master.emulation import build_drives
+from master.ethercat_link import EthercatLink
 from master.machine import MASTER_NODE_ID, MachineController
 
 T = TypeVar("T")
 
 
 @dataclass
+class EthercatLine:
+    """The EtherCAT side of a bench: the line, its master, the link the machine talks through, and
+    each axis's slave (ESC) by axis name."""
+
+    bus: EthercatBus
+    master: EthercatMaster
+    link: EthercatLink
+    slaves: dict[str, EthercatSlave]
+    slave_hosts: dict[str, SlaveNodeHost]
+
+
+@dataclass
 class Bench:
     config: MachineConfig
     clock: SimClock
-    net: SimCanNetwork
+    #: The bus: a SimCanNetwork, or on EtherCAT the EthercatBus (both have ``bus_load()``).
+    net: SimCanNetwork | EthercatBus
     drives: dict[str, DriveNode]
     hosts: dict[str, NodeHost]
     master: MachineController
     frames: list[tuple[float, can.Message]] = field(default_factory=list)
+    line: EthercatLine | None = None
 
     def run(self, coro: Coroutine[Any, Any, T]) -> T:
         """Run a coroutine on simulated time; the master's cycle runs while it does."""
@@ -46,6 +74,8 @@ class Bench:
                 return await coro
             finally:
                 await master.stop_cycle()
+                if self.line is not None:
+                    await self.line.link.settle()
 
         return self.clock.run(session())
 
@@ -58,7 +88,16 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
                traces: list[Trace] | None = None, record_frames: bool = False,
                bitrate: int | None = None, master_heartbeat_ms: int = 50,
                configure: Callable[[MachineController], None] | None = None) -> Bench:
+    """The machine of ``config`` on its bus (``config.bus.kind``), at rest, before boot.
+
+    ``traces`` get every frame on the bus (CAN traces on CAN; one :class:`EthercatPcapTrace` on
+    EtherCAT); ``record_frames`` keeps the CAN frames in ``Bench.frames`` (CAN only).
+    """
     config = config or default_config()
+    if config.bus.kind == "ethercat":
+        return _ethercat_bench(config, start_positions_m=start_positions_m, traces=traces,
+                               record_frames=record_frames, master_heartbeat_ms=master_heartbeat_ms,
+                               configure=configure)
     clock = SimClock()
     net = SimCanNetwork(clock, bitrate=bitrate or config.bus.bitrate)
     frames: list[tuple[float, can.Message]] = []
@@ -87,3 +126,43 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
     if configure is not None:
         configure(master)
     return Bench(config, clock, net, drives, hosts, master, frames)
+
+
+#: Each ESC's free-running clock: its own power-on instant and a crystal a few ppm off. The
+#: first slave is the DC reference, and the master's cycle runs on its time base (what a
+#: master's "DC master shift" achieves), so it is not drifted.
+_DC_DRIFTS_PPM = (0.0, 12.0, -8.0, 5.0, -15.0, 9.0)
+
+
+def _ethercat_bench(config: MachineConfig, *, start_positions_m: dict[str, float] | None,
+                    traces: list[Trace] | None, record_frames: bool, master_heartbeat_ms: int,
+                    configure: Callable[[MachineController], None] | None) -> Bench:
+    if record_frames:
+        raise ValueError("record_frames keeps CAN frames: there are none on the EtherCAT-like bus "
+                         "(trace the line with an EthercatPcapTrace)")
+    pcaps = []
+    for trace in traces or ():
+        if not isinstance(trace, EthercatPcapTrace):
+            raise ValueError(f"{type(trace).__name__} {trace.name}: a CAN trace has nothing to record on the "
+                             "EtherCAT-like bus; trace it as an Ethernet pcap (EthercatPcapTrace, a .pcap file)")
+        pcaps.append(trace)
+    if len(pcaps) > 1:
+        raise ValueError("one Ethernet pcap per EtherCAT line")
+    clock = SimClock()
+    bus = EthercatBus(clock, bitrate=config.bus.bitrate, trace=pcaps[0].writer if pcaps else None)
+    drives = build_drives(config, start_positions_m=start_positions_m)
+    slave_hosts: dict[str, SlaveNodeHost] = {}
+    for k, (name, drive) in enumerate(drives.items()):
+        dc_clock = DcClock(start_ns=1_000_000_007 * (k + 3), drift_ppm=_DC_DRIFTS_PPM[k % len(_DC_DRIFTS_PPM)])
+        host = SlaveNodeHost(drive, clock, name=name, dc_clock=dc_clock)
+        bus.attach(host.slave)
+        host.start()
+        slave_hosts[name] = host
+    ecat = EthercatMaster(bus)
+    link = EthercatLink(ecat, config.cycle_s)
+    master = MachineController(config, link, clock, heartbeat_ms=master_heartbeat_ms,
+                               master_node_id=MASTER_NODE_ID)
+    if configure is not None:
+        configure(master)
+    line = EthercatLine(bus, ecat, link, {n: h.slave for n, h in slave_hosts.items()}, slave_hosts)
+    return Bench(config, clock, bus, drives, {n: h.host for n, h in slave_hosts.items()}, master, [], line)

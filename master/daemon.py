@@ -39,9 +39,11 @@ import typer
 from drives.cia402.state_machine import PdsState
 from drives.node import DriveNode
 from fieldbus.can.bits import frame_bits
+from fieldbus.can.fault_spec import FaultPlan, FaultSpecError, parse_faults, resolve_names
 from fieldbus.clock import WallClock
 from fieldbus.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
-from fieldbus.trace import Trace
+from fieldbus.local_faults import LocalBusFaults
+from fieldbus.trace import Trace, fault_marker
 from fieldbus.trace_rotation import (
     FLUSH_EVERY_FRAMES,
     FLUSH_INTERVAL_S,
@@ -66,6 +68,10 @@ SYNC_COB_ID = 0x080
 STANDSTILL_COUNTS = 1
 #: ... for this many cycles in a row.
 STANDSTILL_CYCLES = 10
+#: The master's cycle wakes up at most this late (in cycles) in the machine's time; a host stall
+#: beyond it is slipped over. A quarter cycle is the jitter a real-time master may show (and
+#: the p99 target of the wall-time benchmark), and leaves the step its half cycle of work.
+LATE_WAKE_TOLERANCE_CYCLES = 0.1
 #: A full garbage collection (the old generation too) this often.
 FULL_GC_INTERVAL_S = 60.0
 #: The suffix of a trace file for each ``[trace] formats`` name.
@@ -87,10 +93,15 @@ class DaemonOptions:
     status_hz: float = 5.0
     #: Garbage collection by the daemon, every this many seconds after a cycle (0: Python's own).
     gc_interval_s: float = 0.1
-    #: Host stalls longer than this many cycles are slipped over by the drives, and late
-    #: SYNCs (up to 4.5 cycles) are on time for them (0: neither; see FrameTimeClock).
+    #: The emulated machine slips over host stalls: gaps between its clock readings longer
+    #: than this many cycles, the master's wake-ups later than LATE_WAKE_TOLERANCE_CYCLES,
+    #: and (for an external master) SYNCs up to 50 cycles late (0: none of it; see
+    #: FrameTimeClock).
     stall_gap_cycles: float = 1.5
     log_interval_s: float = 1.0
+    #: ``--fault`` rules and node faults, injected on the bus once the machine is ready.
+    faults: FaultPlan = field(default_factory=FaultPlan)
+    fault_seed: int = 0
 
 
 def trace_paths(config: MachineConfig) -> tuple[Path, ...]:
@@ -196,7 +207,8 @@ class Daemon:
         self.bus.add_monitor(self.stats.monitor)
         self.drives: dict[str, DriveNode] = {}
         self.drive_host: LockstepHost | None = None
-        self.drive_clock: FrameTimeClock | None = None
+        #: The emulated machine's time (drives and master): wall time less the host's stalls.
+        self.machine_clock: FrameTimeClock | None = None
         self.master: MachineController | None = None
         self.view: ControllerView | None = None
         self.uplink: PythonCanUplink | None = None
@@ -207,6 +219,8 @@ class Daemon:
         self.bring_up_error: BaseException | None = None
         self._tasks: list[asyncio.Task[Any]] = []
         self._bring_up: asyncio.Task[None] | None = None
+        self.faults: LocalBusFaults | None = None
+        self.faults_logged = 0
 
     # --- start ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -229,17 +243,22 @@ class Daemon:
             log.info("bus bridged to python-can %s channel %s", b.interface, b.channel)
         self.drives = build_drives(config)
         # One host for all drives, on the frames' time: coupled drives (a gantry) run in step.
+        # The in-process master runs on the same clock, so a host stall stops the whole emulated
+        # machine at once instead of reaching it as overruns, SYNC loss and lost heartbeats.
         absorb = opts.stall_gap_cycles > 0
-        self.drive_clock = FrameTimeClock(
+        own_master = not opts.drives_only
+        self.machine_clock = FrameTimeClock(
             clock, self.bus, max_gap_s=opts.stall_gap_cycles * config.cycle_s if absorb else None,
-            sync_period_s=config.cycle_s if absorb else None,
-            # A host stall of a few ms (seen here up to 5.5 ms on a shared 2-core machine) must
-            # not reach the machine as a SYNC loss; 50 cycles is still far below the heartbeat
-            # consumer times (150..200 ms), which catch a master that really went away.
-            sync_window_periods=50.0)
-        self.drive_host = LockstepHost(self.drive_clock,
+            # An external master's SYNC late by a host stall of a few ms (seen here up to 50 ms)
+            # must not reach the drives as a SYNC loss; 50 cycles is still far below the
+            # heartbeat consumer times (150..200 ms), which catch a master that really went away.
+            sync_period_s=config.cycle_s if absorb and not own_master else None,
+            sync_window_periods=50.0,
+            master_cycle_s=config.cycle_s if absorb and own_master else None,
+            late_wake_tolerance_s=LATE_WAKE_TOLERANCE_CYCLES * config.cycle_s)
+        self.drive_host = LockstepHost(self.machine_clock,
                                        [(d, self.bus.attach(n)) for n, d in self.drives.items()])
-        t0_s = clock.now()
+        t0_s = self.machine_clock.now()
         boots = {name: drive.boot(t0_s) for name, drive in self.drives.items()}
         self.drive_host.start()
         for name, drive in self.drives.items():
@@ -253,7 +272,7 @@ class Daemon:
             log.info("socketcand on %s:%d, bus %s", opts.socketcand_host, self.socketcand.port,
                      opts.socketcand_channel)
         if not opts.drives_only:
-            self.master = MachineController(config, self.bus.attach("master"), clock,
+            self.master = MachineController(config, self.bus.attach("master"), self.machine_clock,
                                             master_node_id=MASTER_NODE_ID)
             self.view = ControllerView(self.master)
             self.master.on_event.append(self._on_machine_event)
@@ -296,9 +315,33 @@ class Daemon:
         self.ready.set()
 
     def _ready_now(self) -> None:
+        if self.options.faults:
+            self._install_faults()
         if self.options.gc_interval_s > 0:
             _freeze_heap()
             self._spawn(self.collect_garbage(self.options.gc_interval_s), "gc")
+
+    def _install_faults(self) -> None:
+        """``--fault``: from now on (times in the specs count from here) on the bus."""
+        node_names = {d.node_id: n for n, d in self.drives.items()}
+        if self.master is not None:
+            node_names[self.master.master_node_id] = "master"
+        plan = resolve_names(self.options.faults, (p.name for p in self.bus.ports), node_names)
+        self.faults = LocalBusFaults(self.bus, self.clock, plan, seed=self.options.fault_seed,
+                                     report=self._on_fault_injected).install()
+        log.warning("fault injection on: %d rule(s), %d node fault(s), seed %d", len(plan.rules),
+                    len(plan.node_faults), self.options.fault_seed)
+
+    def _on_fault_injected(self, text: str, t_s: float, error_frame: bool) -> None:
+        # Every injected fault is in the trace: an error frame (candump has no comment line)
+        for trace in self.traces:
+            trace.record(fault_marker(), t_s)
+        if self.mqtt is not None:
+            self.mqtt.post_event({"node": 0, "code": 0, "text": text, "t_s": t_s})
+        self.faults_logged += 1
+        if self.faults_logged <= 100 or self.faults_logged % 1000 == 0:
+            log.warning("%s%s", text, "" if self.faults_logged < 100 else
+                        f" ({self.faults_logged} injected faults so far; logging every 1000th)")
 
     async def collect_garbage(self, interval_s: float) -> None:
         """Collect cyclic garbage every ``interval_s``, in the half cycle after a cycle's work.
@@ -430,8 +473,10 @@ class Daemon:
             parts.append(f"{r['axis']}[{r['state']}] {r['position_m'] * 1e3:.3f} mm "
                          f"fe {r['following_error_m'] * 1e6:.1f} um")
         parts.append(f"jitter p99 {s.jitter_s() * 1e6:.0f} us" if s.periods_s else "no SYNC")
-        if self.drive_clock is not None:
-            parts.append(f"host stalls {self.drive_clock.stalls} ({self.drive_clock.slipped_s * 1e3:.1f} ms slipped)")
+        mc = self.machine_clock
+        if mc is not None and mc.stalls:
+            parts.append(f"host stalls {mc.stalls} ({mc.slipped_s * 1e3:.1f} ms slipped, "
+                         f"longest {mc.max_stall_s * 1e3:.1f} ms)")
         parts.append(f"bus {s.frames_per_s:.0f} frames/s {s.bits_per_s / 1e3:.0f} kbit/s "
                      f"({100 * s.load:.1f} % of {s.bitrate // 1000} kbit/s)")
         if self.mqtt is not None:
@@ -580,6 +625,11 @@ def run(
     no_mqtt: Annotated[bool, typer.Option("--no-mqtt", help="No MQTT, whatever [mqtt] says.")] = False,
     no_uplink: Annotated[bool, typer.Option("--no-uplink", help="Do not open the [bus] python-can "
                                             "interface (socketcand only).")] = False,
+    fault: Annotated[list[str] | None, typer.Option(
+        help="Inject a fault once the machine is ready, e.g. drop:id=0x181,p=0.01 · "
+             "sync-jitter:jitter=200us · kill:node=X2,at=5s · freeze:node=3,at=2s,for=300ms · "
+             "delay:id=0x201,delay=2ms,count=5 (keys: fieldbus/can/fault_spec.py). Repeatable.")] = None,
+    fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
 ) -> None:
     """Run the machine on wall time: drives, master, socketcand, MQTT, trace; until SIGINT/SIGTERM."""
     try:
@@ -595,12 +645,19 @@ def run(
                 raise ConfigError("--trace", f"{path}: suffix {path.suffix or '(none)'} is not one "
                                   f"of {', '.join(SUPPORTED_SUFFIXES)}")
         if machine.bus.kind != "can":
-            raise ConfigError("bus.kind", f"{machine.bus.kind!r}: servonet run drives a CAN bus only",
+            raise ConfigError("bus.kind", f"{machine.bus.kind!r}: servonet run puts a CAN bus on wall time (python-can, "
+                              "socketcand); an EtherCAT-like machine runs on simulated time: "
+                              "servonet demo --config FILE",
                               machine.source)
-    except ConfigError as exc:
+        faults = parse_faults(fault or ())
+        # the names a fault may refer to, checked now rather than when the machine is ready
+        resolve_names(faults, [*(a.name for a in machine.axes), "master", "socketcand", "uplink"],
+                      {**{a.node_id: a.name for a in machine.axes}, MASTER_NODE_ID: "master"})
+    except (ConfigError, FaultSpecError) as exc:
         typer.echo(f"servonet run: {exc}", err=True)
         raise typer.Exit(2) from None
     options = DaemonOptions(
+        faults=faults, fault_seed=fault_seed,
         drives_only=drives_only, quiet=quiet, allow_commands=allow_commands,
         traces=tuple(trace) if trace else trace_paths(machine), trace_max_bytes=trace_max_bytes,
         socketcand_port=None if no_socketcand else socketcand_port, socketcand_host=socketcand_host,

@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 
+from fieldbus.can.fault_spec import FaultSpecError, parse_faults
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyReceived
@@ -24,8 +25,10 @@ from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.cia301.service import frame
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import SimClock
+from fieldbus.ethercat.pcap import EthercatPcapTrace
 from fieldbus.host import NodeHost
 from fieldbus.trace import CandumpTrace, Trace
+from master.config import ConfigError, load_config
 from master.network import MasterNetwork
 
 NODE_IDS = (1, 2, 3)
@@ -123,6 +126,15 @@ def demo(
     basic: Annotated[bool, typer.Option(help="Run the short scripted CiA 301 session instead.")] = False,
     cycles: Annotated[int, typer.Option(min=1, help="SYNC cycles of the --basic session.")] = 5,
     quiet: Annotated[bool, typer.Option(help="Print less (no trace of the --basic session).")] = False,
+    config: Annotated[Path | None, typer.Option(help="The machine file (TOML) of the gantry session; "
+                                                "default: the shipped default_gantry.toml. With "
+                                                '[bus] kind = "ethercat" the trace is an Ethernet '
+                                                ".pcap of the line.")] = None,
+    fault: Annotated[list[str] | None, typer.Option(
+        help="Inject a fault on the CAN link layer once the machine is homed, e.g. "
+             "drop:id=0x181,p=0.05 · kill:node=X2,at=0.5s · sync-jitter:jitter=100us "
+             "(keys: fieldbus/can/fault_spec.py). Repeatable.")] = None,
+    fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
 ) -> None:
     """Run the default gantry machine on simulated time: boot, home and square, move with feed-forward."""
     if basic:
@@ -132,9 +144,31 @@ def demo(
 
     from master.gantry_demo import print_figures, run_gantry_demo, write_json
 
+    machine = None
+    if config is not None:
+        try:
+            machine = load_config(config)
+        except ConfigError as err:
+            raise typer.BadParameter(str(err), param_hint="--config") from err
     console = Console()
-    traces: list[Trace] = [CandumpTrace(trace, channel="can0")] if trace is not None else []
-    figures = run_gantry_demo(traces=traces, log=None if quiet else console)
+    traces: list[Trace] = []
+    if trace is not None and machine is not None and machine.bus.kind == "ethercat":
+        if trace.suffix.lower() != ".pcap":
+            raise typer.BadParameter(f"{trace}: on the EtherCAT-like bus the trace is the Ethernet pcap "
+                                     "of the line (a .pcap file); candump has no meaning there",
+                                     param_hint="--trace")
+        traces.append(EthercatPcapTrace(trace))
+    elif trace is not None:
+        traces.append(CandumpTrace(trace, channel="can0"))
+    try:
+        plan = parse_faults(fault or ())
+    except FaultSpecError as err:
+        raise typer.BadParameter(str(err), param_hint="--fault") from err
+    try:
+        figures = run_gantry_demo(machine, traces=traces, log=None if quiet else console,
+                                  faults=plan, fault_seed=fault_seed)
+    except (ValueError, FaultSpecError) as err:
+        raise typer.BadParameter(str(err), param_hint="--fault") from err
     print_figures(figures, console)
     if json_out is not None:
         write_json(figures, json_out)

@@ -16,29 +16,50 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from fieldbus.can.fault_spec import FaultPlan, install_on_network, resolve_names
+from fieldbus.can.link import SimCanNetwork
 from fieldbus.trace import Trace
 from master.bench import make_bench
 from master.config import MachineConfig, default_config
+from master.machine import MachineFault
 
 DEMO_MOVES: tuple[dict[str, float], ...] = ({"X1": 0.40, "Y": 0.30}, {"X1": 0.05, "Y": 0.02})
 
 
 def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | None = None,
-                    log: Console | None = None) -> dict[str, Any]:
+                    log: Console | None = None, *, faults: FaultPlan | None = None,
+                    fault_seed: int = 0) -> dict[str, Any]:
+    """The demo session; ``faults`` (``--fault``) go on the CAN link layer once the machine is
+    homed, with their times counted from then. A fault that stops the machine ends the moves;
+    the figures are those of what ran, and ``fault`` says why."""
     config = config or default_config()
     bench = make_bench(config, traces=traces)
     m = bench.master
     say = (log.print if log is not None else (lambda *a, **k: None))
     m.on_event.append(lambda ev: say(f"[dim]{ev['t_s']:8.3f} s[/dim]  {ev['text']}"))
+    if faults and not isinstance(bench.net, SimCanNetwork):
+        raise ValueError("--fault acts on the CAN link layer; this machine's bus is "
+                         f"{config.bus.kind!r}")
 
     async def session() -> None:
         await m.boot()
         await m.enable()
         await m.home()
         m.reset_figures()
-        for targets in DEMO_MOVES:
-            say(f"[dim]{bench.clock.now():8.3f} s[/dim]  move to " + ", ".join(f"{k}={v} m" for k, v in targets.items()))
-            await m.move(targets)
+        if faults:
+            assert isinstance(bench.net, SimCanNetwork)
+            names = {d.node_id: n for n, d in bench.drives.items()} | {m.master_node_id: "master"}
+            plan = resolve_names(faults, (p.name for p in bench.net.ports), names)
+            install_on_network(plan, bench.net, seed=fault_seed)
+            say(f"[dim]{bench.clock.now():8.3f} s[/dim]  fault injection on: {len(plan.rules)} rule(s), "
+                f"{len(plan.node_faults)} node fault(s)")
+        try:
+            for targets in DEMO_MOVES:
+                say(f"[dim]{bench.clock.now():8.3f} s[/dim]  move to "
+                    + ", ".join(f"{k}={v} m" for k, v in targets.items()))
+                await m.move(targets)
+        except MachineFault:
+            return  # the machine stopped itself; its reason is in the figures
         await m.shutdown()
 
     try:
@@ -50,6 +71,8 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
     figures["simulated_s"] = bench.clock.now()
     figures["late_tpdos"] = m.stats.late_tpdos
     figures["bus_load"] = bench.net.bus_load()
+    if m.fault_reason:
+        figures["fault"] = m.fault_reason
     return figures
 
 
@@ -65,6 +88,8 @@ def print_figures(figures: dict[str, Any], console: Console) -> None:
     console.print(table)
     console.print(f"homed: {figures['homed']}   cycles: {figures['cycles']}   overruns: {figures['overruns']}"
                   f"   simulated: {figures['simulated_s']:.2f} s   bus load: {100 * figures['bus_load']:.1f} %")
+    if "fault" in figures:
+        console.print(f"[bold red]machine stopped in FAULT:[/bold red] {figures['fault']}")
 
 
 def write_json(figures: dict[str, Any], path: Path) -> None:

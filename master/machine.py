@@ -162,7 +162,10 @@ class MachineController:
     async def _configure(self, ax: Axis) -> None:
         net, n, c, cpm = self.net, ax.node_id, ax.config, ax.cpm
         await net.write(n, 0x1017, 0, "<H", self.heartbeat_ms)
-        await net.write(n, 0x1016, 1, "<I", consumer_entry(self.master_node_id, 4 * self.heartbeat_ms))
+        if not getattr(net.transport, "supervises_master", False):
+            # where the bus supervises the master itself (EtherCAT: each slave's SM2 watchdog), the
+            # drive never hears a master heartbeat and must not consume one
+            await net.write(n, 0x1016, 1, "<I", consumer_entry(self.master_node_id, 4 * self.heartbeat_ms))
         await net.write(n, 0x6060, 0, "<b", MODE_CODES[c.mode])
         await net.write(n, 0x6065, 0, "<I", max(1, round(c.limits.following_error_window_m * cpm)))
         await net.write(n, 0x6066, 0, "<H", 10)

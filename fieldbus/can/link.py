@@ -215,7 +215,8 @@ class SimCanPort:
         self.frames_sent = 0
         self.frames_received = 0
         self._queue: list[tuple[int, int, _Pending]] = []  # heap, see _Pending
-        self._receivers: list[FrameCallback] = []
+        #: (callback, acceptance filter or None): see :meth:`add_filtered_receiver`.
+        self._receivers: list[tuple[FrameCallback, Callable[[int], bool] | None]] = []
         self._tx_listeners: list[FrameCallback] = []
         self._earliest_sof_ns = 0  # suspend transmission of an error-passive transmitter
         self._boff_from_ns = 0
@@ -225,7 +226,15 @@ class SimCanPort:
         self.network._send(self, msg)
 
     def add_receiver(self, callback: FrameCallback) -> None:
-        self._receivers.append(callback)
+        self._receivers.append((callback, None))
+
+    def add_filtered_receiver(self, callback: FrameCallback, accepts: Callable[[int], bool]) -> None:
+        """A receiver behind an acceptance filter: handed only frames whose 11/29-bit ID it accepts.
+
+        The filter of a CAN controller: the frame is still received (and acknowledged, and
+        counted in ``frames_received``) by the port, but the software never sees it.
+        """
+        self._receivers.append((callback, accepts))
 
     # --- controller view ---------------------------------------------------------------------
     def add_tx_listener(self, callback: FrameCallback) -> None:
@@ -560,12 +569,16 @@ class SimCanNetwork:
     ) -> None:
         t_s = now_ns / NS_PER_S
         msg = pend.msg
-        rx = self._received_copy(sender, msg, t_s)
+        can_id = msg.arbitration_id
+        # _received_copy, inline (positional arguments, see there)
+        rx = _Message(t_s, can_id, msg.is_extended_id, msg.is_remote_frame, False,
+                      sender.name, msg.dlc, msg.data, False, True)
         self.frames += 1
         lat = now_ns - pend.send_ns
-        entry = self._latency.get((msg.arbitration_id, msg.is_extended_id))
+        latency_key = (can_id, msg.is_extended_id)
+        entry = self._latency.get(latency_key)
         if entry is None:
-            self._latency[(msg.arbitration_id, msg.is_extended_id)] = [1, lat, lat, lat]
+            self._latency[latency_key] = [1, lat, lat, lat]
         else:
             entry[0] += 1
             entry[1] += lat
@@ -600,8 +613,9 @@ class SimCanNetwork:
             if p.killed or p.counters.state is _BUS_OFF or silent_all or (silent and p.name in silent):
                 continue
             p.frames_received += 1
-            for cb in p._receivers:
-                cb(rx)
+            for cb, accepts in p._receivers:
+                if accepts is None or accepts(can_id):
+                    cb(rx)
 
     def _deliver(
         self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault | None

@@ -45,6 +45,7 @@ from fieldbus.cia301.nmt import (
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import PdoService, RpdoLengthError, RpdoTimeout, add_pdo_objects
 from fieldbus.cia301.sdo_server import SDO_SERVER_PARAMETER, SdoServer, add_sdo_server_objects
+from fieldbus.cia301.sdo_server import _State as _SdoState
 from fieldbus.cia301.service import Event
 from fieldbus.cia301.sync import (
     COB_ID_SYNC_MESSAGE,
@@ -65,6 +66,7 @@ IDENTITY = 0x1018
 SERVONET_VENDOR_ID = 0x00000000  # unassigned: we are an emulator, not a CiA member product
 
 _MAX_BASE_ID = 0x7FF
+_SDO_IDLE = _SdoState.IDLE
 _HEARTBEAT_FIRST = FunctionCode.NMT_ERROR_CONTROL + 1  # 0x701..0x77F: heartbeats of nodes 1..127
 _HEARTBEAT_LAST = FunctionCode.NMT_ERROR_CONTROL + 0x7F
 _EMCY_FIRST = FunctionCode.EMCY + 1  # 0x081..0x0FF: EMCY of nodes 1..127
@@ -201,10 +203,11 @@ class CanopenDevice:
         out: list[can.Message] = []
         if cob == COB_ID_NMT:
             out += nmt.on_frame(msg, now_s)
-        elif cob in pdo.rpdo_cob_ids() or (msg.is_remote_frame and cob in pdo.tpdo_cob_ids()):
+        elif cob in pdo._rpdo_ids or (msg.is_remote_frame and cob in pdo._tpdo_ids):
+            # (rpdo_cob_ids()/tpdo_cob_ids(), inline: every frame accepted passes here)
             if nmt.allows(CommObject.PDO):
                 out += pdo.on_frame(msg, now_s)
-        elif cob == self._sdo_rx():
+        elif cob == (self.sdo.cob_id_rx if self._acceptance is None else self._sdo_rx_cob):  # _sdo_rx()
             if nmt.allows(CommObject.SDO):
                 out += self.sdo.on_frame(msg, now_s)
         elif _HEARTBEAT_FIRST <= cob <= _HEARTBEAT_LAST:
@@ -223,18 +226,32 @@ class CanopenDevice:
         self.now_s = now_s
         if not self._booted:
             return []
-        out = self.nmt.process(now_s)
+        # A drive calls this every cycle, and most cycles every service is idle. A service
+        # whose process would return at its first test (the test next_deadline_s uses too)
+        # is not called; the heartbeat producer always is (it polls 0x1017, which an OD reset
+        # restores without hooks).
+        nmt = self.nmt
+        out = nmt.process(now_s) if nmt._boot_due_s is not None else []
         if self._events_pending():
             out += self._handle_events(now_s)
-        out += self.sdo.process(now_s)
+        if self.sdo._state is not _SDO_IDLE:
+            out += self.sdo.process(now_s)
         out += self.heartbeat.process(now_s)
-        out += self.heartbeat_consumer.process(now_s)
-        out += self.sync.process(now_s)
-        if self.nmt.allows(CommObject.PDO):
-            out += self.pdo.process(now_s)
+        consumer = self.heartbeat_consumer
+        if consumer._dirty or consumer._monitors:
+            out += consumer.process(now_s)
+        if self.sync.loss_periods is not None:
+            out += self.sync.process(now_s)
+        if nmt.allows(CommObject.PDO):
+            pdo = self.pdo
+            if pdo._event_tpdos or pdo._monitored_rpdos:
+                out += pdo.process(now_s)
+            else:
+                pdo.now_s = now_s  # all that PdoService.process does with no timed PDO
         if self._events_pending():
             out += self._handle_events(now_s)
-        out += self.emcy.process(now_s)
+        if self.emcy._queue:
+            out += self.emcy.process(now_s)
         return out
 
     def accepts(self, cob_id: int) -> bool:
@@ -296,16 +313,53 @@ class CanopenDevice:
     def next_deadline_s(self) -> float | None:
         if not self._booted:
             return None
-        # Asked after every frame and every process call; the services' own answers are
-        # cheap when idle (the usual case), so the cost is in this loop: keep it plain.
+        # Asked after every frame and every process call, and in a running network nearly
+        # every service is idle. A service is asked only if it may have a deadline: the test
+        # is the one its own next_deadline_s answers None by (see process); a call saved per
+        # idle service is, over a run, a fifth of a drive's protocol time.
+        # tests/fieldbus/test_device_deadline.py holds this to the plain minimum over services.
         nmt = self.nmt
-        best = nmt.next_deadline_s()
-        for service in (self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy):
-            d = service.next_deadline_s()
+        best = nmt._boot_due_s  # nmt.next_deadline_s()
+        sdo = self.sdo
+        if sdo._state is not _SDO_IDLE:
+            d = sdo.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        if nmt.allows(CommObject.PDO):
-            d = self.pdo.next_deadline_s()
+        heartbeat = self.heartbeat
+        if heartbeat._restart or heartbeat._next_ns is not None:
+            d = heartbeat.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        consumer = self.heartbeat_consumer
+        if consumer._dirty or consumer._monitors:
+            d = consumer.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        if self.sync.loss_periods is not None:
+            d = self.sync.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        if self.emcy._queue:
+            d = self.emcy.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        pdo = self.pdo
+        if (pdo._event_tpdos or pdo._monitored_rpdos) and nmt.allows(CommObject.PDO):
+            d = pdo.next_deadline_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        return best
+
+    def _deadline_by_asking_all(self) -> float | None:
+        """:meth:`next_deadline_s` the plain way, every service asked (the reference for tests)."""
+        if not self._booted:
+            return None
+        best = self.nmt.next_deadline_s()
+        services = [self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy]
+        if self.nmt.allows(CommObject.PDO):
+            services.append(self.pdo)
+        for service in services:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
         return best

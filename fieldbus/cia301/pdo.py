@@ -506,7 +506,13 @@ class Rpdo(_Pdo):
         values = self.map.unpack(data)
         for var, value in zip(self.map.variables, values, strict=True):
             try:
-                var.set(value)
+                # Variable.set, inline (three or four values per RPDO, every cycle)
+                var.check_value(value)
+                for hook in var.write_hooks:
+                    hook(var, value)
+                var.value = value
+                for hook in var.change_hooks:
+                    hook(var)
             except SdoAbortError as err:
                 self.service.events.append(RpdoWriteRefused(self.number, var.index, var.subindex, err.code))
         for callback in self.callbacks:

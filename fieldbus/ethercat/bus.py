@@ -72,11 +72,15 @@ class EthercatBus:
         self._cable: list[int] = []
         self._port_free_ns = 0
         self.frames_sent = 0
+        self._timing: dict[tuple[int, int], FrameTiming] = {}
+        #: Time the master's port spent sending (wire time, preamble and gap included), ns.
+        self.busy_ns = 0
 
     def attach(self, slave: EthercatSlave, *, forwarding_delay_ns: int | None = None,
                cable_delay_ns: int | None = None) -> int:
         """Plug ``slave`` in at the end of the line; returns its position (0-based)."""
         slave.attach(self.clock)
+        self._timing.clear()
         self.slaves.append(slave)
         self._forwarding.append(self.forwarding_delay_ns if forwarding_delay_ns is None else forwarding_delay_ns)
         self._cable.append(self.cable_delay_ns if cable_delay_ns is None else cable_delay_ns)
@@ -86,6 +90,7 @@ class EthercatBus:
         """Unplug ``slave``; the line closes behind the one before it."""
         i = self.slaves.index(slave)
         del self.slaves[i], self._forwarding[i], self._cable[i]
+        self._timing.clear()
 
     def _reachable(self) -> int:
         n = 0
@@ -98,6 +103,14 @@ class EthercatBus:
     def timing(self, frame_length: int) -> FrameTiming:
         """Arrival times of a frame of ``frame_length`` bytes (no FCS) at the reachable slaves."""
         n = self._reachable()
+        key = (frame_length, n)
+        cached = self._timing.get(key)
+        if cached is not None:
+            return cached
+        self._timing[key] = timing = self._compute_timing(frame_length, n)
+        return timing
+
+    def _compute_timing(self, frame_length: int, n: int) -> FrameTiming:
         wire = wire_time_ns(frame_length, self.bitrate)
         f, c = self._forwarding, self._cable
         a: list[int] = []
@@ -117,6 +130,13 @@ class EthercatBus:
         back += c[0]
         return FrameTiming(tuple(a), tuple(r), wire, back + wire)
 
+    def bus_load(self) -> float:
+        """Fraction of the time since 0 that the master's port was sending (frames queue back to back
+        on it; every frame passes every slave on the fly, so this is the line's load too)."""
+        now_ns = self.clock.now_ns()
+        busy = self.busy_ns - max(0, self._port_free_ns - now_ns)
+        return busy / now_ns if now_ns > 0 else 0.0
+
     def round_trip_ns(self, frame_length: int) -> int:
         return self.timing(frame_length).round_trip_ns
 
@@ -131,6 +151,7 @@ class EthercatBus:
         timing = self.timing(len(raw))
         self._port_free_ns = t0 + timing.wire_ns
         self.frames_sent += 1
+        self.busy_ns += timing.wire_ns
         if self.trace is not None:
             self.trace.record(raw, t0)
         if not timing.port0_ns:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import asyncio
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 
@@ -132,6 +132,18 @@ class SlaveStatus:
     code: int
 
 
+@dataclass(frozen=True)
+class PdoLayout:
+    """One PDO in a slave's process image: its mapping record, its CiA 301 COB-ID (0x1400../0x1800..
+    sub 1, None when the slave has no communication record), and where its bytes lie in the
+    slave's outputs (RxPDO) or inputs (TxPDO)."""
+
+    mapping_index: int
+    cob_id: int | None
+    offset: int
+    length: int
+
+
 @dataclass
 class SlaveConfig:
     """What the master knows of one slave."""
@@ -139,6 +151,7 @@ class SlaveConfig:
     position: int
     station: int
     node_id: int
+    alias: int = 0
     output_bytes: int = 0
     input_bytes: int = 0
     output_offset: int = 0  # in the image
@@ -146,6 +159,8 @@ class SlaveConfig:
     dc: bool = False
     delay_ns: int = 0
     offset_ns: int = 0
+    rx_pdos: list[PdoLayout] = field(default_factory=list)
+    tx_pdos: list[PdoLayout] = field(default_factory=list)
 
 
 class EthercatMaster:
@@ -232,7 +247,16 @@ class EthercatMaster:
         for p, dg in enumerate(back):
             if dg.wkc != 1:
                 raise EthercatError(f"slave {p}: APWR 0x0010 working counter {dg.wkc}, expected 1")
-        self.slaves = [SlaveConfig(p, FIRST_STATION_ADDRESS + p, node_id=p % 127 + 1) for p in range(n)]
+        aliases = await self._exchange_checked(
+            [Datagram.physical(Command.FPRD, FIRST_STATION_ADDRESS + p, Reg.STATION_ALIAS, 2) for p in range(n)],
+            "station aliases")
+        self.slaves = []
+        for p, dg in enumerate(aliases):
+            alias = int.from_bytes(dg.data, "little") if dg.wkc == 1 else 0
+            # A CoE device's configured station alias is its CANopen node ID when it is one (1..127);
+            # else the node ID follows the position.
+            node_id = alias if 1 <= alias <= 127 else p % 127 + 1
+            self.slaves.append(SlaveConfig(p, FIRST_STATION_ADDRESS + p, node_id=node_id, alias=alias))
         self._sdo = {p: SdoClient(s.node_id, timeout_s=self.sdo_timeout_s) for p, s in enumerate(self.slaves)}
         return self.slaves
 
@@ -347,6 +371,20 @@ class EthercatMaster:
             return None
         return await self.mailbox_read(position)
 
+    def next_mailbox_counter(self, position: int) -> int:
+        """The mailbox counter (1..7) of the next request to the slave at ``position`` (ETG.1000.4)."""
+        return self._next_counter(position)
+
+    async def coe_sdo_request(self, position: int, payload: bytes) -> bytes | None:
+        """One CiA 301 SDO frame (8 bytes) as a CoE SDO request; the 8 bytes of the answer (an SDO
+        response), or None if the slave gave none within the mailbox timeout."""
+        answer = await self.mailbox_exchange(
+            position, sdo_request(payload, counter=self._next_counter(position)))
+        if answer is None or answer.type != MailboxType.COE:
+            return None
+        service, _, data = split_coe(answer.data)
+        return bytes(data[:8]) if service == CoeService.SDO_RESPONSE else None
+
     async def _sdo_run(self, position: int, start: Callable[[SdoClient, float], list[can.Message]]) -> bytes:
         s = self._slave(position)
         client = self._sdo[position]
@@ -389,7 +427,17 @@ class EthercatMaster:
         return int.from_bytes(await self.sdo_upload(position, index, sub), "little")
 
     # --- process data -------------------------------------------------------------------
-    async def _pdo_bytes(self, position: int, assign: int, mapping_base: int) -> int:
+    async def _pdo_layout(self, position: int, assign: int, mapping_base: int) -> list[PdoLayout]:
+        """The PDOs of one direction: those assigned in ``assign`` (0x1C12/0x1C13); without that
+        object, every non-empty mapping record of a valid PDO (what the slave compiles too)."""
+        comm_base = mapping_base - 0x200
+
+        async def cob_id(index: int) -> int | None:
+            try:
+                return await self._upload_uint(position, comm_base + index - mapping_base, 1)
+            except SdoClientError:
+                return None
+
         try:
             n = await self._upload_uint(position, assign, 0)
             indices = [await self._upload_uint(position, assign, k) for k in range(1, n + 1)]
@@ -399,24 +447,34 @@ class EthercatMaster:
             indices = []
             for k in range(512):
                 try:
-                    if await self._upload_uint(position, mapping_base + k, 0):
-                        indices.append(mapping_base + k)
+                    if not await self._upload_uint(position, mapping_base + k, 0):
+                        continue
                 except SdoClientError:
                     break
-        bits = 0
+                cob = await cob_id(mapping_base + k)
+                if cob is None or not cob & 0x80000000:
+                    indices.append(mapping_base + k)
+        out: list[PdoLayout] = []
+        offset = 0
         for index in indices:
             n = await self._upload_uint(position, index, 0)
+            bits = 0
             for k in range(1, n + 1):
                 bits += split_entry(await self._upload_uint(position, index, k))[2]
-        if bits % 8:
-            raise EthercatError(f"slave {position}: PDOs of 0x{assign:04X} are {bits} bits, not whole bytes")
-        return bits // 8
+            if bits % 8:
+                raise EthercatError(f"slave {position}: PDO 0x{index:04X} is {bits} bits, not whole bytes")
+            cob = await cob_id(index)
+            out.append(PdoLayout(index, None if cob is None else cob & 0x7FF, offset, bits // 8))
+            offset += bits // 8
+        return out
 
     async def configure_process_data(self) -> None:
         """Read each slave's PDO assignment and mapping over CoE; set up SM2/SM3 and the FMMUs."""
         for s in self.slaves:
-            s.output_bytes = await self._pdo_bytes(s.position, RXPDO_ASSIGN, RPDO_MAPPING)
-            s.input_bytes = await self._pdo_bytes(s.position, TXPDO_ASSIGN, TPDO_MAPPING)
+            s.rx_pdos = await self._pdo_layout(s.position, RXPDO_ASSIGN, RPDO_MAPPING)
+            s.tx_pdos = await self._pdo_layout(s.position, TXPDO_ASSIGN, TPDO_MAPPING)
+            s.output_bytes = sum(p.length for p in s.rx_pdos)
+            s.input_bytes = sum(p.length for p in s.tx_pdos)
         total_out = 0
         for s in self.slaves:
             s.output_offset = total_out
@@ -521,17 +579,18 @@ class EthercatMaster:
         return out
 
     async def configure_sync0(self, cycle_s: float, *, shift_s: float | None = None,
-                              lead_s: float = 0.002) -> int:
+                              lead_s: float = 0.002, start_ns: int | None = None) -> int:
         """Start SYNC0 in every DC slave at a common system time; returns that start time (ns).
 
         ``shift_s`` (default: half a cycle) puts SYNC0 after the frame, so the
         outputs of the frame take effect at SYNC0 and the inputs packed there are
-        read by the next frame.
+        read by the next frame. ``start_ns`` gives the start (system time) instead,
+        e.g. to put SYNC0 on the grid of an application's own cycle.
         """
         cycle_ns = s_to_ns(cycle_s)
         shift_ns = cycle_ns // 2 if shift_s is None else s_to_ns(shift_s)
         now = self.clock.now_ns()
-        start = ((now + s_to_ns(lead_s)) // cycle_ns + 1) * cycle_ns + shift_ns
+        start = (((now + s_to_ns(lead_s)) // cycle_ns + 1) * cycle_ns + shift_ns) if start_ns is None else start_ns
         dgs = []
         for s in self.slaves:
             if not s.dc:

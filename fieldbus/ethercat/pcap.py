@@ -15,6 +15,10 @@ import struct
 from pathlib import Path
 from typing import BinaryIO
 
+import can
+
+from fieldbus.trace import Trace
+
 LINKTYPE_ETHERNET = 1
 PCAP_MAGIC_NS = 0xA1B23C4D
 SNAPLEN = 65535
@@ -59,3 +63,29 @@ class EthernetPcapWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class EthercatPcapTrace(Trace):
+    """A :class:`fieldbus.trace.Trace` that stands for the Ethernet pcap of an EtherCAT line.
+
+    Code that takes a list of bus traces (the demo, the bench) can be handed this one on the
+    EtherCAT-like bus: the bus writes its frames through :attr:`writer`. There are no CAN frames
+    on that bus, so a CAN record (or fault marker) is refused rather than written as something
+    Wireshark would misread.
+    """
+
+    def __init__(self, file: str | os.PathLike[str] | BinaryIO, *, epoch_offset_ns: int = 0) -> None:
+        super().__init__()
+        self.writer = EthernetPcapWriter(file, epoch_offset_ns=epoch_offset_ns)
+        self.name = str(getattr(file, "name", file))
+
+    def _write(self, msg: can.Message, timestamp_s: float) -> None:
+        raise TypeError(f"{self.name}: an EtherCAT pcap holds Ethernet frames, not CAN frame "
+                        f"0x{msg.arbitration_id:03X}")
+
+    def _flush_file(self) -> None:
+        if not self.writer.closed:
+            self.writer.flush()
+
+    def _close(self) -> None:
+        self.writer.close()

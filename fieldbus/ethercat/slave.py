@@ -33,9 +33,12 @@ Behind the ESC sits the application: a :class:`CanopenDevice` (or an OD and
 its :class:`SdoServer`). CoE mailbox requests go to that SDO server. The
 process image is built, on PRE-OP -> SAFE-OP, from the RxPDO/TxPDO mapping
 objects (0x1600../0x1A00..) assigned in 0x1C12/0x1C13 (ETG.1000.6; without
-them, every non-empty mapping record in index order). Each cycle the outputs
-(SM2) are unpacked into the mapped variables like an RPDO, the cycle hooks run
-(a drive advances its plant there), and the inputs (SM3) are packed from the
+them, every non-empty mapping record of a valid PDO in index order: a CiA 301
+device's PDO whose COB-ID 0x1400../0x1800.. sub 1 has bit 31 set does not
+exist). Each cycle the "before outputs" hooks run (a CiA 402 drive takes its
+SYNC there: it brings its plant up to the instant with the old set-points and
+samples), the outputs (SM2) are unpacked into the mapped variables like a
+synchronous RPDO, the cycle hooks run, and the inputs (SM3) are packed from the
 mapped variables like a TPDO. The cycle is the frame that wrote SM2 (read SM3
 on an input-only slave) in SyncManager mode, or SYNC0 in DC mode (0x0981).
 """
@@ -184,6 +187,15 @@ def add_ethercat_objects(od: ObjectDictionary, rx_pdos: list[int] | None = None,
                        default=pdos[sub - 1] if sub <= len(pdos) else 0)
 
 
+def pdo_valid(od: ObjectDictionary, mapping_index: int) -> bool:
+    """Whether the PDO of mapping record ``mapping_index`` exists (CiA 301, 7.5.2.35/7.5.2.37: bit 31
+    of its COB-ID, 0x1400../0x1800.. sub 1, clear); True when there is no communication record."""
+    comm = mapping_index - 0x200  # 0x1600.. -> 0x1400.., 0x1A00.. -> 0x1800..
+    if comm not in od or 1 not in od[comm]:
+        return True
+    return not int(od[comm][1].get()) & 0x80000000
+
+
 @dataclass(frozen=True)
 class _Sm:
     number: int
@@ -192,6 +204,7 @@ class _Sm:
     control: int
     enabled: bool
     deactivated: bool
+    end: int  # start + length
 
     @property
     def mailbox(self) -> bool:
@@ -200,10 +213,6 @@ class _Sm:
     @property
     def ecat_writes(self) -> bool:
         return self.control & 0x0C == SM_DIR_WRITE
-
-    @property
-    def end(self) -> int:
-        return self.start + self.length
 
 
 @dataclass(frozen=True)
@@ -229,6 +238,7 @@ class EthercatSlave:
         jitter: JitterModel | None = None,
         esc_type: int = 0x11,
         mirror_nmt: bool = True,
+        station_alias: int = 0,
     ) -> None:
         if device is not None:
             self.od = device.od
@@ -248,6 +258,9 @@ class EthercatSlave:
         self.mem[Reg.RAM_SIZE] = (ESC_MEMORY_BYTES - PROCESS_RAM_START) // 1024
         self.mem[Reg.PORT_DESCRIPTOR] = 0x0F  # ports 0 and 1: MII
         struct.pack_into("<H", self.mem, Reg.FEATURES, 0x000C if dc else 0x0000)  # DC, 64-bit DC
+        # Loaded from the SII EEPROM at power-on: a CoE drive keeps its node address there (its
+        # rotary switches), so a master can tell the drives apart whatever their place on the line.
+        struct.pack_into("<H", self.mem, Reg.STATION_ALIAS, station_alias & 0xFFFF)
         # ESC reset values: watchdog divider 2498 -> (2498 + 2) x 40 ns = 100 us; process data 1000 x 100 us
         struct.pack_into("<H", self.mem, Reg.WATCHDOG_DIVIDER, 2498)
         struct.pack_into("<H", self.mem, Reg.WATCHDOG_TIME_PROCESS_DATA, 1000)
@@ -257,12 +270,14 @@ class EthercatSlave:
         if self.mirror_nmt and device is not None and device.state is NmtState.INITIALISING:
             device.boot(0.0)  # the boot-up frame has no meaning on EtherCAT
         self._watchdog: Timer | None = None
+        self._watchdog_deadline_ns = 0
         self.al = AlStateMachine(self._check_transition)
         self.coe = CoeServer(sdo)
         self.dc: DcUnit | None = DcUnit(dc_clock, jitter) if dc else None
         #: False: powered off or its cable cut; the bus closes the link in front of it.
         self.alive = True
         self.cycle_hooks: list[CycleHook] = []
+        self.pre_output_hooks: list[CycleHook] = []
         self.sync0_events: list[Sync0Event] = []
         self.events: list[Event] = []
         self.rx_maps: list[PdoMap] = []
@@ -274,6 +289,7 @@ class EthercatSlave:
         self._sync0_timer: Timer | None = None
         self._sync0_number = 0
         self._sms: list[_Sm] | None = None
+        self._enabled_sms: list[_Sm] = []
         self._fmmus: list[_Fmmu] | None = None
         self._now_ns = 0
         self._reset_frame_flags()
@@ -285,10 +301,15 @@ class EthercatSlave:
         """Called by the bus: SYNC0 timers run on its clock."""
         self._clock = clock
 
-    def add_cycle_hook(self, hook: CycleHook) -> None:
+    def add_cycle_hook(self, hook: CycleHook, *, before_outputs: bool = False) -> None:
         """``hook(None, now_s)`` each process-data cycle, after the outputs took effect and before the
-        inputs are packed: the EtherCAT counterpart of :meth:`CanopenDevice.add_sync_hook`."""
-        self.cycle_hooks.append(hook)
+        inputs are packed: the EtherCAT counterpart of :meth:`CanopenDevice.add_sync_hook`.
+
+        With ``before_outputs`` the hook runs before the new outputs are applied instead: the place
+        of a CANopen device's SYNC, where a drive advances to the instant with the set-points it
+        has and samples its actual values, and only then takes over the synchronous RPDO data.
+        """
+        (self.pre_output_hooks if before_outputs else self.cycle_hooks).append(hook)
 
     @property
     def station_address(self) -> int:
@@ -330,9 +351,17 @@ class EthercatSlave:
             for n in range(N_SM):
                 base = Reg.SM + SM_BYTES * n
                 start, length, control, _status, activate, pdi = struct.unpack_from("<HHBBBB", self.mem, base)
-                sms.append(_Sm(n, start, length, control, bool(activate & 1) and length > 0, bool(pdi & 1)))
+                sms.append(_Sm(n, start, length, control, bool(activate & 1) and length > 0, bool(pdi & 1),
+                               start + length))
             self._sms = sms
+            self._enabled_sms = [sm for sm in sms if sm.enabled]
         return self._sms
+
+    def _enabled_sm_list(self) -> list[_Sm]:
+        """The enabled SyncManagers: every memory access is checked against them."""
+        if self._sms is None:
+            self._sm_list()
+        return self._enabled_sms
 
     def _fmmu_list(self) -> list[_Fmmu]:
         if self._fmmus is None:
@@ -452,8 +481,8 @@ class EthercatSlave:
     def _read(self, addr: int, n: int) -> bytes | None:
         end = addr + n
         emptied: list[int] = []
-        for sm in self._sm_list():
-            if not sm.enabled or sm.end <= addr or sm.start >= end:
+        for sm in self._enabled_sm_list():
+            if sm.end <= addr or sm.start >= end:
                 continue
             if sm.mailbox:
                 if sm.ecat_writes or sm.deactivated or not self._sm_full(sm.number):
@@ -474,8 +503,8 @@ class EthercatSlave:
         n = len(data)
         end = addr + n
         filled: list[int] = []
-        for sm in self._sm_list():
-            if not sm.enabled or sm.end <= addr or sm.start >= end:
+        for sm in self._enabled_sm_list():
+            if sm.end <= addr or sm.start >= end:
                 continue
             if not sm.ecat_writes:
                 return False
@@ -640,16 +669,26 @@ class EthercatSlave:
 
     def _arm_watchdog(self, now_ns: int) -> None:
         """(Re)start the SM2 watchdog: outputs not written for its time drop OP to SAFE-OP, 0x001B."""
-        if self._watchdog is not None:
-            self._watchdog.cancel()
-            self._watchdog = None
         wd = self.watchdog_time_ns()
         if wd == 0 or self._clock is None or not self.output_bytes:
+            if self._watchdog is not None:
+                self._watchdog.cancel()
+                self._watchdog = None
             return
-        self._watchdog = self._clock.call_at_ns(now_ns + wd, self._watchdog_expired)
+        self._watchdog_deadline_ns = now_ns + wd
+        # Outputs come every cycle: the pending timer is kept and, when it fires early, moved on to
+        # the latest deadline (one timer per watchdog period, not one per cycle).
+        if self._watchdog is None or self._watchdog.when_ns > self._watchdog_deadline_ns:
+            if self._watchdog is not None:
+                self._watchdog.cancel()
+            self._watchdog = self._clock.call_at_ns(self._watchdog_deadline_ns, self._watchdog_expired)
 
     def _watchdog_expired(self) -> None:
         self._watchdog = None
+        assert self._clock is not None
+        if self._clock.now_ns() < self._watchdog_deadline_ns:
+            self._watchdog = self._clock.call_at_ns(self._watchdog_deadline_ns, self._watchdog_expired)
+            return
         if self.alive and self.al.state is AlState.OP:
             assert self._clock is not None
             self._now_ns = self._clock.now_ns()
@@ -700,7 +739,8 @@ class EthercatSlave:
             entry = od[assign_index]
             n = int(entry[0].get())
             return [int(entry[i].get()) for i in range(1, n + 1)]
-        return [mapping_base + k for k in range(512) if mapping_base + k in od and int(od[mapping_base + k][0].get())]
+        return [mapping_base + k for k in range(512) if mapping_base + k in od and int(od[mapping_base + k][0].get())
+                and pdo_valid(od, mapping_base + k)]
 
     def _maps(self, assign_index: int, mapping_base: int, *, rpdo: bool) -> list[PdoMap]:
         maps = []
@@ -741,6 +781,8 @@ class EthercatSlave:
 
     def _cycle(self, now_ns: int) -> None:
         now_s = now_ns / NS_PER_S
+        for hook in self.pre_output_hooks:
+            hook(None, now_s)
         if self.al.state is AlState.OP:
             self._apply_outputs()
         for hook in self.cycle_hooks:

@@ -27,3 +27,26 @@ def test_demo_writes_the_figures_and_the_trace(tmp_path: Path) -> None:
     frames = list(can.CanutilsLogReader(str(log)))
     assert len(frames) > 10_000
     assert {f.arbitration_id for f in frames} >= {0x000, 0x080, 0x181, 0x182, 0x183, 0x201, 0x202, 0x203}
+
+
+def test_demo_fault_kill_ends_in_heartbeat_loss_and_is_marked_in_the_trace_cia301_7_2_8(tmp_path: Path) -> None:
+    """``--fault`` on the bit-exact CAN link: X2 killed 0.3 s after homing is seen through its
+    heartbeat (consumer time 150 ms), the machine stops in FAULT, and the trace marks the kill."""
+    out, log = tmp_path / "figures.json", tmp_path / "fault.log"
+    result = CliRunner().invoke(app, ["demo", "--quiet", "--json", str(out), "--trace", str(log),
+                                      "--fault", "kill:node=X2,at=0.3s"])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())
+    assert figures["fault"] == "heartbeat of X2 lost"
+    frames = list(can.CanutilsLogReader(str(log)))
+    kill = [f.timestamp for f in frames if f.is_error_frame]
+    assert kill, "the kill is marked by an error frame"
+    assert not [f for f in frames if not f.is_error_frame and f.timestamp > kill[0]
+                and f.arbitration_id in (0x182, 0x702)]  # nothing from node 2 after it
+
+
+def test_demo_refuses_a_bad_fault_spec_naming_the_key() -> None:
+    result = CliRunner().invoke(app, ["demo", "--quiet", "--fault", "kill:node=X2,at=soon"],
+                                env={"COLUMNS": "300"})
+    assert result.exit_code == 2
+    assert "at: 'soon' is not a time" in result.output, result.output

@@ -1,0 +1,131 @@
+"""CanopenDevice asks only the services that may have a deadline: the answer is the plain minimum.
+
+``CanopenDevice.next_deadline_s`` and ``process`` skip a service whose own method would
+return at its first test (idle SDO server, no heartbeat, no monitoring, no EMCY queued,
+no timed PDO). These tests drive each CiA 301 service into the state where it does have
+a deadline and check the device's answer against asking every service
+(``_deadline_by_asking_all``), and that the timed work still gets done by ``process``.
+"""
+
+from __future__ import annotations
+
+import struct
+
+from fieldbus.cia301.device import CanopenDevice, add_communication_profile
+from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
+from fieldbus.cia301.nmt import NmtCommand, NmtMaster
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
+from fieldbus.cia301.service import frame
+from fieldbus.cia301.sync import SyncLost
+
+NODE = 5
+
+
+def _device(*, sync_loss_periods: float | None = None) -> CanopenDevice:
+    od = ObjectDictionary(NODE)
+    add_communication_profile(od, NODE)
+    od.add_variable(0x6040, "Controlword", DataType.UNSIGNED16, access=AccessType.RW, pdo_mappable=True)
+    od.add_variable(0x6041, "Statusword", DataType.UNSIGNED16, access=AccessType.RO, pdo_mappable=True)
+    configure_pdo(od, "rpdo", 1, [(0x6040, 0, 16)], transmission_type=255, event_timer_ms=20)
+    configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16)], transmission_type=254, event_timer_ms=7)
+    device = CanopenDevice(od, NODE, sync_loss_periods=sync_loss_periods)
+    device.boot(0.0)
+    return device
+
+
+def _same_deadline(device: CanopenDevice) -> float | None:
+    fast, plain = device.next_deadline_s(), device._deadline_by_asking_all()
+    assert fast == plain
+    return fast
+
+
+def test_idle_pre_operational_device_has_no_deadline() -> None:
+    """CiA 301 7.3.2.2: in pre-operational no PDO runs; without 0x1017 nothing is timed."""
+    device = _device()
+    assert _same_deadline(device) is None
+
+
+def test_operational_event_timer_tpdo_and_rpdo_deadline() -> None:
+    """0x1800:05 event timer and 0x1400:05 RPDO deadline monitoring give the deadlines."""
+    device = _device()
+    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0.0)
+    assert _same_deadline(device) == 0.007
+    device.on_frame(frame(0x200 + NODE, struct.pack("<H", 6)), 0.001)
+    device.process(0.007)
+    assert _same_deadline(device) is not None
+    for k in range(2, 40):
+        device.process(k * 0.001)
+        _same_deadline(device)
+    assert any(isinstance(ev, RpdoTimeout) for ev in device.drain_app_events())
+
+
+def test_heartbeat_producer_deadline_follows_0x1017() -> None:
+    """0x1017 producer heartbeat time: written, the producer restarts and is next due one period on."""
+    device = _device()
+    device.od.find(0x1017).set(50)
+    assert _same_deadline(device) == 0.0  # restart pending: process at once
+    device.process(0.01)
+    assert _same_deadline(device) == 0.06
+    assert [m.arbitration_id for m in device.process(0.06)] == [0x700 + NODE]
+
+
+def test_heartbeat_consumer_deadline_and_timeout() -> None:
+    """0x1016 consumer: after the first heartbeat, a timeout is due one consumer time later."""
+    device = _device()
+    device.od.find(0x1016, 1).set(consumer_entry(9, 30))
+    _same_deadline(device)
+    device.on_frame(frame(0x709, b"\x05"), 0.1)
+    assert _same_deadline(device) == 0.13
+    device.process(0.13)
+    assert any(isinstance(ev, HeartbeatTimeout) for ev in device.drain_app_events())
+    _same_deadline(device)
+
+
+def test_emcy_inhibit_time_queues_and_releases() -> None:
+    """0x1015 inhibit time (100 us units): the second EMCY waits in the queue until it has passed."""
+    device = _device()
+    device.od.find(0x1015).set(100)  # 10 ms
+    first = device.raise_error(0x5000)
+    assert [m.arbitration_id for m in first] == [0x80 + NODE]
+    assert device.raise_error(0x6000) == []
+    assert _same_deadline(device) is not None
+    assert device.process(0.005) == []
+    sent = device.process(_same_deadline(device) or 0.0)
+    assert [m.arbitration_id for m in sent] == [0x80 + NODE]
+    assert _same_deadline(device) is None
+
+
+def test_sdo_transfer_in_progress_times_out() -> None:
+    """CiA 301 7.2.4.3: a segmented upload left hanging is aborted after the SDO timeout."""
+    device = _device()
+    # initiate upload of 0x1008 (device name, longer than 4 bytes: segmented)
+    reply = device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0.0)
+    assert [m.data[0] & 0xE0 for m in reply] == [0x40]
+    assert _same_deadline(device) == 1.0
+    aborted = device.process(1.0)
+    assert [m.data[0] for m in aborted] == [0x80]
+    assert _same_deadline(device) is None
+
+
+def test_sync_loss_watching() -> None:
+    """0x1006 and the drive's SYNC-loss watch: the deadline is k periods after the last SYNC."""
+    device = _device(sync_loss_periods=3)
+    device.od.find(0x1006).set(1000)
+    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0.0)
+    device.on_frame(frame(0x080), 0.010)
+    assert _same_deadline(device) is not None
+    for k in range(11, 20):
+        device.process(k * 0.001)
+        _same_deadline(device)
+    assert any(isinstance(ev, SyncLost) for ev in device.drain_app_events())
+
+
+def test_nmt_reset_pending_boots_in_process() -> None:
+    """CiA 301 7.3.2.2.1: after a reset command the node boots again (boot-up 0x700 + ID)."""
+    device = _device()
+    device.on_frame(NmtMaster().command(NmtCommand.RESET_COMMUNICATION, NODE), 0.2)
+    _same_deadline(device)
+    # The device handles the reset at once (restores the OD, boots): no boot pending after it.
+    assert device.nmt.next_deadline_s() is None
+    assert _same_deadline(device) is None

@@ -1,0 +1,282 @@
+"""The master on the EtherCAT-like bus, by configuration: ``[bus] kind = "ethercat"``.
+
+The same :class:`MachineController` and the same CiA 402 drives as on CAN; between them the
+CANopen-over-EtherCAT link (ETG.1000.6 5.6, CoE): CiA 301 SDO through each drive's mailbox,
+NMT as AL states (ETG.1000.6 6.4.1), PDOs as the process image, DC SYNC0 on the master's SYNC
+grid (ETG.1000.4 9), liveness from the working counter (ETG.1000.4, "working counter").
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from drives.cia402.state_machine import PdsState
+from fieldbus.ethercat.al import AlState, AlStatusCode
+from fieldbus.ethercat.coe import CoeService, Mailbox, MailboxType, split_coe
+from fieldbus.ethercat.frame import Command, EthercatFrame
+from fieldbus.ethercat.master import MAILBOX_OUT_START, WorkingCounterFault
+from fieldbus.ethercat.pcap import EthercatPcapTrace
+from master.bench import Bench, make_bench
+from master.cli import app
+from master.commands import CommandError, MachineState
+from master.config import load_config, parse_config, replace_in
+from master.ethercat_link import SlaveLost, SlaveRecovered
+from master.machine import MachineFault
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
+ETHERCAT_FILE = Path(__file__).resolve().parents[2] / "master" / "machines" / "ethercat_gantry.toml"
+AXES = ("X1", "X2", "Y")
+
+
+def config_with(bus: str = "ethercat", **changes: Any):  # type: ignore[no-untyped-def]
+    """The shipped EtherCAT gantry (or, with bus="can", the same machine on CAN) with changes."""
+    data = tomllib.loads(ETHERCAT_FILE.read_text())
+    if bus == "can":
+        data["bus"] = {"kind": "can", "bitrate": 1_000_000}
+    for dotted, value in changes.items():
+        data = replace_in(data, dotted.replace("__", "."), value)
+    return parse_config(data, "test")
+
+
+def fast_homing(bus: str = "ethercat"):  # type: ignore[no-untyped-def]
+    changes: dict[str, Any] = {}
+    for axis in AXES:
+        changes[f"axes__{axis}__homing__speed_switch_m_s"] = 0.05
+        changes[f"axes__{axis}__homing__speed_zero_m_s"] = 0.004
+        changes[f"axes__{axis}__homing__acceleration_m_s2"] = 2.0
+    return config_with(bus, **changes)
+
+
+def homed_bench(bus: str = "ethercat", **kw: Any) -> Bench:
+    """Homing method 37 (CiA 402: the current position is home) on every axis: homed at once."""
+    bench = make_bench(config_with(bus, **{f"axes__{a}__homing__method": 37 for a in AXES}), **kw)
+    m = bench.master
+
+    async def run() -> None:
+        await m.boot()
+        await m.enable()
+        await m.home()
+
+    bench.run(run())
+    assert m.homed
+    return bench
+
+
+def _pcap_frames(path: Path) -> list[EthercatFrame]:
+    """The EtherCAT frames of a nanosecond pcap (LINKTYPE_ETHERNET), ethertype 0x88A4."""
+    raw = path.read_bytes()
+    assert struct.unpack_from("<I", raw)[0] == 0xA1B23C4D
+    assert struct.unpack_from("<I", raw, 20)[0] == 1
+    frames, at = [], 24
+    while at < len(raw):
+        _, _, n, _ = struct.unpack_from("<IIII", raw, at)
+        packet = raw[at + 16:at + 16 + n]
+        assert packet[12:14] == b"\x88\xa4"
+        frames.append(EthercatFrame.decode(packet))
+        at += 16 + n
+    return frames
+
+
+def _off_grid_ns(dt_ns: int, cycle_ns: int = 1_000_000) -> int:
+    """How far ``dt_ns`` is from a whole number of cycles."""
+    return abs((dt_ns + cycle_ns // 2) % cycle_ns - cycle_ns // 2)
+
+
+def test_machine_file_selects_the_ethercat_bus() -> None:
+    """master/machines/ethercat_gantry.toml: the default gantry with [bus] kind = "ethercat"."""
+    cfg = load_config(ETHERCAT_FILE)
+    assert cfg.bus.kind == "ethercat" and cfg.bus.bitrate == 100_000_000
+    assert [a.name for a in cfg.axes] == list(AXES) and cfg.gantry is not None
+    bench = make_bench(cfg)
+    assert bench.line is not None and list(bench.line.slaves) == list(AXES)
+    assert bench.master.net.transport is bench.line.link
+
+
+def test_boot_reaches_op_with_the_sdo_configuration_over_coe(tmp_path: Path) -> None:
+    """NMT reset -> INIT..PRE-OP and a boot-up per slave; every SDO of the configuration is a CoE
+    SDO request in a drive's mailbox (SM0 at 0x1000, FPWR); NMT start -> SAFE-OP -> OP with DC
+    SYNC0 on the master's 1 ms grid. The drives do not consume a master heartbeat (0x1016:01
+    stays 0): their SM2 watchdog supervises the master."""
+    pcap = tmp_path / "boot.pcap"
+    trace = EthercatPcapTrace(pcap)
+    bench = make_bench(config_with(), traces=[trace])
+    m = bench.master
+    assert bench.line is not None
+
+    async def run() -> None:
+        await m.boot()
+        await m.enable()
+
+    bench.run(run())
+    trace.close()
+    assert all(s.state is AlState.OP for s in bench.line.slaves.values())
+    assert all(d.state is PdsState.OPERATION_ENABLED for d in bench.drives.values())
+    reference = [e.true_ns for e in bench.line.slaves["X1"].sync0_events]
+    for name, drive in bench.drives.items():
+        assert drive.od.get(0x6060) == 8  # csp, written over CoE
+        assert drive.od.get(0x1017) == 50
+        assert drive.od.get(0x1016, 1) == 0
+        assert drive.od.get(0x1600, 0) == 3 and drive.od.get(0x1A00, 0) == 3
+        sync0 = bench.line.slaves[name].sync0_events
+        assert len(sync0) > 5
+        # SYNC0 on one 1 ms grid in every slave (to the DC's few ns: their crystals drift apart
+        # between two drift-compensation datagrams), 20 us before each of the master's SYNCs
+        assert all(_off_grid_ns(e.true_ns - reference[0]) <= 50 for e in sync0)
+    master_sync = bench.line.link.last_sync_ns
+    assert master_sync is not None and _off_grid_ns(master_sync - 20_000 - reference[0]) <= 50
+    # from the wire: CoE SDO download requests of 0x6060 to each drive's station
+    downloads = set()
+    for f in _pcap_frames(pcap):
+        for dg in f.datagrams:
+            if dg.cmd is Command.FPWR and dg.ado == MAILBOX_OUT_START and dg.wkc == 1:
+                mbx = Mailbox.decode(dg.data)
+                service, _, sdo = split_coe(mbx.data)
+                if mbx.type == MailboxType.COE and service == CoeService.SDO_REQUEST and sdo[1:4] == b"\x60\x60\x00":
+                    downloads.add(dg.adp)
+    assert downloads == {0x1001, 0x1002, 0x1003}
+
+
+def test_homing_and_gantry_squaring_over_ethercat() -> None:
+    """CiA 402 homing (methods 3 and 1 with the index pulse) through the process image, then the
+    gantry squared: X2's 0.4 mm reference skew corrected to a few counts."""
+    bench = make_bench(fast_homing(), start_positions_m={"X1": 0.03, "X2": 0.031, "Y": 0.02})
+    m = bench.master
+    texts: list[str] = []
+    m.on_event.append(lambda ev: texts.append(str(ev["text"])))
+
+    async def run() -> None:
+        await m.boot()
+        await m.enable()
+        await m.home()
+
+    bench.run(run())
+    assert m.homed and m.state is MachineState.OPERATIONAL
+    assert any(t.startswith("gantry squared") for t in texts)
+    assert abs(bench.truth_m("X1") - bench.truth_m("X2")) <= 3e-6
+    assert all(d.homed for d in bench.drives.values())
+
+
+def test_following_error_of_a_move_is_that_of_can() -> None:
+    """The same move on both buses: inputs sampled at SYNC k reach the master before its step, the
+    set-points of that step take effect at SYNC k+1 on either, so the following error (target of
+    the last cycle against the position now) is of the same size; no late TPDO, no overrun."""
+    figures = {}
+    for bus in ("can", "ethercat"):
+        bench = homed_bench(bus)
+        m = bench.master
+        m.reset_figures()
+        bench.run(m.move({"X1": 0.25, "Y": 0.2}))
+        figures[bus] = m.figures()
+        assert m.stats.overruns == 0
+        if bus == "ethercat":
+            assert m.stats.late_tpdos == 0
+            assert bench.line is not None and bench.line.link.events == []
+    can_rms, ecat_rms = (figures[b]["following_error_rms_m"] for b in ("can", "ethercat"))
+    for axis in AXES:
+        assert can_rms[axis] > 1e-6  # a real move, with a real following error
+        assert 0.67 * can_rms[axis] < ecat_rms[axis] < 1.5 * can_rms[axis], (axis, can_rms, ecat_rms)
+
+
+def _move_and_fault(bench: Bench, inject) -> None:  # type: ignore[no-untyped-def]
+    m = bench.master
+
+    async def run() -> None:
+        t = asyncio.ensure_future(m.move({"X1": 0.3, "Y": 0.2}))
+        await bench.clock.sleep(0.15)
+        inject()
+        with pytest.raises(MachineFault):
+            await t
+        await bench.clock.sleep(1.0)
+
+    bench.run(run())
+
+
+def _all_stopped(bench: Bench) -> bool:
+    return all(abs(d.sim.truth().motor_velocity_m_s) < 1e-4 for d in bench.drives.values())
+
+
+def _refuses_motion(bench: Bench) -> None:
+    async def refused() -> None:
+        with pytest.raises(CommandError, match="reset first"):
+            await bench.master.move({"X1": 0.1})
+
+    bench.run(refused())
+
+
+def test_a_powered_off_slave_is_a_working_counter_fault_that_stops_the_machine() -> None:
+    """Y (last on the line) loses power: the LRD comes back with a working counter one short, and
+    the BRD of the SM1 status is answered by two slaves; Y's synthesized heartbeat stops, and the master's heartbeat consumer
+    (CiA 301 7.2.8.3.2.2) stops every axis and latches FAULT."""
+    bench = homed_bench()
+    assert bench.line is not None
+    link = bench.line.link
+    _move_and_fault(bench, bench.line.slaves["Y"].power_off)
+    m = bench.master
+    assert m.fault_reason == "heartbeat of Y lost"
+    faults = [e for e in link.events if isinstance(e, WorkingCounterFault)]
+    assert faults and faults[0].command is Command.LRD and faults[0].expected - faults[0].got == 1
+    assert [e.node_id for e in link.events if isinstance(e, SlaveLost)] == [3]
+    assert m.state is MachineState.FAULT and _all_stopped(bench)
+    assert all(bench.drives[a].state is not PdsState.OPERATION_ENABLED for a in ("X1", "X2"))
+    _refuses_motion(bench)
+
+
+def test_a_slave_dropping_out_of_op_stops_the_machine_until_reset() -> None:
+    """X2 falls back to SAFE-OP with an AL error (0x001B, SM watchdog): its outputs no longer count
+    in the LWR's working counter (fault), its drive leaves NMT operational while enabled and stops
+    itself (EMCY 0x8130 as a CoE emergency, to the master as 0x82). FAULT, all axes stopped,
+    motion refused; once the link has brought X2 back to OP (error acknowledged), a reset
+    (CiA 402 transition 15) enables the machine again (X2 stopped on its own ramp: the gantry
+    then needs squaring before it moves again, as on CAN)."""
+    bench = homed_bench()
+    assert bench.line is not None
+    link = bench.line.link
+    x2 = bench.line.slaves["X2"]
+    _move_and_fault(bench, lambda: x2.local_error(AlStatusCode.SYNC_MANAGER_WATCHDOG))
+    m = bench.master
+    assert m.state is MachineState.FAULT
+    assert m.fault_reason in ("EMCY 0x8130 from X2", "heartbeat of X2 lost")
+    faults = [e for e in link.events if isinstance(e, WorkingCounterFault)]
+    assert faults and faults[0].command is Command.LWR and faults[0].expected - faults[0].got == 1
+    assert [e.node_id for e in link.events if isinstance(e, SlaveLost)] == [2]
+    assert [e.node_id for e in link.events if isinstance(e, SlaveRecovered)] == [2]
+    assert x2.state is AlState.OP
+    assert _all_stopped(bench)
+    _refuses_motion(bench)
+
+    bench.run(m.reset())
+    assert m.state is MachineState.OPERATIONAL
+    assert all(d.state is PdsState.OPERATION_ENABLED for d in bench.drives.values())
+
+
+def test_demo_runs_the_gantry_on_ethercat_and_writes_the_ethernet_pcap(tmp_path: Path) -> None:
+    """``servonet demo --config master/machines/ethercat_gantry.toml``: boot, home with squaring,
+    the moves; the figures as on CAN; the trace is the pcap of the line (a candump is refused)."""
+    out, pcap = tmp_path / "figures.json", tmp_path / "line.pcap"
+    runner = CliRunner()
+    refused = runner.invoke(app, ["demo", "--quiet", "--config", str(ETHERCAT_FILE), "--trace",
+                                  str(tmp_path / "x.log")])
+    assert refused.exit_code != 0 and "pcap" in refused.output
+    result = runner.invoke(app, ["demo", "--quiet", "--config", str(ETHERCAT_FILE), "--json", str(out),
+                                 "--trace", str(pcap)])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())
+    assert figures["homed"] is True and figures["overruns"] == 0 and figures["cycles"] > 1000
+    assert set(figures["following_error_peak_m"]) == set(AXES)
+    assert max(figures["following_error_peak_m"].values()) < 100e-6
+    assert figures["inter_axis_offset_peak_m"] < 10e-6
+    assert 0.0 < figures["bus_load"] < 0.05
+    frames = _pcap_frames(pcap)
+    assert len(frames) > 2 * figures["cycles"]  # LRD and LWR every cycle, both ways
+    assert any(dg.cmd is Command.LWR for f in frames for dg in f.datagrams)
