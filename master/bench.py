@@ -14,6 +14,7 @@ object on both buses. A trace there is the Ethernet pcap of the line
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -34,7 +35,7 @@ from fieldbus.trace import Trace
 from master.config import MachineConfig, default_config
 from master.emulation import build_drives
 from master.ethercat_link import EthercatLink
-from master.machine import MASTER_NODE_ID, MachineController
+from master.machine import MASTER_NODE_ID, MachineController, MachineFault
 
 T = TypeVar("T")
 
@@ -78,6 +79,26 @@ class Bench:
                     await self.line.link.settle()
 
         return self.clock.run(session())
+
+    def move_with_fault(self, targets_m: dict[str, float], inject: Callable[[], object], *,
+                        after_s: float = 0.15, settle_s: float = 1.0) -> MachineFault:
+        """A move, ``inject()`` called ``after_s`` into it, and the :class:`MachineFault` the move
+        ended with (the machine's fault reaction to what was injected), after ``settle_s`` more.
+        A move that ends without a fault is an AssertionError."""
+        m = self.master
+
+        async def scenario() -> MachineFault:
+            move = asyncio.ensure_future(m.move(targets_m))
+            await self.clock.sleep(after_s)
+            inject()
+            try:
+                await move
+            except MachineFault as fault:
+                await self.clock.sleep(settle_s)
+                return fault
+            raise AssertionError(f"the move to {targets_m} ended without a machine fault")
+
+        return self.run(scenario())
 
     def truth_m(self, axis: str) -> float:
         """The physical (motor-side) position of an axis, which the master cannot see."""

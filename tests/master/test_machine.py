@@ -7,7 +7,6 @@ FAULT that needs a reset. Figures of merit are asserted only as orderings.
 
 from __future__ import annotations
 
-import asyncio
 import random
 import struct
 from typing import Any
@@ -198,25 +197,11 @@ def _assert_stopped_in_fault(bench: Bench) -> None:
     bench.run(refused())
 
 
-def _move_and_fault(bench: Bench, targets: dict[str, float], inject) -> None:  # type: ignore[no-untyped-def]
-    m = bench.master
-
-    async def run() -> None:
-        t = asyncio.ensure_future(m.move(targets))
-        await bench.clock.sleep(0.15)
-        inject()
-        with pytest.raises(MachineFault):
-            await t
-        await bench.clock.sleep(1.0)
-
-    bench.run(run())
-
-
 def test_a_drive_emcy_stops_every_axis_and_latches_fault() -> None:
     """A drive fault (EMCY 0x5000, device hardware) reaches the master; all axes quick-stop."""
     bench = _homed_bench()
     drive = bench.drives["Y"]
-    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2},
+    bench.move_with_fault({"X1": 0.3, "Y": 0.2},
                     lambda: bench.hosts["Y"].emit(drive.fault(EmcyCode.DEVICE_HARDWARE) or []))
     assert "EMCY 0x5000 from Y" in bench.master.fault_reason
     _assert_stopped_in_fault(bench)
@@ -225,7 +210,7 @@ def test_a_drive_emcy_stops_every_axis_and_latches_fault() -> None:
 def test_heartbeat_loss_of_a_drive_stops_every_axis() -> None:
     """CiA 301 7.2.8.3.2.2: a consumer timeout of X2's heartbeat is a machine fault."""
     bench = _homed_bench()
-    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2}, lambda: bench.net.port("X2").kill("unplugged"))
+    bench.move_with_fault({"X1": 0.3, "Y": 0.2}, lambda: bench.net.port("X2").kill("unplugged"))
     assert "heartbeat of X2 lost" in bench.master.fault_reason
     bench.net.port("X2").revive()
     m = bench.master
@@ -271,7 +256,7 @@ def test_following_error_beyond_the_window_is_a_fault() -> None:
 def test_estop_stops_every_axis_within_the_quick_stop_ramp() -> None:
     bench = _homed_bench()
     m = bench.master
-    _move_and_fault(bench, {"X1": 0.3, "Y": 0.2}, m.estop)
+    bench.move_with_fault({"X1": 0.3, "Y": 0.2}, m.estop)
     assert m.fault_reason == "E-stop"
     _assert_stopped_in_fault(bench)
 

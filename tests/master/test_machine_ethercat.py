@@ -8,7 +8,6 @@ grid (ETG.1000.4 9), liveness from the working counter (ETG.1000.4, "working cou
 
 from __future__ import annotations
 
-import asyncio
 import json
 import struct
 from pathlib import Path
@@ -28,7 +27,8 @@ from master.cli import app
 from master.commands import CommandError, MachineState
 from master.config import load_config, parse_config, replace_in
 from master.ethercat_link import SlaveLost, SlaveRecovered
-from master.machine import MachineFault
+
+MOVE = {"X1": 0.3, "Y": 0.2}
 
 try:
     import tomllib
@@ -188,20 +188,6 @@ def test_following_error_of_a_move_is_that_of_can() -> None:
         assert 0.67 * can_rms[axis] < ecat_rms[axis] < 1.5 * can_rms[axis], (axis, can_rms, ecat_rms)
 
 
-def _move_and_fault(bench: Bench, inject) -> None:  # type: ignore[no-untyped-def]
-    m = bench.master
-
-    async def run() -> None:
-        t = asyncio.ensure_future(m.move({"X1": 0.3, "Y": 0.2}))
-        await bench.clock.sleep(0.15)
-        inject()
-        with pytest.raises(MachineFault):
-            await t
-        await bench.clock.sleep(1.0)
-
-    bench.run(run())
-
-
 def _all_stopped(bench: Bench) -> bool:
     return all(abs(d.sim.truth().motor_velocity_m_s) < 1e-4 for d in bench.drives.values())
 
@@ -221,7 +207,7 @@ def test_a_powered_off_slave_is_a_working_counter_fault_that_stops_the_machine()
     bench = homed_bench()
     assert bench.line is not None
     link = bench.line.link
-    _move_and_fault(bench, bench.line.slaves["Y"].power_off)
+    bench.move_with_fault(MOVE, bench.line.slaves["Y"].power_off)
     m = bench.master
     assert m.fault_reason == "heartbeat of Y lost"
     faults = [e for e in link.events if isinstance(e, WorkingCounterFault)]
@@ -243,7 +229,7 @@ def test_a_slave_dropping_out_of_op_stops_the_machine_until_reset() -> None:
     assert bench.line is not None
     link = bench.line.link
     x2 = bench.line.slaves["X2"]
-    _move_and_fault(bench, lambda: x2.local_error(AlStatusCode.SYNC_MANAGER_WATCHDOG))
+    bench.move_with_fault(MOVE, lambda: x2.local_error(AlStatusCode.SYNC_MANAGER_WATCHDOG))
     m = bench.master
     assert m.state is MachineState.FAULT
     assert m.fault_reason in ("EMCY 0x8130 from X2", "heartbeat of X2 lost")
