@@ -271,8 +271,13 @@ class DriveNode:
             out += self.device.on_frame(msg, now_s)
         else:
             out = self.device.on_frame(msg, now_s)
-        if self.device.app_events:
-            self._react(now_s)
+        device = self.device
+        app_events = device.app_events
+        if app_events:
+            if len(app_events) == 1 and type(app_events[0]) is SyncReceived:
+                device.app_events = []  # _react would drain it and pass it by (every SYNC)
+            else:
+                self._react(now_s)
         if self._outbox:
             out += self._take_outbox()
         return out
@@ -340,10 +345,12 @@ class DriveNode:
             self._cycle((now_ns - self.t_ns) // self.step_ns * self.step_ns)
 
     def _on_sync(self, counter: int | None, now_s: float) -> None:
-        self.advance_to(now_s, partial=True)
+        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
+        if now_ns - self.t_ns >= self.step_ns:  # (on_frame ran the cycle, if it was due)
+            self.advance_to(now_s, partial=True)
         # Lock the cycle grid to the SYNC (what is left below one plant step is dropped), and
         # the loops with it: the position loop runs at the start of every SYNC-locked cycle.
-        now_ns = self.t_ns = s_to_ns(now_s)
+        self.t_ns = now_ns
         self.sim.lock_loops_to_now()
         last = self._last_sync_ns
         self._sync_due_ns = -1 if last is None else 2 * now_ns - last  # SYNCs keep their interval
@@ -381,7 +388,6 @@ class DriveNode:
             self._hold_position_m = None
             return AxisCommand.disabled()
         act = self.actuals
-        raw_counts = act.position_counts if act is not None else self.sim.truth().motor_position_m * self.cpm
         mode = self.mode
         if mode == _CSP:
             target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
@@ -396,6 +402,8 @@ class DriveNode:
             return AxisCommand(LoopMode.TORQUE, 0.0, 0.0,
                                self.scaling.per_mille_to_force(self._v_target_torque.value), 0.0,
                                self._v_torque_offset.value * self._n_per_mille)
+        # (after the cyclic modes, which do not need it: they run every cycle)
+        raw_counts = act.position_counts if act is not None else self.sim.truth().motor_position_m * self.cpm
         if mode == _PP and self._pp is not None:
             demand = self._pp.step(dt, raw_counts / self.cpm)
             return AxisCommand(LoopMode.POSITION, demand.position, demand.velocity,
@@ -464,13 +472,14 @@ class DriveNode:
         if sm.state is not PdsState.OPERATION_ENABLED:
             self._fe = FollowingErrorMonitor(self._fe.window, self._fe.timeout_s)
             return
-        homing = self.mode == _HM and self._homing is not None and self._homing.running
-        if not homing:
-            moving_neg = act.velocity_demand_m_s < 0.0 or act.velocity_m_s < -1e-6
-            moving_pos = act.velocity_demand_m_s > 0.0 or act.velocity_m_s > 1e-6
-            if (act.negative_limit and moving_neg) or (act.positive_limit and moving_pos):
-                self.fault(EmcyCode.LIMIT_SWITCH_ACTIVE, ErrorRegister.MANUFACTURER)
-                return
+        if act.negative_limit or act.positive_limit:  # (the test below is false without one)
+            homing = self.mode == _HM and self._homing is not None and self._homing.running
+            if not homing:
+                moving_neg = act.velocity_demand_m_s < 0.0 or act.velocity_m_s < -1e-6
+                moving_pos = act.velocity_demand_m_s > 0.0 or act.velocity_m_s > 1e-6
+                if (act.negative_limit and moving_neg) or (act.positive_limit and moving_pos):
+                    self.fault(EmcyCode.LIMIT_SWITCH_ACTIVE, ErrorRegister.MANUFACTURER)
+                    return
         if act.i2t_ratio >= 1.0:
             self.fault(EmcyCode.CONTINUOUS_OVER_CURRENT, ErrorRegister.CURRENT)
             return

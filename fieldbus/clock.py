@@ -103,6 +103,7 @@ class SimClock(Clock):
         self._now_ns = s_to_ns(start_s)
         self._heap: list[tuple[int, int, Timer]] = []
         self._seq = itertools.count()
+        self._until_ns = self._now_ns  # where the advance in progress ends
 
     def now_ns(self) -> int:
         return self._now_ns
@@ -132,6 +133,8 @@ class SimClock(Clock):
         """Fire, in order, every timer due up to and including ``until_ns``."""
         if until_ns < self._now_ns:
             raise ValueError(f"cannot go back in time: {until_ns} ns < now {self._now_ns} ns")
+        outer_until = self._until_ns
+        self._until_ns = until_ns
         heap = self._heap
         pop = heapq.heappop
         while heap and heap[0][0] <= until_ns:
@@ -142,9 +145,26 @@ class SimClock(Clock):
             timer.cancelled = True  # one-shot (Timer._fire, inline)
             timer.callback(*timer.args)
         self._now_ns = until_ns
+        self._until_ns = max(until_ns, outer_until)
 
     def advance_to(self, until_s: float) -> None:
         self.advance_to_ns(s_to_ns(until_s))
+
+    def quiet_through_ns(self, when_ns: int) -> bool:
+        """Whether time is sure to reach ``when_ns`` with no timer and no caller acting first.
+
+        True from inside a timer callback when the advance in progress goes at least to
+        ``when_ns`` and no pending timer is due at or before it: what a callback would
+        schedule for ``when_ns`` may then be done at once, as nothing can happen in
+        between. (A timer due at ``when_ns`` itself counts: it was set first, so it
+        would run first.)
+        """
+        if when_ns > self._until_ns or when_ns < self._now_ns:
+            return False
+        heap = self._heap
+        while heap and heap[0][2].cancelled:
+            heapq.heappop(heap)
+        return not heap or heap[0][0] > when_ns
 
     def advance(self, delta_s: float) -> None:
         self.advance_to_ns(self._now_ns + s_to_ns(delta_s))

@@ -87,15 +87,40 @@ class LocalBus:
         self._monitors.append(monitor)
 
     def transmit(self, msg: can.Message, sender: LocalPort | None = None) -> None:
-        self._queue.append((msg, sender))
+        queue = self._queue
+        queue.append((msg, sender))
         if self._delivering:
             return
         self._delivering = True
+        clock, ports, monitors = self.clock, self.ports, self._monitors
         try:
-            queue = self._queue
             while queue:
-                frame, source = queue.popleft()
-                self._deliver(frame, source)
+                msg, sender = queue.popleft()
+                # The delivery of one frame (written out here: seven frames a cycle).
+                self.frames += 1
+                now_ns = clock.now_ns()
+                self._delivery_ns = now_ns
+                self.delivering = msg
+                if monitors:
+                    now_s = now_ns / NS_PER_S
+                    for monitor in monitors:
+                        monitor(msg, now_s)
+                can_id = msg.arbitration_id
+                for port in ports:
+                    if port is sender:
+                        continue
+                    for cb, accepts in port.receivers:
+                        try:
+                            if accepts is None or accepts(can_id):
+                                cb(msg)
+                        except Exception:
+                            # One receiver's bug must not stop the frame reaching the others (on
+                            # a real bus every controller gets it regardless); logged once per
+                            # hundred.
+                            self.receiver_errors += 1
+                            if self.receiver_errors % 100 == 1:
+                                log.exception("receiver on port %s failed (%d so far)", port.name,
+                                              self.receiver_errors)
         finally:
             self._delivering = False
             self._delivery_ns = None
@@ -104,30 +129,6 @@ class LocalBus:
     def delivering_ns(self) -> int | None:
         """The clock time of the frame being delivered now, or None outside a delivery."""
         return self._delivery_ns
-
-    def _deliver(self, msg: can.Message, sender: LocalPort | None) -> None:
-        self.frames += 1
-        now_ns = self.clock.now_ns()
-        now_s = now_ns / NS_PER_S
-        self._delivery_ns = now_ns
-        self.delivering = msg
-        for monitor in self._monitors:
-            monitor(msg, now_s)
-        can_id = msg.arbitration_id
-        for port in self.ports:
-            if port is sender:
-                continue
-            for cb, accepts in port.receivers:
-                try:
-                    if accepts is None or accepts(can_id):
-                        cb(msg)
-                except Exception:
-                    # One receiver's bug must not stop the frame reaching the others (on a real
-                    # bus every controller gets it regardless); logged once per hundred.
-                    self.receiver_errors += 1
-                    if self.receiver_errors % 100 == 1:
-                        log.exception("receiver on port %s failed (%d so far)", port.name,
-                                      self.receiver_errors)
 
 
 class FrameTimeClock(Clock):
@@ -409,7 +410,14 @@ class LockstepHost:
             self._busy = nested
         if not nested and self._out:
             self._flush()
-        self._rearm()
+        if self.running:
+            # _rearm's test, inline: most frames leave the earliest deadline where it was
+            deadline = None
+            for d in self._deadlines:
+                if d is not None and (deadline is None or d < deadline):
+                    deadline = d
+            if deadline != self._armed_for or self._timer is None:
+                self._rearm()
 
     def _tick(self) -> None:
         self._timer = None

@@ -68,7 +68,7 @@ from fieldbus.can.confinement import (
     ErrorState,
     error_flag_start_bit,
 )
-from fieldbus.clock import NS_PER_S, Clock, Timer
+from fieldbus.clock import NS_PER_S, Clock, SimClock, Timer
 from fieldbus.transport import FrameCallback
 
 # SocketCAN error-frame encoding (linux/can/error.h): error class in the CAN ID, details in data.
@@ -295,6 +295,9 @@ class SimCanNetwork:
         if bitrate <= 0:
             raise ValueError(f"bitrate must be positive, got {bitrate}")
         self.clock = clock
+        # On simulated time the next arbitration may run ahead, when nothing can come first
+        # (see _deliver).
+        self._sim_clock = clock if isinstance(clock, SimClock) else None
         self.bitrate = bitrate
         self.bit_ns: float = NS_PER_S / bitrate
         if self.bit_ns.is_integer():
@@ -438,19 +441,28 @@ class SimCanNetwork:
         self._arb_timer = None
         if self._in_frame:
             return
+        self._arbitrate_at(self.clock.now_ns(), False)
+
+    def _arbitrate_at(self, t0: int, ahead: bool) -> None:
+        """Arbitration at ``t0``; ``ahead``: called before ``t0``, in the knowledge that nothing
+        happens until then (see _deliver): a case that needs the moment itself (a bus-off
+        controller counting recessive bits) falls back to a timer at ``t0``."""
         clock = self.clock
-        t0 = clock.now_ns()
         ports = self.ports
         winner: SimCanPort | None = None
         head_key = 0
         suspended_until: int | None = None
         bus_off = False  # a bus-off controller counts recessive sequences (_start_of_frame)
+        live: list[SimCanPort] = []  # not killed, not bus-off: the receivers, and the winner
         for p in ports:
             if p.counters.state is _BUS_OFF:
                 bus_off = bus_off or not p.killed
                 continue
+            if p.killed:
+                continue
+            live.append(p)
             q = p._queue
-            if not q or p.killed or p.frozen:
+            if not q or p.frozen:
                 continue
             if p._earliest_sof_ns > t0:
                 if suspended_until is None or p._earliest_sof_ns < suspended_until:
@@ -459,35 +471,47 @@ class SimCanNetwork:
             key = q[0][0]
             if winner is None or key < head_key:
                 winner, head_key = p, key
+        if ahead and bus_off:
+            self._arb_timer = clock.call_at_ns(t0, self._arbitrate)
+            return
         if winner is None:
             if suspended_until is not None:
                 self._arb_timer = clock.call_at_ns(suspended_until, self._arbitrate)
             return
         head = heapq.heappop(winner._queue)[2]
         head.attempts += 1
-        if bus_off or self._recovery_timer is not None:
-            self._start_of_frame(t0)
+        fault: TxFault | None = None
+        # Bus-off controllers, recovery, or a fault hook: the slow path. Otherwise no controller
+        # is bus-off now, and none can be by the end of this frame (only an error frame makes
+        # one so): _deliver need not look for one.
+        unusual = bus_off or self._recovery_timer is not None or self.faults is not None
+        if unusual:
+            if bus_off or self._recovery_timer is not None:
+                self._start_of_frame(t0)
+            else:
+                self._in_frame = True  # all _start_of_frame has to do
+            if self.faults is not None:
+                fault = self.faults.on_transmit(head.msg, winner.name, t0 / NS_PER_S)
+            # A bus-off controller may have recovered, a fault hook may have killed a node:
+            # the receivers are looked for again.
+            live = [p for p in ports if not p.killed and p.counters.state is not _BUS_OFF]
         else:
             self._in_frame = True  # all _start_of_frame has to do
-        fault: TxFault | None = None
-        if self.faults is not None:
-            fault = self.faults.on_transmit(head.msg, winner.name, t0 / NS_PER_S)
         # Receivers: every other port that is not killed and not bus-off; one of them
         # that is not listen-only is enough to acknowledge.
-        receivers: list[SimCanPort] = []
+        receivers = [p for p in live if p is not winner]
         acknowledged = False
-        for p in ports:
-            if p is winner or p.killed or p.counters.state is _BUS_OFF:
-                continue
-            receivers.append(p)
+        for p in receivers:
             if not p.listen_only:
                 acknowledged = True
+                break
         if (fault is None or fault.error is None) and self.require_ack and not acknowledged:
             fault = TxFault(ErrorKind.ACK, text="no acknowledgement: no other node on the bus")
         bits_without_intermission = head.stuffed + TAIL_BITS
         if fault is None or fault.error is None:
             clock.call_at_ns(
-                t0 + round(bits_without_intermission * self.bit_ns), self._deliver, winner, head, receivers, t0, fault
+                t0 + round(bits_without_intermission * self.bit_ns), self._deliver, winner, head, receivers, t0, fault,
+                unusual,
             )
             return
         kind = fault.error
@@ -618,7 +642,8 @@ class SimCanNetwork:
                     cb(rx)
 
     def _deliver(
-        self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault | None
+        self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], t0: int, fault: TxFault | None,
+        bus_off_possible: bool = True,
     ) -> None:
         now_ns = self.clock.now_ns()
         stuffed = pend.stuffed
@@ -640,17 +665,28 @@ class SimCanNetwork:
         self._recessive_since_ns = t0 + round((stuffed + 2) * self.bit_ns)
         self.busy_ns += idle_ns - t0
         self._history.append((t0, idle_ns))
-        for p in self.ports:
-            if p.counters.state is _BUS_OFF and not p.killed:
-                self._arm_recovery()
-                break
+        if bus_off_possible:
+            for p in self.ports:
+                if p.counters.state is _BUS_OFF and not p.killed:
+                    self._arm_recovery()
+                    break
         self._hand_to_receivers(sender, pend, receivers, fault, now_ns)
         for cb in sender._tx_listeners:
             cb(pend.msg)
         if self._arb_timer is None:
             for p in self.ports:
                 if p._queue:
-                    self._request_arbitration()
+                    # The next arbitration is at the end of the intermission. When nothing can
+                    # happen before it (no timer due, no caller between two advances, no fault
+                    # injector to ask), it is run now for that instant: a frame queued in the
+                    # meantime could only come from a timer, and there is none. Saves a timer
+                    # for each frame sent back to back.
+                    sim = self._sim_clock
+                    if (sim is not None and self.faults is None and self._recovery_timer is None
+                            and not self._in_frame and sim.quiet_through_ns(idle_ns)):
+                        self._arbitrate_at(idle_ns, True)
+                    else:
+                        self._request_arbitration()
                     break
 
     def _receive_only(self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort]) -> None:

@@ -45,7 +45,6 @@ from fieldbus.cia301.nmt import (
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import PdoService, RpdoLengthError, RpdoTimeout, add_pdo_objects
 from fieldbus.cia301.sdo_server import SDO_SERVER_PARAMETER, SdoServer, add_sdo_server_objects
-from fieldbus.cia301.sdo_server import _State as _SdoState
 from fieldbus.cia301.service import Event
 from fieldbus.cia301.sync import (
     COB_ID_SYNC_MESSAGE,
@@ -66,7 +65,6 @@ IDENTITY = 0x1018
 SERVONET_VENDOR_ID = 0x00000000  # unassigned: we are an emulator, not a CiA member product
 
 _MAX_BASE_ID = 0x7FF
-_SDO_IDLE = _SdoState.IDLE
 _HEARTBEAT_FIRST = FunctionCode.NMT_ERROR_CONTROL + 1  # 0x701..0x77F: heartbeats of nodes 1..127
 _HEARTBEAT_LAST = FunctionCode.NMT_ERROR_CONTROL + 0x7F
 _EMCY_FIRST = FunctionCode.EMCY + 1  # 0x081..0x0FF: EMCY of nodes 1..127
@@ -203,8 +201,8 @@ class CanopenDevice:
         out: list[can.Message] = []
         if cob == COB_ID_NMT:
             out += nmt.on_frame(msg, now_s)
-        elif cob in pdo._rpdo_ids or (msg.is_remote_frame and cob in pdo._tpdo_ids):
-            # (rpdo_cob_ids()/tpdo_cob_ids(), inline: every frame accepted passes here)
+        elif cob in pdo.rpdo_ids or (msg.is_remote_frame and cob in pdo.tpdo_ids):
+            # (rpdo_cob_ids()/tpdo_cob_ids(), as attributes: every frame accepted passes here)
             if nmt.allows(CommObject.PDO):
                 out += pdo.on_frame(msg, now_s)
         elif cob == (self.sdo.cob_id_rx if self._acceptance is None else self._sdo_rx_cob):  # _sdo_rx()
@@ -218,7 +216,8 @@ class CanopenDevice:
             if (self._consume_emcy and _EMCY_FIRST <= cob <= _EMCY_LAST
                     and cob != self.node_id + 0x80):
                 out += self.emcy_consumer.on_frame(msg, now_s)
-        if self._events_pending():
+        if (nmt.events or self.sync.events or pdo.events or self.heartbeat_consumer.events
+                or self.emcy_consumer.events or self.sdo.events):  # _events_pending(), inline
             out += self._handle_events(now_s)
         return out
 
@@ -227,30 +226,30 @@ class CanopenDevice:
         if not self._booted:
             return []
         # A drive calls this every cycle, and most cycles every service is idle. A service
-        # whose process would return at its first test (the test next_deadline_s uses too)
-        # is not called; the heartbeat producer always is (it polls 0x1017, which an OD reset
-        # restores without hooks).
+        # that says it has no timed work (Service.has_deadline, a plain attribute) is not
+        # called; the heartbeat producer always is (it also polls 0x1017, so a value written
+        # past its hooks is still seen).
         nmt = self.nmt
-        out = nmt.process(now_s) if nmt._boot_due_s is not None else []
+        out = nmt.process(now_s) if nmt.has_deadline else []
         if self._events_pending():
             out += self._handle_events(now_s)
-        if self.sdo._state is not _SDO_IDLE:
+        if self.sdo.has_deadline:
             out += self.sdo.process(now_s)
         out += self.heartbeat.process(now_s)
         consumer = self.heartbeat_consumer
-        if consumer._dirty or consumer._monitors:
+        if consumer.has_deadline:
             out += consumer.process(now_s)
-        if self.sync.loss_periods is not None:
+        if self.sync.has_deadline:
             out += self.sync.process(now_s)
         if nmt.allows(CommObject.PDO):
             pdo = self.pdo
-            if pdo._event_tpdos or pdo._monitored_rpdos:
+            if pdo.has_deadline:
                 out += pdo.process(now_s)
             else:
                 pdo.now_s = now_s  # all that PdoService.process does with no timed PDO
         if self._events_pending():
             out += self._handle_events(now_s)
-        if self.emcy._queue:
+        if self.emcy.has_deadline:
             out += self.emcy.process(now_s)
         return out
 
@@ -314,37 +313,40 @@ class CanopenDevice:
         if not self._booted:
             return None
         # Asked after every frame and every process call, and in a running network nearly
-        # every service is idle. A service is asked only if it may have a deadline: the test
-        # is the one its own next_deadline_s answers None by (see process); a call saved per
-        # idle service is, over a run, a fifth of a drive's protocol time.
+        # every service is idle: a service is asked only if it says it may have a deadline
+        # (Service.has_deadline, a plain attribute, so an idle one costs no call). A call saved
+        # per idle service is, over a run, a fifth of a drive's protocol time.
         # tests/fieldbus/test_device_deadline.py holds this to the plain minimum over services.
         nmt = self.nmt
-        best = nmt._boot_due_s  # nmt.next_deadline_s()
-        sdo = self.sdo
-        if sdo._state is not _SDO_IDLE:
-            d = sdo.next_deadline_s()
+        best = nmt.next_deadline_s() if nmt.has_deadline else None
+        # the others written out (a loop over them costs more than the tests it makes)
+        service = self.sdo
+        if service.has_deadline:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        heartbeat = self.heartbeat
-        if heartbeat._restart or heartbeat._next_ns is not None:
-            d = heartbeat.next_deadline_s()
+        service = self.heartbeat
+        if service.has_deadline:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        consumer = self.heartbeat_consumer
-        if consumer._dirty or consumer._monitors:
-            d = consumer.next_deadline_s()
+        service = self.heartbeat_consumer
+        if service.has_deadline:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        if self.sync.loss_periods is not None:
-            d = self.sync.next_deadline_s()
+        service = self.sync
+        if service.has_deadline:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
-        if self.emcy._queue:
-            d = self.emcy.next_deadline_s()
+        service = self.emcy
+        if service.has_deadline:
+            d = service.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
         pdo = self.pdo
-        if (pdo._event_tpdos or pdo._monitored_rpdos) and nmt.allows(CommObject.PDO):
+        if pdo.has_deadline and nmt.allows(CommObject.PDO):
             d = pdo.next_deadline_s()
             if d is not None and (best is None or d < best):
                 best = d
@@ -381,8 +383,12 @@ class CanopenDevice:
                     # CiA 301: PDO timers (event timer, RPDO deadline) start on entering operational.
                     self.pdo.reset(now_s)
                 self.app_events.append(ev)
-        for ev in self.sync.drain_events() if self.sync.events else ():
-            if isinstance(ev, SyncReceived):
+        sync = self.sync
+        sync_events = sync.events
+        if sync_events:
+            sync.events = []  # drain_events(), inline: every SYNC passes here
+        for ev in sync_events:
+            if type(ev) is SyncReceived or isinstance(ev, SyncReceived):
                 for hook in self._sync_hooks:
                     hook(ev.counter, now_s)
                 if self.nmt.allows(CommObject.PDO):

@@ -164,6 +164,7 @@ class EmcyProducer(Service):
         self._history = od[PRE_DEFINED_ERROR_FIELD]
         self._queue: deque[can.Message] = deque()
         self._last_sent_ns: int | None = None
+        self.has_deadline = False  # (Service.has_deadline) an EMCY waits in the queue
 
     # --- the error state ----------------------------------------------------
     @property
@@ -204,6 +205,7 @@ class EmcyProducer(Service):
             msg = can.Message(arbitration_id=cob & 0x7FF, data=data, is_extended_id=False)
         if len(self._queue) < EMCY_QUEUE_LENGTH:
             self._queue.append(msg)
+            self.has_deadline = True
         return self.process(now_s)
 
     def raise_error(self, code: int, register_bits: int = 0, manufacturer: bytes = b"", *,
@@ -240,7 +242,9 @@ class EmcyProducer(Service):
         if self._last_sent_ns is not None and now_ns < self._last_sent_ns + self._inhibit_ns():
             return []
         self._last_sent_ns = now_ns
-        return [self._queue.popleft()]
+        msg = self._queue.popleft()
+        self.has_deadline = bool(self._queue)
+        return [msg]
 
     def next_deadline_s(self) -> float | None:
         if not self._queue:

@@ -117,6 +117,7 @@ class HeartbeatProducer(Service):
         self._period_ms = 0  # the value the schedule was built from
         self._next_ns: int | None = None
         self._last_now_s: float | None = None
+        self.has_deadline = True  # (Service.has_deadline) a restart pending, or a heartbeat due
 
     @property
     def period_s(self) -> float:
@@ -124,6 +125,7 @@ class HeartbeatProducer(Service):
 
     def _on_period_written(self, var: Variable) -> None:
         self._restart = True
+        self.has_deadline = True
 
     def start(self, now_s: float) -> None:
         """Start the period at ``now_s`` (after boot-up, or after the OD was reset)."""
@@ -131,6 +133,7 @@ class HeartbeatProducer(Service):
         self._period_ms = int(self._var.get())
         self._restart = False
         self._next_ns = s_to_ns(now_s) + self._period_ms * _NS_PER_MS if self._period_ms else None
+        self.has_deadline = self._next_ns is not None
 
     def process(self, now_s: float) -> list[can.Message]:
         self._last_now_s = now_s
@@ -214,12 +217,15 @@ class HeartbeatConsumer(Service):
         # 0x1016 is followed by change hooks (SDO writes and OD resets both run them), so the
         # hot path (every frame, every deadline query) does not re-read the array.
         self._dirty = True
+        # (Service.has_deadline) 0x1016 to be read again, or a node watched
+        self.has_deadline = True
         for var in self._entry:
             var.change_hooks.append(self._mark_dirty)
         self._sync_config()
 
     def _mark_dirty(self, var: Variable) -> None:
         self._dirty = True
+        self.has_deadline = True
 
     def _sync_config(self) -> None:
         """Follow 0x1016, keeping running monitors of nodes that stay configured."""
@@ -228,6 +234,7 @@ class HeartbeatConsumer(Service):
         self._dirty = False
         raw = tuple(int(v.get()) for v in self._entry if v.subindex)
         if raw == self._config:
+            self.has_deadline = bool(self._monitors)
             return
         self._config = raw
         wanted: dict[int, int] = {}
@@ -246,6 +253,7 @@ class HeartbeatConsumer(Service):
                 mon.time_ms = time_ms
             monitors[node_id] = mon
         self._monitors = monitors
+        self.has_deadline = bool(monitors)
 
     def monitored(self) -> list[int]:
         """Node IDs configured for monitoring."""

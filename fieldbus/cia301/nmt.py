@@ -156,6 +156,7 @@ class NmtSlave(Service):
         self.node_id = check_node_id(node_id)
         self.state = NmtState.INITIALISING
         self._boot_due_s: float | None = None
+        self.has_deadline = False  # (Service.has_deadline) a boot is due: _boot_due_s is set
 
     def allows(self, service: CommObject) -> bool:
         # service_allowed's fast path, inline: the device asks this for every frame and deadline.
@@ -172,6 +173,7 @@ class NmtSlave(Service):
     def boot(self, now_s: float) -> list[can.Message]:
         """Initialisation done: enter pre-operational and send the boot-up message."""
         self._boot_due_s = None
+        self.has_deadline = False
         if self.state is not NmtState.INITIALISING:
             return []
         self._set_state(NmtState.PRE_OPERATIONAL)
@@ -198,6 +200,7 @@ class NmtSlave(Service):
             kind = ResetKind.NODE if command is NmtCommand.RESET_NODE else ResetKind.COMMUNICATION
             self.events.append(NmtResetRequested(kind))
             self._boot_due_s = now_s
+            self.has_deadline = True
         return []
 
     def process(self, now_s: float) -> list[can.Message]:

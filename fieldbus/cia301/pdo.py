@@ -503,11 +503,16 @@ class Rpdo(_Pdo):
             self.apply(data, now_s)
 
     def apply(self, data: bytes | bytearray, now_s: float) -> None:
-        values = self.map.unpack(data)
-        for var, value in zip(self.map.variables, values, strict=True):
+        pdo_map = self.map
+        values = pdo_map.unpack(data)
+        # A value the map's struct unpacked is in its data type's range by construction: of
+        # Variable.check_value only the object's own limits are left to check.
+        in_type_range = pdo_map.byte_aligned
+        for var, value in zip(pdo_map.variables, values, strict=True):
             try:
                 # Variable.set, inline (three or four values per RPDO, every cycle)
-                var.check_value(value)
+                if not in_type_range or var.high_limit is not None or var.low_limit is not None:
+                    var.check_value(value)
                 for hook in var.write_hooks:
                     hook(var, value)
                 var.value = value
@@ -639,8 +644,10 @@ class PdoService(Service):
         self._sync_tpdos: list[Tpdo] = []
         self._event_tpdos: list[Tpdo] = []
         self._monitored_rpdos: list[Rpdo] = []
-        self._rpdo_ids: frozenset[int] = frozenset()
-        self._tpdo_ids: frozenset[int] = frozenset()
+        #: CAN-IDs of the valid RPDOs / TPDOs (what rpdo_cob_ids()/tpdo_cob_ids() return): a new
+        #: set whenever the PDOs change, never changed in place, so a dispatcher may read it as is.
+        self.rpdo_ids: frozenset[int] = frozenset()
+        self.tpdo_ids: frozenset[int] = frozenset()
         #: Called after the CAN-IDs in use may have changed (a device's acceptance filter follows them).
         self.dispatch_listeners: list[Callable[[], None]] = []
         self.rpdos: dict[int, Rpdo] = {}
@@ -666,12 +673,12 @@ class PdoService(Service):
             if pdo.valid:
                 rx.setdefault(pdo.can_id, pdo)
         self._rpdo_by_id = rx
-        self._rpdo_ids = frozenset(rx)
+        self.rpdo_ids = frozenset(rx)
         self._tpdo_by_id = {}
         for tpdo in self.tpdos.values():
             if tpdo.valid:
                 self._tpdo_by_id.setdefault(tpdo.can_id, tpdo)
-        self._tpdo_ids = frozenset(self._tpdo_by_id)
+        self.tpdo_ids = frozenset(self._tpdo_by_id)
         valid_rx = [p for p in self.rpdos.values() if p.valid]
         valid_tx = [p for p in self.tpdos.values() if p.valid]
         self._sync_rpdos = [p for p in valid_rx if p.synchronous]
@@ -679,16 +686,19 @@ class PdoService(Service):
         self._sync_tpdos = [p for p in valid_tx if p.transmission_type <= 240
                             or p.transmission_type == TransmissionType.RTR_SYNC]
         self._event_tpdos = [p for p in valid_tx if is_event_driven(p.transmission_type)]
+        # (Service.has_deadline) only event-driven TPDOs and monitored RPDOs are timed; with
+        # none, process() only takes the time (now_s).
+        self.has_deadline = bool(self._event_tpdos or self._monitored_rpdos)
         for listener in self.dispatch_listeners:
             listener()
 
     def rpdo_cob_ids(self) -> frozenset[int]:
         """CAN-IDs of the valid RPDOs, for the device's dispatch."""
-        return self._rpdo_ids
+        return self.rpdo_ids
 
     def tpdo_cob_ids(self) -> frozenset[int]:
         """CAN-IDs of the valid TPDOs (a remote frame there asks for an RTR-only TPDO)."""
-        return self._tpdo_ids
+        return self.tpdo_ids
 
     def on_rpdo(self, number: int, callback: RpdoCallback) -> None:
         """Call ``callback(pdo_number, now_s)`` whenever RPDO ``number``'s data took effect."""

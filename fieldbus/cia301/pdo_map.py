@@ -165,7 +165,6 @@ class PdoMap:
                 for o in self.objects
             )
             self._struct = struct.Struct("<" + codes)
-        self._getters = tuple(v.get for v in self.variables)
 
     @property
     def byte_aligned(self) -> bool:
@@ -177,7 +176,8 @@ class PdoMap:
     # --- TPDO side ------------------------------------------------------------
     def pack(self) -> bytes:
         """The payload from the variables' current values (``Variable.get``, so read hooks run)."""
-        values = [g() for g in self._getters]
+        # Variable.get, inline (a TPDO is packed every cycle)
+        values = [v.value if v.read_hook is None else v.read_hook(v) for v in self.variables]
         if self._struct is not None:
             try:
                 return self._struct.pack(*values)

@@ -216,6 +216,16 @@ class SdoServer(Service):
         self._data = b""  # upload: the snapshot being sent
 
     @property
+    def _state(self) -> _State:
+        return self._protocol_state
+
+    @_state.setter
+    def _state(self, state: _State) -> None:
+        self._protocol_state = state
+        # (Service.has_deadline) only a transfer under way has a timeout
+        self.has_deadline = state is not _State.IDLE
+
+    @property
     def busy(self) -> bool:
         return self._state is not _State.IDLE
 

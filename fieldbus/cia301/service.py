@@ -9,7 +9,11 @@ to ``events`` for the owner to drain.
 
 ``next_deadline_s`` says when ``process`` next has something to do, so a
 scheduler can sleep until then instead of polling; ``accepts`` is the
-acceptance filter a host applies before ``on_frame``.
+acceptance filter a host applies before ``on_frame``. ``has_deadline`` is the
+cheap question before it: a service that keeps it up to date sets it False only
+while ``next_deadline_s`` is None and ``process`` has nothing to do, so an owner
+asking after every frame (:class:`fieldbus.cia301.device.CanopenDevice`) can pass
+an idle service by without a call.
 """
 
 from __future__ import annotations
@@ -25,6 +29,12 @@ class Event:
 
 
 class Service:
+    #: False: ``next_deadline_s()`` is None and ``process()`` has no timed work (True: ask them;
+    #: :class:`fieldbus.cia301.pdo.PdoService.process` then still takes the time, ``now_s``).
+    #: A plain attribute, kept current by the services that can tell, so that reading it costs
+    #: no call; True, the default, is always a correct answer.
+    has_deadline = True
+
     def __init__(self) -> None:
         self.events: list[Event] = []
 

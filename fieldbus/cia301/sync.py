@@ -34,6 +34,8 @@ SYNC_PRODUCER_BIT = COB_ID_NO_RTR
 SYNC_COUNTER_MIN = 2
 SYNC_COUNTER_MAX = 240
 _NS_PER_US = 1_000
+_OPERATIONAL = NmtState.OPERATIONAL
+_PRE_OPERATIONAL = NmtState.PRE_OPERATIONAL
 
 
 def _id_of(cob_value: int) -> tuple[int, bool]:
@@ -205,7 +207,12 @@ class SyncProducer(Service):
 
     def _read_config(self) -> tuple[int, int, int]:
         objects = self._objects
-        return objects.cob_id(), objects.period_us(), objects.overflow()
+        cob, period, overflow = objects._cob, objects._period, objects._overflow
+        if (cob is None or period is None or overflow is None or cob.read_hook is not None
+                or period.read_hook is not None or overflow.read_hook is not None):
+            return objects.cob_id(), objects.period_us(), objects.overflow()
+        # the three reads of plain variables, inline (the producer checks them every call)
+        return int(cob.value), int(period.value), int(overflow.value)
 
     def _on_config_written(self, var: Variable) -> None:
         self._restart = True
@@ -233,20 +240,21 @@ class SyncProducer(Service):
 
     def process(self, now_s: float) -> list[can.Message]:
         self._last_now_s = now_s
-        if self._restart or self._read_config() != self._config:
+        config = self._config
+        if self._restart or self._read_config() != config:
             self.start(now_s)
             return []
-        if not self.active:
+        cob, period_us, overflow = config
+        if not (cob & SYNC_PRODUCER_BIT and period_us > 0):  # self.active
             return []
-        now_ns = s_to_ns(now_s)
-        due = self._due_ns()
+        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
+        period_ns = period_us * _NS_PER_US
+        due = self._start_ns + self._k * period_ns  # _due_ns()
         if now_ns < due:
             return []
-        period_ns = self._config[1] * _NS_PER_US
         self._k += (now_ns - due) // period_ns + 1
         if self.state_source is not None and not service_allowed(self.state_source(), CommObject.SYNC):
             return []
-        cob, _, overflow = self._config
         counter: int | None = None
         data = b""
         if overflow >= SYNC_COUNTER_MIN:
@@ -282,14 +290,24 @@ class SyncConsumer(Service):
     def __init__(self, od: ObjectDictionary, *, loss_periods: float | None = None,
                  state_source: Callable[[], NmtState] | None = None) -> None:
         super().__init__()
-        if loss_periods is not None and loss_periods <= 0:
-            raise ValueError(f"SYNC loss_periods={loss_periods} must be > 0")
         self.od = od
         self._objects = _SyncObjects(od)
         self.loss_periods = loss_periods
         self.state_source = state_source
         self._last_sync_ns: int | None = None
         self._lost = False
+
+    @property
+    def loss_periods(self) -> float | None:
+        """SYNC loss after this many 0x1006 periods without SYNC (None: not watched)."""
+        return self._loss_periods
+
+    @loss_periods.setter
+    def loss_periods(self, value: float | None) -> None:
+        if value is not None and value <= 0:
+            raise ValueError(f"SYNC loss_periods={value} must be > 0")
+        self._loss_periods = value
+        self.has_deadline = value is not None  # (Service.has_deadline) only a watch is timed
 
     def _loss_deadline_ns(self) -> int | None:
         if self.loss_periods is None or self._last_sync_ns is None or self._lost:
@@ -308,13 +326,26 @@ class SyncConsumer(Service):
         return cob_id == self.can_id
 
     def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
-        ident, extended = _id_of(self._objects.cob_id())
+        objects = self._objects
+        # _SyncObjects.cob_id() and _id_of, inline for a plain variable (every SYNC received)
+        var = objects._cob
+        cob = int(var.value) if var is not None and var.read_hook is None else objects.cob_id()
+        if cob & COB_ID_EXTENDED:
+            ident, extended = cob & 0x1FFFFFFF, True
+        else:
+            ident, extended = cob & 0x7FF, False
         if msg.arbitration_id != ident or bool(msg.is_extended_id) != extended or msg.is_remote_frame:
             return []
         state_source = self.state_source
-        if state_source is not None and not service_allowed(state_source(), CommObject.SYNC):
-            return []
-        expected = 1 if self._objects.overflow() >= SYNC_COUNTER_MIN else 0
+        if state_source is not None:
+            state = state_source()
+            # (operational and pre-operational, where SYNC is always allowed, without the table)
+            if (state is not _OPERATIONAL and state is not _PRE_OPERATIONAL
+                    and not service_allowed(state, CommObject.SYNC)):
+                return []
+        var = objects._overflow
+        overflow = int(var.value) if var is not None and var.read_hook is None else objects.overflow()
+        expected = 1 if overflow >= SYNC_COUNTER_MIN else 0
         length = len(msg.data)
         if length != expected:
             self.events.append(SyncLengthError(expected, length, now_s))

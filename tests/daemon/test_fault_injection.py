@@ -33,6 +33,7 @@ async def _kill_x2(trace: Path) -> dict[str, object]:
         await asyncio.sleep(0.1)
         assert daemon.faults is not None
         return {"state": master.state, "reason": master.fault_reason, "injected": daemon.faults.injected,
+                "rules": [(r.label, r.count) for r in daemon.faults.rules],
                 "axes": {n: ax.state for n, ax in master.axes.items()}}
     finally:
         await daemon.stop()

@@ -110,3 +110,20 @@ def test_wall_clock_sleep_until_is_not_early() -> None:
 
     lates = asyncio.run(main())
     assert all(late >= 0 for late in lates)
+
+
+def test_sim_clock_quiet_through_ns_inside_an_advance() -> None:
+    """quiet_through_ns: true only inside an advance that reaches the instant with no timer due first."""
+    clock = SimClock()
+    answers: list[bool] = []
+
+    def probe() -> None:
+        answers.extend([clock.quiet_through_ns(5_000), clock.quiet_through_ns(7_000),
+                        clock.quiet_through_ns(20_000)])
+
+    clock.call_at_ns(1_000, probe)
+    clock.call_at_ns(7_000, lambda: None)  # due at 7 us: the span up to it is not quiet
+    clock.advance_to_ns(10_000)
+    # 5 us: nothing due before it; 7 us: a timer is due then; 20 us: past the advance's end
+    assert answers == [True, False, False]
+    assert not clock.quiet_through_ns(10_000 + 1)  # between advances nothing is known

@@ -1,9 +1,10 @@
 """CanopenDevice asks only the services that may have a deadline: the answer is the plain minimum.
 
-``CanopenDevice.next_deadline_s`` and ``process`` skip a service whose own method would
-return at its first test (idle SDO server, no heartbeat, no monitoring, no EMCY queued,
-no timed PDO). These tests drive each CiA 301 service into the state where it does have
-a deadline and check the device's answer against asking every service
+``CanopenDevice.next_deadline_s`` and ``process`` skip a service that says it has no timed
+work (``Service.has_deadline`` False: idle SDO server, no heartbeat, no monitoring, no EMCY
+queued, no timed PDO). These tests drive each CiA 301 service into the state where it does
+have a deadline and back, and check at every step that a service saying False has no
+deadline, that the device's answer is that of asking every service
 (``_deadline_by_asking_all``), and that the timed work still gets done by ``process``.
 """
 
@@ -16,7 +17,7 @@ from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
-from fieldbus.cia301.service import frame
+from fieldbus.cia301.service import Service, frame
 from fieldbus.cia301.sync import SyncLost
 
 NODE = 5
@@ -34,7 +35,15 @@ def _device(*, sync_loss_periods: float | None = None) -> CanopenDevice:
     return device
 
 
+def _services(device: CanopenDevice) -> list[Service]:
+    return [device.nmt, device.sdo, device.heartbeat, device.heartbeat_consumer, device.sync,
+            device.emcy, device.pdo]
+
+
 def _same_deadline(device: CanopenDevice) -> float | None:
+    for service in _services(device):
+        if not service.has_deadline:
+            assert service.next_deadline_s() is None, type(service).__name__
     fast, plain = device.next_deadline_s(), device._deadline_by_asking_all()
     assert fast == plain
     return fast
@@ -129,3 +138,39 @@ def test_nmt_reset_pending_boots_in_process() -> None:
     # The device handles the reset at once (restores the OD, boots): no boot pending after it.
     assert device.nmt.next_deadline_s() is None
     assert _same_deadline(device) is None
+
+
+def test_has_deadline_flags_follow_the_services() -> None:
+    """Service.has_deadline: False while idle, True while timed work is pending, False again after.
+
+    EMCY 0x1015 inhibit queue, SDO transfer (CiA 301 7.2.4.3 timeout), NMT reset, 0x1017.
+    """
+    device = _device()
+    device.od.find(0x1015).set(100)  # 10 ms inhibit
+    assert not device.emcy.has_deadline and not device.sdo.has_deadline and not device.nmt.has_deadline
+    device.raise_error(0x5000)
+    device.raise_error(0x6000)  # inhibited: queued
+    assert device.emcy.has_deadline
+    device.process(0.010)
+    assert not device.emcy.has_deadline
+    device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0.0)
+    assert device.sdo.has_deadline
+    device.process(1.0)  # the transfer times out and is aborted
+    assert not device.sdo.has_deadline
+    device.od.find(0x1017).set(20)
+    assert device.heartbeat.has_deadline
+    device.process(1.0)
+    assert device.heartbeat.has_deadline and _same_deadline(device) == 1.02
+    device.od.find(0x1017).set(0)
+    device.process(1.01)
+    assert not device.heartbeat.has_deadline and _same_deadline(device) is None
+
+
+def test_sync_consumer_has_deadline_follows_loss_periods() -> None:
+    """The SYNC loss watch is the consumer's only timed work: has_deadline follows loss_periods."""
+    device = _device()
+    assert not device.sync.has_deadline
+    device.sync.loss_periods = 2
+    assert device.sync.has_deadline
+    device.sync.loss_periods = None
+    assert not device.sync.has_deadline
