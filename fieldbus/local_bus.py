@@ -164,8 +164,8 @@ class FrameTimeClock(Clock):
     * between any two readings more than ``max_gap_s`` of wall time apart (the machine
       reads its clock several times a cycle, so only a stall does that), the excess is
       not passed on. Inside the master's work (from a wake-up to its next sleep, where the
-      clock is read every few tens of microseconds) the gap allowed is a quarter cycle, so
-      a stall in the middle of the work is slipped over as well. What the rule would also
+      clock is read every few tens of microseconds) the gap allowed is a tenth of a cycle,
+      so a stall in the middle of the work is slipped over as well. What the rule would also
       hide, an emulator too slow for its cycle, shows as the share of time slipped, which is
       reported.
 
@@ -187,13 +187,14 @@ class FrameTimeClock(Clock):
         self.late_wake_tolerance_ns = (None if master_cycle_s is None
                                        else round(late_wake_tolerance_s * NS_PER_S))
         # Between a wake-up of the master and its next sleep (its work: a SYNC delivered, or a
-        # step and its RPDOs), the clock is read every few tens of microseconds; a gap of a
-        # quarter cycle there is a stall inside the work, which would otherwise end as an overrun.
+        # step and its RPDOs), the clock is read every few tens of microseconds (the longest
+        # gap, a drive's SYNC with its plant step, is ~60 us here); a gap of a tenth of a cycle
+        # there is the host stopping or slowing the work, which would otherwise end as an overrun.
         self._work_gap_ns: int | None = None
         self._cycle_ns: int | None = None
         if master_cycle_s is not None:
             self._cycle_ns = round(master_cycle_s * NS_PER_S)
-            self._work_gap_ns = self._cycle_ns // 4
+            self._work_gap_ns = self._cycle_ns // 10
         self._cycling_until_ns: int | None = None
         self._pending_wake_ns: int | None = None
         self.slip_ns = 0
@@ -226,8 +227,10 @@ class FrameTimeClock(Clock):
         gap = self.max_gap_ns
         if wake is not None:
             gap = None  # the master sleeps: its wake-up bounds the time (below)
-        elif self._cycling_until_ns is not None and t < self._cycling_until_ns:
-            gap = self._work_gap_ns  # inside the master's work, which reads the clock densely
+        elif self._cycling_until_ns is not None and last is not None and last < self._cycling_until_ns:
+            # inside the master's work, which reads the clock densely (judged by the last
+            # reading: a long stall must not lift ``t`` out of the window and so escape the rule)
+            gap = self._work_gap_ns
         if last is not None and gap is not None and t - last > gap:
             excess = t - last - gap
             self._slip(excess)

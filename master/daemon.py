@@ -99,6 +99,13 @@ class DaemonOptions:
     #: FrameTimeClock).
     stall_gap_cycles: float = 1.5
     log_interval_s: float = 1.0
+    #: When in the cycle the master takes stock and computes (a share of the cycle after SYNC).
+    #: On a CAN wire 0.5 leaves the TPDOs of several axes time to arrive (the bench's default).
+    #: Here the drives are in-process and their TPDOs reach the master within the SYNC's own
+    #: delivery, so 0.3 gives the step 0.7 of the cycle: measured, it halves the overruns that
+    #: a host slowing down for a few ms (see FrameTimeClock) leaves. The RPDOs are synchronous
+    #: and take effect at the next SYNC either way.
+    master_phase: float = 0.3
     #: ``--fault`` rules and node faults, injected on the bus once the machine is ready.
     faults: FaultPlan = field(default_factory=FaultPlan)
     fault_seed: int = 0
@@ -273,7 +280,7 @@ class Daemon:
                      opts.socketcand_channel)
         if not opts.drives_only:
             self.master = MachineController(config, self.bus.attach("master"), self.machine_clock,
-                                            master_node_id=MASTER_NODE_ID)
+                                            master_node_id=MASTER_NODE_ID, phase=opts.master_phase)
             self.view = ControllerView(self.master)
             self.master.on_event.append(self._on_machine_event)
             mq = opts.mqtt

@@ -165,3 +165,22 @@ def test_an_in_process_master_keeps_its_rate_no_lag_locks_in() -> None:
     assert end == 199 * MS + MS // 2
     assert clock.slip_ns == 7 * MS - 100_000  # one stall, cut to the tolerance, nothing more
     assert wall.now_ns() - end == clock.slip_ns
+
+
+def test_a_stall_inside_the_masters_work_is_cut_to_a_tenth_of_a_cycle() -> None:
+    """Between a wake-up and the next sleep the master reads the clock densely: a gap longer than a
+    tenth of a cycle is the host stopping the work, and a 20 ms one must not escape the rule by
+    carrying the time out of the cycle's window."""
+    wall, _bus, clock = machine(max_gap_s=0.0015, master_cycle_s=0.001, late_wake_tolerance_s=0.0001)
+
+    async def work() -> tuple[int, int, int]:
+        await clock.sleep_until_ns(1 * MS)
+        t0 = clock.now_ns()
+        wall.t_ns += 60_000  # ordinary work: kept
+        t1 = clock.now_ns()
+        wall.t_ns += 20 * MS  # the host stops the work
+        return t0, t1, clock.now_ns()
+
+    t0, t1, t2 = asyncio.run(work())
+    assert t1 - t0 == 60_000
+    assert t2 - t1 == 100_000
