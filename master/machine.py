@@ -310,11 +310,18 @@ class MachineController:
         if g is None:
             return
         a1, a2 = self.axes[g.axes[0]], self.axes[g.axes[1]]
+        # Both carriages' positions must be this cycle's. A TPDO that came late (retransmitted
+        # after an error frame on a loaded bus) leaves last cycle's position in its axis: an
+        # offset from it is off by a cycle's travel. Then the last correction is held for the
+        # cycle (a zero-order hold, as for any missing sample) and nothing is recorded.
+        fresh = a1.tpdo_cycle == self._k and a2.tpdo_cycle == self._k
         offset = a1.position_m - a2.position_m
-        rate = 0.0 if self._prev_offset_m is None else (offset - self._prev_offset_m) / self.cycle_s
-        self._prev_offset_m = offset
-        if a1.recording:
-            self.offset_samples.append(offset)
+        if fresh:
+            rate = 0.0 if self._prev_offset_m is None else (offset - self._prev_offset_m) / self.cycle_s
+            self._prev_offset_m = offset
+            if a1.recording:
+                self.offset_samples.append(offset)
+        held = (a1.correction_force_n, a2.correction_force_n)
         a1.correction_force_n = a2.correction_force_n = 0.0
         if (self.state is not MachineState.MOVING and self._move is None) \
                 or self.sync_scheme == "independent":
@@ -329,6 +336,9 @@ class MachineController:
         else:  # fully co-ordinated: the same set-point, and the offset fed back to both
             a2.target_m, a2.velocity_m_s, a2.acceleration_m_s2 = (
                 a1.target_m, a1.velocity_m_s, a1.acceleration_m_s2)
+            if not fresh:
+                a1.correction_force_n, a2.correction_force_n = held
+                return
             gg = self.gantry_gains
             force = gg.kp_n_m * offset + gg.kd_n_s_m * rate
             a1.correction_force_n, a2.correction_force_n = -force, force

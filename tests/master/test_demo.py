@@ -50,3 +50,18 @@ def test_demo_refuses_a_bad_fault_spec_naming_the_key() -> None:
                                 env={"COLUMNS": "300"})
     assert result.exit_code == 2
     assert "at: 'soon' is not a time" in result.output, result.output
+
+
+def test_late_tpdos_on_a_faulty_bus_are_not_taken_for_this_cycles_positions_cia301_7_2_2(
+        tmp_path: Path) -> None:
+    """5 % of the TPDO1s corrupted: each is retransmitted (ISO 11898-1) and some reach the master
+    after its step, late. The gantry co-ordination must not act on such a cycle-old position (it
+    holds its last correction instead): the inter-axis offset stays at its clean-bus size. Acting
+    on them, it measured and caused a 0.5 mm offset (a cycle's travel at 0.5 m/s)."""
+    out = tmp_path / "figures.json"
+    result = CliRunner().invoke(app, ["demo", "--quiet", "--json", str(out), "--fault-seed", "7",
+                                      "--fault", "corrupt:id=0x180/0x780,p=0.05"])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())
+    assert "fault" not in figures and figures["late_tpdos"] > 0
+    assert figures["inter_axis_offset_peak_m"] < 20e-6
