@@ -1,6 +1,6 @@
 """Emulator speed on each bus: real-time factor of the default 3-axis machine, CAN and EtherCAT.
 
-Run: ``.venv/bin/python benchmarks/bus_rtf.py [--repeats 3] [--homing default|37]``
+Run: ``.venv/bin/python -m benchmarks.bus_rtf [--repeats 3] [--homing default|37]``
 
 The machine is ``master/machines/default_gantry.toml`` (X1, X2, Y on the coupled gantry
 mechanics), once on the bit-exact simulated CAN bus (:class:`fieldbus.can.link.SimCanNetwork`,
@@ -18,13 +18,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import statistics
-import sys
 import time
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import tomllib
 
 MOVES = ({"X1": 0.40, "Y": 0.30}, {"X1": 0.05, "Y": 0.02})
 BUSES = ("can", "ethercat")
@@ -32,11 +27,6 @@ BUSES = ("can", "ethercat")
 
 def machine(bus: str, homing: str):  # type: ignore[no-untyped-def]
     from master.config import BusConfig, default_config_path, parse_config, replace_in
-
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover
-        import tomli as tomllib  # type: ignore[no-redef]
 
     data = tomllib.loads(default_config_path().read_text())
     if homing != "default":

@@ -297,9 +297,11 @@ class PythonCanUplink:
     ``Notifier`` hands received frames to the loop thread (``loop``).
     """
 
+    PORT_NAME = "uplink"
+
     def __init__(self, local: LocalBus, bus: can.BusABC, loop: asyncio.AbstractEventLoop) -> None:
         self.bus = bus
-        self.port = local.attach("uplink")
+        self.port = local.attach(self.PORT_NAME)
         self.transport = PythonCanTransport(bus, loop)
         self.port.add_receiver(self.transport.send)
         self.transport.add_receiver(self.port.send)

@@ -44,13 +44,22 @@ FaultReport = Callable[[str, float, bool], None]
 
 
 @dataclass
+class _Silenced:
+    """A frame sent under a silent drop: who misses it (None: every receiver), and whether its
+    delivery has begun (it may wait in the bus's queue behind other frames first)."""
+
+    frame: can.Message
+    receivers: frozenset[str] | None
+    delivered: bool = False
+
+
+@dataclass
 class _PortState:
     port: LocalPort
     send: Callable[[can.Message], None]  # the port's own send
     killed: bool = False
     frozen: bool = False
     held: list[can.Message] = field(default_factory=list)
-    lost: int = 0
 
 
 class LocalBusFaults:
@@ -65,8 +74,8 @@ class LocalBusFaults:
         self.rules: list[FaultRule] = []
         self.injected = 0
         self._ports: dict[str, _PortState] = {}
-        #: frames sent under a silent drop, by id: [frame, who misses it (None: all), delivery seen]
-        self._silenced: dict[int, list] = {}
+        #: frames sent under a silent drop, by id()
+        self._silenced: dict[int, _Silenced] = {}
 
     # --- wiring ---------------------------------------------------------------------------------
     def install(self) -> LocalBusFaults:
@@ -126,9 +135,9 @@ class LocalBusFaults:
         # Deliveries are sequential: once another frame is being delivered, a silenced frame's
         # delivery is over (it may have waited in the bus's queue behind others first).
         for key, entry in list(self._silenced.items()):
-            if entry[0] is msg:
-                entry[2] = True
-            elif entry[2]:
+            if entry.frame is msg:
+                entry.delivered = True
+            elif entry.delivered:
                 del self._silenced[key]
 
     def _receiver(self, state: _PortState, callback: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
@@ -138,7 +147,7 @@ class LocalBusFaults:
             if state.killed:
                 return
             entry = self._silenced.get(id(msg))
-            if entry is not None and entry[0] is msg and (entry[1] is None or name in entry[1]):
+            if entry is not None and entry.frame is msg and (entry.receivers is None or name in entry.receivers):
                 return
             callback(msg)
 
@@ -146,8 +155,7 @@ class LocalBusFaults:
 
     def _on_send(self, state: _PortState, msg: can.Message) -> None:
         if state.killed:
-            state.lost += 1
-            return
+            return  # its controller is off: the frame never reaches the wire
         if state.frozen:
             state.held.append(msg)
             return
@@ -175,7 +183,7 @@ class LocalBusFaults:
         elif action is FaultAction.SILENT_DROP:
             who = "every receiver" if rule.receivers is None else ", ".join(sorted(rule.receivers))
             self._fault(f"{what} missed by {who}")
-            self._silenced[id(msg)] = [msg, rule.receivers, False]
+            self._silenced[id(msg)] = _Silenced(msg, rule.receivers)
             state.send(msg)
         elif action is FaultAction.DUPLICATE:
             self._fault(f"{what} duplicated (error in the last EOF bit)", error_frame=True)
@@ -188,7 +196,5 @@ class LocalBusFaults:
             state.send(msg)
 
     def _send_late(self, state: _PortState, msg: can.Message) -> None:
-        if state.killed:
-            state.lost += 1
-            return
-        state.send(msg)
+        if not state.killed:
+            state.send(msg)

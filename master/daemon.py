@@ -111,6 +111,22 @@ class DaemonOptions:
     fault_seed: int = 0
 
 
+#: The names of the daemon's own ports on its bus (a drive's port is its axis name).
+MASTER_PORT = "master"
+SOCKETCAND_PORT = "socketcand"
+
+
+def fault_targets(config: MachineConfig, *, drives_only: bool) -> tuple[list[str], dict[int, str]]:
+    """What a ``--fault`` may name on the daemon's bus: its ports (as :meth:`Daemon.start`
+    attaches them), and the node ID of each node that has one."""
+    ports = [a.name for a in config.axes] + [SOCKETCAND_PORT, PythonCanUplink.PORT_NAME]
+    node_names = {a.node_id: a.name for a in config.axes}
+    if not drives_only:
+        ports.append(MASTER_PORT)
+        node_names[MASTER_NODE_ID] = MASTER_PORT
+    return ports, node_names
+
+
 def trace_paths(config: MachineConfig) -> tuple[Path, ...]:
     """The trace files of a ``[trace]`` section: ``<directory>/<machine name><suffix>``."""
     if not config.trace.enabled:
@@ -272,14 +288,14 @@ class Daemon:
             self.drive_host.emit(drive, boots[name])
         if opts.socketcand_port is not None:
             self.socketcand = SocketcandBridge(
-                self.bus.attach("socketcand"), clock, host=opts.socketcand_host,
+                self.bus.attach(SOCKETCAND_PORT), clock, host=opts.socketcand_host,
                 port=opts.socketcand_port, channel=opts.socketcand_channel,
                 epoch_offset_s=self.epoch_offset_s)
             await self.socketcand.start()
             log.info("socketcand on %s:%d, bus %s", opts.socketcand_host, self.socketcand.port,
                      opts.socketcand_channel)
         if not opts.drives_only:
-            self.master = MachineController(config, self.bus.attach("master"), self.machine_clock,
+            self.master = MachineController(config, self.bus.attach(MASTER_PORT), self.machine_clock,
                                             master_node_id=MASTER_NODE_ID, phase=opts.master_phase)
             self.view = ControllerView(self.master)
             self.master.on_event.append(self._on_machine_event)
@@ -330,9 +346,7 @@ class Daemon:
 
     def _install_faults(self) -> None:
         """``--fault``: from now on (times in the specs count from here) on the bus."""
-        node_names = {d.node_id: n for n, d in self.drives.items()}
-        if self.master is not None:
-            node_names[self.master.master_node_id] = "master"
+        _ports, node_names = fault_targets(self.config, drives_only=self.master is None)
         plan = resolve_names(self.options.faults, (p.name for p in self.bus.ports), node_names)
         self.faults = LocalBusFaults(self.bus, self.clock, plan, seed=self.options.fault_seed,
                                      report=self._on_fault_injected).install()
@@ -658,8 +672,7 @@ def run(
                               machine.source)
         faults = parse_faults(fault or ())
         # the names a fault may refer to, checked now rather than when the machine is ready
-        resolve_names(faults, [*(a.name for a in machine.axes), "master", "socketcand", "uplink"],
-                      {**{a.node_id: a.name for a in machine.axes}, MASTER_NODE_ID: "master"})
+        resolve_names(faults, *fault_targets(machine, drives_only=drives_only))
     except (ConfigError, FaultSpecError) as exc:
         typer.echo(f"servonet run: {exc}", err=True)
         raise typer.Exit(2) from None

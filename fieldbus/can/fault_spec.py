@@ -239,8 +239,9 @@ def parse_faults(specs: Iterable[str]) -> FaultPlan:
 
 
 def resolve_names(plan: FaultPlan, ports: Iterable[str], node_names: Mapping[int, str]) -> FaultPlan:
-    """Node IDs in ``sender``/``to``/``detected-by``/``node`` turned into port names, and every
-    name checked against the ports that exist (so a typo is refused, not silently inert)."""
+    """A copy of ``plan`` with the node IDs in ``sender``/``to``/``detected-by``/``node`` turned into
+    port names, every name checked against the ports that exist (so a typo is refused, not
+    silently inert)."""
     known = set(ports)
 
     def name(text: str, key: str, label: str) -> str:
@@ -255,18 +256,14 @@ def resolve_names(plan: FaultPlan, ports: Iterable[str], node_names: Mapping[int
         raise FaultSpecError(f"--fault {label}: {key}: no node {text!r} on this bus "
                              f"(nodes: {', '.join(sorted(known))}; or a node ID of {sorted(node_names)})")
 
-    rules = []
-    for r in plan.rules:
-        if r.sender is not None:
-            r.sender = name(r.sender, "sender", r.label)
-        if r.detected_by is not None:
-            r.detected_by = name(r.detected_by, "detected-by", r.label)
-        if r.receivers is not None:
-            r.receivers = frozenset(name(x, "to", r.label) for x in r.receivers)
-        rules.append(r)
-    nodes = tuple(NodeFault(n.kind, name(n.node, "node", n.label), n.at_s, n.for_s, n.name)
-                  for n in plan.node_faults)
-    return FaultPlan(tuple(rules), nodes)
+    rules = tuple(replace(
+        r,
+        sender=None if r.sender is None else name(r.sender, "sender", r.label),
+        detected_by=None if r.detected_by is None else name(r.detected_by, "detected-by", r.label),
+        receivers=None if r.receivers is None else frozenset(name(x, "to", r.label) for x in r.receivers),
+    ) for r in plan.rules)
+    nodes = tuple(replace(n, node=name(n.node, "node", n.label)) for n in plan.node_faults)
+    return FaultPlan(rules, nodes)
 
 
 def install_on_network(plan: FaultPlan, network: SimCanNetwork, *, seed: int = 0) -> FaultInjector:

@@ -352,20 +352,6 @@ class CanopenDevice:
                 best = d
         return best
 
-    def _deadline_by_asking_all(self) -> float | None:
-        """:meth:`next_deadline_s` the plain way, every service asked (the reference for tests)."""
-        if not self._booted:
-            return None
-        best = self.nmt.next_deadline_s()
-        services = [self.sdo, self.heartbeat, self.heartbeat_consumer, self.sync, self.emcy]
-        if self.nmt.allows(CommObject.PDO):
-            services.append(self.pdo)
-        for service in services:
-            d = service.next_deadline_s()
-            if d is not None and (best is None or d < best):
-                best = d
-        return best
-
     # --- reactions ------------------------------------------------------------
     def _events_pending(self) -> bool:
         # Most calls leave every service's event list empty: checking is far cheaper than draining.

@@ -5,7 +5,7 @@ work (``Service.has_deadline`` False: idle SDO server, no heartbeat, no monitori
 queued, no timed PDO). These tests drive each CiA 301 service into the state where it does
 have a deadline and back, and check at every step that a service saying False has no
 deadline, that the device's answer is that of asking every service
-(``_deadline_by_asking_all``), and that the timed work still gets done by ``process``.
+(``deadline_by_asking_all``, below), and that the timed work still gets done by ``process``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import struct
 
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
-from fieldbus.cia301.nmt import NmtCommand, NmtMaster
+from fieldbus.cia301.nmt import CommObject, NmtCommand, NmtMaster
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
 from fieldbus.cia301.service import Service, frame
@@ -40,11 +40,24 @@ def _services(device: CanopenDevice) -> list[Service]:
             device.emcy, device.pdo]
 
 
+def deadline_by_asking_all(device: CanopenDevice) -> float | None:
+    """The device's next deadline the plain way: every service asked (PDOs only where NMT
+    allows them, CiA 301 7.3.2.2), the minimum taken."""
+    if not device._booted:
+        return None
+    services: list[Service] = [device.nmt, device.sdo, device.heartbeat, device.heartbeat_consumer,
+                               device.sync, device.emcy]
+    if device.nmt.allows(CommObject.PDO):
+        services.append(device.pdo)
+    deadlines = [d for d in (s.next_deadline_s() for s in services) if d is not None]
+    return min(deadlines) if deadlines else None
+
+
 def _same_deadline(device: CanopenDevice) -> float | None:
     for service in _services(device):
         if not service.has_deadline:
             assert service.next_deadline_s() is None, type(service).__name__
-    fast, plain = device.next_deadline_s(), device._deadline_by_asking_all()
+    fast, plain = device.next_deadline_s(), deadline_by_asking_all(device)
     assert fast == plain
     return fast
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import struct
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +31,6 @@ from master.ethercat_link import SlaveLost, SlaveRecovered
 
 MOVE = {"X1": 0.3, "Y": 0.2}
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
 
 ETHERCAT_FILE = Path(__file__).resolve().parents[2] / "master" / "machines" / "ethercat_gantry.toml"
 AXES = ("X1", "X2", "Y")
