@@ -5,7 +5,7 @@ Run: ``.venv/bin/python -m benchmarks.bus_rtf [--repeats 3] [--homing default|37
 The machine is ``master/machines/default_gantry.toml`` (X1, X2, Y on the coupled gantry
 mechanics), once on the bit-exact simulated CAN bus (:class:`fieldbus.can.link.SimCanNetwork`,
 1 Mbit/s) and once on the EtherCAT-like line (the same file with ``[bus] kind = "ethercat"``,
-:class:`master.ethercat_link.EthercatLink` over emulated ESCs). Each is booted, enabled and
+:class:`fieldbus.ethercat.link.EthercatLink` over emulated ESCs). Each is booted, enabled and
 homed (by its own methods, or with ``--homing 37`` at the current position, to save time),
 untimed; then the same gantry move (X1 0.05 -> 0.40 m with Y 0.02 -> 0.30 m, and back) is
 timed. Real-time factor = simulated seconds / wall seconds of the move (higher is faster; 1 = real
@@ -40,7 +40,7 @@ def machine(bus: str, homing: str):  # type: ignore[no-untyped-def]
 
 def measure(bus: str, homing: str) -> dict[str, float]:
     """Boot + home (untimed), then the timed moves: simulated s, wall s, and what the bus carried."""
-    from master.bench import make_bench
+    from emulator.bench import make_bench
 
     bench = make_bench(machine(bus, homing), start_positions_m={"X1": 0.05, "X2": 0.05, "Y": 0.02})
     m = bench.master

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from master.bench import make_bench
+from emulator.bench import make_bench
 from master.config import MachineConfig, default_config_path, parse_config, replace_in
 
 try:

@@ -1,6 +1,6 @@
 """The daemon's 1 kHz cycle on wall time: SYNC jitter, overruns and the loop's work per cycle.
 
-Runs the machine as ``servonet run`` wires it (:class:`master.daemon.Daemon`: the drives
+Runs the machine as ``servonet run`` wires it (:class:`servonetd.daemon.Daemon`: the drives
 on a :class:`fieldbus.local_bus.LocalBus` under one :class:`~fieldbus.local_bus.LockstepHost`,
 the master, the python-can uplink) with the default gantry, homing by method 37 so the
 measurement starts at once, and moves the axes back and forth for ``--duration`` seconds.
@@ -37,13 +37,13 @@ from typing import Any
 
 import can
 
+from emulator.build import build_drives
 from fieldbus import local_bus
 from fieldbus.clock import WallClock
 from fieldbus.transport import PythonCanTransport
 from master.config import default_config_path, load_config, parse_config
-from master.daemon import SYNC_COB_ID, Daemon, DaemonOptions
-from master.emulation import build_drives
 from master.machine import MachineController, MachineFault
+from servonetd.daemon import SYNC_COB_ID, Daemon, DaemonOptions
 
 MOVES = ({"X1": 0.30, "Y": 0.20}, {"X1": 0.05, "Y": 0.02})
 

@@ -12,7 +12,7 @@ is. A command that fails here never reaches :meth:`MachineView.execute`; what on
 running machine can decide ("not homed", "in fault") is refused by ``execute`` itself with
 the same exception type.
 
-No MQTT here: the transport (``master.mqtt``) only moves the bytes and the replies.
+No MQTT here: the transport (``servonetd.mqtt``) only moves the bytes and the replies.
 """
 
 from __future__ import annotations

@@ -347,9 +347,9 @@ class GantryConfig:
 
 @dataclass(frozen=True)
 class MqttConfig:
-    """Telemetry to an MQTT broker (``master/mqtt.py``); the TLS options carry mosquitto's names
+    """Telemetry to an MQTT broker (``servonetd/mqtt.py``); the TLS options carry mosquitto's names
     (``--cafile``, ``--cert``/``certfile``, ``--key``/``keyfile``, ``--insecure``), as
-    ``master.mqtt.TlsOptions`` does. Empty strings mean "not set". Topics are
+    ``servonetd.mqtt.TlsOptions`` does. Empty strings mean "not set". Topics are
     ``servonet/<machine name>/...``."""
 
     enabled: bool = False

@@ -19,7 +19,7 @@ def shipped_eds_path() -> Path:
 def drive_eds_text() -> str:
     """The EDS of a default drive (node-relative objects written as ``$NODEID+...``)."""
     from drives.node import build_drive_od
-    from fieldbus.cia301.eds import eds_text
+    from fieldbus.cia306.eds import eds_text
 
     return eds_text(build_drive_od(1), file_name=SHIPPED_EDS)
 

@@ -32,7 +32,7 @@ The model, bit-accurate in time (bit time = 1 / bitrate, frame lengths from
   non-listen-only port) is an ACK error, as on a real bus: a lone node
   retransmits forever and ends up error-passive with TEC = 128. Pass
   ``require_ack=False`` to let a lone port's frames succeed.
-* **Errors** (injected by :mod:`fieldbus.can.faults`, or the missing ACK)
+* **Errors** (injected by :mod:`fieldbus.faults.injector`, or the missing ACK)
   produce an error frame (6 flag + 8 delimiter bits) at the bit where they are
   detected, the counters move by the ISO 11898-1 rules
   (:mod:`fieldbus.can.confinement`), and the frame goes back to its

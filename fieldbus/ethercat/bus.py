@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 from fieldbus.clock import Clock, SimClock
 from fieldbus.ethercat.frame import EthercatFrame, wire_time_ns
-from fieldbus.ethercat.pcap import EthernetPcapWriter
 from fieldbus.ethercat.slave import EthercatSlave
+from fieldbus.trace.pcap import EthernetPcapWriter
 
 #: Order of magnitude of an ESC with MII ports: processing in one direction, forwarding in the other.
 DEFAULT_FORWARDING_DELAY_NS = 500

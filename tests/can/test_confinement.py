@@ -12,10 +12,10 @@ from fieldbus.can.confinement import (
     ErrorState,
     error_flag_start_bit,
 )
-from fieldbus.can.faults import FaultInjector, IdFilter
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
+from fieldbus.faults.injector import FaultInjector, IdFilter
 
 US = 1e-6
 ACTIVE, PASSIVE, BUS_OFF = ErrorState.ERROR_ACTIVE, ErrorState.ERROR_PASSIVE, ErrorState.BUS_OFF

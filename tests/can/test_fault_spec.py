@@ -7,7 +7,11 @@ import can
 import pytest
 
 from fieldbus.can.confinement import ErrorKind
-from fieldbus.can.fault_spec import (
+from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
+from fieldbus.cia301.service import frame
+from fieldbus.clock import SimClock
+from fieldbus.faults.injector import FaultAction, FaultRule, IdFilter
+from fieldbus.faults.spec import (
     FaultSpecError,
     NodeFault,
     install_on_network,
@@ -15,10 +19,6 @@ from fieldbus.can.fault_spec import (
     parse_faults,
     resolve_names,
 )
-from fieldbus.can.faults import FaultAction, FaultRule, IdFilter
-from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
-from fieldbus.cia301.service import frame
-from fieldbus.clock import SimClock
 
 
 def rule(spec: str) -> FaultRule:

@@ -8,10 +8,10 @@ import pytest
 
 from fieldbus.can.bits import frame_bits
 from fieldbus.can.confinement import ErrorKind
-from fieldbus.can.faults import FaultAction, FaultInjector, FaultRule, IdFilter
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
+from fieldbus.faults.injector import FaultAction, FaultInjector, FaultRule, IdFilter
 
 US = 1e-6
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 import tomllib
 from collections import Counter
 
+from emulator.bench import make_bench
 from fieldbus.can.confinement import ErrorKind, ErrorState
-from fieldbus.can.faults import FaultInjector, IdFilter
 from fieldbus.can.link import BusEvent, BusEventKind
-from master.bench import make_bench
+from fieldbus.faults.injector import FaultInjector, IdFilter
 from master.commands import MachineState
 from master.config import default_config_path, parse_config, replace_in
 
@@ -91,7 +91,7 @@ def test_every_injected_fault_is_recorded_in_the_trace(tmp_path) -> None:  # typ
     """Corruptions show as error frames on the wire; a silent drop and a delay as fault markers."""
     import can
 
-    from fieldbus.trace import CandumpTrace
+    from fieldbus.trace.can_trace import CandumpTrace
 
     log = tmp_path / "faults.log"
     trace = CandumpTrace(log)

@@ -1,4 +1,4 @@
-"""CiA 306 EDS export and import (fieldbus.cia301.eds)."""
+"""CiA 306 EDS export and import (fieldbus.cia306.eds)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from fieldbus.cia301.eds import (
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType
+from fieldbus.cia306.eds import (
     EDS_FIELDS,
     eds_from_text,
     eds_text,
@@ -16,7 +17,6 @@ from fieldbus.cia301.eds import (
     import_eds,
     variables_equal,
 )
-from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType
 
 
 def every_kind_od() -> ObjectDictionary:

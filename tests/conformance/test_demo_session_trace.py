@@ -17,9 +17,9 @@ from pathlib import Path
 import can
 from typer.testing import CliRunner
 
-from fieldbus.trace import CandumpTrace, PcapTrace
-from master.cli import app
-from master.demo import run_demo
+from cli.app import app
+from emulator.demo import run_demo
+from fieldbus.trace.can_trace import CandumpTrace, PcapTrace
 
 
 def _tool(name: str) -> str:

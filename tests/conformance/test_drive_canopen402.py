@@ -24,8 +24,8 @@ import canopen
 import pytest
 
 from drives.node import DriveConfig, DriveNode
-from fieldbus.cia301.eds import export_eds
 from fieldbus.cia301.hosted import HostedDevice
+from fieldbus.cia306.eds import export_eds
 
 NODE_ID = 7
 PERIOD_S = 0.005

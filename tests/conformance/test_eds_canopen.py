@@ -15,8 +15,8 @@ import canopen
 import pytest
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 
-from fieldbus.cia301.eds import EDS_FIELDS, export_eds, import_eds
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType, Variable
+from fieldbus.cia306.eds import EDS_FIELDS, export_eds, import_eds
 
 NODE_ID = 5
 

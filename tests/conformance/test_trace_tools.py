@@ -24,7 +24,7 @@ import cantools
 import pytest
 
 from fieldbus.clock import SimClock
-from fieldbus.trace import (
+from fieldbus.trace.can_trace import (
     CAN_ERR_FLAG,
     LINKTYPE_CAN_SOCKETCAN,
     CandumpTrace,

@@ -18,7 +18,7 @@ from daemon_kit import DaemonProcess, free_port, mqtt_fixtures  # noqa: E402
 
 @pytest.fixture(scope="module")
 def broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, int]]:
-    """One anonymous mosquitto for the module (``tests/master/conftest.py``'s launcher)."""
+    """One anonymous mosquitto for the module (``tests/servonetd/conftest.py``'s launcher)."""
     b = mqtt_fixtures._Mosquitto(tmp_path_factory.mktemp("broker"), free_port())
     try:
         yield b.host, b.port

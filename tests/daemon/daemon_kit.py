@@ -1,6 +1,6 @@
 """Helpers for the daemon tests: the machine file, ``servonet run`` as a process, an MQTT probe.
 
-The mosquitto broker is the one of ``tests/master/conftest.py`` (loaded from there, not
+The mosquitto broker is the one of ``tests/servonetd/conftest.py`` (loaded from there, not
 copied).
 """
 
@@ -23,10 +23,10 @@ from typing import Any
 import paho.mqtt.client as paho
 
 from master.config import default_config_path
-from master.daemon import READY_TEXT
+from servonetd.daemon import READY_TEXT
 
 _spec = importlib.util.spec_from_file_location(
-    "servonet_mqtt_fixtures", Path(__file__).resolve().parents[1] / "master" / "conftest.py")
+    "servonet_mqtt_fixtures", Path(__file__).resolve().parents[1] / "servonetd" / "conftest.py")
 assert _spec is not None and _spec.loader is not None
 mqtt_fixtures = importlib.util.module_from_spec(_spec)
 sys.modules[_spec.name] = mqtt_fixtures  # its dataclasses look their module up there

@@ -12,9 +12,9 @@ import can
 from daemon_kit import SERVONET
 
 from benchmarks.wall_cycle import fast_homing_config
-from fieldbus.can.fault_spec import parse_faults
+from fieldbus.faults.spec import parse_faults
 from master.commands import MachineState
-from master.daemon import Daemon, DaemonOptions
+from servonetd.daemon import Daemon, DaemonOptions
 
 
 async def _kill_x2(trace: Path) -> dict[str, object]:

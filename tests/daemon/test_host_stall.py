@@ -19,7 +19,7 @@ import can
 
 from benchmarks.wall_cycle import fast_homing_config
 from master.commands import MachineState
-from master.daemon import SYNC_COB_ID, Daemon, DaemonOptions
+from servonetd.daemon import SYNC_COB_ID, Daemon, DaemonOptions
 
 STALLS_S = (0.03, 0.12, 0.25)  # the last one longer than the master's heartbeat consumer time
 

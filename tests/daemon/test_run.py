@@ -22,8 +22,8 @@ import can
 import canopen
 from daemon_kit import MACHINE, SERVONET, DaemonProcess, MqttProbe, free_port, machine_file
 
-from fieldbus.trace_rotation import FLUSH_INTERVAL_S
-from master.mqtt import COMMANDS_DISABLED
+from fieldbus.trace.rotation import FLUSH_INTERVAL_S
+from servonetd.mqtt import COMMANDS_DISABLED
 
 DEVICE_TYPE_402_SERVO = 0x0002_0192  # CiA 301 0x1000 of a CiA 402 servo drive
 NODE_IDS = {"X1": 1, "X2": 2, "Y": 3}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import canopen
 
 from drives.eds import drive_eds_text, shipped_eds_path
-from fieldbus.cia301.eds import import_eds
+from fieldbus.cia306.eds import import_eds
 
 
 def test_shipped_eds_is_the_drive_od() -> None:

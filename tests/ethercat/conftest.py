@@ -14,8 +14,8 @@ from fieldbus.clock import SimClock
 from fieldbus.ethercat.bus import EthercatBus
 from fieldbus.ethercat.dc import DcClock, JitterModel
 from fieldbus.ethercat.master import EthercatMaster
-from fieldbus.ethercat.pcap import EthernetPcapWriter
 from fieldbus.ethercat.slave import EthercatSlave, add_ethercat_objects
+from fieldbus.trace.pcap import EthernetPcapWriter
 
 TARGET = 0x2100  # INTEGER32, RxPDO
 ACTUAL = 0x2101  # INTEGER32, TxPDO

@@ -16,7 +16,7 @@ import pytest
 
 from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.ethercat.frame import Command, Datagram, EthercatFrame, auto_increment_address
-from fieldbus.ethercat.pcap import EthernetPcapWriter
+from fieldbus.trace.pcap import EthernetPcapWriter
 
 TSHARK = shutil.which("tshark") or "/usr/bin/tshark"
 

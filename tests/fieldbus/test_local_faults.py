@@ -7,11 +7,11 @@ from __future__ import annotations
 import can
 import pytest
 
-from fieldbus.can.fault_spec import parse_faults
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
+from fieldbus.faults.local import LocalBusFaults
+from fieldbus.faults.spec import parse_faults
 from fieldbus.local_bus import LocalBus
-from fieldbus.local_faults import LocalBusFaults
 
 
 class Line:

@@ -13,9 +13,9 @@ from pathlib import Path
 import can
 import pytest
 
+from cli.dump import read_trace
 from fieldbus.clock import SimClock
-from fieldbus.trace_rotation import RotatingTrace, flush_periodically, numbered_name
-from master.dump import read_trace
+from fieldbus.trace.rotation import RotatingTrace, flush_periodically, numbered_name
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -93,7 +93,7 @@ KILLED_WRITER = textwrap.dedent(
     import os, signal, sys
     sys.path.insert(0, {repo!r})
     import can
-    from fieldbus.trace_rotation import RotatingTrace
+    from fieldbus.trace.rotation import RotatingTrace
     trace = RotatingTrace({path!r}, max_bytes={max_bytes}, flush_every={flush_every},
                           flush_interval_s={flush_interval_s})
     for k in range({n}):

@@ -14,8 +14,8 @@ from typing import Any
 import pytest
 
 from drives.cia402.state_machine import PdsState
+from emulator.bench import Bench, make_bench
 from fieldbus.cia301.emcy import EmcyCode
-from master.bench import Bench, make_bench
 from master.commands import CommandError, MachineState
 from master.config import default_config, default_config_path, parse_config, replace_in
 from master.machine import MachineFault

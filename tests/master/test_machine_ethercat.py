@@ -17,17 +17,17 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
+from cli.app import app
 from drives.cia402.state_machine import PdsState
+from emulator.bench import Bench, make_bench
 from fieldbus.ethercat.al import AlState, AlStatusCode
 from fieldbus.ethercat.coe import CoeService, Mailbox, MailboxType, split_coe
 from fieldbus.ethercat.frame import Command, EthercatFrame
+from fieldbus.ethercat.link import SlaveLost, SlaveRecovered
 from fieldbus.ethercat.master import MAILBOX_OUT_START, WorkingCounterFault
-from fieldbus.ethercat.pcap import EthercatPcapTrace
-from master.bench import Bench, make_bench
-from master.cli import app
+from fieldbus.trace.pcap import EthercatPcapTrace
 from master.commands import CommandError, MachineState
 from master.config import load_config, parse_config, replace_in
-from master.ethercat_link import SlaveLost, SlaveRecovered
 
 MOVE = {"X1": 0.3, "Y": 0.2}
 

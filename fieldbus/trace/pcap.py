@@ -1,6 +1,6 @@
 """A pcap writer for Ethernet frames (LINKTYPE_ETHERNET = 1), nanosecond timestamps.
 
-:class:`fieldbus.trace.PcapTrace` writes SocketCAN records built from
+:class:`fieldbus.trace.can_trace.PcapTrace` writes SocketCAN records built from
 ``can.Message`` objects; EtherCAT frames are raw Ethernet bytes, so this is its
 small sibling. Nanosecond resolution (magic 0xA1B23C4D, tcpdump.org pcap
 format) keeps the sub-microsecond spacing of EtherCAT frames; Wireshark and
@@ -17,7 +17,7 @@ from typing import BinaryIO
 
 import can
 
-from fieldbus.trace import Trace
+from fieldbus.trace.can_trace import Trace
 
 LINKTYPE_ETHERNET = 1
 PCAP_MAGIC_NS = 0xA1B23C4D
@@ -66,7 +66,7 @@ class EthernetPcapWriter:
 
 
 class EthercatPcapTrace(Trace):
-    """A :class:`fieldbus.trace.Trace` that stands for the Ethernet pcap of an EtherCAT line.
+    """A :class:`fieldbus.trace.can_trace.Trace` that stands for the Ethernet pcap of an EtherCAT line.
 
     Code that takes a list of bus traces (the demo, the bench) can be handed this one on the
     EtherCAT-like bus: the bus writes its frames through :attr:`writer`. There are no CAN frames

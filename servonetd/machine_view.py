@@ -34,7 +34,7 @@ from master.commands import (
     Stop,
 )
 from master.machine import MachineController, MachineFault
-from master.mqtt import AxisSnapshot, MachineSnapshot
+from servonetd.mqtt import AxisSnapshot, MachineSnapshot
 
 log = logging.getLogger("servonet.commands")
 
@@ -54,7 +54,7 @@ def axis_limits(controller: MachineController) -> dict[str, AxisLimits]:
 
 
 class ControllerView:
-    """:class:`master.mqtt.TelemetrySource` over a controller on the same asyncio loop."""
+    """:class:`servonetd.mqtt.TelemetrySource` over a controller on the same asyncio loop."""
 
     def __init__(self, controller: MachineController) -> None:
         self.controller = controller

@@ -6,7 +6,7 @@ import json
 
 from typer.testing import CliRunner
 
-from fieldbus.can.cli import app
+from cli.bus import app
 
 runner = CliRunner()
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
+from cli.twin import app
 from drives.plant.effects import CoulombFriction, ForceOffset, ViscousFriction
-from twin.cli import app
 from twin.datasets import save_csv
 from twin.replay import bang_bang_reference, synthesize
 

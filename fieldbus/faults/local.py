@@ -1,7 +1,7 @@
 """Fault injection on the daemon's in-process bus (:class:`fieldbus.local_bus.LocalBus`).
 
-The same rules as on the simulated CAN link (:mod:`fieldbus.can.faults`, parsed from
-``--fault`` specs by :mod:`fieldbus.can.fault_spec`), with the effect each has on a
+The same rules as on the simulated CAN link (:mod:`fieldbus.faults.injector`, parsed from
+``--fault`` specs by :mod:`fieldbus.faults.spec`), with the effect each has on a
 real CAN bus, as far as a bus without bit timing can show it:
 
 * ``drop``, ``corrupt``, ``error``: the frame is destroyed on the wire; every node
@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from fieldbus.can.fault_spec import FaultPlan, NodeFault
-from fieldbus.can.faults import FaultAction, FaultRule
 from fieldbus.clock import Clock
+from fieldbus.faults.injector import FaultAction, FaultRule
+from fieldbus.faults.spec import FaultPlan, NodeFault
 from fieldbus.local_bus import LocalBus, LocalPort
 
 #: ``report(text, t_s, error_frame)``: an injected fault happened.

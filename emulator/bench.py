@@ -7,9 +7,9 @@ layer, every drive runs its own firmware loop, and the master sees only frames.
 With ``[bus] kind = "ethercat"`` the same drives sit behind emulated ESCs on an
 EtherCAT-like line (:class:`fieldbus.ethercat.node_host.SlaveNodeHost`), in the
 order of the ``[axes]`` of the file, and the master reaches them through
-:class:`master.ethercat_link.EthercatLink`: the machine controller is the same
+:class:`fieldbus.ethercat.link.EthercatLink`: the machine controller is the same
 object on both buses. A trace there is the Ethernet pcap of the line
-(:class:`fieldbus.ethercat.pcap.EthercatPcapTrace`); candump has no meaning on it.
+(:class:`fieldbus.trace.pcap.EthercatPcapTrace`); candump has no meaning on it.
 """
 
 from __future__ import annotations
@@ -22,19 +22,19 @@ from typing import Any, TypeVar
 import can
 
 from drives.node import DriveNode
+from emulator.build import build_drives
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.clock import SimClock
 from fieldbus.ethercat.bus import EthercatBus
 from fieldbus.ethercat.dc import DcClock
+from fieldbus.ethercat.link import EthercatLink
 from fieldbus.ethercat.master import EthercatMaster
 from fieldbus.ethercat.node_host import SlaveNodeHost
-from fieldbus.ethercat.pcap import EthercatPcapTrace
 from fieldbus.ethercat.slave import EthercatSlave
 from fieldbus.host import NodeHost
-from fieldbus.trace import Trace
+from fieldbus.trace.can_trace import Trace
+from fieldbus.trace.pcap import EthercatPcapTrace
 from master.config import MachineConfig, default_config
-from master.emulation import build_drives
-from master.ethercat_link import EthercatLink
 from master.machine import MASTER_NODE_ID, MachineController, MachineFault
 
 T = TypeVar("T")

@@ -1,4 +1,4 @@
-"""``servonet demo``: the default gantry machine (see ``master.gantry_demo``), or with
+"""``servonet demo``: the default gantry machine (see ``emulator.gantry_demo``), or with
 ``--basic`` a scripted CiA 301 session on the emulated bus, printed as a candump trace.
 
 The scripted session runs on simulated time: the master resets the network, waits for the boot-ups,
@@ -15,7 +15,6 @@ from typing import Annotated
 
 import typer
 
-from fieldbus.can.fault_spec import FaultSpecError, parse_faults
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyReceived
@@ -25,9 +24,10 @@ from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.cia301.service import frame
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import SimClock
-from fieldbus.ethercat.pcap import EthercatPcapTrace
+from fieldbus.faults.spec import FaultSpecError, parse_faults
 from fieldbus.host import NodeHost
-from fieldbus.trace import CandumpTrace, Trace
+from fieldbus.trace.can_trace import CandumpTrace, Trace
+from fieldbus.trace.pcap import EthercatPcapTrace
 from master.config import ConfigError, load_config
 from master.network import MasterNetwork
 
@@ -133,7 +133,7 @@ def demo(
     fault: Annotated[list[str] | None, typer.Option(
         help="Inject a fault on the CAN link layer once the machine is homed, e.g. "
              "drop:id=0x181,p=0.05 · kill:node=X2,at=0.5s · sync-jitter:jitter=100us "
-             "(keys: fieldbus/can/fault_spec.py). Repeatable.")] = None,
+             "(keys: fieldbus/faults/spec.py). Repeatable.")] = None,
     fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
 ) -> None:
     """Run the default gantry machine on simulated time: boot, home and square, move with feed-forward."""
@@ -142,7 +142,7 @@ def demo(
         return
     from rich.console import Console
 
-    from master.gantry_demo import print_figures, run_gantry_demo, write_json
+    from emulator.gantry_demo import print_figures, run_gantry_demo, write_json
 
     machine = None
     if config is not None:

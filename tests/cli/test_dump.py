@@ -9,10 +9,10 @@ import can
 import pytest
 from typer.testing import CliRunner
 
-from fieldbus.trace import CandumpTrace, PcapTrace, fault_marker
-from master.cli import app
-from master.demo import run_demo
-from master.dump import decode, load_dbc, read_trace
+from cli.app import app
+from cli.dump import decode, load_dbc, read_trace
+from emulator.demo import run_demo
+from fieldbus.trace.can_trace import CandumpTrace, PcapTrace, fault_marker
 
 runner = CliRunner()
 

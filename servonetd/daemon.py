@@ -38,13 +38,14 @@ import typer
 
 from drives.cia402.state_machine import PdsState
 from drives.node import DriveNode
+from emulator.build import build_drives
 from fieldbus.can.bits import frame_bits
-from fieldbus.can.fault_spec import FaultPlan, FaultSpecError, parse_faults, resolve_names
 from fieldbus.clock import WallClock
+from fieldbus.faults.local import LocalBusFaults
+from fieldbus.faults.spec import FaultPlan, FaultSpecError, parse_faults, resolve_names
 from fieldbus.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
-from fieldbus.local_faults import LocalBusFaults
-from fieldbus.trace import Trace, fault_marker
-from fieldbus.trace_rotation import (
+from fieldbus.trace.can_trace import Trace, fault_marker
+from fieldbus.trace.rotation import (
     FLUSH_EVERY_FRAMES,
     FLUSH_INTERVAL_S,
     SUPPORTED_SUFFIXES,
@@ -53,11 +54,10 @@ from fieldbus.trace_rotation import (
 )
 from master.commands import MachineState
 from master.config import ConfigError, MachineConfig, MqttConfig, default_config_path, load_config
-from master.emulation import build_drives
 from master.machine import MASTER_NODE_ID, MachineController, MachineFault
-from master.machine_view import ControllerView, pds_name
-from master.mqtt import MachineEvent, MqttBridge, TlsOptions
-from master.socketcand import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandBridge
+from servonetd.machine_view import ControllerView, pds_name
+from servonetd.mqtt import MachineEvent, MqttBridge, TlsOptions
+from servonetd.socketcand import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandBridge
 
 log = logging.getLogger("servonet.daemon")
 
@@ -649,7 +649,7 @@ def run(
     fault: Annotated[list[str] | None, typer.Option(
         help="Inject a fault once the machine is ready, e.g. drop:id=0x181,p=0.01 · "
              "sync-jitter:jitter=200us · kill:node=X2,at=5s · freeze:node=3,at=2s,for=300ms · "
-             "delay:id=0x201,delay=2ms,count=5 (keys: fieldbus/can/fault_spec.py). Repeatable.")] = None,
+             "delay:id=0x201,delay=2ms,count=5 (keys: fieldbus/faults/spec.py). Repeatable.")] = None,
     fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
 ) -> None:
     """Run the machine on wall time: drives, master, socketcand, MQTT, trace; until SIGINT/SIGTERM."""

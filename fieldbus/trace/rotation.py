@@ -1,6 +1,6 @@
 """Long-running traces: rotation by size, a format chosen by suffix, and a bound on what a kill loses.
 
-:class:`RotatingTrace` is a :class:`fieldbus.trace.Trace` (``record(msg, t_s)``,
+:class:`RotatingTrace` is a :class:`fieldbus.trace.can_trace.Trace` (``record(msg, t_s)``,
 ``flush``, ``close``, our clock's deterministic timestamps) whose file is
 rotated by python-can's own :class:`can.SizedRotatingLogger`: when the current
 file has reached ``max_bytes`` it is closed and renamed, and a new one is
@@ -8,8 +8,8 @@ started under the base name. python-can's logger fits: it rotates by size and
 picks the writer by suffix. Three things are adapted here:
 
 * **Writers.** ``.log`` is written by servonet's candump writer (python-can's,
-  keeping a remote frame's DLC, see :mod:`fieldbus.trace`); ``.pcap`` by
-  :class:`fieldbus.trace.PcapTrace` (python-can has no pcap writer); ``.asc``
+  keeping a remote frame's DLC, see :mod:`fieldbus.trace.can_trace`); ``.pcap`` by
+  :class:`fieldbus.trace.can_trace.PcapTrace` (python-can has no pcap writer); ``.asc``
   and ``.blf`` by python-can's writers as they are.
 * **Names.** python-can names a rotated file after the wall-clock date and
   time. Here rotated files are numbered instead, ``bus_001.log``,
@@ -55,7 +55,7 @@ import can
 from can.io.generic import SizedMessageWriter
 
 from fieldbus.clock import Clock
-from fieldbus.trace import PcapTrace, Trace, _CandumpWriter, _restamped
+from fieldbus.trace.can_trace import PcapTrace, Trace, _CandumpWriter, _restamped
 
 #: Default flush bound: at most this many frames are recorded between flushes ...
 FLUSH_EVERY_FRAMES = 100

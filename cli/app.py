@@ -18,11 +18,11 @@ def main() -> None:
 
 def _mount() -> None:
     # Each module owns its sub-commands; the root only mounts them.
-    from fieldbus.can.cli import app as bus_app
-    from master.daemon import run
-    from master.demo import demo
-    from master.dump import dump
-    from twin.cli import app as twin_app
+    from cli.bus import app as bus_app
+    from cli.dump import dump
+    from cli.twin import app as twin_app
+    from emulator.demo import demo
+    from servonetd.daemon import run
 
     app.command("demo")(demo)
     app.command("dump")(dump)

@@ -16,10 +16,10 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from fieldbus.can.fault_spec import FaultPlan, install_on_network, resolve_names
+from emulator.bench import make_bench
 from fieldbus.can.link import SimCanNetwork
-from fieldbus.trace import Trace
-from master.bench import make_bench
+from fieldbus.faults.spec import FaultPlan, install_on_network, resolve_names
+from fieldbus.trace.can_trace import Trace
 from master.config import MachineConfig, default_config
 from master.machine import MachineFault
 

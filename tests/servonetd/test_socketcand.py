@@ -24,14 +24,14 @@ import can
 import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
 
+from emulator.demo import SAMPLE_COUNTER, demo_device
 from fieldbus.can.link import SimCanNetwork
 from fieldbus.cia301.pdo import configure_pdo
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import WallClock
 from fieldbus.host import NodeHost
-from fieldbus.trace import fault_marker
-from master.demo import SAMPLE_COUNTER, demo_device
-from master.socketcand import SocketcandBridge, format_frame, parse_send
+from fieldbus.trace.can_trace import fault_marker
+from servonetd.socketcand import SocketcandBridge, format_frame, parse_send
 
 NODE_ID = 5
 SYNC_PERIOD_S = 0.01

@@ -1,7 +1,7 @@
 """Fault injection from the command line: one ``--fault SPEC`` per rule or node fault.
 
 A spec is ``ACTION`` or ``ACTION:KEY=VALUE,KEY=VALUE,...``. The frame actions are
-those of :mod:`fieldbus.can.faults` (``drop``, ``corrupt``, ``silent-drop``,
+those of :mod:`fieldbus.faults.injector` (``drop``, ``corrupt``, ``silent-drop``,
 ``delay``, ``duplicate``, ``error``) plus ``sync-jitter`` (a ``delay`` of COB-ID
 0x080 by a random jitter); the node actions are ``kill`` and ``freeze``.
 
@@ -49,8 +49,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 
 from fieldbus.can.confinement import ErrorKind
-from fieldbus.can.faults import SYNC_COB_ID, FaultAction, FaultInjector, FaultRule, IdFilter
 from fieldbus.can.link import SimCanNetwork
+from fieldbus.faults.injector import SYNC_COB_ID, FaultAction, FaultInjector, FaultRule, IdFilter
 
 FRAME_ACTIONS = {a.value: a for a in FaultAction}
 NODE_ACTIONS = ("kill", "freeze")

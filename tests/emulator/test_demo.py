@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 from typer.testing import CliRunner
 
-from master.cli import app
+from cli.app import app
 
 
 def test_demo_writes_the_figures_and_the_trace(tmp_path: Path) -> None:

@@ -38,7 +38,7 @@ from master.commands import (
     Reset,
     Stop,
 )
-from master.mqtt import (
+from servonetd.mqtt import (
     COMMANDS_DISABLED,
     QOS_RELIABLE,
     RETAINED_COMMAND,
@@ -347,7 +347,7 @@ def test_outbox_drops_the_oldest_telemetry_and_counts_it_but_never_a_reply() -> 
 KILLED_DAEMON = """
 import asyncio, sys
 from master.commands import AxisLimits, MachineState
-from master.mqtt import MqttBridge
+from servonetd.mqtt import MqttBridge
 
 class Still:
     axes = {"X1": AxisLimits(-1.0, 1.0, 1.0, 1.0)}
@@ -578,7 +578,7 @@ def test_a_wrong_password_is_logged_and_retried_not_raised(
     mosquitto_with_passwords: Any, caplog: pytest.LogCaptureFixture,
 ) -> None:
     broker = mosquitto_with_passwords
-    caplog.set_level(logging.INFO, logger="master.mqtt")
+    caplog.set_level(logging.INFO, logger="servonetd.mqtt")
 
     async def scenario() -> MqttBridge:
         bridge = bridge_for(homed_machine(), broker.host, broker.port, username=broker.username,
@@ -603,7 +603,7 @@ def test_an_unreachable_broker_is_retried_with_growing_back_off_until_it_starts(
     mosquitto_launcher: Callable[[int], Any],
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    caplog.set_level(logging.INFO, logger="master.mqtt")
+    caplog.set_level(logging.INFO, logger="servonetd.mqtt")
     machine = homed_machine()
     host = "127.0.0.1"
 
@@ -635,7 +635,7 @@ def test_a_broker_restart_is_survived_and_the_state_republished(
     free_tcp_port: int, mosquitto_launcher: Callable[[int], Any], caplog: pytest.LogCaptureFixture,
 ) -> None:
     """The broker goes away mid-session (its retained state with it: no persistence) and comes back."""
-    caplog.set_level(logging.INFO, logger="master.mqtt")
+    caplog.set_level(logging.INFO, logger="servonetd.mqtt")
     machine = homed_machine()
 
     async def scenario() -> tuple[dict[str, Any], MqttBridge]:
@@ -684,7 +684,7 @@ def test_tls_with_an_untrusted_certificate_is_logged_and_retried(
     mosquitto_tls: Any, caplog: pytest.LogCaptureFixture,
 ) -> None:
     broker = mosquitto_tls
-    caplog.set_level(logging.INFO, logger="master.mqtt")
+    caplog.set_level(logging.INFO, logger="servonetd.mqtt")
 
     async def scenario() -> MqttBridge:
         bridge = bridge_for(homed_machine(), broker.host, broker.port, retry_initial_s=0.05,
