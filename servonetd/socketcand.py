@@ -57,9 +57,12 @@ than twice the queue limit pending) is disconnected.
 
 python-can's client reads its handshake replies with one ``recv`` each and
 compares them with ``< ok >`` exactly, so a frame arriving in the same TCP read
-as the ``< ok >`` to ``< rawmode >`` would make it fail to connect. Frames are
-therefore forwarded to a client from ``raw_grace_s`` after that ``< ok >`` (a
-client attaching 50 ms later sees the same bus).
+as the ``< ok >`` to ``< rawmode >`` would make it fail to connect. Frames for a
+client in that handshake are therefore *held*, never dropped: they go out once
+the ``< ok >`` has gone out on its own, that is as soon as the client sends its
+first command after it (it can only do so once it has read the reply), or
+``raw_grace_s`` after the reply at the latest. A client that sends an SDO
+request right after connecting thus gets its answer.
 """
 
 from __future__ import annotations
@@ -195,7 +198,9 @@ class _Client:
         peer = writer.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
         self.mode = ClientMode.NO_BUS
-        self.forwarding = False  # RAW mode and past the handshake grace
+        self.forwarding = False  # RAW mode: bus frames are for this client
+        # Frames that came while the < ok > to < rawmode > may not yet have been read on its own.
+        self.held: deque[str] | None = None
         self.queue: deque[str] = deque()
         self.queued_frames = 0
         self.queue_limit = queue_limit
@@ -219,10 +224,24 @@ class _Client:
         if self.queued_frames >= self.queue_limit:
             self.frames_dropped += 1
             return
+        if self.held is not None:
+            self.held.append(text)
+            self.queued_frames += 1
+            self.frames_forwarded += 1
+            return
         self.queue.append(text)
         self.queued_frames += 1
         self.frames_forwarded += 1
         self.wakeup.set()
+
+    def release_held(self) -> None:
+        """The handshake reply has gone out on its own: the held frames follow it, in order."""
+        if self.held is None:
+            return
+        held, self.held = self.held, None
+        if held:
+            self.queue.extend(held)
+            self.wakeup.set()
 
     def stats(self) -> ClientStats:
         return ClientStats(self.peer, self.mode, self.frames_forwarded, self.frames_dropped,
@@ -426,7 +445,7 @@ class SocketcandBridge:
                 if client.queue:
                     batch = "".join(client.queue)
                     client.queue.clear()
-                    client.queued_frames = 0
+                    client.queued_frames = len(client.held) if client.held else 0
                     writer.write(batch.encode("ascii"))
                     await writer.drain()
                 if client.closing and not client.queue:
@@ -470,6 +489,8 @@ class SocketcandBridge:
         if not words:
             raise CommandError("empty command")
         verb, args = words[0], words[1:]
+        # Any command after < rawmode > shows the client has read the < ok > on its own.
+        client.release_held()
         if client.mode is ClientMode.NO_BUS:
             if verb != "open":
                 raise CommandError("unknown command")
@@ -491,17 +512,16 @@ class SocketcandBridge:
             client.reply("< ok >")
             if client.mode is not ClientMode.RAW:
                 client.mode = ClientMode.RAW
+                client.held = deque()
+                client.forwarding = True
                 assert self._loop is not None
-                self._loop.call_later(self.raw_grace_s, self._start_forwarding, client)
+                self._loop.call_later(self.raw_grace_s, client.release_held)
         elif verb == "bcmmode" and not args:
             client.mode = ClientMode.BCM
             client.forwarding = False
+            client.held = None
             client.reply("< ok >")
         elif verb in _UNSUPPORTED:
             raise CommandError("not supported")
         else:
             raise CommandError("unknown command")
-
-    def _start_forwarding(self, client: _Client) -> None:
-        if client.mode is ClientMode.RAW and not client.closing:
-            client.forwarding = True

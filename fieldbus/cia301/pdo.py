@@ -508,6 +508,7 @@ class Rpdo(_Pdo):
         # A value the map's struct unpacked is in its data type's range by construction: of
         # Variable.check_value only the object's own limits are left to check.
         in_type_range = pdo_map.byte_aligned
+        written: list[Variable] = []
         for var, value in zip(pdo_map.variables, values, strict=True):
             try:
                 # Variable.set, inline (three or four values per RPDO, every cycle)
@@ -516,10 +517,14 @@ class Rpdo(_Pdo):
                 for hook in var.write_hooks:
                     hook(var, value)
                 var.value = value
-                for hook in var.change_hooks:
-                    hook(var)
+                written.append(var)
             except SdoAbortError as err:
                 self.service.events.append(RpdoWriteRefused(self.number, var.index, var.subindex, err.code))
+        # The device acts on a PDO as one: every mapped object holds its new value before any
+        # reacts (CiA 402 PP's RPDO carries the controlword's new-set-point bit and 0x607A together).
+        for var in written:
+            for hook in var.change_hooks:
+                hook(var)
         for callback in self.callbacks:
             callback(self.number, now_s)
 

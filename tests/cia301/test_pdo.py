@@ -254,6 +254,19 @@ def test_rpdo_value_refused_by_object_is_an_event_not_an_exception() -> None:
     assert svc.drain_events() == [RpdoWriteRefused(2, 0x2003, 0, SdoAbortCode.VALUE_TOO_HIGH)]
 
 
+def test_rpdo_objects_all_hold_their_new_values_before_any_reacts() -> None:
+    """CiA 301 7.2.2: a PDO is one unit. The controlword's change hook (CiA 402 PP: the
+    new-set-point bit latches 0x607A) must see the target position of the same RPDO."""
+    od = drive_od()
+    configure_pdo(od, "rpdo", 1, RPDO1_MAP, transmission_type=254)
+    svc = PdoService(od)
+    seen: list[int] = []
+    od.find(0x6040, 0).change_hooks.append(lambda var: seen.append(od.get(0x607A)))
+    svc.on_frame(rx(0x205, bytes([0x1F, 0x00]) + (90000).to_bytes(4, "little", signed=True)
+                    + bytes(2)), 0.0)
+    assert seen == [90000]
+
+
 def test_tpdo_type0_acyclic_synchronous() -> None:
     """Type 0: sent at the SYNC following an application event, and only then."""
     od = drive_od()

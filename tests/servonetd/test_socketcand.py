@@ -224,6 +224,48 @@ def test_python_can_client_sees_sync_and_tpdo_and_gets_sdo_answer(rig: BusRig) -
         bus.shutdown()
 
 
+def test_sdo_request_sent_right_after_connect_is_answered() -> None:
+    """Issue 12 (1): nothing a client sends right after connecting, or should receive, is lost.
+
+    The upload of 0x1000:00 (CiA 301 7.2.4.3.6) goes out the moment ``can.Bus`` returns; the
+    answer comes within the bridge's handshake hold (made long here: 2 s), which once dropped it.
+    The client's own request shows it has read the ``< ok >``, so the answer is released at once.
+    """
+    with BusRig(raw_grace_s=2.0) as rig:
+        bus = client(rig.port)
+        try:
+            bus.send(can.Message(arbitration_id=0x600 + NODE_ID, data=[0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0],
+                                 is_extended_id=False))
+            answer = recv_until(bus, lambda m: m.arbitration_id == 0x580 + NODE_ID)
+            assert bytes(answer.data[:4]) == b"\x43\x00\x10\x00"
+        finally:
+            bus.shutdown()
+
+
+def test_frames_of_the_handshake_are_held_in_order_not_dropped() -> None:
+    """Bus frames that come while the ``< ok >`` to ``< rawmode >`` may be unread are held and
+    follow it in order: a listen-only client sees every SYNC (CiA 301 7.2.5) from its first one."""
+    with BusRig(raw_grace_s=0.3) as rig:
+        raw = RawClient(rig.port)
+        try:
+            assert raw.next_reply() == "< hi >"
+            raw.send("< open can0 >")
+            assert raw.next_reply() == "< ok >"
+            raw.send("< rawmode >")
+            # The reply arrives alone (nothing may share its read), then the held frames follow.
+            chunk = raw.sock.recv(4096).decode("ascii")
+            assert chunk == "< ok >"
+            frames = [raw.next_reply() for _ in range(30)]
+            assert all(f.startswith("< frame ") for f in frames)
+            stamps = [float(f.split()[3]) for f in frames if f.split()[2] == "080"]
+            # SYNC every 10 ms: the held ones cover the hold without a gap, none lost.
+            assert len(stamps) >= 20
+            assert max(b - a for a, b in zip(stamps, stamps[1:], strict=False)) < 3 * SYNC_PERIOD_S
+            assert rig.bridge is not None and sum(c.frames_dropped for c in rig.bridge.clients) == 0
+        finally:
+            raw.close()
+
+
 def test_frame_of_one_client_reaches_the_other_not_itself(rig: BusRig) -> None:
     """As two SocketCAN sockets on one can0: local loopback to others, no own echo."""
     a, b = client(rig.port), client(rig.port)
@@ -375,7 +417,7 @@ def test_bridge_on_a_python_can_virtual_bus_with_a_notifier_thread() -> None:
     loop, bridge, stop = ready.result(timeout=10)
     bus = client(bridge.port)
     try:
-        # The client's first frames may still be inside its handshake grace: send until one arrives.
+        # The peer's frames reach the client once its handshake reply has gone out alone.
         for _ in range(200):
             peer.send(can.Message(arbitration_id=0x701, data=[0x05], is_extended_id=False))
             msg = bus.recv(timeout=0.05)
