@@ -1,8 +1,10 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The packages mypy checks (those of pyproject's packages list that exist).
+PACKAGES := $(wildcard fieldbus drives master twin emulator servonetd cli campaign)
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test wire lint bench clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -18,8 +20,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/pytest -q
 
+wire: $(STAMP)
+	$(VENV)/bin/pytest -q -m wire tests/wire
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy $(PACKAGES)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks

@@ -5,8 +5,8 @@ Run: ``python -m benchmarks.bus_capacity [--sim-seconds 5]``
 1. The capacity table: N axes, each with 2 RPDO + 2 TPDO of 8 bytes, plus one SYNC per cycle.
    CAN bits per frame come from the exact frame construction (fieldbus.can.bits), both for a
    typical payload snapshot (exact stuffing) and at the worst-case stuffing bound; frame lengths
-   include the 3 intermission bits. The EtherCAT-like column is computed from the frame format
-   (fieldbus.can.timing.ethercat_cycle_s -- the hook to replace once fieldbus/ethercat exists).
+   include the 3 intermission bits. The EtherCAT-like column is the LRW frames of the process
+   image on the wire (fieldbus.ethercat.capacity; the table is fieldbus.capacity).
 2. Simulator speed: master + 3 echoing drives on a SimCanNetwork at 1 Mbit/s, SYNC + 3 RPDO +
    3 TPDO per 1 ms cycle, in simulated seconds per wall second.
 """
@@ -20,9 +20,9 @@ import time
 import can
 
 from fieldbus.can.link import SimCanNetwork
-from fieldbus.can.timing import CYCLE_S, capacity_table, format_capacity_table
+from fieldbus.capacity import CYCLE_S, capacity_table, format_capacity_table
 from fieldbus.cia301.service import frame
-from fieldbus.clock import SimClock
+from fieldbus.clock import SimClock, s_to_ns
 from fieldbus.host import NodeHost
 
 
@@ -31,26 +31,26 @@ class _Master:
 
     def __init__(self, drives: int, period_s: float = CYCLE_S) -> None:
         self.drives = drives
-        self.period_s = period_s
-        self.next_s = 0.0
+        self.period_ns = s_to_ns(period_s)
+        self.next_ns = 0
         self.k = 0
         self.tpdos = 0
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if 0x181 <= msg.arbitration_id <= 0x180 + self.drives:
             self.tpdos += 1
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         self.k += 1
-        self.next_s = self.k * self.period_s
+        self.next_ns = self.k * self.period_ns
         pos = 1000 * self.k
         out = [frame(0x080)]
         out += [frame(0x200 + n, struct.pack("<ii", pos + n, 1000)) for n in range(1, self.drives + 1)]
         return out
 
-    def next_deadline_s(self) -> float | None:
-        return self.next_s
+    def next_deadline_ns(self) -> int | None:
+        return self.next_ns
 
 
 class _EchoDrive:
@@ -58,17 +58,17 @@ class _EchoDrive:
         self.node_id = node_id
         self.last = bytes(8)
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if msg.arbitration_id == 0x200 + self.node_id:
             self.last = bytes(msg.data)
         elif msg.arbitration_id == 0x080:
             return [frame(0x180 + self.node_id, self.last)]
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         return []
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         return None
 
 

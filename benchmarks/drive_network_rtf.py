@@ -33,8 +33,8 @@ from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.service import frame
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import SimClock
-from fieldbus.host import NodeHost
-from fieldbus.local_bus import LocalBus, LockstepHost
+from fieldbus.host import LockstepHost, NodeHost
+from fieldbus.local_bus import LocalBus
 
 NODE_IDS = (1, 2, 3)
 CYCLE_S = 0.001
@@ -52,11 +52,11 @@ class CyclicMaster:
     def accepts(self, cob_id: int) -> bool:
         return False
 
-    def on_frame(self, msg, now_s):  # type: ignore[no-untyped-def]
+    def on_frame(self, msg, now_ns):  # type: ignore[no-untyped-def]
         return []
 
-    def process(self, now_s: float):  # type: ignore[no-untyped-def]
-        out = self.sync.process(now_s)
+    def process(self, now_ns: int):  # type: ignore[no-untyped-def]
+        out = self.sync.process(now_ns)
         if out:
             self.k += 1
             x = 0.05 * (1.0 - math.cos(2.0 * math.pi * 0.5 * self.k * CYCLE_S))
@@ -64,15 +64,15 @@ class CyclicMaster:
             out += [frame(0x200 + n, _RPDO.pack(0x000F, target, 0)) for n in NODE_IDS]
         return out
 
-    def next_deadline_s(self) -> float | None:
-        return self.sync.next_deadline_s()
+    def next_deadline_ns(self) -> int | None:
+        return self.sync.next_deadline_ns()
 
 
 def _bring_up(drives: list[DriveNode]) -> None:
     """Operational, CSP, enabled (through the OD), the way a master brings the drives up."""
     nmt = NmtMaster()
     for d in drives:
-        d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0.0)
+        d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0)
         d.od.find(0x6060).set(8)
         for cw in (0x06, 0x07, 0x0F):
             d.od.find(0x6040).set(cw)
@@ -96,7 +96,7 @@ def network_rtf(sim_s: float) -> tuple[float, float]:
         d = DriveNode(n)
         host = NodeHost(d, clock, net.attach(f"drive{n}"))
         host.start()
-        host.emit(d.boot(0.0))
+        host.emit(d.boot(0))
         drives.append(d)
     _bring_up(drives)
     master = CyclicMaster(drives[0].cpm)
@@ -114,7 +114,7 @@ def local_bus_rtf(sim_s: float) -> tuple[float, int]:
     host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
     host.start()
     for d in drives:
-        host.emit(d, d.boot(0.0))
+        host.emit(d, d.boot(0))
     _bring_up(drives)
     master = CyclicMaster(drives[0].cpm)
     mhost = NodeHost(master, clock, bus.attach("master"))

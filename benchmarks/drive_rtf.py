@@ -78,21 +78,21 @@ def back_and_forth(seconds: float) -> np.ndarray:
 
 
 def rigid_config():  # type: ignore[no-untyped-def]
-    from drives.axis_sim import AxisConfig
+    from drives.axis_sim import ServoAxisConfig
     from drives.plant.effects import CoulombFriction, ViscousFriction
 
-    return AxisConfig(effects=(CoulombFriction(fc_n=20.0), ViscousFriction(fv_n_s_m=100.0)))
+    return ServoAxisConfig(effects=(CoulombFriction(fc_n=20.0), ViscousFriction(fv_n_s_m=100.0)))
 
 
 def rich_config():  # type: ignore[no-untyped-def]
-    from drives.axis_sim import AxisConfig
+    from drives.axis_sim import ServoAxisConfig
     from drives.plant.effects import Cogging, CoulombFriction, StribeckFriction, ViscousFriction
     from drives.plant.motor import RotaryMotor, two_mass_resonance
     from drives.plant.sensors import SensorConfig
 
     motor = RotaryMotor()
     res = two_mass_resonance(motor.reflected_mass_kg, 15.0, 2e7, 0.05)
-    return AxisConfig(
+    return ServoAxisConfig(
         motor=motor,
         effects=(res, CoulombFriction(fc_n=20.0), ViscousFriction(fv_n_s_m=100.0),
                  StribeckFriction(dfs_n=5.0), Cogging(amplitude_n=5.0, period_m=0.002)),

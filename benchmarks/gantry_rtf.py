@@ -47,19 +47,18 @@ print(f"{{t1 - t0:.3f}} {{t2 - t1:.3f}}")
 
 
 def member_configs():  # type: ignore[no-untyped-def]
-    """drives.axis_sim.AxisConfig of X1, X2, Y from the default machine file."""
-    from drives.axis_sim import AxisConfig, LoopConfig
-    from master.config import default_config
+    """drives.axis_sim.ServoAxisConfig of X1, X2, Y from the default machine file."""
+    from drives.axis_sim import ServoAxisConfig
+    from emulator.machine_file import default_machine, drive_loops, drive_motor, plant_effects
 
-    mc = default_config()
+    mc = default_machine()
     g = mc.gantry
     assert g is not None
     out = []
     for name in (*g.axes, g.slider_axis):
         a = mc.axis(name)
-        loops = LoopConfig(**{k: getattr(a.loops, k) for k in a.loops.__dataclass_fields__})
-        out.append(AxisConfig(motor=a.motor, load_mass_kg=a.plant.mass_kg,
-                              effects=tuple(a.plant.effects), loops=loops))
+        out.append(ServoAxisConfig(motor=drive_motor(a), load_mass_kg=a.plant.mass_kg,
+                                   effects=plant_effects(a), loops=drive_loops(a, mc.cycle_s)))
     return mc, out
 
 

@@ -33,8 +33,8 @@ def make_device() -> CanopenDevice:
                     pdo_mappable=True)
     configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16)], transmission_type=1)
     device = CanopenDevice(od, NODE_ID)
-    device.boot(0.0)
-    device.on_frame(NmtMaster().command(NmtCommand.START), 0.0)
+    device.boot(0)
+    device.on_frame(NmtMaster().command(NmtCommand.START), 0)
     return device
 
 
@@ -44,7 +44,7 @@ def node_alone(n: int) -> tuple[float, int]:
     out = 0
     t0 = time.perf_counter()
     for k in range(n):
-        out += len(device.on_frame(sync, k * 1e-3))
+        out += len(device.on_frame(sync, k * 1_000_000))
     return time.perf_counter() - t0, out
 
 

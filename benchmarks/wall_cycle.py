@@ -1,14 +1,14 @@
 """The daemon's 1 kHz cycle on wall time: SYNC jitter, overruns and the loop's work per cycle.
 
 Runs the machine as ``servonet run`` wires it (:class:`servonetd.daemon.Daemon`: the drives
-on a :class:`fieldbus.local_bus.LocalBus` under one :class:`~fieldbus.local_bus.LockstepHost`,
+on a :class:`fieldbus.local_bus.LocalBus` under one :class:`~fieldbus.host.LockstepHost`,
 the master, the python-can uplink) with the default gantry, homing by method 37 so the
 measurement starts at once, and moves the axes back and forth for ``--duration`` seconds.
 
 Printed: p50/p99/max of ``|SYNC period - cycle_s|``, twice: on wall time (SYNC times as
 the loop sent them, what a trace or an external tool sees) and on the machine's time (the
 emulated drives' and master's clock, which slips over host stalls: see
-``fieldbus.local_bus.FrameTimeClock``); the host stalls slipped over (count, total,
+``fieldbus.clock.FrameTimeClock``); the host stalls slipped over (count, total,
 longest); the overruns and late TPDOs of the measured span; and the loop's work per cycle
 (frame delivery, drive firmware and plant, the master's step; the spin of ``WallClock``
 excluded). ``--stall-probe`` also runs a bare busy loop in a second process for the same
@@ -38,12 +38,15 @@ from typing import Any
 import can
 
 from emulator.build import build_drives
+from emulator.machine_file import load_machine, parse_machine
+from fieldbus import host as node_host
 from fieldbus import local_bus
+from fieldbus.cia301.cobid import COB_ID_SYNC
 from fieldbus.clock import WallClock
 from fieldbus.transport import PythonCanTransport
-from master.config import default_config_path, load_config, parse_config
+from master.config import default_config_path
 from master.machine import MachineController, MachineFault
-from servonetd.daemon import SYNC_COB_ID, Daemon, DaemonOptions
+from servonetd.daemon import Daemon, DaemonOptions
 
 MOVES = ({"X1": 0.30, "Y": 0.20}, {"X1": 0.05, "Y": 0.02})
 
@@ -55,7 +58,7 @@ def fast_homing_config() -> Any:
         data = tomllib.load(fh)
     for axis in data["axes"].values():
         axis["homing"]["method"] = 37
-    return parse_config(data, "default_gantry (homing method 37)")
+    return parse_machine(data, "default_gantry (homing method 37)")
 
 
 class WorkMeter:
@@ -130,7 +133,7 @@ async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
     config = fast_homing_config()
     meter = WorkMeter()
     local_bus.LocalBus.transmit = meter.wrap(local_bus.LocalBus.transmit)  # type: ignore[method-assign]
-    local_bus.LockstepHost._tick = meter.wrap(local_bus.LockstepHost._tick)  # type: ignore[method-assign]
+    node_host.LockstepHost._tick = meter.wrap(node_host.LockstepHost._tick)  # type: ignore[method-assign]
     MachineController._step = meter.wrap(MachineController._step)  # type: ignore[method-assign]
     daemon = Daemon(config, DaemonOptions(quiet=True, socketcand_port=None, uplink=True,
                                           stall_gap_cycles=stall_gap_cycles))
@@ -139,7 +142,7 @@ async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
     last: list[float] = []
 
     def on_frame(msg: can.Message, t_s: float) -> None:
-        if msg.arbitration_id == SYNC_COB_ID:
+        if msg.arbitration_id == COB_ID_SYNC:
             mc = daemon.machine_clock
             t_m = mc.now() if mc is not None else t_s  # the frame's instant on the machine's clock
             if last:
@@ -208,11 +211,11 @@ async def run_virtual(duration_s: float) -> None:
         return t
 
     drives = build_drives(config, coupled=False)
-    host = local_bus.LockstepHost(clock, [(d, port()) for d in drives.values()])  # type: ignore[misc]
-    local_bus.LockstepHost._tick = meter.wrap(local_bus.LockstepHost._tick)  # type: ignore[method-assign]
+    host = node_host.LockstepHost(clock, [(d, port()) for d in drives.values()])
+    node_host.LockstepHost._tick = meter.wrap(node_host.LockstepHost._tick)  # type: ignore[method-assign]
     MachineController._step = meter.wrap(MachineController._step)  # type: ignore[method-assign]
-    t0_s = clock.now()
-    boots = {d: d.boot(t0_s) for d in drives.values()}
+    t0_ns = clock.now_ns()
+    boots = {d: d.boot(t0_ns) for d in drives.values()}
     host.start()
     for d, frames in boots.items():
         host.emit(d, frames)
@@ -222,7 +225,7 @@ async def run_virtual(duration_s: float) -> None:
     sync_port = port()
 
     def on_sync(msg: can.Message) -> None:
-        if msg.arbitration_id == SYNC_COB_ID:
+        if msg.arbitration_id == COB_ID_SYNC:
             now = clock.now()
             if last:
                 periods.append(now - last[0])
@@ -272,7 +275,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("servonet.master").setLevel(logging.INFO)
-    load_config(default_config_path())  # the shipped file must load
+    load_machine(default_config_path())  # the shipped file must load
     probe = start_stall_probe(args.duration + 5.0) if args.stall_probe else None
     asyncio.run(run_local(args.duration, args.stall_gap_cycles) if args.bus == "local" else run_virtual(args.duration))
     if probe is not None:

@@ -17,18 +17,28 @@ def main() -> None:
 
 
 def _mount() -> None:
-    # Each module owns its sub-commands; the root only mounts them.
+    # Each module owns its sub-commands; the root only mounts them. The command modules import
+    # the heavy ones (emulator, daemon, scipy, numba, python-can) when a command runs, so that
+    # `servonet --help` starts at once (benchmarks/cli_startup.py).
     from cli.bus import app as bus_app
+    from cli.campaign import app as campaign_app
+    from cli.demo import demo
     from cli.dump import dump
+    from cli.esi import esi
+    from cli.reproduce import app as reproduce_app
+    from cli.run import run
     from cli.twin import app as twin_app
-    from emulator.demo import demo
-    from servonetd.daemon import run
 
     app.command("demo")(demo)
     app.command("dump")(dump)
+    app.command("esi")(esi)
     app.command("run")(run)
     app.add_typer(bus_app, name="bus", help="CAN physical and link layer: frame bits, bus capacity.")
     app.add_typer(twin_app, name="twin", help="Measured data in: replay, diagnose, extend the model, measure the gain.")
+    app.add_typer(campaign_app, name="campaign",
+                  help="Many emulated runs on Dask: random fault scenarios, parameter sweeps.")
+    app.add_typer(reproduce_app, name="reproduce",
+                  help="A seed machine's published results, run on its emulated machine.")
 
 
 _mount()

@@ -6,9 +6,6 @@ import json
 
 import typer
 
-from fieldbus.can.bits import frame_bits, worst_case_bits
-from fieldbus.can.timing import capacity_table, format_capacity_table
-
 app = typer.Typer(help="CAN physical/link layer tools", no_args_is_help=True)
 
 
@@ -36,6 +33,8 @@ def frame_bits_cmd(
     as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
 ) -> None:
     """Exact length of a data frame on the bus (bits incl. 3 intermission bits) and its stuff bits."""
+    from fieldbus.can.bits import frame_bits, worst_case_bits  # builds its tables: not for --help
+
     ident = _parse_id(can_id)
     data = _parse_data(data_hex)
     try:
@@ -69,6 +68,9 @@ def frame_bits_cmd(
 @app.command("capacity")
 def capacity_cmd(as_json: bool = typer.Option(False, "--json", help="machine-readable output")) -> None:
     """Cycle time and bus load for 1..64 axes (2 RPDO + 2 TPDO each) on CAN and an EtherCAT-like bus."""
+    # python-can and the EtherCAT-like bus load here, not for `servonet bus frame-bits`
+    from fieldbus.capacity import capacity_table, format_capacity_table
+
     rows = capacity_table()
     if as_json:
         typer.echo(json.dumps([r.as_dict() for r in rows], indent=1))

@@ -1,204 +1,32 @@
 """``servonet dump FILE``: a bus trace, one frame a line, decoded with CANopen semantics.
 
-Frames are read with python-can's readers (``can.LogReader`` picks one by the
-file suffix: ``.log`` candump, ``.asc``, ``.blf``, ``.trc``, ``.csv``, ...) and,
-for ``.pcap``, with the small reader below (python-can has none; LINKTYPE_CAN_SOCKETCAN
-records are two fixed structs).
-
-Each frame is classified by its COB-ID in the pre-defined connection set
-(CiA 301, 7.3.5, :mod:`fieldbus.cia301.cobid`):
-
-* NMT module control (command name, addressed node), SYNC (counter when 0x1019 > 1),
-  TIME (CiA 301 7.2.6: ms after midnight, days since 1984-01-01);
-* EMCY (node, error code with its name where servonet or CiA 301 table 21
-  names it, error register bits, manufacturer field);
-* SDO (CiA 301 7.2.4.3: direction, command specifier, index:sub, expedited
-  data or indicated size, segment data, abort code with its name from
-  :mod:`fieldbus.cia301.abort`);
-* heartbeat and boot-up (node, NMT state), node-guarding requests;
-* PDOs, decoded with cantools from ``dbc/servonet.dbc`` (signal names and
-  values); a PDO the DBC does not describe is printed as raw hex;
-* error frames, with the SocketCAN error class (linux/can/error.h).
-
-A re-mapped PDO is still decoded with the DBC's default layout: the DBC
-describes the default mapping, and the trace does not say what the mapping was.
-The line then says how many bytes the frame had against the DBC's length.
+The frames come from :func:`fieldbus.trace.can_trace.read_trace` (python-can's readers by the
+file suffix: ``.log`` candump, ``.asc``, ``.blf``, ``.trc``, ``.csv``, ...; servonet's own for
+``.pcap``), their meaning from :func:`fieldbus.trace.decode.decode` (CiA 301's pre-defined
+connection set, PDOs through cantools and ``dbc/servonet.dbc``). This module is the command and
+its output: one text line or one JSON object per frame.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import io
 import json
 import os
-import re
-import struct
 import sys
-from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import can
-import cantools
 import typer
 
-from fieldbus.cia301.abort import SdoAbortCode
-from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
-from fieldbus.cia301.nmt import NmtCommand, NmtState
+if TYPE_CHECKING:
+    import can
+    import cantools
+
+    from fieldbus.trace.decode import Decoded
 
 #: The DBC shipped with servonet, found relative to this file (a checkout or an editable install).
 REPO_DBC = Path(__file__).resolve().parents[1] / "dbc" / "servonet.dbc"
 #: Environment variable that overrides where the DBC is looked for (an installed, non-editable servonet).
 DBC_ENV = "SERVONET_DBC"
-
-NMT_COMMAND_NAMES = {
-    NmtCommand.START: "Start",
-    NmtCommand.STOP: "Stop",
-    NmtCommand.ENTER_PRE_OPERATIONAL: "Enter pre-operational",
-    NmtCommand.RESET_NODE: "Reset node",
-    NmtCommand.RESET_COMMUNICATION: "Reset communication",
-}
-NMT_STATE_NAMES = {
-    NmtState.INITIALISING: "Boot-up",
-    NmtState.STOPPED: "Stopped",
-    NmtState.OPERATIONAL: "Operational",
-    NmtState.PRE_OPERATIONAL: "Pre-operational",
-}
-#: CiA 301 table 21: the error code classes, by their high byte (or high nibble).
-EMCY_CLASSES = [
-    (0xFF00, 0xFF00, "device specific"),
-    (0xFF00, 0xF000, "additional functions"),
-    (0xF000, 0x9000, "external error"),
-    (0xF000, 0x8000, "monitoring"),
-    (0xF000, 0x7000, "additional modules"),
-    (0xF000, 0x6000, "software"),
-    (0xF000, 0x5000, "device hardware"),
-    (0xF000, 0x4000, "temperature"),
-    (0xF000, 0x3000, "voltage"),
-    (0xF000, 0x2000, "current"),
-    (0xFF00, 0x1000, "generic error"),
-    (0xFF00, 0x0000, "error reset or no error"),
-]
-#: SDO command specifiers (CiA 301 7.2.4.3): client -> server (ccs) and server -> client (scs).
-SDO_CLIENT_COMMANDS = {0: "download segment", 1: "initiate download", 2: "initiate upload",
-                       3: "upload segment", 4: "abort", 5: "block upload", 6: "block download"}
-SDO_SERVER_COMMANDS = {0: "upload segment", 1: "download segment", 2: "initiate upload",
-                       3: "initiate download", 4: "abort", 5: "block download", 6: "block upload"}
-#: SocketCAN error classes (linux/can/error.h), carried in an error frame's CAN ID.
-CAN_ERROR_CLASSES = {
-    0x001: "tx-timeout", 0x002: "lost-arbitration", 0x004: "controller", 0x008: "protocol-violation",
-    0x010: "transceiver", 0x020: "no-ack", 0x040: "bus-off", 0x080: "bus-error", 0x100: "restarted",
-    0x200: "counters",
-}
-CAN_ERROR_CONTROLLER = {0x01: "rx-overflow", 0x02: "tx-overflow", 0x04: "rx-warning", 0x08: "tx-warning",
-                        0x10: "rx-passive", 0x20: "tx-passive", 0x40: "active"}
-CAN_ERROR_PROTOCOL = {0x01: "bit", 0x02: "form", 0x04: "stuff", 0x08: "bit0", 0x10: "bit1",
-                      0x20: "overload", 0x40: "active", 0x80: "tx"}
-_CAN_ERR_FLAG = 0x20000000
-_CAN_EFF_FLAG = 0x80000000
-_CAN_RTR_FLAG = 0x40000000
-_CAN_EFF_MASK = 0x1FFFFFFF
-_CANFD_FDF = 0x04
-_CANFD_BRS = 0x01
-_CANFD_ESI = 0x02
-#: 1984-01-01, the epoch of the CANopen TIME_OF_DAY type (CiA 301 7.1.6.5).
-_TIME_EPOCH = dt.datetime(1984, 1, 1, tzinfo=dt.UTC)
-
-
-@dataclass
-class Decoded:
-    """One frame's meaning: the service, the node it concerns, a text and the fields for JSON."""
-
-    service: str
-    node: int | None
-    text: str
-    fields: dict[str, Any] = field(default_factory=dict)
-
-
-# --- reading traces ------------------------------------------------------------------------------
-
-
-def _pcap_frames(path: Path) -> Iterator[can.Message]:
-    with path.open("rb") as f:
-        header = f.read(24)
-        if len(header) < 24:
-            raise ValueError(f"{path}: not a pcap file (only {len(header)} bytes)")
-        magic_le = struct.unpack("<I", header[:4])[0]
-        magic_be = struct.unpack(">I", header[:4])[0]
-        magics = {0xA1B2C3D4: 1e-6, 0xA1B23C4D: 1e-9}
-        if magic_le in magics:
-            endian, tick = "<", magics[magic_le]
-        elif magic_be in magics:
-            endian, tick = ">", magics[magic_be]
-        else:
-            raise ValueError(f"{path}: not a pcap file (magic 0x{magic_le:08X}; pcapng is not read)")
-        linktype = struct.unpack(endian + "I", header[20:24])[0] & 0x0FFFFFFF
-        if linktype != 227:
-            raise ValueError(f"{path}: pcap link type {linktype}, not LINKTYPE_CAN_SOCKETCAN (227)")
-        while True:
-            record = f.read(16)
-            if len(record) < 16:
-                return  # a record cut short by a kill ends the trace
-            sec, frac, incl, _orig = struct.unpack(endian + "IIII", record)
-            packet = f.read(incl)
-            if len(packet) < incl or incl < 8:
-                return
-            # The can_id word is big-endian in this link type whatever the file's byte order.
-            can_id, length, flags = struct.unpack(">IBB", packet[:6])
-            data = packet[8 : 8 + length]
-            is_fd = incl > 16 or bool(flags & _CANFD_FDF)
-            error = bool(can_id & _CAN_ERR_FLAG)
-            yield can.Message(
-                timestamp=sec + frac * tick,
-                arbitration_id=can_id & _CAN_EFF_MASK,
-                is_extended_id=bool(can_id & _CAN_EFF_FLAG) or error,
-                is_remote_frame=bool(can_id & _CAN_RTR_FLAG),
-                is_error_frame=error,
-                is_fd=is_fd,
-                bitrate_switch=bool(flags & _CANFD_BRS) and is_fd,
-                error_state_indicator=bool(flags & _CANFD_ESI) and is_fd,
-                dlc=length,
-                data=b"" if can_id & _CAN_RTR_FLAG else data,
-                check=False,
-            )
-
-
-_CANDUMP_ERROR = re.compile(r"^\s*\(\S+\)\s+\S+\s+([0-9A-Fa-f]{8})#([0-9A-Fa-f]*)")
-
-
-def _candump_frames(path: Path) -> Iterator[can.Message]:
-    text = path.read_text(encoding="ascii", errors="replace")
-    # python-can's reader reads an error frame ("20000080#00100400...") as ID 0 without data;
-    # the class and the error data are taken back from the line (in file order, one per error line).
-    errors: list[tuple[int, bytes]] = []
-    for line in text.splitlines():
-        m = _CANDUMP_ERROR.match(line)
-        if m and int(m.group(1), 16) & _CAN_ERR_FLAG:
-            errors.append((int(m.group(1), 16) & _CAN_EFF_MASK, bytes.fromhex(m.group(2)[: 2 * 8])))
-    k = 0
-    for msg in can.CanutilsLogReader(io.StringIO(text)):
-        if msg.is_error_frame and k < len(errors):
-            msg.arbitration_id, data = errors[k]
-            msg.data, msg.dlc = bytearray(data), len(data)
-            k += 1
-        yield msg
-
-
-def read_trace(path: Path) -> Iterator[can.Message]:
-    """The frames of a trace, in file order; the reader is chosen by the suffix."""
-    suffix = path.suffix.lower()
-    if suffix == ".pcap":
-        yield from _pcap_frames(path)
-    elif suffix == ".log":
-        yield from _candump_frames(path)
-    else:
-        try:
-            reader = can.LogReader(path)
-        except ValueError as err:
-            raise ValueError(f"{path}: {err}") from None
-        with reader:
-            yield from reader
 
 
 def default_dbc() -> Path | None:
@@ -212,259 +40,17 @@ def default_dbc() -> Path | None:
 def load_dbc(path: Path | None) -> cantools.database.can.Database | None:
     if path is None:
         return None
+    import cantools  # here, not for `servonet --help`
+
     db = cantools.database.load_file(str(path))
     if not isinstance(db, cantools.database.can.Database):
         raise ValueError(f"{path} is not a CAN database")
     return db
 
 
-# --- decoding ------------------------------------------------------------------------------------
-
-
-def _hex(data: bytes) -> str:
-    return " ".join(f"{b:02X}" for b in data)
-
-
-def _printable(data: bytes) -> str | None:
-    text = data.rstrip(b"\x00")
-    if text and all(32 <= b < 127 for b in text):
-        return text.decode("ascii")
-    return None
-
-
-def emcy_code_name(code: int) -> str:
-    """servonet's name for an EMCY code where it has one, else its CiA 301 class."""
-    try:
-        return EmcyCode(code).name
-    except ValueError:
-        pass
-    for mask, value, name in EMCY_CLASSES:
-        if code & mask == value:
-            return name
-    return "unknown"
-
-
-def _bits(value: int, names: dict[int, str]) -> list[str]:
-    return [name for bit, name in names.items() if value & bit]
-
-
-def _decode_nmt(data: bytes) -> Decoded:
-    if len(data) != 2:
-        return Decoded("NMT", None, f"malformed ({len(data)} bytes, NMT is 2)", {"malformed": True})
-    cmd, node = data[0], data[1]
-    try:
-        name = NMT_COMMAND_NAMES[NmtCommand(cmd)]
-    except ValueError:
-        name = f"unknown command 0x{cmd:02X}"
-    target = "all nodes" if node == 0 else f"node {node}"
-    return Decoded("NMT", node or None, f"{name} {target}", {"command": name, "target": node})
-
-
-def _decode_sync(data: bytes) -> Decoded:
-    if not data:
-        return Decoded("SYNC", None, "", {})
-    if len(data) == 1:
-        return Decoded("SYNC", None, f"counter {data[0]}", {"counter": data[0]})
-    return Decoded("SYNC", None, f"malformed ({len(data)} bytes)", {"malformed": True})
-
-
-def _decode_emcy(node: int, data: bytes) -> Decoded:
-    if len(data) < 3:
-        return Decoded("EMCY", node, f"node {node} malformed ({len(data)} bytes)", {"malformed": True})
-    code = int.from_bytes(data[:2], "little")
-    register = data[2]
-    manufacturer = bytes(data[3:8])
-    name = emcy_code_name(code)
-    reg_names = [f.name.lower() for f in ErrorRegister if register & f.value and f.name]
-    text = f"node {node} 0x{code:04X} {name} register 0x{register:02X}"
-    if reg_names:
-        text += f" ({', '.join(reg_names)})"
-    if any(manufacturer):
-        text += f" manufacturer {_hex(manufacturer)}"
-    return Decoded("EMCY", node, text, {"code": code, "code_name": name, "error_register": register,
-                                        "manufacturer": manufacturer.hex()})
-
-
-def _decode_time(data: bytes) -> Decoded:
-    if len(data) != 6:
-        return Decoded("TIME", None, f"malformed ({len(data)} bytes, TIME_OF_DAY is 6)", {"malformed": True})
-    ms = int.from_bytes(data[:4], "little") & 0x0FFFFFFF
-    days = int.from_bytes(data[4:6], "little")
-    when = _TIME_EPOCH + dt.timedelta(days=days, milliseconds=ms)
-    return Decoded("TIME", None, when.isoformat(timespec="milliseconds"), {"time": when.isoformat()})
-
-
-def _decode_sdo(node: int, data: bytes, *, from_client: bool) -> Decoded:
-    direction = "C->S" if from_client else "S->C"
-    out: dict[str, Any] = {"direction": "client->server" if from_client else "server->client"}
-    if len(data) != 8:
-        return Decoded("SDO", node, f"{direction} node {node} malformed ({len(data)} bytes, SDO is 8)",
-                       {**out, "malformed": True})
-    cs = data[0] >> 5
-    names = SDO_CLIENT_COMMANDS if from_client else SDO_SERVER_COMMANDS
-    command = names.get(cs, f"unknown command specifier {cs}")
-    out["command"] = command
-    index = int.from_bytes(data[1:3], "little")
-    sub = data[3]
-    where = f"0x{index:04X}:{sub:02X}"
-    parts = [f"{direction} node {node}", command]
-    initiate_with_data = (from_client and cs == 1) or (not from_client and cs == 2)
-    if cs == 4:
-        code = int.from_bytes(data[4:8], "little")
-        try:
-            abort_name = SdoAbortCode(code).name
-        except ValueError:
-            abort_name = "UNKNOWN"
-        parts += [where, f"0x{code:08X}", abort_name]
-        out.update(index=index, subindex=sub, abort_code=code, abort_name=abort_name)
-    elif initiate_with_data:
-        out.update(index=index, subindex=sub)
-        parts.append(where)
-        expedited, size_indicated = bool(data[0] & 0x02), bool(data[0] & 0x01)
-        if expedited:
-            n = (data[0] >> 2) & 0x03 if size_indicated else 0
-            value = bytes(data[4 : 8 - n])
-            parts += ["expedited", _hex(value), f"(0x{int.from_bytes(value, 'little'):0{2 * len(value)}X})"]
-            out.update(expedited=True, data=value.hex(), value=int.from_bytes(value, "little"))
-        elif size_indicated:
-            size = int.from_bytes(data[4:8], "little")
-            parts.append(f"size {size}")
-            out.update(expedited=False, size=size)
-        else:
-            out.update(expedited=False)
-    elif (from_client and cs == 2) or (not from_client and cs == 3):
-        # initiate upload request / initiate download response: just the object.
-        parts.append(where)
-        out.update(index=index, subindex=sub)
-    elif cs == 0:
-        # download segment request / upload segment response: toggle, data, last segment.
-        toggle = (data[0] >> 4) & 1
-        n = (data[0] >> 1) & 0x07
-        last = bool(data[0] & 0x01)
-        segment = bytes(data[1 : 8 - n])
-        parts.append(f"toggle {toggle}")
-        text = _printable(segment)
-        parts.append(repr(text) if text is not None else _hex(segment))
-        if last:
-            parts.append("last")
-        out.update(toggle=toggle, data=segment.hex(), last=last)
-    elif (from_client and cs == 3) or (not from_client and cs == 1):
-        toggle = (data[0] >> 4) & 1
-        parts.append(f"toggle {toggle}")
-        out.update(toggle=toggle)
-    else:
-        parts.append(_hex(data[1:]))
-    return Decoded("SDO", node, " ".join(parts), out)
-
-
-def _decode_error_control(node: int, msg: can.Message) -> Decoded:
-    if msg.is_remote_frame:
-        return Decoded("NODE-GUARD", node, f"request node {node}", {})
-    data = bytes(msg.data)
-    if len(data) != 1:
-        return Decoded("HEARTBEAT", node, f"node {node} malformed ({len(data)} bytes)", {"malformed": True})
-    state_value = data[0] & 0x7F
-    try:
-        state = NMT_STATE_NAMES[NmtState(state_value)]
-    except ValueError:
-        state = f"unknown state 0x{state_value:02X}"
-    if state_value == NmtState.INITIALISING:
-        return Decoded("BOOT-UP", node, f"node {node}", {"state": state})
-    text = f"node {node} {state}"
-    fields: dict[str, Any] = {"state": state}
-    if data[0] & 0x80:
-        text += " toggle 1"  # a node-guarding response carries the toggle bit
-        fields["toggle"] = 1
-    return Decoded("HEARTBEAT", node, text, fields)
-
-
-def _json_value(value: Any) -> Any:
-    if isinstance(value, (int, float, str, bool)) or value is None:
-        return value
-    name = getattr(value, "name", None)  # cantools' NamedSignalValue
-    return str(name) if name is not None else str(value)
-
-
-def _decode_pdo(kind: str, number: int, node: int, msg: can.Message,
-                db: cantools.database.can.Database | None) -> Decoded:
-    label = f"{kind}{number}"
-    data = bytes(msg.data)
-    head = f"{label} node {node}"
-    fields: dict[str, Any] = {"pdo": label}
-    if msg.is_remote_frame:
-        return Decoded("PDO", node, f"{head} remote request", fields)
-    message = None
-    if db is not None:
-        try:
-            message = db.get_message_by_frame_id(msg.arbitration_id)
-        except KeyError:
-            message = None
-    if message is None:
-        why = "no DBC" if db is None else "not in the DBC"
-        return Decoded("PDO", node, f"{head} {_hex(data)} ({why})", {**fields, "data": data.hex()})
-    try:
-        signals = message.decode(data, decode_choices=True, allow_truncated=True)
-    except Exception as err:  # cantools raises its own DecodeError and others on bad data
-        return Decoded("PDO", node, f"{head} {_hex(data)} (DBC {message.name}: {err})",
-                       {**fields, "data": data.hex(), "message": message.name})
-    text = " ".join(f"{k}={_json_value(v)}" for k, v in signals.items())
-    if len(data) != message.length:
-        text += f" ({len(data)} of the DBC's {message.length} bytes)"
-    return Decoded("PDO", node, f"{head} {text}".rstrip(),
-                   {**fields, "message": message.name, "signals": {k: _json_value(v) for k, v in signals.items()}})
-
-
-_PDOS = {0x180: ("TPDO", 1), 0x200: ("RPDO", 1), 0x280: ("TPDO", 2), 0x300: ("RPDO", 2),
-         0x380: ("TPDO", 3), 0x400: ("RPDO", 3), 0x480: ("TPDO", 4), 0x500: ("RPDO", 4)}
-
-
-def decode(msg: can.Message, db: cantools.database.can.Database | None = None) -> Decoded:
-    """The CANopen meaning of one frame (pre-defined connection set, CiA 301 7.3.5)."""
-    if msg.is_error_frame:
-        cls = msg.arbitration_id & _CAN_EFF_MASK
-        names = _bits(cls, CAN_ERROR_CLASSES)
-        data = bytes(msg.data)
-        details = []
-        if len(data) > 1 and data[1]:
-            details += _bits(data[1], CAN_ERROR_CONTROLLER)
-        if len(data) > 2 and data[2]:
-            details += _bits(data[2], CAN_ERROR_PROTOCOL)
-        text = f"class 0x{cls:03X}"
-        if names:
-            text += " " + ",".join(names)
-        if details:
-            text += " (" + ", ".join(details) + ")"
-        return Decoded("ERROR-FRAME", None, text, {"error_class": cls, "classes": names, "details": details})
-    data = bytes(msg.data)
-    if msg.is_extended_id:
-        return Decoded("RAW", None, f"29-bit frame {_hex(data)}", {})
-    cob = msg.arbitration_id
-    function, node = cob & 0x780, cob & 0x7F
-    if cob == 0x000:
-        return _decode_nmt(data)
-    if cob == 0x080:
-        return _decode_sync(data)
-    if function == 0x080 and node:
-        return _decode_emcy(node, data)
-    if cob == 0x100:
-        return _decode_time(data)
-    if cob in (0x7E4, 0x7E5):
-        return Decoded("LSS", None, f"{'slave->master' if cob == 0x7E4 else 'master->slave'} {_hex(data)}", {})
-    if node and function in _PDOS:
-        kind, number = _PDOS[function]
-        return _decode_pdo(kind, number, node, msg, db)
-    if node and function == 0x580:
-        return _decode_sdo(node, data, from_client=False)
-    if node and function == 0x600:
-        return _decode_sdo(node, data, from_client=True)
-    if node and function == 0x700:
-        return _decode_error_control(node, msg)
-    return Decoded("RAW", None, _hex(data), {})
-
-
 def format_line(msg: can.Message, d: Decoded) -> str:
     can_id = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-    payload = "R" if msg.is_remote_frame else _hex(bytes(msg.data))
+    payload = "R" if msg.is_remote_frame else bytes(msg.data).hex(" ").upper()
     return f"{msg.timestamp:.6f}  {can_id:>8}  [{msg.dlc}]  {payload:<23}  {d.service} {d.text}".rstrip()
 
 
@@ -493,6 +79,9 @@ def dump(
     json_lines: Annotated[bool, typer.Option("--json", help="One JSON object per frame and line.")] = False,
 ) -> None:
     """Print a bus trace decoded with CANopen semantics (NMT, SYNC, EMCY, SDO, heartbeat, PDOs)."""
+    from fieldbus.trace.can_trace import read_trace
+    from fieldbus.trace.decode import decode
+
     try:
         db = load_dbc(dbc if dbc is not None else default_dbc())
     except Exception as err:

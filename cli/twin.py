@@ -1,4 +1,7 @@
-"""`servonet twin fit`: identify a plant from a measured closed-loop experiment."""
+"""`servonet twin fit`: identify a plant from a measured closed-loop experiment.
+
+The twin's modules are imported inside the command, so ``servonet --help`` does not load them.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +10,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
-from twin import datasets
-from twin.diagnose import MAX_STEPS, identify
-from twin.report import plot, print_summary, write_json
+from twin.defaults import MAX_STEPS
 
 app = typer.Typer(help="Digital twin: replay, diagnose and fit a plant to measured data.",
                   no_args_is_help=True)
@@ -40,6 +40,12 @@ def fit(
     quiet: Annotated[bool, typer.Option("--quiet", help="no console summary")] = False,
 ) -> None:
     """Fit the rigid baseline, then add the effects the residual points at, one by one."""
+    from rich.console import Console
+
+    from twin import datasets
+    from twin.diagnose import identify
+    from twin.report import plot, print_summary, write_json
+
     # rich wraps at 80 columns when not on a terminal; the error table needs more
     console = Console(width=None if sys.stdout.isatty() else 120)
     try:

@@ -26,6 +26,7 @@ from drives.plant import kernel as K
 from drives.plant.effects import (
     CoulombFriction,
     Effect,
+    Linkage,
     ViscousFriction,
     model_to_flat,
 )
@@ -134,7 +135,7 @@ def _default_effects() -> tuple[Effect, ...]:
 
 
 @dataclass(frozen=True)
-class AxisConfig:
+class ServoAxisConfig:
     """One linear axis: motor, carriage, load effects, sensors and loops.
 
     Attributes:
@@ -158,7 +159,7 @@ class AxisConfig:
 
     def __post_init__(self) -> None:
         if not self.load_mass_kg > 0.0:
-            raise ValueError(f"AxisConfig.load_mass_kg must be positive, got {self.load_mass_kg}")
+            raise ValueError(f"ServoAxisConfig.load_mass_kg must be positive, got {self.load_mass_kg}")
         if self.loops.position_feedback not in ("motor", "load"):
             raise ValueError("LoopConfig.position_feedback must be 'motor' or 'load', got "
                              f"{self.loops.position_feedback!r}")
@@ -382,8 +383,8 @@ class PlantTruth:
 class ServoAxisSim:
     """One drive's loops and plant, advanced a bus cycle at a time (compiled kernel)."""
 
-    def __init__(self, config: AxisConfig | None = None, *, position_m: float = 0.0) -> None:
-        self.config = config if config is not None else AxisConfig()
+    def __init__(self, config: ServoAxisConfig | None = None, *, position_m: float = 0.0) -> None:
+        self.config = config if config is not None else ServoAxisConfig()
         self.gains = self.config.gains()
         self._pp = self.config.plant_flat()
         self._pd = self.config.drive_flat()
@@ -420,6 +421,11 @@ class ServoAxisSim:
         x[:] = 0.0
         x[K.X_QM] = x[K.X_QL] = position_m
         x[K.X_VM] = x[K.X_VL] = velocity_m_s
+        link = next((e for e in self.config.effects if isinstance(e, Linkage)), None)
+        if link is not None:
+            # the joint where the screw at position_m meets it, the transmission relaxed
+            x[K.X_QL] = link.load_for_travel_m(position_m)
+            x[K.X_VL] = velocity_m_s / link.ratio(x[K.X_QL])
         q_meas = math.floor(position_m * self._cpm + 0.5) / self._cpm
         x[K.X_QM_MEAS] = x[K.X_QMEAS_PREV] = q_meas
         x[K.X_Q_DEMAND] = x[K.X_Q_PREV_TARGET] = q_meas
@@ -519,14 +525,16 @@ class ServoAxisSim:
         o = self._out.tolist()
         counts = int(o[K.O_QM_COUNTS])
         if self._cpm_load > 0.0:
-            lc: int | None = int(o[K.O_QL_COUNTS])
-            lq: float | None = lc / self._cpm_load
+            load_counts = int(o[K.O_QL_COUNTS])
+            lc: int | None = load_counts
+            lq: float | None = load_counts / self._cpm_load
         else:
             lc = lq = None
         sw = int(o[K.O_SWITCHES])
         if o[K.O_INDEX_FRAC] >= 0.0:
-            ip: float | None = o[K.O_INDEX_POS]
-            ic: int | None = math.floor(ip * self._cpm + 0.5)
+            index_m = o[K.O_INDEX_POS]
+            ip: float | None = index_m
+            ic: int | None = math.floor(index_m * self._cpm + 0.5)
             it: float | None = o[K.O_T] - cycle_s + o[K.O_INDEX_FRAC]
         else:
             ip = ic = it = None
@@ -549,7 +557,7 @@ DriveSimulation = ServoAxisSim
 __all__ = [
     "Actuals",
     "AxisCommand",
-    "AxisConfig",
+    "ServoAxisConfig",
     "DriveSimulation",
     "LinearMotor",
     "LoopConfig",

@@ -2,7 +2,7 @@
 
 :class:`GantrySim` is the Python side of :mod:`drives.plant.machine`: X1 and X2 drive the two
 ends of a beam, Y carries the slider along it. Each member is a full drive (its motor, its
-loops, its sensors and its axis effects, from its :class:`drives.axis_sim.AxisConfig`); the
+loops, its sensors and its axis effects, from its :class:`drives.axis_sim.ServoAxisConfig`); the
 beam, the yaw compliance and the load split between X1 and X2 are the machine's. One call
 advances all three drives in a single compiled call::
 
@@ -15,7 +15,7 @@ settings (current limit, velocity limit, gains), ``truth()``, ``time_s`` and ``p
 work as on a single drive; only advancing goes through the machine.
 
 Masses: the carriages and the slider are :class:`GantryParams`'; each motor adds its reflected
-inertia to its own axis. A member's ``AxisConfig.load_mass_kg`` is then used only to design
+inertia to its own axis. A member's ``ServoAxisConfig.load_mass_kg`` is then used only to design
 that drive's default gains (give the X axes their share of beam and slider, as
 ``master/machines/default_gantry.toml`` does).
 """
@@ -27,10 +27,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drives.axis_sim import Actuals, AxisCommand, AxisConfig, ServoAxisSim
+from drives.axis_sim import Actuals, AxisCommand, ServoAxisConfig, ServoAxisSim
 from drives.plant import kernel as K
 from drives.plant import machine as MK
-from drives.plant.effects import N_FLAT, Backlash, Effect, LuGreFriction, Resonance, model_to_flat
+from drives.plant.effects import (
+    N_FLAT,
+    Backlash,
+    Effect,
+    Linkage,
+    LuGreFriction,
+    MotorViscousFriction,
+    Resonance,
+    model_to_flat,
+)
 
 MEMBER_NAMES = ("X1", "X2", "Y")
 
@@ -147,7 +156,7 @@ class GantryMember(ServoAxisSim):
     views into the machine's, so its settings and ``truth()`` work as on a single drive.
     It is advanced only by the machine."""
 
-    def __init__(self, config: AxisConfig, machine: GantrySim, index: int, *,
+    def __init__(self, config: ServoAxisConfig, machine: GantrySim, index: int, *,
                  position_m: float = 0.0) -> None:
         super().__init__(config, position_m=position_m)
         self.machine = machine
@@ -185,7 +194,7 @@ class GantryMember(ServoAxisSim):
 
 def _check_member_effects(name: str, effects: Sequence[Effect]) -> None:
     for e in effects:
-        if isinstance(e, (Resonance, Backlash, LuGreFriction)):
+        if isinstance(e, (Resonance, Backlash, LuGreFriction, Linkage, MotorViscousFriction)):
             raise ValueError(f"gantry member {name}: effect {e.name!r} is not available on a "
                              "gantry axis (its mechanics are the machine's rigid axes)")
 
@@ -193,10 +202,10 @@ def _check_member_effects(name: str, effects: Sequence[Effect]) -> None:
 class GantrySim:
     """X1, X2 and Y drives on the gantry mechanics of :mod:`drives.plant.machine`."""
 
-    def __init__(self, x1: AxisConfig, x2: AxisConfig, y: AxisConfig, gantry: GantryParams,
+    def __init__(self, x1: ServoAxisConfig, x2: ServoAxisConfig, y: ServoAxisConfig, gantry: GantryParams,
                  *, positions_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         self.gantry = gantry
-        self.member_configs: tuple[AxisConfig, AxisConfig, AxisConfig] = (x1, x2, y)
+        self.member_configs: tuple[ServoAxisConfig, ServoAxisConfig, ServoAxisConfig] = (x1, x2, y)
         for name, cfg in zip(MEMBER_NAMES, self.member_configs, strict=True):
             _check_member_effects(name, cfg.effects)
         n = MK.N_MEMBERS

@@ -3,7 +3,7 @@
 It wires one object dictionary, the CiA 301 services (:class:`CanopenDevice`),
 the CiA 402 device state machine and modes, and the compiled cascade on its
 plant (:class:`ServoAxisSim`). The node is a plain object fed frames and time
-(``on_frame``, ``process``, ``next_deadline_s``), so it runs under
+(``on_frame``, ``process``, ``next_deadline_ns``; the time in integer ns), so it runs under
 :class:`fieldbus.host.NodeHost` on any clock and transport, and it never knows
 which bus it is on.
 
@@ -25,16 +25,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import can
 
-from drives.axis_sim import Actuals, AxisCommand, AxisConfig, LoopMode, ServoAxisSim
+from drives.axis_sim import Actuals, AxisCommand, LoopMode, ServoAxisConfig, ServoAxisSim
 from drives.cia402.homing import Homing
-from drives.cia402.modes import ModesOfOperation, supported_modes_mask
 from drives.cia402.objects import (
     AxisDefaults,
-    ScalingFactors,
     add_cia402_objects,
     attach_state_machine_options,
     homing_from_od,
@@ -43,12 +43,7 @@ from drives.cia402.objects import (
     profile_velocity_from_od,
 )
 from drives.cia402.profile import FollowingErrorMonitor, ProfilePosition, ProfileVelocity
-from drives.cia402.state_machine import (
-    DeviceStateMachine,
-    PdsState,
-    StopAction,
-    StopRamp,
-)
+from drives.cia402.state_machine import DeviceStateMachine, StopAction, StopRamp
 from drives.plant.motor import LinearMotor, RotaryMotor
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
@@ -57,6 +52,9 @@ from fieldbus.cia301.nmt import NmtState, NmtStateChanged
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
 from fieldbus.cia301.sync import SyncLost, SyncReceived
+from fieldbus.cia402.modes import ModesOfOperation, supported_modes_mask
+from fieldbus.cia402.pds import PdsState
+from fieldbus.cia402.scaling import ScalingFactors
 from fieldbus.clock import NS_PER_S, s_to_ns
 
 #: CiA 301 0x1000: device profile 402 in bits 0..15, "servo drive" (2) in bits 16..23.
@@ -96,7 +94,7 @@ class DriveConfig:
         axis_defaults: overrides of CiA 402 object defaults (profile speeds, windows, homing).
     """
 
-    axis: AxisConfig = field(default_factory=AxisConfig)
+    axis: ServoAxisConfig = field(default_factory=ServoAxisConfig)
     start_position_m: float = 0.0
     cycle_s: float = 0.001
     master_heartbeat: tuple[int, int] | None = None
@@ -106,7 +104,7 @@ class DriveConfig:
     axis_defaults: dict[str, int] = field(default_factory=dict)
 
 
-def factor_group(axis: AxisConfig) -> dict[str, int]:
+def factor_group(axis: ServoAxisConfig) -> dict[str, int]:
     """0x608F/0x6091/0x6092/0x6075/0x6076 from the plant, so counts in the OD are encoder counts."""
     motor = axis.motor
     if isinstance(motor, RotaryMotor):
@@ -184,6 +182,10 @@ class DriveNode:
             raise ValueError(f"node {node_id}: cycle_s {config.cycle_s} is not a whole number of "
                              f"plant steps ({self.sim.plant_step_s} s)")
         self.t_ns = 0
+        #: The instant of the frame or deadline being handled (or the last one handled): an
+        #: EMCY the drive raises on the way (a fault found in a cycle, a fault reset by the
+        #: controlword) is sent at it.
+        self._event_ns = 0
         self._booted = False
         # A SYNC-locked drive's next cycle ends where the next SYNC is expected (the last SYNC
         # plus the last SYNC interval); see next_deadline_ns.
@@ -204,6 +206,7 @@ class DriveNode:
         #: The last csp target was clamped by the software limits 0x607D (statusword bit 11).
         self._limited = False
         self._csp_prev_target = 0
+        self._csp_prev_target_ns: int | None = None
         self._csp_velocity_ff_m_s = 0.0
         self._cache_objects()
         self._interp_period_s = interpolation_period_s(self.od)
@@ -232,6 +235,7 @@ class DriveNode:
         self._v_torque = f(0x6077)
         self._v_current = f(0x6078)
         self._v_fe = f(0x60F4)
+        self._v_pos_additional = f(0x60E4, 1)
         self._v_inputs = f(0x60FD)
         self._v_target_pos = f(0x607A)
         self._v_target_vel = f(0x60FF)
@@ -253,40 +257,42 @@ class DriveNode:
         self.device.add_reset_hook(self._on_reset)
 
     # --- the Processable interface ------------------------------------------------------------
-    def boot(self, now_s: float) -> list[can.Message]:
-        self.t_ns = s_to_ns(now_s)
+    def boot(self, now_ns: int) -> list[can.Message]:
+        self.t_ns = self._event_ns = now_ns
         self._booted = True
-        out = self.device.boot(now_s)
+        out = self.device.boot(now_ns)
         return out + self._take_outbox()
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         # No plant step here: like firmware, the drive acts on new commands at its next cycle
         # (or at the SYNC, for synchronous RPDOs), and what it reports is the last cycle's.
         # A cycle that ended at or before this frame runs first, as if its deadline had come
         # first (it is due a moment after an expected SYNC, so the SYNC usually brings it:
         # see next_deadline_ns); what it sends goes out before the frame's replies.
-        if self._booted and round(now_s * NS_PER_S) - self.t_ns >= self.cycle_ns:
-            self.advance_to(now_s)
+        self._event_ns = now_ns
+        if self._booted and now_ns - self.t_ns >= self.cycle_ns:
+            self.advance_to(now_ns)
             out = self._take_outbox()
-            out += self.device.on_frame(msg, now_s)
+            out += self.device.on_frame(msg, now_ns)
         else:
-            out = self.device.on_frame(msg, now_s)
+            out = self.device.on_frame(msg, now_ns)
         device = self.device
         app_events = device.app_events
         if app_events:
             if len(app_events) == 1 and type(app_events[0]) is SyncReceived:
                 device.app_events = []  # _react would drain it and pass it by (every SYNC)
             else:
-                self._react(now_s)
+                self._react()
         if self._outbox:
             out += self._take_outbox()
         return out
 
-    def process(self, now_s: float) -> list[can.Message]:
-        self.advance_to(now_s)
-        out = self.device.process(now_s)
+    def process(self, now_ns: int) -> list[can.Message]:
+        self._event_ns = now_ns
+        self.advance_to(now_ns)
+        out = self.device.process(now_ns)
         if self.device.app_events:
-            self._react(now_s)
+            self._react()
         if self._outbox:
             out += self._take_outbox()
         return out
@@ -294,21 +300,8 @@ class DriveNode:
     def accepts(self, cob_id: int) -> bool:
         return self.device.accepts(cob_id)
 
-    def next_deadline_s(self) -> float | None:
-        if not self._booted:
-            return None
-        # next_deadline_ns, written out (a host asks after every frame)
-        own = self.t_ns + self.cycle_ns
-        if own == self._sync_due_ns:
-            own += SYNC_GRACE_NS
-        own_s = own / NS_PER_S
-        dev = self.device.next_deadline_s()
-        return own_s if dev is None or own_s <= dev else dev
-
     def next_deadline_ns(self) -> int | None:
-        """:meth:`next_deadline_s` in integer ns (the host's timer is armed in ns).
-
-        The end of the current cycle, or the device's next deadline if earlier. A cycle
+        """The end of the current cycle, or the device's next deadline if earlier. A cycle
         that ends where the next SYNC is expected is due :data:`SYNC_GRACE_NS` after it: a
         SYNC at that instant runs the cycle itself (``_on_sync``), and the host makes no
         separate call for it. On a SYNC that does not come, the cycle runs that much later,
@@ -320,11 +313,8 @@ class DriveNode:
         own = self.t_ns + self.cycle_ns
         if own == self._sync_due_ns:
             own += SYNC_GRACE_NS
-        dev = self.device.next_deadline_s()
-        if dev is None:
-            return own
-        dev_ns = round(dev * NS_PER_S)  # s_to_ns, inline
-        return own if own <= dev_ns else dev_ns
+        dev = self.device.next_deadline_ns()
+        return own if dev is None or own <= dev else dev
 
     def _take_outbox(self) -> list[can.Message]:
         if not self._outbox:
@@ -333,21 +323,19 @@ class DriveNode:
         return out
 
     # --- time ----------------------------------------------------------------------------------
-    def advance_to(self, now_s: float, *, partial: bool = False) -> None:
-        """Run whole drive cycles up to ``now_s``; with ``partial``, also the part-cycle left."""
+    def advance_to(self, now_ns: int, *, partial: bool = False) -> None:
+        """Run whole drive cycles up to ``now_ns``; with ``partial``, also the part-cycle left."""
         if not self._booted:
             return
-        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
         cycle_ns = self.cycle_ns
         while now_ns - self.t_ns >= cycle_ns:
             self._cycle(cycle_ns)
         if partial and now_ns - self.t_ns >= self.step_ns:
             self._cycle((now_ns - self.t_ns) // self.step_ns * self.step_ns)
 
-    def _on_sync(self, counter: int | None, now_s: float) -> None:
-        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
+    def _on_sync(self, counter: int | None, now_ns: int) -> None:
         if now_ns - self.t_ns >= self.step_ns:  # (on_frame ran the cycle, if it was due)
-            self.advance_to(now_s, partial=True)
+            self.advance_to(now_ns, partial=True)
         # Lock the cycle grid to the SYNC (what is left below one plant step is dropped), and
         # the loops with it: the position loop runs at the start of every SYNC-locked cycle.
         self.t_ns = now_ns
@@ -460,7 +448,7 @@ class DriveNode:
         """A fault the drive detected: EMCY, then the fault reaction (CiA 402-2, 6.3 transition 13)."""
         if self.sm.state in (PdsState.FAULT_REACTION_ACTIVE, PdsState.FAULT):
             return
-        self._outbox += self.device.raise_error(code, register)
+        self._outbox += self.device.raise_error(code, register, now_ns=self._event_ns)
         self.sm.fault(code)
         self._v_error_code.value = code
         if self._homing is not None and self._homing.running:
@@ -491,7 +479,7 @@ class DriveNode:
                 if fe.step(dt, act.position_demand_m * self.cpm, act.position_m * self.cpm):
                     self.fault(EmcyCode.FOLLOWING_ERROR, ErrorRegister.DEVICE_PROFILE)
 
-    def _react(self, now_s: float) -> None:
+    def _react(self) -> None:
         for ev in self.device.drain_app_events():
             if type(ev) is SyncReceived:
                 continue  # every SYNC brings one; the drive acted on it in _on_sync
@@ -519,7 +507,7 @@ class DriveNode:
         before = self.sm.state
         after = self.sm.apply(cw)
         if before is PdsState.FAULT and after is not PdsState.FAULT:
-            self._outbox += self.device.emcy.reset(self.device.now_s)
+            self._outbox += self.device.emcy.reset(self._event_ns)
             self._v_error_code.value = 0
         if after is PdsState.OPERATION_ENABLED and before is not PdsState.OPERATION_ENABLED:
             self._enter_mode(self.mode)
@@ -547,9 +535,19 @@ class DriveNode:
             # Velocity feed-forward from the target's difference over the interpolation period
             # 0x60C2, as drives do when 0x60B1 is not mapped: the demand moves that fast while
             # the position loop interpolates to the new target (CiA 402-2, 14.x csp).
+            # A target written after cycles that brought none (a master that missed its cycles,
+            # or a host that stalled the emulator) moved over all of them: the difference is
+            # divided by the whole interval since the last write (at most 8 periods), not one,
+            # which would command a velocity spike the trajectory never had. Judged by writes,
+            # not by changes: a target held through a dwell is written every cycle.
             target = int(var.value)
             gain = self._v_vff_gain.value * 1e-3
-            self._csp_velocity_ff_m_s = gain * (target - self._csp_prev_target) / self.cpm / self._interp_period_s
+            period = self._interp_period_s
+            last = self._csp_prev_target_ns
+            if last is not None and self.t_ns - last > 1.5 * period * NS_PER_S:
+                period *= min(8, round((self.t_ns - last) / NS_PER_S / self._interp_period_s))
+            self._csp_prev_target_ns = self.t_ns
+            self._csp_velocity_ff_m_s = gain * (target - self._csp_prev_target) / self.cpm / period
             self._csp_prev_target = target
         if self.mode == _PP and self._pp is not None:
             self._pp.update(int(self._v_controlword.value),
@@ -574,6 +572,7 @@ class DriveNode:
             # Take over without a jump: the target starts where the axis is.
             self._v_target_pos.value = round(position * self.cpm + self.position_offset_counts)
         self._csp_prev_target = int(self._v_target_pos.value)
+        self._csp_prev_target_ns = None
         self._csp_velocity_ff_m_s = 0.0
 
     def _homing_controlword(self, cw: int) -> None:
@@ -601,7 +600,8 @@ class DriveNode:
 
     # --- outputs -----------------------------------------------------------------------------
     def _publish(self, act: Actuals) -> None:
-        # _i32/_i16 written out: nine values per cycle.
+        # Saturation to INTEGER32/INTEGER16 written out, not called: nine values per cycle
+        # (ten with a load encoder).
         cpm, off = self.cpm, self.position_offset_counts
         lo32, hi32, lo16, hi16 = _I32_MIN, _I32_MAX, _I16_MIN, _I16_MAX
         v = int(act.position_counts)
@@ -620,6 +620,10 @@ class DriveNode:
         self._v_current.value = lo16 if v < lo16 else hi16 if v > hi16 else v
         v = round(act.following_error_m * cpm)
         self._v_fe.value = lo32 if v < lo32 else hi32 if v > hi32 else v
+        if act.load_position_m is not None:
+            # the load encoder in the position unit of 0x6064, in the same (homed) frame
+            v = round(act.load_position_m * cpm + off)
+            self._v_pos_additional.value = lo32 if v < lo32 else hi32 if v > hi32 else v
         self._v_inputs.value = act.digital_inputs
         self._publish_status()
 
@@ -662,12 +666,10 @@ _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 _CYCLIC_MODES = (_CSP, _CSV, _CST)
 
 
-def _i32(v: int) -> int:
-    return max(-(2**31), min(2**31 - 1, int(v)))
+class CoupledMechanics(Protocol):
+    """One mechanism that several drives move (:class:`drives.machine_sim.GantrySim`)."""
 
-
-def _i16(v: int) -> int:
-    return max(-(2**15), min(2**15 - 1, int(v)))
+    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]: ...
 
 
 class MachineLink:
@@ -683,7 +685,7 @@ class MachineLink:
     running on its own clock, and the beam still couples it to the others).
     """
 
-    def __init__(self, machine: object, members: list[DriveNode] | None = None) -> None:
+    def __init__(self, machine: CoupledMechanics, members: list[DriveNode] | None = None) -> None:
         self.sim = machine
         self.members: list[DriveNode] = list(members or [])
         self.t_ns: int | None = None
@@ -698,7 +700,7 @@ class MachineLink:
         if steps > 0 or id(member) not in self._latest:
             span_ns = max(1, steps) * step_ns
             commands = [m.machine_command(span_ns) for m in self.members]
-            actuals = self.sim.advance(span_ns / NS_PER_S, commands)  # type: ignore[attr-defined]
+            actuals = self.sim.advance(span_ns / NS_PER_S, commands)
             self.t_ns += span_ns
             for m, c, a in zip(self.members, commands, actuals, strict=True):
                 key = id(m)
@@ -712,10 +714,11 @@ class MachineLink:
 
 def _carry_events(old: Actuals, new: Actuals) -> Actuals:
     """``new`` with the index crossing / home edge of ``old`` if ``new`` has none of its own."""
-    changes: dict[str, object] = {}
+    out = new
     if new.index_position_m is None and old.index_position_m is not None:
-        changes.update(index_position_m=old.index_position_m, index_counts=old.index_counts,
-                       index_time_s=old.index_time_s)
+        out = dataclasses.replace(out, index_position_m=old.index_position_m, index_counts=old.index_counts,
+                                  index_time_s=old.index_time_s)
     if new.home_edge_position_m is None and old.home_edge_position_m is not None:
-        changes.update(home_edge_position_m=old.home_edge_position_m, home_edge_rising=old.home_edge_rising)
-    return dataclasses.replace(new, **changes) if changes else new
+        out = dataclasses.replace(out, home_edge_position_m=old.home_edge_position_m,
+                                  home_edge_rising=old.home_edge_rising)
+    return out

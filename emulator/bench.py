@@ -23,6 +23,7 @@ import can
 
 from drives.node import DriveNode
 from emulator.build import build_drives
+from emulator.machine_file import emulated
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.clock import SimClock
 from fieldbus.ethercat.bus import EthercatBus
@@ -114,7 +115,8 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
     ``traces`` get every frame on the bus (CAN traces on CAN; one :class:`EthercatPcapTrace` on
     EtherCAT); ``record_frames`` keeps the CAN frames in ``Bench.frames`` (CAN only).
     """
-    config = config or default_config()
+    # the hardware checked against the drive, the feed-forward's model completed from the plant
+    config = emulated(config or default_config())
     if config.bus.kind == "ethercat":
         return _ethercat_bench(config, start_positions_m=start_positions_m, traces=traces,
                                record_frames=record_frames, master_heartbeat_ms=master_heartbeat_ms,
@@ -140,7 +142,7 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
     for name, drive in drives.items():
         host = NodeHost(drive, clock, net.attach(name))
         host.start()
-        host.emit(drive.boot(0.0))
+        host.emit(drive.boot(0))
         hosts[name] = host
     master = MachineController(config, net.attach("master"), clock, heartbeat_ms=master_heartbeat_ms,
                                master_node_id=MASTER_NODE_ID)

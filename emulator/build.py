@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 
-from drives.axis_sim import AxisConfig as DriveAxisConfig
-from drives.axis_sim import LoopConfig as DriveLoopConfig
-from drives.machine_sim import GantryParams, GantrySim
+from drives.axis_sim import ServoAxisConfig
+from drives.machine_sim import GantryMember, GantryParams, GantrySim
 from drives.node import DriveConfig, DriveNode, MachineLink
 from drives.plant.sensors import SensorConfig
+from emulator.machine_file import drive_loops, drive_motor, plant_effects
 from master.config import AxisConfig, MachineConfig
 
 #: Where a switch the configuration does not place is put: far beyond any travel.
@@ -32,6 +32,7 @@ def sensors_for(axis: AxisConfig, *, seed: int = 0) -> SensorConfig:
     return SensorConfig(
         counts_per_motor_rev=float(axis.scaling.factors().counts_per_motor_rev),
         linear_scale_counts_per_m=axis.counts_per_m,
+        load_encoder_counts_per_m=axis.plant.load_encoder_counts_per_m,
         seed=seed,
         index_offset_m=h.index_offset_m,
         index_period_m=axis.index_period_m if h.index_pulse else 0.0,
@@ -42,13 +43,14 @@ def sensors_for(axis: AxisConfig, *, seed: int = 0) -> SensorConfig:
     )
 
 
-def drive_axis_config(axis: AxisConfig, *, seed: int = 0) -> DriveAxisConfig:
-    return DriveAxisConfig(
-        motor=axis.motor,
+def drive_axis_config(axis: AxisConfig, cycle_s: float, *, seed: int = 0) -> ServoAxisConfig:
+    """The drive's physical axis (motor, load, effects, sensors, loops) of a machine-file axis."""
+    return ServoAxisConfig(
+        motor=drive_motor(axis),
         load_mass_kg=axis.plant.mass_kg,
-        effects=tuple(axis.plant.effects),
+        effects=plant_effects(axis),
         sensors=sensors_for(axis, seed=seed),
-        loops=DriveLoopConfig(**{k: getattr(axis.loops, k) for k in axis.loops.__dataclass_fields__}),
+        loops=drive_loops(axis, cycle_s),
     )
 
 
@@ -57,7 +59,7 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
     """A drive node for one configured axis (homing, limits and windows come over SDO at boot)."""
     cpm = axis.counts_per_m
     return DriveConfig(
-        axis=drive_axis_config(axis, seed=seed),
+        axis=drive_axis_config(axis, cycle_s, seed=seed),
         start_position_m=start_position_m,
         cycle_s=cycle_s,
         master_heartbeat=master_heartbeat,
@@ -86,19 +88,20 @@ def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] |
     configs = {axis.name: drive_config(axis, config.cycle_s, start_position_m=starts.get(axis.name, _default_start(axis)),
                                        master_heartbeat=master_heartbeat, seed=k + 1)
                for k, axis in enumerate(config.axes)}
-    sims: dict[str, object] = {}
+    sims: dict[str, GantryMember] = {}
     link: MachineLink | None = None
     g = config.gantry
     if g is not None and coupled:
         names = (g.axes[0], g.axes[1], g.slider_axis)
-        gantry = GantrySim(*(configs[n].axis for n in names), GantryParams.from_machine_config(config),
-                           positions_m=tuple(configs[n].start_position_m for n in names))
+        x1, x2, y = (configs[n] for n in names)
+        gantry = GantrySim(x1.axis, x2.axis, y.axis, GantryParams.from_machine_config(config),
+                           positions_m=(x1.start_position_m, x2.start_position_m, y.start_position_m))
         sims = dict(zip(names, gantry.members, strict=True))
         link = MachineLink(gantry)
     drives: dict[str, DriveNode] = {}
     for axis in config.axes:
         member = sims.get(axis.name)
-        drives[axis.name] = DriveNode(axis.node_id, configs[axis.name], sim=member,  # type: ignore[arg-type]
+        drives[axis.name] = DriveNode(axis.node_id, configs[axis.name], sim=member,
                                       machine=link if member is not None else None)
     if link is not None and g is not None:
         link.members = [drives[n] for n in (g.axes[0], g.axes[1], g.slider_axis)]

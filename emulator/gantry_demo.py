@@ -18,7 +18,9 @@ from rich.table import Table
 
 from emulator.bench import make_bench
 from fieldbus.can.link import SimCanNetwork
-from fieldbus.faults.spec import FaultPlan, install_on_network, resolve_names
+from fieldbus.faults.link import install_on_link
+from fieldbus.faults.rules import FaultPlan
+from fieldbus.faults.spec import resolve_names
 from fieldbus.trace.can_trace import Trace
 from master.config import MachineConfig, default_config
 from master.machine import MachineFault
@@ -50,7 +52,7 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
             assert isinstance(bench.net, SimCanNetwork)
             names = {d.node_id: n for n, d in bench.drives.items()} | {m.master_node_id: "master"}
             plan = resolve_names(faults, (p.name for p in bench.net.ports), names)
-            install_on_network(plan, bench.net, seed=fault_seed)
+            install_on_link(plan, bench.net, seed=fault_seed)
             say(f"[dim]{bench.clock.now():8.3f} s[/dim]  fault injection on: {len(plan.rules)} rule(s), "
                 f"{len(plan.node_faults)} node fault(s)")
         try:

@@ -1,6 +1,6 @@
 """The one clock every timer in servonet goes through.
 
-Two modes share one interface:
+Three clocks share one interface:
 
 * :class:`SimClock` -- simulated time. A discrete-event scheduler orders
   pending timers by (time, insertion order), so a run is deterministic: the same
@@ -8,10 +8,14 @@ Two modes share one interface:
   (``advance``/``advance_to``) for plain, thread-free tests, or it can drive an
   asyncio program (``run``) whose sleeps then take no wall time at all.
 * :class:`WallClock` -- wall time on an asyncio loop, for the daemon.
+* :class:`FrameTimeClock` -- the emulated machine's time on wall time: one instant
+  per frame delivered, and standing still while the host cannot run the machine.
 
 Time is kept internally as integer nanoseconds so that periodic timers
 (``start + k * period``) never accumulate floating-point drift; the public API
-speaks seconds (``now()``) and nanoseconds (``now_ns()``).
+speaks seconds (``now()``) and nanoseconds (``now_ns()``). The protocol objects
+(:mod:`fieldbus.cia301`) take the time in nanoseconds, as their hosts
+(:mod:`fieldbus.host`) read it here.
 """
 
 from __future__ import annotations
@@ -23,7 +27,12 @@ import selectors
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Coroutine
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+
+from fieldbus.cia301.cobid import COB_ID_SYNC
+
+if TYPE_CHECKING:
+    import can
 
 T = TypeVar("T")
 
@@ -285,3 +294,207 @@ class WallClock(Clock):
             await asyncio.sleep(coarse_ns / NS_PER_S)
         while self.now_ns() < when_ns:
             await asyncio.sleep(0)
+
+
+class _MachineTimer(Timer):
+    """A :class:`FrameTimeClock` timer: cancelling it cancels the base timer it is armed on."""
+
+    __slots__ = ("inner",)
+
+    def __init__(self, when_ns: int, callback: Callable[..., Any], args: tuple[Any, ...]) -> None:
+        super().__init__(when_ns, callback, args)
+        self.inner: Timer | None = None
+
+    def cancel(self) -> None:
+        self.cancelled = True
+        if self.inner is not None:
+            self.inner.cancel()
+
+
+class FrameDelivery(Protocol):
+    """What :class:`FrameTimeClock` reads of a bus (:class:`fieldbus.local_bus.LocalBus`): the
+    frame being delivered now, and the clock time it was sent at (None outside a delivery)."""
+
+    @property
+    def delivering_ns(self) -> int | None: ...
+
+    @property
+    def delivering(self) -> can.Message | None: ...
+
+
+class FrameTimeClock(Clock):
+    """The emulated machine's clock: ``base``'s time, one instant per frame, slipping over stalls.
+
+    One instant per frame. On a real bus every controller sees a frame at one instant.
+    Here the receivers of one frame run one after the other on the loop thread,
+    microseconds apart; drives coupled in one mechanism (``drives.node.MachineLink``, a
+    gantry) lock their cycles to the SYNC and must agree on when it came. During a
+    delivery this clock therefore reads the frame's time.
+
+    Slipping over stalls. The emulator shares its host: when the operating system or the
+    hypervisor stops the process for a few milliseconds (on this project's 2-core VM a
+    bare busy loop sees gaps of 3 to 50 ms a few times a minute), no frame moves and no
+    drive runs, but wall time goes on. A drive catching up on its return would see the
+    SYNCs stop for that long and its set-point freeze while its motor kept going; the
+    master would count overruns and, after a long stall, lose heartbeats: faults the
+    emulated machine itself never caused. So the machine's time stands still while its
+    host cannot run it, by three rules:
+
+    * with ``master_cycle_s`` (a master whose cycle of that period sleeps on this clock):
+      a wake-up of ``sleep_until_ns`` (the master's cycle wakes at every SYNC and at every
+      step) more than ``late_wake_tolerance_s`` after its time: the excess is not passed
+      on. A late wake within the tolerance is left as it is, so the machine still sees the
+      jitter it would see on a real-time host. And while the master sleeps, no other
+      reading runs past its wake-up time: after a stall the drives' timers may fire before
+      the master resumes, and they must not run the cycle the SYNC is due to start;
+    * with ``sync_period_s``, for drives whose master is outside the process and whose SYNC
+      period is known and trusted to be that (the daemon's ``--drives-only`` does not use
+      it: there the machine keeps the external master's wall time): a SYNC (COB-ID 0x080) that comes between half a period and
+      ``sync_window_periods`` periods after the previous one is, for the drives, exactly
+      one period after it. Not with an in-process master: its SYNCs are on the machine's
+      grid already, and correcting them a second time would lock in a lag;
+    * between any two readings more than ``max_gap_s`` of wall time apart (the machine
+      reads its clock several times a cycle, so only a stall does that), the excess is
+      not passed on. Inside the master's work (from a wake-up to its next sleep, where the
+      clock is read every few tens of microseconds) the gap allowed is a tenth of a cycle,
+      so a stall in the middle of the work is slipped over as well. What the rule would also
+      hide, an emulator too slow for its cycle, shows as the share of time slipped, which is
+      reported.
+
+    The machine's time slips behind ``base`` by the difference; ``stalls``,
+    ``slipped_s`` and ``max_stall_s`` count it. The traces, the socketcand bridge and MQTT
+    keep wall time, so a stall still shows there, as SYNC period jitter.
+    """
+
+    simulated = False
+
+    def __init__(self, base: Clock, bus: FrameDelivery, *, max_gap_s: float | None = None,
+                 sync_period_s: float | None = None, sync_window_periods: float = 4.5,
+                 master_cycle_s: float | None = None, late_wake_tolerance_s: float = 0.0) -> None:
+        self.base = base
+        self.bus = bus
+        self.max_gap_ns = None if max_gap_s is None else round(max_gap_s * NS_PER_S)
+        self.sync_period_ns = None if sync_period_s is None else round(sync_period_s * NS_PER_S)
+        self.sync_window_periods = sync_window_periods
+        self.late_wake_tolerance_ns = (None if master_cycle_s is None
+                                       else round(late_wake_tolerance_s * NS_PER_S))
+        # Between a wake-up of the master and its next sleep (its work: a SYNC delivered, or a
+        # step and its RPDOs), the clock is read every few tens of microseconds (the longest
+        # gap, a drive's SYNC with its plant step, is ~60 us here); a gap of a tenth of a cycle
+        # there is the host stopping or slowing the work, which would otherwise end as an overrun.
+        self._work_gap_ns: int | None = None
+        self._cycle_ns: int | None = None
+        if master_cycle_s is not None:
+            self._cycle_ns = round(master_cycle_s * NS_PER_S)
+            self._work_gap_ns = self._cycle_ns // 10
+        self._cycling_until_ns: int | None = None
+        self._pending_wake_ns: int | None = None
+        self.slip_ns = 0
+        self.stalls = 0
+        self.max_stall_ns = 0
+        self._last_ns: int | None = None
+        self._last_sync_ns: int | None = None
+        self._sync_frame: can.Message | None = None
+
+    @property
+    def slipped_s(self) -> float:
+        return self.slip_ns / NS_PER_S
+
+    @property
+    def max_stall_s(self) -> float:
+        """The longest single slip: the worst stall the machine was kept out of."""
+        return self.max_stall_ns / NS_PER_S
+
+    def _slip(self, excess_ns: int) -> None:
+        self.slip_ns += excess_ns
+        self.stalls += 1
+        self.max_stall_ns = max(self.max_stall_ns, excess_ns)
+
+    def now_ns(self) -> int:
+        raw = self.bus.delivering_ns
+        msg = self.bus.delivering if raw is not None else None
+        t = (self.base.now_ns() if raw is None else raw) - self.slip_ns
+        last = self._last_ns
+        wake = self._pending_wake_ns
+        gap = self.max_gap_ns
+        if wake is not None:
+            gap = None  # the master sleeps: its wake-up bounds the time (below)
+        elif self._cycling_until_ns is not None and last is not None and last < self._cycling_until_ns:
+            # inside the master's work, which reads the clock densely (judged by the last
+            # reading: a long stall must not lift ``t`` out of the window and so escape the rule)
+            gap = self._work_gap_ns
+        if last is not None and gap is not None and t - last > gap:
+            excess = t - last - gap
+            self._slip(excess)
+            t -= excess
+        if wake is not None and t > wake:
+            # the master is late for its wake-up (stalled): nothing else may run past it first
+            self._slip(t - wake)
+            t = wake
+        period = self.sync_period_ns
+        if msg is not None and period is not None and msg.arbitration_id == COB_ID_SYNC \
+                and not msg.is_extended_id:
+            if msg is not self._sync_frame:  # the first reading of this SYNC's delivery
+                self._sync_frame = msg
+                prev = self._last_sync_ns
+                if prev is not None and period // 2 < t - prev <= self.sync_window_periods * period:
+                    if t - prev > period + period // 4:
+                        self._slip(t - prev - period)
+                    else:
+                        self.slip_ns += t - prev - period  # the jitter of an external master
+                    t = prev + period
+                self._last_sync_ns = t
+            else:
+                t = self._last_sync_ns if self._last_sync_ns is not None else t
+        if last is not None and t < last:
+            t = last  # time never runs back
+        self._last_ns = t
+        return t
+
+    def call_at_ns(self, when_ns: int, callback: Callable[..., Any], *args: Any) -> Timer:
+        """Call ``callback(*args)`` once this clock reads ``when_ns`` or later.
+
+        The timer is armed on ``base`` at the wall time ``when_ns`` maps to now; a stall the
+        machine slips over after that moves its time back against the wall, and the timer
+        would come early on the machine's time (a fault due at 5 s firing at 4.8 s, a
+        heartbeat consumer timing out before its time). So a timer that finds the clock short
+        of its time is armed again for it: every timer on the machine's clock fires at its
+        machine time or later, never early. Lateness is not corrected: asyncio wakes timers
+        up to a millisecond late as a matter of course, and the drives' own deadlines are
+        usually met by a SYNC first.
+        """
+        timer = _MachineTimer(when_ns, callback, args)
+        timer.inner = self.base.call_at_ns(when_ns + self.slip_ns, self._due, timer)
+        return timer
+
+    def _due(self, timer: _MachineTimer) -> None:
+        if timer.cancelled:
+            return
+        if self.now_ns() < timer.when_ns:  # the machine slipped since it was armed
+            timer.inner = self.base.call_at_ns(timer.when_ns + self.slip_ns, self._due, timer)
+            return
+        timer._fire()
+
+    async def sleep_until_ns(self, when_ns: int) -> None:
+        base = self.base
+        if self.late_wake_tolerance_ns is not None:
+            self._pending_wake_ns = when_ns
+        try:
+            while True:
+                await base.sleep_until_ns(when_ns + self.slip_ns)
+                late = base.now_ns() - self.slip_ns - when_ns
+                if late >= 0:
+                    break  # (else the machine slipped while we slept: its time is not there yet)
+        finally:
+            self._pending_wake_ns = None
+        tol = self.late_wake_tolerance_ns
+        if tol is not None and late > tol:
+            self._slip(late - tol)
+            late = tol
+        # the wake-up is a reading of the clock: the gap rule counts from it
+        woke = when_ns + late
+        if self._last_ns is None or woke > self._last_ns:
+            self._last_ns = woke
+        if self._cycle_ns is not None:
+            # the master goes back to sleep within the cycle: until then, the work's gap rule holds
+            self._cycling_until_ns = when_ns + self._cycle_ns

@@ -6,6 +6,16 @@ spare bytes (0x60B2), and measures the following error from the actual
 positions the drive returns. In CSV the master closes the position loop and
 sends a target velocity (RPDO mapping with 0x60FF) instead.
 
+In CST (``mode = "cst"``, an ``[axes.X.controller]`` table) the master closes the loop
+itself: :class:`master.controllers.loop.AxisLoop` turns the positions of this cycle's TPDOs
+into a current, sent as target torque (0x6071).
+
+Process data. Each PDO is packed and unpacked by the objects the machine file maps in it
+(``[axes.X.pdo]``), in order, little-endian (CiA 301, 7.4.6): the default RPDO1 is
+controlword, target position, torque offset, and TPDO1 statusword, position actual value,
+torque actual value, 8 bytes each way; a second encoder (0x60E4:1) or the current (0x6078)
+come in whichever TPDO maps them.
+
 Timing of the following error. A set-point sent in cycle k (after SYNC k) is the
 position the axis should have at SYNC k+1, where the drive takes it over (a
 synchronous RPDO); the position the drive samples at that SYNC comes back in
@@ -23,14 +33,47 @@ from dataclasses import dataclass, field
 
 import can
 
-from drives.cia402.state_machine import PdsState, state_from_statusword
 from fieldbus.cia301.service import frame
-from master.config import AxisConfig
+from fieldbus.cia402.pds import PdsState, StatuswordBit, state_from_statusword
+from master.config import AxisConfig, PdoMapping
+from master.controllers.loop import AxisLoop
 from master.feedforward import FeedForward, FeedForwardTerms
 from master.shaping import CausalShaper, make_shaper
 
 #: Cycles from sending a target to reading the position that answers it (see the module doc).
 FOLLOWING_ERROR_DELAY_CYCLES = 1
+
+#: Received objects: mapped name -> (struct code, the Axis attribute it lands in).
+_TPDO_FIELDS: dict[str, tuple[str, str]] = {
+    "statusword": ("H", "statusword"),
+    "position_actual_value": ("i", "position_counts"),
+    "torque_actual_value": ("h", "torque_per_mille"),
+    "velocity_actual_value": ("i", "velocity_counts_s"),
+    "following_error_actual_value": ("i", "following_error_counts"),
+    "digital_inputs": ("I", "digital_inputs"),
+    "error_code": ("H", "error_code"),
+    "modes_of_operation_display": ("b", "mode_display"),
+    "current_actual_value": ("h", "current_per_mille"),
+    "additional_position_actual_value": ("i", "load_position_counts"),
+}
+#: Sent objects: mapped name -> struct code (the values come from Axis._rpdo_values).
+_RPDO_CODES = {"controlword": "H", "target_position": "i", "torque_offset": "h",
+               "target_torque": "h", "target_velocity": "i", "velocity_offset": "i",
+               "modes_of_operation": "b"}
+_DEFAULT_RPDO1 = ("controlword", "target_position", "torque_offset")
+_DEFAULT_TPDO1 = ("statusword", "position_counts", "torque_per_mille")  # as Axis attributes
+_MODE_CODES = {"csp": 8, "csv": 9, "cst": 10}  # 0x6060 (CiA 402-2, 6.5.1)
+_INT_RANGE = {"h": (-(2**15), 2**15 - 1), "i": (-(2**31), 2**31 - 1), "b": (-128, 127),
+              "H": (0, 2**16 - 1), "I": (0, 2**32 - 1)}
+
+
+def _pdo_struct(mapping: PdoMapping, codes: dict[str, str], kind: str, axis: str) -> struct.Struct:
+    fmt = ""
+    for name in mapping.objects:
+        if name not in codes:
+            raise ValueError(f"axes.{axis}.pdo.{kind}: the master does not handle {name!r} there")
+        fmt += codes[name]
+    return struct.Struct("<" + fmt)
 
 
 @dataclass
@@ -72,8 +115,31 @@ class Axis:
         self.statusword = 0
         self.position_counts = 0
         self.torque_per_mille = 0
-        self.tpdo_cycle = -1
+        self.velocity_counts_s = 0
+        self.following_error_counts = 0
+        self.digital_inputs = 0
+        self.error_code = 0
+        self.mode_display = 0
+        self.current_per_mille = 0
+        #: 0x60E4:1, the load encoder in the position unit of 0x6064 (None until one comes)
+        self.load_position_counts: int | None = None
+        self.tpdo_cycle = -1  # the cycle of the last TPDO1
         self.tpdo_count = 0
+        #: the cycle of the last TPDO of each number (1..4)
+        self.tpdo_cycles = [-1] * len(config.pdo.tpdo)
+        self._tpdo = [(_pdo_struct(m, {k: v[0] for k, v in _TPDO_FIELDS.items()}, "tpdo", self.name),
+                       tuple(_TPDO_FIELDS[o][1] for o in m.objects)) for m in config.pdo.tpdo]
+        self._rpdo = [(_pdo_struct(m, _RPDO_CODES, "rpdo", self.name), m.objects)
+                      for m in config.pdo.rpdo]
+        # 0x6078 is per mille of the rated current 0x6075, the motor's continuous current
+        self._maps_current = any("current_actual_value" in m.objects for m in config.pdo.tpdo)
+        #: Target torque (0x6071) per mille of rated torque: the controller's current (cst).
+        self.target_torque_per_mille = 0
+        c = config.controller
+        #: The master's own loop (cst), None for an axis the drive closes (csp, csv).
+        self.loop: AxisLoop | None = None
+        if c is not None:
+            self.loop = AxisLoop(c, cycle_s, c.units_per_count(self.scaling.counts_per_motor_rev, self.cpm))
         # set-points, SI
         self.target_m: float | None = None  # None until the master takes over the axis
         self.velocity_m_s = 0.0
@@ -90,15 +156,28 @@ class Axis:
         self.max_following_error_m = config.limits.following_error_window_m
 
     # --- process data --------------------------------------------------------------
-    _TPDO1 = struct.Struct("<Hih")
-    _RPDO1 = struct.Struct("<Hih")
+    def on_tpdo(self, number: int, msg: can.Message, cycle: int) -> None:
+        """TPDO ``number`` (1..4) of this cycle: its objects into the axis, by its mapping."""
+        layout, names = self._tpdo[number - 1]
+        if len(msg.data) < layout.size:
+            return
+        if names == _DEFAULT_TPDO1:  # the CiA 402 default, unpacked straight (every cycle)
+            self.statusword, self.position_counts, self.torque_per_mille = layout.unpack_from(
+                bytes(msg.data))
+        else:
+            for name, value in zip(names, layout.unpack_from(bytes(msg.data)), strict=True):
+                setattr(self, name, value)
+        self.tpdo_cycles[number - 1] = cycle
+        if number == 1:
+            self.tpdo_cycle = cycle
+            self.tpdo_count += 1
 
     def on_tpdo1(self, msg: can.Message, cycle: int) -> None:
-        if len(msg.data) < 8:
-            return
-        self.statusword, self.position_counts, self.torque_per_mille = self._TPDO1.unpack_from(bytes(msg.data))
-        self.tpdo_cycle = cycle
-        self.tpdo_count += 1
+        self.on_tpdo(1, msg, cycle)
+
+    def fresh(self, cycle: int) -> bool:
+        """Every TPDO of the axis came in ``cycle``."""
+        return all(c == cycle for c in self.tpdo_cycles)
 
     @property
     def state(self) -> PdsState | None:
@@ -112,8 +191,9 @@ class Axis:
     def force_n(self) -> float:
         return self.torque_per_mille * self.scaling.newton_per_mille
 
-    def statusword_bit(self, bit: int) -> bool:
-        return bool(self.statusword >> bit & 1)
+    def status(self, flag: StatuswordBit) -> bool:
+        """One bit of the last statusword (0x6041), named by its flag."""
+        return bool(self.statusword & flag)
 
     def set_terms(self, terms: FeedForwardTerms) -> None:
         self.feedforward.terms = terms
@@ -125,8 +205,8 @@ class Axis:
 
     def _restart_shaper(self, at_m: float) -> None:
         """A fresh shaper at rest at ``at_m`` (its history must not carry an old position)."""
-        on = self.shaping and self.shaper_spec is not None
-        self.shaper = CausalShaper(self.shaper_spec, self.cycle_s, at_m) if on else None  # type: ignore[arg-type]
+        spec = self.shaper_spec
+        self.shaper = CausalShaper(spec, self.cycle_s, at_m) if self.shaping and spec is not None else None
 
     # --- set-points ------------------------------------------------------------------
     def hold(self) -> None:
@@ -135,9 +215,59 @@ class Axis:
         self.velocity_m_s = self.acceleration_m_s2 = 0.0
         self._sent.clear()
         self._restart_shaper(self.target_m)
+        if self.loop is not None:
+            self.loop.hold(self.loop.position(self.loop_feedback_counts))
+            self.target_torque_per_mille = 0
+
+    @property
+    def loop_feedback_counts(self) -> int:
+        """The position the loop closes on (0x6064, or 0x60E4:1 with ``feedback = "load"``)."""
+        c = self.config.controller
+        if c is not None and c.feedback == "load" and self.load_position_counts is not None:
+            return self.load_position_counts
+        return self.position_counts
+
+    def loop_step(self, t_s: float, run: bool) -> None:
+        """One cycle of the master's loop (cst): the current of this cycle's positions as target
+        torque; with ``run`` false (not enabled, stopping) no torque and the loop holds."""
+        loop = self.loop
+        assert loop is not None
+        if not run:
+            self.hold()
+            return
+        c = loop.config
+        measured = self.current_per_mille * 1e-3 * c.rated_current_a if self._maps_current else None
+        current = loop.step(t_s, self.position_counts, self.load_position_counts, measured)
+        if c.linear_motor:
+            per_mille = self.scaling.force_to_per_mille(current * c.motor_constant)
+        else:
+            per_mille = self.scaling.torque_to_per_mille(current * c.motor_constant)
+        self.target_torque_per_mille = min(max(per_mille, -32768), 32767)
+
+    def rpdos(self) -> list[can.Message]:
+        """This cycle's RPDOs, by their mappings (RPDO n on COB-ID 0x200 + 0x100 (n - 1) + node)."""
+        x, v, counts, torque = self._setpoint()
+        out = []
+        for n, (layout, names) in enumerate(self._rpdo):
+            cob = 0x200 + 0x100 * n + self.node_id
+            if names == _DEFAULT_RPDO1:  # the CiA 402 default: packed straight (every cycle)
+                out.append(frame(cob, layout.pack(self.controlword & 0xFFFF, counts, torque)))
+                continue
+            values = {"controlword": self.controlword & 0xFFFF, "target_position": counts,
+                      "torque_offset": torque, "target_torque": self.target_torque_per_mille,
+                      "target_velocity": round(v * self.cpm), "velocity_offset": 0,
+                      "modes_of_operation": _MODE_CODES[self.mode]}
+            out.append(frame(cob, layout.pack(*(_clamp(values[o], code) for o, code
+                                                in zip(names, layout.format[1:], strict=True)))))
+        return out
 
     def rpdo1(self) -> can.Message:
-        """controlword, target position (counts), torque offset (per mille): CiA 402 default RPDO1."""
+        """RPDO1 (by default controlword, target position (counts), torque offset (per mille))."""
+        return self.rpdos()[0]
+
+    def _setpoint(self) -> tuple[float, float, int, int]:
+        """This cycle's set-point (shaped, corrected), its velocity, counts and feed-forward
+        torque (per mille, clamped); the target is remembered for the following error."""
         target_m = self.target_m if self.target_m is not None else self.position_m
         x, v, a = target_m, self.velocity_m_s, self.acceleration_m_s2
         if self.shaper is not None:
@@ -147,7 +277,7 @@ class Axis:
         torque = min(max(self.scaling.force_to_per_mille(force), -32768), 32767)
         counts = min(max(round(x * self.cpm), -(2**31)), 2**31 - 1)
         self._sent.append(counts / self.cpm)
-        return frame(0x200 + self.node_id, self._RPDO1.pack(self.controlword & 0xFFFF, counts, torque))
+        return x, v, counts, torque
 
     def account(self) -> None:
         """Following error of this cycle: the target sent last cycle against the position now."""
@@ -156,3 +286,8 @@ class Axis:
             self.last_following_error_m = error
             if self.recording:
                 self.figures.add(error)
+
+
+def _clamp(value: int, code: str) -> int:
+    lo, hi = _INT_RANGE[code]
+    return lo if value < lo else hi if value > hi else value

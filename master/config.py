@@ -13,25 +13,34 @@ Layout (see ``master/machines/default_gantry.toml`` for a complete file)::
     [axes.<name>]               node_id, mode = "csp" | "csv"
       .scaling                  the CiA 402 factor group (0x608F, 0x6091, 0x6092) and 0x6076
       .limits                   software position limits (0x607D), velocity, acceleration, jerk
-      .loops                    drive loop rates, bandwidths, optional gains (drives.axis_sim names)
-      .motor                    rotary (on the screw of .scaling) or linear motor, drives.plant.motor
-      .feedforward              term switches and gains, the model (mass, effects)
-      .plant                    the emulated mechanics: mass and effects (drives/plant/effects.py)
+      .loops                    drive loop rates, bandwidths, optional gains (the drive's)
+      .motor                    rotary (on the screw of .scaling) or linear motor (the drive's)
+      .feedforward              term switches and gains, the model (mass, effects: master/load_model.py)
+      .plant                    the emulated mechanics: mass and effects (the drive's)
       .homing                   0x6098 method, 0x6099 speeds, 0x609A, 0x607C, emulated switches
       .pdo                      the cyclic PDO mappings, by CiA 402 object name
       .shaping                  an optional ZV/ZVD input shaper
+      .controller               the master's own loop in cst (master/controllers/config.py)
     [gantry]                    the axis pair, beam, masses, yaw stiffness, sync scheme
     [mqtt]                      telemetry broker, mosquitto's option names for TLS
     [trace]                     candump/pcap recording
 
 Units are SI and in the key names; counts appear only in the factor group, because those
 are the drive's own integers.
+
+The hardware tables (``loops``, ``motor``, ``plant``) describe the drive and the mechanics
+behind it, which the master never touches: here they are kept as data, checked for their
+shape (tables of numbers, named keys); what their names and values mean is the drive's, and
+``emulator/machine_file.py`` checks them against the drive's own vocabulary when it assembles
+the emulated machine (``emulator.machine_file.load_machine``, which the CLI, the demo and the
+daemon use), with errors that name the key just as these do. It also gives the feed-forward
+its model where the file leaves it out (the emulated plant's values: perfect identification),
+which the master, not knowing the plant, cannot.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import difflib
 import math
 import tomllib
@@ -43,11 +52,12 @@ from typing import Any
 
 import can
 
-from drives.cia402.homing import METHOD_SPECS, Switch
-from drives.cia402.objects import ScalingFactors
-from drives.plant.effects import EFFECTS, Effect, effect_from_dict
-from drives.plant.motor import LinearMotor, Motor, RotaryMotor
 from fieldbus.cia301.cobid import NODE_ID_MAX, NODE_ID_MIN
+from fieldbus.cia402 import objects as cia402
+from fieldbus.cia402.homing import METHOD_SPECS, Switch, is_supported
+from fieldbus.cia402.scaling import ScalingFactors
+from master.controllers.config import ControllerConfig, parse_controller
+from master.load_model import LOAD_FORCE_MODELS, LoadForceModel, load_force_model, parameter_names
 
 DEFAULT_MACHINE = "default_gantry.toml"
 
@@ -55,7 +65,7 @@ DEFAULT_MACHINE = "default_gantry.toml"
 CAN_BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 ETHERCAT_BITRATE = 100_000_000
 BUS_KINDS = ("can", "ethercat")
-CONTROL_MODES = ("csp", "csv")
+CONTROL_MODES = ("csp", "csv", "cst")  # cst: the master closes the loop ([axes.X.controller])
 SYNC_SCHEMES = ("master_slave", "setpoint", "coordinated")
 SHAPER_KINDS = ("none", "zv", "zvd")
 MOTOR_KINDS = ("rotary", "linear")
@@ -65,28 +75,31 @@ MAX_PDO_BITS = 64  # a classical CAN frame
 
 #: CiA 402 process-data objects that may be mapped: name -> (index, bit length).
 PDO_OBJECTS: dict[str, tuple[int, int]] = {
-    "error_code": (0x603F, 16),
-    "controlword": (0x6040, 16),
-    "statusword": (0x6041, 16),
-    "modes_of_operation": (0x6060, 8),
-    "modes_of_operation_display": (0x6061, 8),
-    "position_actual_value": (0x6064, 32),
-    "velocity_actual_value": (0x606C, 32),
-    "target_torque": (0x6071, 16),
-    "torque_actual_value": (0x6077, 16),
-    "target_position": (0x607A, 32),
-    "velocity_offset": (0x60B1, 32),
-    "torque_offset": (0x60B2, 16),
-    "following_error_actual_value": (0x60F4, 32),
-    "digital_inputs": (0x60FD, 32),
-    "target_velocity": (0x60FF, 32),
+    "error_code": (cia402.ERROR_CODE, 16),
+    "controlword": (cia402.CONTROLWORD, 16),
+    "statusword": (cia402.STATUSWORD, 16),
+    "modes_of_operation": (cia402.MODES_OF_OPERATION, 8),
+    "modes_of_operation_display": (cia402.MODES_OF_OPERATION_DISPLAY, 8),
+    "position_actual_value": (cia402.POSITION_ACTUAL_VALUE, 32),
+    "velocity_actual_value": (cia402.VELOCITY_ACTUAL_VALUE, 32),
+    "target_torque": (cia402.TARGET_TORQUE, 16),
+    "torque_actual_value": (cia402.TORQUE_ACTUAL_VALUE, 16),
+    "target_position": (cia402.TARGET_POSITION, 32),
+    "velocity_offset": (cia402.VELOCITY_OFFSET, 32),
+    "torque_offset": (cia402.TORQUE_OFFSET, 16),
+    "following_error_actual_value": (cia402.FOLLOWING_ERROR_ACTUAL_VALUE, 32),
+    "digital_inputs": (cia402.DIGITAL_INPUTS, 32),
+    "target_velocity": (cia402.TARGET_VELOCITY, 32),
+    "current_actual_value": (cia402.CURRENT_ACTUAL_VALUE, 16),
+    "additional_position_actual_value": (cia402.ADDITIONAL_POSITION_ACTUAL_VALUE, 32),  # sub-index 1: the load encoder
 }
-#: What each cyclic mode needs in its RPDOs (CiA 402-2: 0x607A in csp, 0x60FF in csv).
-MODE_TARGET = {"csp": "target_position", "csv": "target_velocity"}
+#: Sub-index of the mapped entry where it is not 0 (an ARRAY object's first element).
+PDO_SUBINDEX = {"additional_position_actual_value": 1}
+#: What each cyclic mode needs in its RPDOs (CiA 402-2: 0x607A in csp, 0x60FF in csv, 0x6071 in cst).
+MODE_TARGET = {"csp": "target_position", "csv": "target_velocity", "cst": "target_torque"}
 
 #: Effects the feed-forward can invert: the ones that are a load force of the rigid state.
-FEEDFORWARD_EFFECTS = ("coulomb_friction", "viscous_friction", "stribeck_friction",
-                       "asymmetric_friction", "cogging", "position_spring", "force_offset")
+FEEDFORWARD_EFFECTS = tuple(LOAD_FORCE_MODELS)
 
 
 class ConfigError(ValueError):
@@ -147,36 +160,13 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True)
-class LoopConfig:
-    """The drive's cascade: loop rates, closed-loop bandwidths, optional explicit gains.
-
-    The names are those of ``drives.axis_sim.LoopConfig`` (a subset of it), so
-    ``drives.axis_sim.LoopConfig(**dataclasses.asdict(axis.loops))`` builds the drive's loops;
-    gains left None are designed there from the bandwidths and the moving mass.
-    """
-
-    current_rate_hz: float = 16_000.0
-    velocity_rate_hz: float = 4_000.0
-    position_rate_hz: float = 1_000.0
-    current_bandwidth_hz: float = 800.0
-    velocity_bandwidth_hz: float = 100.0
-    velocity_integral_ratio: float = 4.0  # crossover / PI-zero frequency
-    velocity_filter_hz: float = 1_000.0  # low pass on the velocity feedback (0: off)
-    position_bandwidth_hz: float = 20.0
-    current_kp_v_a: float | None = None
-    current_ki_v_as: float | None = None
-    velocity_kp_n_s_m: float | None = None
-    velocity_ki_n_m: float | None = None
-    position_kp_1_s: float | None = None
-
-
-@dataclass(frozen=True)
 class FeedForwardConfig:
     """Switches and gains of each feed-forward term, and the model it inverts.
 
-    ``mass_kg`` and ``effects`` are the master's model (identified, e.g. by the twin); a file
-    that leaves them out gets the plant's values (the moving mass, motor included, and the
-    plant's load-force effects): the perfectly identified case.
+    ``mass_kg`` and ``effects`` are the master's model (identified, e.g. by the twin). None is
+    "not in the file": the emulator's assembly gives the plant's values there (the moving mass,
+    motor included, and the plant's load-force effects: the perfectly identified case), see
+    ``emulator.machine_file``; a master without an emulated plant needs them in the file.
     """
 
     velocity: bool = True
@@ -190,8 +180,30 @@ class FeedForwardConfig:
     cogging_gain: float = 1.0
     load_gain: float = 1.0
     friction_v_eps_m_s: float = 0.001  # velocity scale of the smooth sign tanh(v / v_eps)
-    mass_kg: float = 0.0
-    effects: tuple[Effect, ...] = ()
+    mass_kg: float | None = None
+    effects: tuple[LoadForceModel, ...] | None = None
+
+
+@dataclass(frozen=True)
+class EffectData:
+    """One entry of ``[axes.X.plant.effects]`` as the file gives it: a name and its numbers.
+
+    ``index`` is the position in a list of harmonics (``cogging = [{...}, {...}]``), None for a
+    single table. What the name and the parameters mean is the drive's plant vocabulary.
+    """
+
+    name: str
+    params: Mapping[str, float]
+    index: int | None = None
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """``[axes.X.motor]``: the motor's kind and its data-sheet values as the file gives them
+    (the drive's motor model names them; lead and gear come from the scaling)."""
+
+    kind: str = "rotary"
+    params: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -199,15 +211,17 @@ class PlantConfig:
     """The emulated mechanics of one axis: the load mass and its effects.
 
     ``mass_kg`` is what the axis carries (carriage, payload, its share of a beam), without the
-    motor: the drive adds the rotor's reflected inertia or the forcer (``AxisConfig.motor``),
-    as ``drives.axis_sim.AxisConfig.load_mass_kg`` does. ``AxisConfig.moving_mass_kg`` is the
-    sum, the M of the mechanics.
+    motor: the drive adds the rotor's reflected inertia or the forcer (``AxisConfig.motor``).
+    The effects are data (:class:`EffectData`); the emulator builds the drive's effects of them.
     """
 
     mass_kg: float = 10.0
-    effects: tuple[Effect, ...] = ()
+    effects: tuple[EffectData, ...] = ()
+    #: A load-side encoder (published as 0x60E4:1), counts per metre of the load coordinate
+    #: (a joint behind a ``linkage``: per metre of ``arm x angle``); 0: none.
+    load_encoder_counts_per_m: float = 0.0
 
-    def effect(self, name: str) -> Effect | None:
+    def effect(self, name: str) -> EffectData | None:
         return next((e for e in self.effects if e.name == name), None)
 
 
@@ -259,7 +273,8 @@ class PdoMapping:
     @property
     def entries(self) -> tuple[tuple[int, int, int], ...]:
         """(index, subindex, bit length) of each mapped object, as 0x1600/0x1A00 hold them."""
-        return tuple((PDO_OBJECTS[o][0], 0, PDO_OBJECTS[o][1]) for o in self.objects)
+        return tuple((PDO_OBJECTS[o][0], PDO_SUBINDEX.get(o, 0), PDO_OBJECTS[o][1])
+                     for o in self.objects)
 
     @property
     def length_bits(self) -> int:
@@ -294,22 +309,19 @@ class AxisConfig:
     mode: str = "csp"
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
-    loops: LoopConfig = field(default_factory=LoopConfig)
+    #: The drive's loop parameters as the file gives them (the drive's LoopConfig names them).
+    loops: Mapping[str, float] = field(default_factory=dict)
     feedforward: FeedForwardConfig = field(default_factory=FeedForwardConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     homing: HomingConfig = field(default_factory=HomingConfig)
     pdo: PdoConfig = field(default_factory=PdoConfig)
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
-    motor: Motor = field(default_factory=RotaryMotor)
+    motor: MotorConfig = field(default_factory=MotorConfig)
+    controller: ControllerConfig | None = None
 
     @property
     def counts_per_m(self) -> float:
         return self.scaling.counts_per_m
-
-    @property
-    def moving_mass_kg(self) -> float:
-        """Load mass plus the motor's reflected inertia (or forcer mass), kg."""
-        return self.plant.mass_kg + self.motor.reflected_mass_kg
 
     @property
     def index_period_m(self) -> float:
@@ -495,12 +507,18 @@ class _Table:
         _check_range(self, name, value, lo, hi)
         return value
 
+    def numbers(self) -> dict[str, float]:
+        """Every key not read yet as a number (a table of named values checked elsewhere)."""
+        return {name: self.number(name, None) for name in list(self.data) if name not in self.used}
+
     def optional_number(self, name: str) -> float | None:
-        return self.number(name, None) if self.has(name) else self._touch(name)
+        if self.has(name):
+            return self.number(name, None)
+        self._touch(name)
+        return None
 
     def _touch(self, name: str) -> None:
         self.used.add(name)
-        return None
 
     def finish(self) -> None:
         """Refuse every key not consumed, suggesting the nearest known one."""
@@ -585,145 +603,87 @@ def _parse_limits(t: _Table, counts_per_m: float) -> LimitsConfig:
     return limits
 
 
-def _parse_loops(t: _Table) -> LoopConfig:
-    d = LoopConfig()
-    kw: dict[str, Any] = {
-        name: t.number(name, getattr(d, name), positive=True)
-        for name in ("current_rate_hz", "velocity_rate_hz", "position_rate_hz",
-                     "current_bandwidth_hz", "velocity_bandwidth_hz", "velocity_integral_ratio",
-                     "position_bandwidth_hz")}
-    kw["velocity_filter_hz"] = t.number("velocity_filter_hz", d.velocity_filter_hz, 0.0)
-    for name in ("current_kp_v_a", "current_ki_v_as", "velocity_kp_n_s_m", "velocity_ki_n_m",
-                 "position_kp_1_s"):
-        kw[name] = t.number(name, None, positive=True) if t.has(name) else t._touch(name)
-    loops = LoopConfig(**kw)
-    # the drive runs each loop on a whole number of periods of the loop inside it
-    for outer, inner in (("velocity", "current"), ("position", "velocity")):
-        ro = getattr(loops, f"{outer}_rate_hz")
-        ri = getattr(loops, f"{inner}_rate_hz")
-        ratio = ri / ro
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise t.error(f"{outer}_rate_hz", f"{_fmt(ro)} Hz does not divide {inner}_rate_hz = "
-                          f"{_fmt(ri)} Hz")
-    # a cascade works when each inner loop is clearly faster than the one around it
-    for outer, inner in (("position", "velocity"), ("velocity", "current")):
-        bo = getattr(loops, f"{outer}_bandwidth_hz")
-        bi = getattr(loops, f"{inner}_bandwidth_hz")
-        if not bo < bi:
-            raise t.error(f"{outer}_bandwidth_hz", f"{_fmt(bo)} Hz must be below "
-                          f"{inner}_bandwidth_hz = {_fmt(bi)} Hz (the inner loop must be faster)")
-    for loop in ("position", "velocity", "current"):
-        bw = getattr(loops, f"{loop}_bandwidth_hz")
-        rate = getattr(loops, f"{loop}_rate_hz")
-        if not bw < rate / 2.0:
-            raise t.error(f"{loop}_bandwidth_hz", f"{_fmt(bw)} Hz is not below half the loop "
-                          f"rate {loop}_rate_hz = {_fmt(rate)} Hz")
-    t.finish()
-    return loops
+def _parse_loops(t: _Table) -> dict[str, float]:
+    """The drive's loop parameters: numbers by name (the emulator checks names and rules)."""
+    return t.numbers()
 
 
-def _parse_motor(t: _Table, scaling: ScalingConfig) -> Motor:
+def _parse_motor(t: _Table) -> MotorConfig:
     kind = t.string("kind", "rotary", MOTOR_KINDS)
-    cls: type[RotaryMotor] | type[LinearMotor] = RotaryMotor if kind == "rotary" else LinearMotor
-    kw: dict[str, float] = {}
-    for f in dataclasses.fields(cls):
-        if f.name in ("lead_m", "gear_ratio"):
-            if t.has(f.name):
-                raise t.error(f.name, "set by the scaling (axes.<axis>.scaling.feed_um and the "
-                              "gear), not here")
-            continue
-        if t.has(f.name):
-            kw[f.name] = t.number(f.name, None)
-        t.used.add(f.name)
-    if cls is RotaryMotor:
-        kw["lead_m"] = scaling.feed_um * 1e-6 / scaling.feed_shaft_revolutions
-        kw["gear_ratio"] = scaling.gear_motor_revolutions / scaling.gear_shaft_revolutions
-    t.finish()
-    try:
-        return cls(**kw)
-    except ValueError as exc:  # the motor's own check names the field: map it to its key
-        text = str(exc)
-        field_name = next((n for n in kw if f".{n} " in text), "")
-        raise t.error(field_name, text) from None
+    for name in ("lead_m", "gear_ratio"):
+        if t.has(name):
+            raise t.error(name, "set by the scaling (axes.<axis>.scaling.feed_um and the gear), "
+                          "not here")
+    return MotorConfig(kind, t.numbers())
 
 
-def _parse_effects(t: _Table, *, allowed: tuple[str, ...] | None, what: str,
-                   one_cogging: bool) -> tuple[Effect, ...]:
-    effects: list[Effect] = []
-    for name in list(t.data):
-        if name not in EFFECTS:
-            hint = difflib.get_close_matches(name, sorted(EFFECTS), n=1)
-            did = f" (did you mean {hint[0]}?)" if hint else ""
-            raise t.error(name, f"unknown effect{did}; effects are named as in "
-                          "drives/plant/effects.py")
-        if allowed is not None and name not in allowed:
-            raise t.error(name, f"{name} is not a load force the {what} can model "
-                          f"(one of {', '.join(allowed)})")
-        value = t.raw(name)
-        items: list[tuple[str, Any]]
-        if isinstance(value, list):
-            if name != "cogging":
-                raise t.error(name, "only cogging may list several harmonics")
-            if one_cogging and len(value) > 1:
-                raise t.error(name, "the drive plant models one cogging harmonic (one slot in "
-                              "the compiled plant); list harmonics in the feed-forward model")
-            items = [(f"{name}[{i}]", v) for i, v in enumerate(value)]
-        else:
-            items = [(name, value)]
-        for path, params in items:
-            if not isinstance(params, dict):
-                raise t.error(path, f"expected a table of parameters, got {_type_name(params)}")
-            p = _Table(params, t.key(path), t.source)
-            values: dict[str, float] = {}
-            for f in dataclasses.fields(EFFECTS[name]):
-                if p.has(f.name):
-                    values[f.name] = p.number(f.name, None)
-                p.used.add(f.name)  # every parameter is optional (the effect has defaults)
-            p.finish()
-            effect = effect_from_dict(name, values)
-            _check_effect(p, effect)
-            effects.append(effect)
-    t.used.update(t.data)
-    return tuple(effects)
-
-
-def _check_effect(p: _Table, e: Effect) -> None:
-    """The parameters of an effect that have a physical sign or must be nonzero."""
-    nonneg = {"fc_n", "fv_n_s_m", "dfs_n", "gap_m", "counts_per_m", "delay_samples", "umax_v",
-              "sigma0_n_m", "sigma1_n_s_m", "width_s", "period_s", "count", "damping_ratio"}
-    positive = {"period_m", "vs_m_s", "frequency_hz", "contact_frequency_hz", "delta"}
-    for name, value in e.params().items():
-        if name in nonneg and value < 0.0:
-            raise p.error(name, f"{_fmt(value)} must not be negative")
-        if name in positive and not value > 0.0:
-            raise p.error(name, f"{_fmt(value)} must be positive")
-        if name == "load_mass_fraction" and not 0.0 < value < 1.0:
-            raise p.error(name, f"{_fmt(value)} is outside the open interval 0..1")
+def _effect_items(t: _Table, name: str) -> list[tuple[str, int | None, dict[str, Any]]]:
+    """(path, list index, parameter table) of each entry under effect ``name``."""
+    value = t.raw(name)
+    items: list[tuple[str, int | None, Any]]
+    if isinstance(value, list):
+        items = [(f"{name}[{i}]", i, v) for i, v in enumerate(value)]
+    else:
+        items = [(name, None, value)]
+    for path, _i, params in items:
+        if not isinstance(params, dict):
+            raise t.error(path, f"expected a table of parameters, got {_type_name(params)}")
+    return items
 
 
 def _parse_plant(t: _Table) -> PlantConfig:
     mass = t.number("mass_kg", PlantConfig.mass_kg, positive=True)
-    effects = _parse_effects(t.table("effects"), allowed=None, what="plant", one_cogging=True)
+    et = t.table("effects")
+    effects = [EffectData(name, _Table(params, et.key(path), t.source).numbers(), index)
+               for name in list(et.data) for path, index, params in _effect_items(et, name)]
+    load_encoder = t.number("load_encoder_counts_per_m", 0.0, 0.0)
     t.finish()
-    return PlantConfig(mass, effects)
+    return PlantConfig(mass, tuple(effects), load_encoder)
 
 
-def _parse_feedforward(t: _Table, plant: PlantConfig, moving_mass_kg: float) -> FeedForwardConfig:
+def _parse_model_effects(t: _Table) -> tuple[LoadForceModel, ...]:
+    """``[axes.X.feedforward.effects]``: the master's load-force model (master/load_model.py)."""
+    models: list[LoadForceModel] = []
+    for name in list(t.data):
+        if name not in LOAD_FORCE_MODELS:
+            hint = difflib.get_close_matches(name, sorted(LOAD_FORCE_MODELS), n=1)
+            did = f" (did you mean {hint[0]}?)" if hint else ""
+            raise t.error(name, f"{name} is not a load force the feed-forward can model (one of "
+                          f"{', '.join(LOAD_FORCE_MODELS)}){did}")
+        if isinstance(t.data[name], list) and name != "cogging":
+            raise t.error(name, "only cogging may list several harmonics")
+        for path, _index, params in _effect_items(t, name):
+            p = _Table(params, t.key(path), t.source)
+            values: dict[str, float] = {}
+            for param in parameter_names(name):
+                if p.has(param):
+                    values[param] = p.number(param, None)
+                p.used.add(param)  # every parameter is optional (the model has defaults)
+            p.finish()
+            model = load_force_model(name, values)
+            for param, problem in model.problems():
+                raise p.error(param, problem)
+            models.append(model)
+    t.used.update(t.data)
+    return tuple(models)
+
+
+def _parse_feedforward(t: _Table) -> FeedForwardConfig:
     d = FeedForwardConfig()
-    switches = {name: t.boolean(name, getattr(d, name))
-                for name in ("velocity", "acceleration", "friction", "cogging", "load")}
-    gains = {name: t.number(name, getattr(d, name), 0.0, 2.0)
-             for name in ("velocity_gain", "acceleration_gain", "friction_gain", "cogging_gain",
+    switches: dict[str, Any] = {name: t.boolean(name, getattr(d, name))
+                                for name in ("velocity", "acceleration", "friction", "cogging", "load")}
+    gains: dict[str, Any] = {name: t.number(name, getattr(d, name), 0.0, 2.0)
+                             for name in ("velocity_gain", "acceleration_gain", "friction_gain", "cogging_gain",
                           "load_gain")}
     v_eps = t.number("friction_v_eps_m_s", d.friction_v_eps_m_s, positive=True)
-    mass = t.number("mass_kg", moving_mass_kg, positive=True)
+    # left out: None, "not in the file" (the emulator gives the plant's values there)
+    mass: float | None = None
+    effects: tuple[LoadForceModel, ...] | None = None
+    if t.has("mass_kg"):
+        mass = t.number("mass_kg", None, positive=True)
     if t.has("effects"):
-        effects = _parse_effects(t.table("effects"), allowed=FEEDFORWARD_EFFECTS,
-                                 what="feed-forward", one_cogging=False)
-    else:
-        t.used.add("effects")
-        # copies: fitting the model (e.g. Cogging.set_linear) must not move the emulated plant
-        effects = tuple(copy.deepcopy(e) for e in plant.effects if e.name in FEEDFORWARD_EFFECTS)
+        effects = _parse_model_effects(t.table("effects"))
+    t.used.update(("mass_kg", "effects"))
     t.finish()
     return FeedForwardConfig(**switches, **gains, friction_v_eps_m_s=v_eps, mass_kg=mass,
                              effects=effects)
@@ -732,7 +692,7 @@ def _parse_feedforward(t: _Table, plant: PlantConfig, moving_mass_kg: float) -> 
 def _parse_homing(t: _Table, limits: LimitsConfig) -> HomingConfig:
     d = HomingConfig()
     method = t.integer("method", d.method)
-    if method not in METHOD_SPECS and method not in (35, 37):
+    if not is_supported(method):
         raise t.error("method", f"{method} is not a supported 0x6098 homing method (1..14, 17..30, "
                       "33, 34, 35, 37)")
     speed_switch = t.number("speed_switch_m_s", d.speed_switch_m_s, positive=True)
@@ -761,8 +721,9 @@ def _parse_homing(t: _Table, limits: LimitsConfig) -> HomingConfig:
     if neg is not None and pos is not None and not neg < pos:
         raise t.error("positive_limit_m", f"{_fmt(pos)} must be above negative_limit_m = {_fmt(neg)}")
     index = t.boolean("index_pulse", d.index_pulse)
-    period = t.number("index_period_m", None, positive=True) if t.has("index_period_m") \
-        else t._touch("index_period_m")
+    period = t.optional_number("index_period_m")
+    if period is not None and period <= 0:
+        raise t.error("index_period_m", f"{_fmt(period)} must be positive")
     index_offset = t.number("index_offset_m", d.index_offset_m)
     spec = METHOD_SPECS.get(method)
     if spec is not None:
@@ -780,11 +741,11 @@ def _parse_homing(t: _Table, limits: LimitsConfig) -> HomingConfig:
                 raise t.error(lim[0], f"missing: homing method {method} reverses on this limit switch")
         if spec.index and not index:
             raise t.error("index_pulse", f"false, but homing method {method} homes on the index pulse")
-    for name, value in (("home_switch_m", home), ("negative_limit_m", neg), ("positive_limit_m", pos)):
-        if value is not None and neg is not None and name != "negative_limit_m" and value <= neg:
-            raise t.error(name, f"{_fmt(value)} lies beyond the negative limit switch at {_fmt(neg)}")
-        if value is not None and pos is not None and name != "positive_limit_m" and value >= pos:
-            raise t.error(name, f"{_fmt(value)} lies beyond the positive limit switch at {_fmt(pos)}")
+    for name, at_m in (("home_switch_m", home), ("negative_limit_m", neg), ("positive_limit_m", pos)):
+        if at_m is not None and neg is not None and name != "negative_limit_m" and at_m <= neg:
+            raise t.error(name, f"{_fmt(at_m)} lies beyond the negative limit switch at {_fmt(neg)}")
+        if at_m is not None and pos is not None and name != "positive_limit_m" and at_m >= pos:
+            raise t.error(name, f"{_fmt(at_m)} lies beyond the positive limit switch at {_fmt(pos)}")
     t.finish()
     return HomingConfig(method, speed_switch, speed_zero, accel, offset, timeout, home, cam, neg,
                         pos, index, period, index_offset)
@@ -847,19 +808,16 @@ def _parse_axis(name: str, t: _Table, cycle_s: float) -> AxisConfig:
     scaling = _parse_scaling(t.table("scaling"))
     limits = _parse_limits(t.table("limits"), scaling.counts_per_m)
     loops = _parse_loops(t.table("loops"))
-    if not loops.position_rate_hz * cycle_s >= 1.0 - 1e-9:
-        raise t.table("loops").error("position_rate_hz", f"{_fmt(loops.position_rate_hz)} Hz is "
-                                     "slower than the bus cycle (cycle_s)")
-    motor = _parse_motor(t.table("motor"), scaling)
+    motor = _parse_motor(t.table("motor"))
     plant = _parse_plant(t.table("plant"))
-    feedforward = _parse_feedforward(t.table("feedforward"), plant,
-                                     plant.mass_kg + motor.reflected_mass_kg)
+    feedforward = _parse_feedforward(t.table("feedforward"))
     homing = _parse_homing(t.table("homing"), limits)
     pdo = _parse_pdo(t.table("pdo"), mode)
     shaping = _parse_shaping(t.table("shaping"), cycle_s)
+    controller = parse_controller(t, mode, pdo)
     t.finish()
     return AxisConfig(name, node_id, mode, scaling, limits, loops, feedforward, plant, homing,
-                      pdo, shaping, motor)
+                      pdo, shaping, motor, controller)
 
 
 def _parse_gantry(t: _Table, axes: dict[str, AxisConfig]) -> GantryConfig:

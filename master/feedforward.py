@@ -15,9 +15,11 @@ so the benefit of each can be measured by switching it alone:
 ``load``                  ``force_offset`` and ``position_spring`` at ``x_d``
 ========================  =========================================================
 
-The models are the effect objects of ``drives/plant/effects.py`` with their own ``force(q,
-dq, t)``, so the parameters the twin identifies drop straight in, and the sign convention is
-theirs: an effect's force is a load the drive overcomes, hence it is *added* to the command.
+The models are the master's own (:mod:`master.load_model`: a controller's model, not the
+plant): each term has its ``force(q, dq, t)``, with the names and parameters of the plant's
+effect library, so the parameters the twin identifies drop straight in, and the sign
+convention is theirs: a load force is a load the drive overcomes, hence it is *added* to the
+command.
 Viscous friction is linear in the velocity, so it is the velocity term (the book's K1), not
 part of the friction term: every model parameter enters exactly one term.
 
@@ -43,18 +45,18 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drives.cia402.objects import ScalingFactors
-from drives.plant.effects import (
+from fieldbus.cia402.scaling import ScalingFactors
+from master.config import AxisConfig, FeedForwardConfig
+from master.load_model import (
     AsymmetricFriction,
     Cogging,
     CoulombFriction,
-    Effect,
     ForceOffset,
+    LoadForceModel,
     PositionSpring,
     StribeckFriction,
     ViscousFriction,
 )
-from master.config import AxisConfig, FeedForwardConfig
 
 INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
@@ -130,9 +132,14 @@ class FeedForward:
         self.scaling = scaling
         self.terms = terms or FeedForwardTerms(config.velocity, config.acceleration,
                                                config.friction, config.cogging, config.load)
+        if config.mass_kg is None or config.effects is None:
+            missing = "mass_kg" if config.mass_kg is None else "effects"
+            raise ValueError(f"feed-forward model incomplete: {missing} not set (a machine file "
+                             "that leaves it out gets it from the emulated plant when "
+                             "emulator.machine_file assembles the machine)")
         self.mass_kg = config.mass_kg
         self.v_eps_m_s = config.friction_v_eps_m_s
-        effects: tuple[Effect, ...] = config.effects
+        effects: tuple[LoadForceModel, ...] = config.effects
         self.viscous = tuple(e for e in effects if isinstance(e, ViscousFriction))
         self.dry = tuple(e for e in effects if isinstance(e, DRY_FRICTION))
         self.cogs = tuple(e for e in effects if isinstance(e, Cogging))

@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import can
 
-from drives.cia402.state_machine import PdsState
+from fieldbus.cia301.cobid import COB_ID_SYNC
 from fieldbus.cia301.emcy import EmcyReceived
 from fieldbus.cia301.heartbeat import (
     HeartbeatConsumer,
@@ -41,6 +42,14 @@ from fieldbus.cia301.heartbeat import (
 from fieldbus.cia301.nmt import NmtCommand, NmtState
 from fieldbus.cia301.od import ObjectDictionary
 from fieldbus.cia301.service import frame
+from fieldbus.cia402 import objects as cia402
+from fieldbus.cia402.modes import (
+    HOMING_ATTAINED,
+    HOMING_ERROR,
+    HOMING_OPERATION_START,
+    ModesOfOperation,
+)
+from fieldbus.cia402.pds import Command, PdsState, StatuswordBit, command_word
 from fieldbus.clock import Clock, s_to_ns
 from fieldbus.transport import FrameTransport
 from master.axis import Axis
@@ -48,19 +57,39 @@ from master.budget import check_budget
 from master.commands import CommandError, MachineState
 from master.config import MachineConfig
 from master.network import MasterNetwork
-from master.trajectory import MultiAxisMove
+from master.trajectory import MultiAxisMove, StopMove
 
 log = logging.getLogger("servonet.master")
 
 MASTER_NODE_ID = 0x7F
-CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE, CW_QUICK_STOP, CW_FAULT_RESET = 0x06, 0x07, 0x0F, 0x02, 0x80
-CW_HOMING_START = 0x1F
-MODE_CODES = {"csp": 8, "csv": 9}
-HOMING_MODE = 6
+#: The controlwords the master writes (CiA 402-2, table "Command coding").
+CW_SHUTDOWN = command_word(Command.SHUTDOWN)
+CW_SWITCH_ON = command_word(Command.SWITCH_ON)
+CW_ENABLE = command_word(Command.ENABLE_OPERATION)
+CW_QUICK_STOP = command_word(Command.QUICK_STOP)
+CW_DISABLE_VOLTAGE = command_word(Command.DISABLE_VOLTAGE)
+CW_FAULT_RESET = command_word(Command.FAULT_RESET)
+#: Operation enabled with bit 4 set: in homing mode, "homing operation start" (its rising edge).
+CW_HOMING_START = command_word(Command.ENABLE_OPERATION, HOMING_OPERATION_START)
+#: 0x6060 for each cyclic mode of the machine file (CiA 402-2, 6.5.1).
+MODE_CODES = {"csp": ModesOfOperation.CYCLIC_SYNC_POSITION, "csv": ModesOfOperation.CYCLIC_SYNC_VELOCITY,
+              "cst": ModesOfOperation.CYCLIC_SYNC_TORQUE}
+HOMING_MODE = ModesOfOperation.HOMING
+
+
+#: At standstill: every axis within this many counts (a resting beam's last vibration still
+#: flips the encoder's last count) ...
+STANDSTILL_COUNTS = 1
+#: ... for this many cycles in a row.
+STANDSTILL_CYCLES = 10
 
 
 class MachineFault(Exception):
     """The machine went to FAULT while a command was waiting on it."""
+
+
+class MotionStopped(Exception):
+    """A move was cut short by :meth:`MachineController.stop` (not a fault)."""
 
 
 @dataclass
@@ -107,7 +136,8 @@ class MachineController:
         self._move: Iterator[list] | None = None
         self._move_axes: list[str] = []
         self._move_done: asyncio.Event | None = None
-        self._cycle_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        # (condition, future, deadline on the machine's clock in ns, what it waits for)
+        self._cycle_waiters: list[tuple[Callable[[], bool], asyncio.Future[None], int, str]] = []
         self._task: asyncio.Task[None] | None = None
         self._running = False
         self.booted = False
@@ -123,7 +153,11 @@ class MachineController:
         self._hb_producer = HeartbeatProducer(self._od, master_node_id, lambda: NmtState.OPERATIONAL)
         self._hb_consumer: HeartbeatConsumer | None = None
         for ax in self.axes.values():
-            self.net.listen(0x180 + ax.node_id, lambda msg, ax=ax: ax.on_tpdo1(msg, self._k))
+            for n in range(1, len(ax.config.pdo.tpdo) + 1):  # TPDO n on 0x180 + 0x100 (n - 1)
+                def on_tpdo(msg: can.Message, ax: Axis = ax, n: int = n) -> None:
+                    ax.on_tpdo(n, msg, self._k)
+
+                self.net.listen(0x80 + 0x100 * n + ax.node_id, on_tpdo)
         self.net.on_emcy(self._on_emcy)
 
     # --- events -------------------------------------------------------------------------
@@ -166,19 +200,19 @@ class MachineController:
             # where the bus supervises the master itself (EtherCAT: each slave's SM2 watchdog), the
             # drive never hears a master heartbeat and must not consume one
             await net.write(n, 0x1016, 1, "<I", consumer_entry(self.master_node_id, 4 * self.heartbeat_ms))
-        await net.write(n, 0x6060, 0, "<b", MODE_CODES[c.mode])
-        await net.write(n, 0x6065, 0, "<I", max(1, round(c.limits.following_error_window_m * cpm)))
-        await net.write(n, 0x6066, 0, "<H", 10)
+        await net.write(n, cia402.MODES_OF_OPERATION, 0, "<b", MODE_CODES[c.mode])
+        await net.write(n, cia402.FOLLOWING_ERROR_WINDOW, 0, "<I", max(1, round(c.limits.following_error_window_m * cpm)))
+        await net.write(n, cia402.FOLLOWING_ERROR_TIME_OUT, 0, "<H", 10)
         lo, hi = c.limits.position_min_m, c.limits.position_max_m
         if lo > -1e9 and hi < 1e9:
-            await net.write(n, 0x607D, 1, "<i", round(lo * cpm))
-            await net.write(n, 0x607D, 2, "<i", round(hi * cpm))
+            await net.write(n, cia402.SOFTWARE_POSITION_LIMIT, 1, "<i", round(lo * cpm))
+            await net.write(n, cia402.SOFTWARE_POSITION_LIMIT, 2, "<i", round(hi * cpm))
         h = c.homing
-        await net.write(n, 0x6098, 0, "<b", h.method)
-        await net.write(n, 0x6099, 1, "<I", max(1, round(h.speed_switch_m_s * cpm)))
-        await net.write(n, 0x6099, 2, "<I", max(1, round(h.speed_zero_m_s * cpm)))
-        await net.write(n, 0x609A, 0, "<I", max(1, round(h.acceleration_m_s2 * cpm)))
-        await net.write(n, 0x607C, 0, "<i", round(h.home_offset_m * cpm))
+        await net.write(n, cia402.HOMING_METHOD, 0, "<b", h.method)
+        await net.write(n, cia402.HOMING_SPEEDS, 1, "<I", max(1, round(h.speed_switch_m_s * cpm)))
+        await net.write(n, cia402.HOMING_SPEEDS, 2, "<I", max(1, round(h.speed_zero_m_s * cpm)))
+        await net.write(n, cia402.HOMING_ACCELERATION, 0, "<I", max(1, round(h.acceleration_m_s2 * cpm)))
+        await net.write(n, cia402.HOME_OFFSET, 0, "<i", round(h.home_offset_m * cpm))
         await self.set_velocity_feedforward(ax)
         for number, mapping in enumerate(c.pdo.rpdo, start=1):
             await net.configure_pdo(n, "rpdo", number, list(mapping.entries), transmission_type=1)
@@ -194,7 +228,7 @@ class MachineController:
     def _on_heartbeat(self, msg: can.Message) -> None:
         if self._hb_consumer is None:
             return
-        self._hb_consumer.on_frame(msg, self.clock.now())
+        self._hb_consumer.on_frame(msg, self.clock.now_ns())
         self._drain_heartbeats()
 
     def _drain_heartbeats(self) -> None:
@@ -240,10 +274,10 @@ class MachineController:
         while self._running:
             await clock.sleep_until_ns(t_ns)
             self._k += 1
-            self.net.send(frame(0x080))
+            self.net.send(frame(COB_ID_SYNC))
             await clock.sleep_until_ns(t_ns + phase_ns)
             work_start = clock.now_ns()
-            self._step(clock.now())
+            self._step(clock.now_ns())
             work_end = clock.now_ns()
             self.stats.cycles += 1
             self.stats.max_work_s = max(self.stats.max_work_s, (work_end - work_start) / 1e9)
@@ -252,12 +286,12 @@ class MachineController:
                 self.stats.overruns += 1
                 t_ns = work_end - (work_end - t_ns) % cycle_ns + cycle_ns  # skip, keep the grid
 
-    def _step(self, now_s: float) -> None:
+    def _step(self, now_ns: int) -> None:
         k = self._k
-        for msg in self._hb_producer.process(now_s):
+        for msg in self._hb_producer.process(now_ns):
             self.net.send(msg)
         if self._hb_consumer is not None:
-            self._hb_consumer.process(now_s)
+            self._hb_consumer.process(now_ns)
             self._drain_heartbeats()
         for ax in self.axes.values():
             if ax.tpdo_cycle != k:
@@ -273,16 +307,23 @@ class MachineController:
                     and self.state is not MachineState.FAULT:
                 self.fault(f"{ax.name} is in {ax.state.name}", node=ax.node_id)
         self._control_step()
+        self._loop_step(k, now_ns)
         for ax in self.axes.values():
-            self.net.send(ax.rpdo1())
+            for msg in ax.rpdos():
+                self.net.send(msg)
         waiters, self._cycle_waiters = self._cycle_waiters, []
-        for cond, fut in waiters:
+        if waiters:
+            now_ns = self.clock.now_ns()
+        for waiter in waiters:
+            cond, fut, deadline_ns, what = waiter
             if fut.done():
                 continue
             if cond():
                 fut.set_result(None)
+            elif now_ns >= deadline_ns:
+                fut.set_exception(TimeoutError(what))
             else:
-                self._cycle_waiters.append((cond, fut))
+                self._cycle_waiters.append(waiter)
 
     def _control_step(self) -> None:
         if self._move is not None:
@@ -304,6 +345,16 @@ class MachineController:
                     ax.target_m, ax.velocity_m_s, ax.acceleration_m_s2 = (
                         sp.position_m, sp.velocity_m_s, sp.acceleration_m_s2)
         self._gantry_step()
+
+    def _loop_step(self, k: int, now_ns: int) -> None:
+        """The master's own loops (cst axes): a current from this cycle's positions. A cycle whose
+        TPDOs did not all come keeps the last torque (a zero-order hold over the missing sample)."""
+        for ax in self.axes.values():
+            if ax.loop is None or not ax.fresh(k):
+                continue
+            run = (ax.state is PdsState.OPERATION_ENABLED and ax.controlword == CW_ENABLE
+                   and self.state is not MachineState.FAULT)
+            ax.loop_step(now_ns * 1e-9, run)
 
     def _gantry_step(self) -> None:
         g = self.gantry
@@ -344,14 +395,25 @@ class MachineController:
             a1.correction_force_n, a2.correction_force_n = -force, force
 
     # --- waiting on the cycle ------------------------------------------------------------------
+    def _all_axes_in(self, state: PdsState) -> Callable[[], bool]:
+        def reached() -> bool:
+            return all(ax.state is state for ax in self.axes.values())
+        return reached
+
     async def wait_cycles(self, cond: Callable[[], bool], timeout_s: float, what: str = "") -> None:
-        """Wait until ``cond()`` holds at a cycle, or raise TimeoutError naming ``what``."""
+        """Wait until ``cond()`` holds at a cycle, or raise TimeoutError naming ``what``.
+
+        The timeout is the machine's time, judged at its cycles: on wall time a host that stalls
+        the emulator must not fail a wait that the machine itself would have met.
+        """
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._cycle_waiters.append((cond, fut))
+        text = f"{what or 'condition'} not reached within {timeout_s} s"
+        self._cycle_waiters.append((cond, fut, self.clock.now_ns() + s_to_ns(timeout_s), text))
         try:
-            await asyncio.wait_for(fut, timeout_s)
-        except TimeoutError:
-            raise TimeoutError(f"{what or 'condition'} not reached within {timeout_s} s") from None
+            # Only a guard against a cycle that no longer runs (the loop's own time).
+            await asyncio.wait_for(fut, max(10.0 * timeout_s, 60.0))
+        except TimeoutError as err:
+            raise TimeoutError(str(err) or text) from None
 
     async def wait_for_cycles(self, n: int) -> None:
         target = self._k + n
@@ -371,8 +433,7 @@ class MachineController:
                           (CW_ENABLE, PdsState.OPERATION_ENABLED)):
             for ax in self.axes.values():
                 ax.controlword = cw
-            await self.wait_cycles(lambda s=state: all(ax.state is s for ax in self.axes.values()), timeout_s,
-                                   f"all axes in {state.name}")
+            await self.wait_cycles(self._all_axes_in(state), timeout_s, f"all axes in {state.name}")
             for ax in self.axes.values():
                 ax.hold()
         self.state = MachineState.OPERATIONAL
@@ -407,13 +468,13 @@ class MachineController:
         self._event("machine homed" if self.homed else "axes homed: " + ", ".join(names))
 
     async def _set_mode(self, ax: Axis, code: int) -> None:
-        await self.net.write(ax.node_id, 0x6060, 0, "<b", code)
+        await self.net.write(ax.node_id, cia402.MODES_OF_OPERATION, 0, "<b", code)
 
     async def _home_axis(self, ax: Axis, method: int | None = None) -> None:
         c = ax.config
         timeout = c.homing.timeout_s
         if method is not None:
-            await self.net.write(ax.node_id, 0x6098, 0, "<b", method)
+            await self.net.write(ax.node_id, cia402.HOMING_METHOD, 0, "<b", method)
         await self._set_mode(ax, HOMING_MODE)
         ax.controlword = CW_ENABLE
         await self.wait_for_cycles(2)
@@ -421,7 +482,8 @@ class MachineController:
         await self.wait_for_cycles(3)
 
         def attained_or_error() -> bool:
-            return (ax.statusword_bit(12) and ax.statusword_bit(10)) or ax.statusword_bit(13) \
+            return (ax.status(HOMING_ATTAINED) and ax.status(StatuswordBit.TARGET_REACHED)) \
+                or ax.status(HOMING_ERROR) \
                 or self.state is MachineState.FAULT
 
         try:
@@ -431,14 +493,14 @@ class MachineController:
             raise
         if self.state is MachineState.FAULT:
             raise MachineFault(self.fault_reason)
-        if ax.statusword_bit(13):
+        if ax.status(HOMING_ERROR):
             self.fault(f"homing error on {ax.name} (method {c.homing.method})")
             raise MachineFault(self.fault_reason)
         ax.controlword = CW_ENABLE
         # Let the homing ramp end, and let a target at the axis's (new, homed) position reach the
         # drive before it leaves homing: a synchronous RPDO still in flight would otherwise
         # carry the old target into the cyclic mode.
-        await self.wait_cycles(lambda: ax.statusword_bit(10), 2.0, f"{ax.name} at rest after homing")
+        await self.wait_cycles(lambda: ax.status(StatuswordBit.TARGET_REACHED), 2.0, f"{ax.name} at rest after homing")
         ax.hold()
         await self.wait_for_cycles(3)
         ax.hold()
@@ -461,10 +523,10 @@ class MachineController:
         skew_counts = round(g.home_skew_m * a2.cpm)
         if skew_counts:
             reading = a2.position_counts
-            await self.net.write(a2.node_id, 0x607C, 0, "<i", reading + skew_counts)
+            await self.net.write(a2.node_id, cia402.HOME_OFFSET, 0, "<i", reading + skew_counts)
             await self._home_axis(a2, 35)
-            await self.net.write(a2.node_id, 0x6098, 0, "<b", a2.config.homing.method)
-            await self.net.write(a2.node_id, 0x607C, 0, "<i", round(a2.config.homing.home_offset_m * a2.cpm))
+            await self.net.write(a2.node_id, cia402.HOMING_METHOD, 0, "<b", a2.config.homing.method)
+            await self.net.write(a2.node_id, cia402.HOME_OFFSET, 0, "<i", round(a2.config.homing.home_offset_m * a2.cpm))
         meet = max(a1.position_m, a2.position_m)
         await self._move_to({a1.name: meet, a2.name: meet}, gantry_scheme=False)
         await self.wait_for_cycles(50)
@@ -510,15 +572,71 @@ class MachineController:
         self._move = iter(move)
         self.state = MachineState.MOVING
         try:
-            await self._move_done.wait()  # set at the move's end, and by fault()
+            await self._move_done.wait()  # set at the move's end, by fault(), at a stop's rest
             if self.state is MachineState.FAULT:
                 raise MachineFault(self.fault_reason)
+            if self.state is MachineState.STOPPING:
+                raise MotionStopped("move stopped before its target")
             # settle: a few cycles for the drives to answer the last set-point
             await self.wait_for_cycles(5)
         finally:
             self.sync_scheme = previous_scheme
             for ax in self.axes.values():
                 ax.recording = False
+
+    async def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop what is moving and hold where it comes to rest; return at standstill.
+
+        A move (csp/csv: the master generates the set-points) is braked by the master along its
+        path: a jerk-limited ramp to zero velocity within each axis's acceleration and jerk
+        limits (:class:`master.trajectory.StopMove`), the drives staying in OPERATION ENABLED,
+        as a PLC's stop of a move does; the move's caller gets :class:`MotionStopped`. A homing
+        run (the drive generates its own motion) is stopped the CiA 402 way: the quick stop of
+        the fault path, then the fault reset, which enables the drives again holding where they
+        stopped. Either way the stop is done, and the machine operational again, only once every
+        axis has stood still (:meth:`wait_standstill`): "stopped" is a fact about the axes.
+        """
+        if self.state is MachineState.FAULT:
+            raise CommandError(f"machine in fault ({self.fault_reason}): already stopped")
+        if self.state is MachineState.MOVING and self._move is not None:
+            names = list(self._move_axes)
+            axes = [self.axes[n] for n in names]
+            ramp = StopMove([ax.target_m if ax.target_m is not None else ax.position_m for ax in axes],
+                            [ax.velocity_m_s for ax in axes], [ax.acceleration_m_s2 for ax in axes],
+                            [ax.config.limits.acceleration_m_s2 for ax in axes],
+                            [ax.config.limits.jerk_m_s3 for ax in axes], self.cycle_s)
+            self.state = MachineState.STOPPING
+            self._move = iter(ramp)  # the move's own set-points end here
+            await self.wait_cycles(lambda: self._move is None or self.state is MachineState.FAULT,
+                                   ramp.duration_s + timeout_s, "end of the stop ramp")
+        elif self.state in (MachineState.HOMING, MachineState.STOPPING):
+            self.fault("stop command")
+            await self.reset()
+        if self.state is MachineState.FAULT:
+            raise MachineFault(self.fault_reason)
+        if self.state is MachineState.DISABLED:
+            return
+        self.state = MachineState.STOPPING
+        try:
+            # the axes hold the set-points they stopped at (the ramp's last, or the re-enable's)
+            await self.wait_standstill(timeout_s)
+        finally:
+            if self.state is MachineState.STOPPING:
+                self.state = MachineState.OPERATIONAL
+        self._event("machine stopped")
+
+    async def wait_standstill(self, timeout_s: float = 2.0) -> None:
+        """Wait until every axis has stayed within :data:`STANDSTILL_COUNTS` counts for
+        :data:`STANDSTILL_CYCLES` cycles in a row (by the positions the drives report)."""
+        windows = {n: deque[int](maxlen=STANDSTILL_CYCLES) for n in self.axes}
+
+        def at_rest() -> bool:
+            for n, ax in self.axes.items():
+                windows[n].append(ax.position_counts)
+            return all(len(w) == STANDSTILL_CYCLES and max(w) - min(w) <= STANDSTILL_COUNTS
+                       for w in windows.values())
+
+        await self.wait_cycles(at_rest, timeout_s, "standstill of every axis")
 
     def fault(self, reason: str, **data: object) -> None:
         """Stop every axis by its quick-stop ramp and latch the machine in FAULT."""
@@ -541,9 +659,18 @@ class MachineController:
         self.fault("E-stop")
 
     async def reset(self, timeout_s: float = 2.0) -> None:
-        """Fault reset (CiA 402 transition 15) of every drive, then enable again, holding position."""
+        """Fault reset (CiA 402 transition 15) of every drive, then enable again, holding position.
+
+        The quick-stop ramps the fault started run to their end first: the reset's first word
+        (disable voltage, for the fault-reset bit's rising edge) would otherwise switch a
+        drive off in the middle of its ramp (transition 12), and the axis would coast on.
+        """
+        ramping = (PdsState.OPERATION_ENABLED, PdsState.QUICK_STOP_ACTIVE,
+                   PdsState.FAULT_REACTION_ACTIVE)
+        await self.wait_cycles(lambda: all(ax.state not in ramping for ax in self.axes.values()),
+                               timeout_s, "end of the stop ramps")
         for ax in self.axes.values():
-            ax.controlword = 0x00
+            ax.controlword = CW_DISABLE_VOLTAGE
         await self.wait_for_cycles(2)
         for ax in self.axes.values():
             ax.controlword = CW_FAULT_RESET

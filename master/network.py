@@ -12,11 +12,12 @@ from collections.abc import Callable, Iterable, Sequence
 
 import can
 
-from fieldbus.cia301.cobid import COB_ID_INVALID, FunctionCode
+from fieldbus.aio import AsyncSdoClient
+from fieldbus.cia301.cobid import COB_ID_INVALID, COB_ID_SYNC, FunctionCode
 from fieldbus.cia301.emcy import EmcyConsumer, EmcyReceived
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster, NmtState, NodeBooted
 from fieldbus.cia301.pdo_map import mapping_entry
-from fieldbus.cia301.sdo_client import AsyncSdoClient, SdoClient
+from fieldbus.cia301.sdo_client import SdoClient
 from fieldbus.cia301.service import Event
 from fieldbus.clock import Clock
 from fieldbus.transport import FrameTransport
@@ -82,19 +83,18 @@ class MasterNetwork:
             if client is not None:
                 client.on_frame(msg)
         elif function == FunctionCode.NMT_ERROR_CONTROL:
-            now = self.clock.now()
-            self.nmt.on_frame(msg, now)
+            self.nmt.on_frame(msg, self.clock.now_ns())
             for ev in self.nmt.drain_events():
                 if isinstance(ev, NodeBooted):
                     self._booted(ev.node_id)
                 self.events.append(ev)
-        elif function == FunctionCode.EMCY and cob != 0x080:
-            self.emcy.on_frame(msg, self.clock.now())
+        elif function == FunctionCode.EMCY and cob != COB_ID_SYNC:
+            self.emcy.on_frame(msg, self.clock.now_ns())
             for ev in self.emcy.drain_events():
                 self.events.append(ev)
                 if isinstance(ev, EmcyReceived):
-                    for cb in self._emcy_listeners:
-                        cb(ev)
+                    for on_emcy in self._emcy_listeners:
+                        on_emcy(ev)
 
     def _booted(self, node_id: int) -> None:
         for pending, fut in self._boot_waiters:

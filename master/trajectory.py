@@ -323,3 +323,64 @@ class OnlineTrajectory:
     @property
     def jerk(self) -> np.ndarray:
         return np.asarray(self._out.new_jerk)
+
+
+class StopMove:
+    """Jerk-limited braking of several axes from a moving state to rest (ruckig's velocity
+    interface, target velocity and acceleration zero): a PLC's "stop" of a move under way.
+
+    Phase synchronisation (``Synchronization.Phase``) keeps the axes' profiles proportional
+    where the state allows it, so a straight move brakes on its own line; ruckig falls back to
+    time synchronisation (all at rest together) where it does not. The duration is a whole number
+    of cycles (``DurationDiscretization.Discrete``). Same interface as :class:`MultiAxisMove`:
+    iterate for the cyclic set-points, the last one at rest.
+    """
+
+    def __init__(self, position_m: Vector, velocity_m_s: Vector, acceleration_m_s2: Vector,
+                 a_max: Vector, j_max: Vector, cycle_s: float) -> None:
+        if not cycle_s > 0.0:
+            raise ValueError(f"cycle_s: the control period must be positive, got {cycle_s}")
+        pos = np.atleast_1d(np.asarray(position_m, dtype=float))
+        n = pos.size
+        self.n_axes = n
+        self.cycle_s = float(cycle_s)
+        inp = ruckig.InputParameter(n)
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.current_position = _per_axis("position", pos, n, positive=False).tolist()
+        inp.current_velocity = _per_axis("velocity", velocity_m_s, n, positive=False).tolist()
+        inp.current_acceleration = _per_axis("acceleration", acceleration_m_s2, n,
+                                             positive=False).tolist()
+        inp.target_velocity = [0.0] * n
+        inp.target_acceleration = [0.0] * n
+        inp.max_acceleration = _per_axis("a_max", a_max, n, positive=True).tolist()
+        inp.max_jerk = _per_axis("j_max", j_max, n, positive=True).tolist()
+        inp.synchronization = ruckig.Synchronization.Phase
+        inp.duration_discretization = ruckig.DurationDiscretization.Discrete
+        self._trajectory = ruckig.Trajectory(n)
+        try:
+            result = ruckig.Ruckig(n, self.cycle_s).calculate(inp, self._trajectory)
+        except ruckig.RuckigError as exc:
+            raise ValueError(f"ruckig refused the stop: {str(exc).strip().splitlines()[0]}") from exc
+        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+            raise ValueError(f"ruckig refused the stop: {result}")
+        self.duration_s = float(self._trajectory.duration)
+        end, _v, _a = self._trajectory.at_time(self.duration_s)
+        #: Where each axis comes to rest, m.
+        self.rest_m = np.asarray(end)
+
+    @property
+    def n_cycles(self) -> int:
+        return round(self.duration_s / self.cycle_s)
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position m, velocity m/s, acceleration m/s^2) of every axis at ``t``; at rest after."""
+        if t >= self.duration_s:
+            return self.rest_m.copy(), np.zeros(self.n_axes), np.zeros(self.n_axes)
+        pos, vel, acc = self._trajectory.at_time(max(float(t), 0.0))
+        return np.asarray(pos), np.asarray(vel), np.asarray(acc)
+
+    def __iter__(self) -> Iterator[list[Setpoint]]:
+        """The set-points of every cycle after the present one, to rest inclusive."""
+        for k in range(1, self.n_cycles + 1):
+            pos, vel, acc = self.sample(k * self.cycle_s)
+            yield [Setpoint(float(p), float(v), float(a)) for p, v, a in zip(pos, vel, acc, strict=True)]

@@ -1,7 +1,7 @@
-"""``servonet run``: the machine on wall time, until SIGINT/SIGTERM.
+"""``servonet run`` (its options: :mod:`cli.run`): the machine on wall time, until SIGINT/SIGTERM.
 
-One asyncio loop on one thread carries everything: the emulated drives (one
-:class:`fieldbus.host.NodeHost` each), the master (:class:`MachineController`, which
+One asyncio loop on one thread carries everything: the emulated drives (under one
+:class:`fieldbus.host.LockstepHost`), the master (:class:`MachineController`, which
 boots, enables and homes the machine, unless ``--drives-only``), the socketcand
 server, the MQTT bridge, the trace flusher and the status view. They meet on a
 :class:`fieldbus.local_bus.LocalBus` (synchronous delivery on the loop thread; see that
@@ -31,30 +31,33 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import can
-import typer
 
-from drives.cia402.state_machine import PdsState
 from drives.node import DriveNode
 from emulator.build import build_drives
+from emulator.machine_file import emulated
 from fieldbus.can.bits import frame_bits
-from fieldbus.clock import WallClock
-from fieldbus.faults.local import LocalBusFaults
-from fieldbus.faults.spec import FaultPlan, FaultSpecError, parse_faults, resolve_names
-from fieldbus.local_bus import FrameTimeClock, LocalBus, LockstepHost, PythonCanUplink
+from fieldbus.cia301.cobid import COB_ID_SYNC
+from fieldbus.cia402.pds import PdsState
+from fieldbus.clock import FrameTimeClock, WallClock
+from fieldbus.faults.local import LocalBusFaults, install_on_local_bus
+from fieldbus.faults.rules import FaultPlan
+from fieldbus.faults.spec import resolve_names
+from fieldbus.host import LockstepHost
+from fieldbus.local_bus import LocalBus, PythonCanUplink
 from fieldbus.trace.can_trace import Trace, fault_marker
 from fieldbus.trace.rotation import (
     FLUSH_EVERY_FRAMES,
     FLUSH_INTERVAL_S,
-    SUPPORTED_SUFFIXES,
     RotatingTrace,
     flush_periodically,
 )
 from master.commands import MachineState
-from master.config import ConfigError, MachineConfig, MqttConfig, default_config_path, load_config
+from master.config import MachineConfig, MqttConfig
 from master.machine import MASTER_NODE_ID, MachineController, MachineFault
+from servonetd.host_lag import LAG_THRESHOLD_S, LagWindow, watch_loop_lag
 from servonetd.machine_view import ControllerView, pds_name
 from servonetd.mqtt import MachineEvent, MqttBridge, TlsOptions
 from servonetd.socketcand import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandBridge
@@ -62,12 +65,6 @@ from servonetd.socketcand import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, So
 log = logging.getLogger("servonet.daemon")
 
 READY_TEXT = "servonet ready"
-SYNC_COB_ID = 0x080
-#: At rest: every axis within this many counts (a resting beam's last vibration still
-#: flips the encoder's last count) ...
-STANDSTILL_COUNTS = 1
-#: ... for this many cycles in a row.
-STANDSTILL_CYCLES = 10
 #: The master's cycle wakes up at most this late (in cycles) in the machine's time; a host stall
 #: beyond it is slipped over. A quarter cycle is the jitter a real-time master may show (and
 #: the p99 target of the wall-time benchmark), and leaves the step its half cycle of work.
@@ -94,9 +91,9 @@ class DaemonOptions:
     #: Garbage collection by the daemon, every this many seconds after a cycle (0: Python's own).
     gc_interval_s: float = 0.1
     #: The emulated machine slips over host stalls: gaps between its clock readings longer
-    #: than this many cycles, the master's wake-ups later than LATE_WAKE_TOLERANCE_CYCLES,
-    #: and (for an external master) SYNCs up to 50 cycles late (0: none of it; see
-    #: FrameTimeClock).
+    #: than this many cycles and the master's wake-ups later than LATE_WAKE_TOLERANCE_CYCLES
+    #: (0: none of it; see FrameTimeClock). Not with --drives-only: there the machine keeps
+    #: wall time, as the external master does, and the host's stalls are measured instead.
     stall_gap_cycles: float = 1.5
     log_interval_s: float = 1.0
     #: When in the cycle the master takes stock and computes (a share of the cycle after SYNC).
@@ -164,7 +161,7 @@ class BusStats:
         self.bits += frame_bits(msg.arbitration_id, b"" if msg.is_remote_frame else bytes(msg.data),
                                 extended=msg.is_extended_id, remote=msg.is_remote_frame,
                                 dlc=msg.dlc).total_bits
-        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
+        if msg.arbitration_id == COB_ID_SYNC and not msg.is_extended_id:
             self.syncs += 1
             if self._last_sync_s is not None:
                 self.periods_s.append(t_s - self._last_sync_s)
@@ -180,15 +177,24 @@ class BusStats:
                 self.bits_per_s = (self.bits - b0) / dt
         self._mark = (now_s, self.frames, self.bits)
 
+    def median_period_s(self) -> float:
+        """The median of the recent SYNC periods: an external master's own SYNC period."""
+        if not self.periods_s:
+            return math.nan
+        ordered = sorted(self.periods_s)
+        return ordered[len(ordered) // 2]
+
     @property
     def load(self) -> float:
         return self.bits_per_s / self.bitrate
 
-    def jitter_s(self, quantile: float = 0.99) -> float:
-        """The ``quantile`` of ``|SYNC period - cycle_s|`` over the last second (NaN: no SYNC)."""
+    def jitter_s(self, quantile: float = 0.99, nominal_s: float | None = None) -> float:
+        """The ``quantile`` of ``|SYNC period - nominal_s|`` (default ``cycle_s``) over the
+        recent SYNCs (NaN: no SYNC)."""
         if not self.periods_s:
             return math.nan
-        dev = sorted(abs(p - self.cycle_s) for p in self.periods_s)
+        nominal = self.cycle_s if nominal_s is None else nominal_s
+        dev = sorted(abs(p - nominal) for p in self.periods_s)
         return dev[min(len(dev) - 1, int(quantile * len(dev)))]
 
 
@@ -220,7 +226,7 @@ class Daemon:
     """Everything ``servonet run`` runs; :meth:`start` inside the loop, then :meth:`stop`."""
 
     def __init__(self, config: MachineConfig, options: DaemonOptions | None = None) -> None:
-        self.config = config
+        self.config = emulated(config)  # the hardware checked, the feed-forward's model complete
         self.options = options or DaemonOptions()
         self.clock = WallClock()
         #: Unix time of the clock's zero, for trace and socketcand timestamps.
@@ -244,6 +250,9 @@ class Daemon:
         self._bring_up: asyncio.Task[None] | None = None
         self.faults: LocalBusFaults | None = None
         self.faults_logged = 0
+        #: The host's stalls per second, as the loop saw them (measured with --drives-only,
+        #: where the machine keeps wall time and nothing slips over them).
+        self.host_lag = LagWindow(round(LAG_THRESHOLD_S * 1e9))
 
     # --- start ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -254,7 +263,7 @@ class Daemon:
             trace = RotatingTrace(path, max_bytes=opts.trace_max_bytes, channel=opts.socketcand_channel,
                                   clock=clock, epoch_offset_s=self.epoch_offset_s)
             self.traces.append(trace)
-            self.bus.add_monitor(lambda msg, t_s, trace=trace: trace.record(msg, t_s))
+            self.bus.add_monitor(trace.record)
             log.info("tracing to %s (flushed every %d frames or %.0f ms)", trace.name,
                      FLUSH_EVERY_FRAMES, FLUSH_INTERVAL_S * 1e3)
         if self.traces:
@@ -268,21 +277,25 @@ class Daemon:
         # One host for all drives, on the frames' time: coupled drives (a gantry) run in step.
         # The in-process master runs on the same clock, so a host stall stops the whole emulated
         # machine at once instead of reaching it as overruns, SYNC loss and lost heartbeats.
-        absorb = opts.stall_gap_cycles > 0
-        own_master = not opts.drives_only
+        #
+        # With an external master (--drives-only) the machine keeps wall time: that master runs
+        # on wall time, and drives whose time fell behind it would not be drives it can trust.
+        # No slip rule applies there (the gap rule assumes the dense clock readings of a master
+        # in the process, which idle drives do not make: every gap between two heartbeats was
+        # counted as a stall; and the SYNC re-gridding knew only the machine file's cycle, not
+        # the external master's period). What the host costs is then measured, not hidden: the
+        # loop-lag monitor (servonetd.host_lag) reports it per second on the status line.
+        absorb = opts.stall_gap_cycles > 0 and not opts.drives_only
         self.machine_clock = FrameTimeClock(
             clock, self.bus, max_gap_s=opts.stall_gap_cycles * config.cycle_s if absorb else None,
-            # An external master's SYNC late by a host stall of a few ms (seen here up to 50 ms)
-            # must not reach the drives as a SYNC loss; 50 cycles is still far below the
-            # heartbeat consumer times (150..200 ms), which catch a master that really went away.
-            sync_period_s=config.cycle_s if absorb and not own_master else None,
-            sync_window_periods=50.0,
-            master_cycle_s=config.cycle_s if absorb and own_master else None,
+            master_cycle_s=config.cycle_s if absorb else None,
             late_wake_tolerance_s=LATE_WAKE_TOLERANCE_CYCLES * config.cycle_s)
+        if opts.drives_only:
+            self._spawn(watch_loop_lag(self.host_lag, clock), "host-lag")
         self.drive_host = LockstepHost(self.machine_clock,
                                        [(d, self.bus.attach(n)) for n, d in self.drives.items()])
-        t0_s = self.machine_clock.now()
-        boots = {name: drive.boot(t0_s) for name, drive in self.drives.items()}
+        t0_ns = self.machine_clock.now_ns()
+        boots = {name: drive.boot(t0_ns) for name, drive in self.drives.items()}
         self.drive_host.start()
         for name, drive in self.drives.items():
             self.drive_host.emit(drive, boots[name])
@@ -345,11 +358,14 @@ class Daemon:
             self._spawn(self.collect_garbage(self.options.gc_interval_s), "gc")
 
     def _install_faults(self) -> None:
-        """``--fault``: from now on (times in the specs count from here) on the bus."""
+        """``--fault``: from now on on the bus. The times in the specs count from here on the
+        machine's clock, as the machine's own timeouts do: a host stall, which the machine's time
+        stands still over, moves them as it moves the machine."""
         _ports, node_names = fault_targets(self.config, drives_only=self.master is None)
         plan = resolve_names(self.options.faults, (p.name for p in self.bus.ports), node_names)
-        self.faults = LocalBusFaults(self.bus, self.clock, plan, seed=self.options.fault_seed,
-                                     report=self._on_fault_injected).install()
+        assert self.machine_clock is not None
+        self.faults = install_on_local_bus(plan, self.bus, self.machine_clock, seed=self.options.fault_seed,
+                                           report=self._on_fault_injected)
         log.warning("fault injection on: %d rule(s), %d node fault(s), seed %d", len(plan.rules),
                     len(plan.node_faults), self.options.fault_seed)
 
@@ -434,8 +450,8 @@ class Daemon:
         gantry's beam to push its carriages on until friction holds them. So a machine that is
         moving or homing is first stopped by the controller's own stop path (``fault``: the
         trajectory dropped, every drive on its quick-stop ramp 0x6085), then, once the ramps
-        have ended, reset and enabled again holding where it stopped, until no axis has moved
-        for :data:`STANDSTILL_CYCLES` cycles. Only then does ``shutdown`` switch the drives off
+        have ended, reset and enabled again holding where it stopped, until every axis stands
+        still (:meth:`MachineController.wait_standstill`). Only then does ``shutdown`` switch the drives off
         and send NMT stop: the last TPDOs of the trace are of a machine at rest.
         """
         if not m.booted:
@@ -455,16 +471,8 @@ class Daemon:
                 return
         if not all(ax.state is PdsState.OPERATION_ENABLED for ax in m.axes.values()):
             return
-        windows = {n: deque[int](maxlen=STANDSTILL_CYCLES) for n in m.axes}
-
-        def at_rest() -> bool:
-            for n, ax in m.axes.items():
-                windows[n].append(ax.position_counts)
-            return all(len(w) == STANDSTILL_CYCLES and max(w) - min(w) <= STANDSTILL_COUNTS
-                       for w in windows.values())
-
         try:
-            await m.wait_cycles(at_rest, 2.0, "standstill of every axis")
+            await m.wait_standstill(2.0)
         except TimeoutError as exc:
             log.warning("%s", exc)
 
@@ -493,7 +501,14 @@ class Daemon:
         for r in self.status_rows():
             parts.append(f"{r['axis']}[{r['state']}] {r['position_m'] * 1e3:.3f} mm "
                          f"fe {r['following_error_m'] * 1e6:.1f} um")
-        parts.append(f"jitter p99 {s.jitter_s() * 1e6:.0f} us" if s.periods_s else "no SYNC")
+        if self.master is None:
+            # an external master's SYNC: its own period (as measured), not the machine file's cycle
+            parts.append(f"SYNC {s.median_period_s() * 1e3:.2f} ms, jitter p99 "
+                         f"{s.jitter_s(nominal_s=s.median_period_s()) * 1e6:.0f} us"
+                         if s.periods_s else "no SYNC")
+            parts.append(self.host_lag.describe())
+        else:
+            parts.append(f"jitter p99 {s.jitter_s() * 1e6:.0f} us" if s.periods_s else "no SYNC")
         mc = self.machine_clock
         if mc is not None and mc.stalls:
             parts.append(f"host stalls {mc.stalls} ({mc.slipped_s * 1e3:.1f} ms slipped, "
@@ -610,76 +625,3 @@ def with_mqtt_overrides(mqtt: MqttConfig, **overrides: Any) -> MqttConfig:
         given["enabled"] = True
     return replace(mqtt, **given)
 
-
-# ----------------------------------------------------------------------------------------------
-# The command
-# ----------------------------------------------------------------------------------------------
-def run(
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="The machine file (TOML); "
-                                                "default: the shipped default_gantry.toml.")] = None,
-    drives_only: Annotated[bool, typer.Option(help="Only the emulated drives (and bridges, trace): "
-                                              "an external master drives them.")] = False,
-    quiet: Annotated[bool, typer.Option(help="Plain log lines (one status line per second) "
-                                        "instead of the live table.")] = False,
-    allow_commands: Annotated[bool, typer.Option(help="Execute commands from MQTT (else each is "
-                                                 "refused with a reply).")] = False,
-    trace: Annotated[list[Path] | None, typer.Option(help="Trace the bus to FILE; the suffix picks "
-                                                     "the format: .log (candump) .asc .blf .pcap. "
-                                                     "Repeatable.")] = None,
-    trace_max_bytes: Annotated[int, typer.Option(min=0, help="Rotate a trace file at this size "
-                                                 "(0: never).")] = 0,
-    socketcand_port: Annotated[int, typer.Option(min=0, max=65535, help="TCP port of the "
-                                                 "socketcand server (0: any free port).")] = DEFAULT_PORT,
-    socketcand_host: Annotated[str, typer.Option(help="Address the socketcand server binds.")] = DEFAULT_HOST,
-    no_socketcand: Annotated[bool, typer.Option("--no-socketcand", help="No socketcand server.")] = False,
-    mqtt_host: Annotated[str | None, typer.Option(help="MQTT broker (enables MQTT; default from "
-                                                  "the \\[mqtt] table).")] = None,
-    mqtt_port: Annotated[int | None, typer.Option(min=1, max=65535)] = None,
-    mqtt_username: Annotated[str | None, typer.Option()] = None,
-    mqtt_password: Annotated[str | None, typer.Option()] = None,
-    mqtt_cafile: Annotated[str | None, typer.Option(help="CA certificate: TLS to the broker.")] = None,
-    mqtt_certfile: Annotated[str | None, typer.Option()] = None,
-    mqtt_keyfile: Annotated[str | None, typer.Option()] = None,
-    mqtt_insecure: Annotated[bool | None, typer.Option("--mqtt-insecure", help="No host-name "
-                                                       "check of the broker's certificate.")] = None,
-    mqtt_rate_hz: Annotated[float | None, typer.Option(min=0.1, max=1000.0)] = None,
-    no_mqtt: Annotated[bool, typer.Option("--no-mqtt", help="No MQTT, whatever [mqtt] says.")] = False,
-    no_uplink: Annotated[bool, typer.Option("--no-uplink", help="Do not open the [bus] python-can "
-                                            "interface (socketcand only).")] = False,
-    fault: Annotated[list[str] | None, typer.Option(
-        help="Inject a fault once the machine is ready, e.g. drop:id=0x181,p=0.01 · "
-             "sync-jitter:jitter=200us · kill:node=X2,at=5s · freeze:node=3,at=2s,for=300ms · "
-             "delay:id=0x201,delay=2ms,count=5 (keys: fieldbus/faults/spec.py). Repeatable.")] = None,
-    fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
-) -> None:
-    """Run the machine on wall time: drives, master, socketcand, MQTT, trace; until SIGINT/SIGTERM."""
-    try:
-        machine = load_config(config if config is not None else default_config_path())
-        mqtt = with_mqtt_overrides(
-            machine.mqtt, host=mqtt_host, port=mqtt_port, username=mqtt_username,
-            password=mqtt_password, cafile=mqtt_cafile, certfile=mqtt_certfile,
-            keyfile=mqtt_keyfile, insecure=mqtt_insecure, rate_hz=mqtt_rate_hz)
-        if no_mqtt:
-            mqtt = replace(mqtt, enabled=False)
-        for path in trace or ():
-            if path.suffix.lower() not in SUPPORTED_SUFFIXES:
-                raise ConfigError("--trace", f"{path}: suffix {path.suffix or '(none)'} is not one "
-                                  f"of {', '.join(SUPPORTED_SUFFIXES)}")
-        if machine.bus.kind != "can":
-            raise ConfigError("bus.kind", f"{machine.bus.kind!r}: servonet run puts a CAN bus on wall time (python-can, "
-                              "socketcand); an EtherCAT-like machine runs on simulated time: "
-                              "servonet demo --config FILE",
-                              machine.source)
-        faults = parse_faults(fault or ())
-        # the names a fault may refer to, checked now rather than when the machine is ready
-        resolve_names(faults, *fault_targets(machine, drives_only=drives_only))
-    except (ConfigError, FaultSpecError) as exc:
-        typer.echo(f"servonet run: {exc}", err=True)
-        raise typer.Exit(2) from None
-    options = DaemonOptions(
-        faults=faults, fault_seed=fault_seed,
-        drives_only=drives_only, quiet=quiet, allow_commands=allow_commands,
-        traces=tuple(trace) if trace else trace_paths(machine), trace_max_bytes=trace_max_bytes,
-        socketcand_port=None if no_socketcand else socketcand_port, socketcand_host=socketcand_host,
-        mqtt=mqtt, uplink=not no_uplink)
-    raise typer.Exit(asyncio.run(serve(machine, options)))

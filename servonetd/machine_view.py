@@ -7,10 +7,11 @@ homing run is started as a task and keeps running after the reply; enable, disab
 and reset are short and awaited. What only the running machine knows (not homed, in
 fault, busy) is refused with :class:`master.commands.CommandError`.
 
-``stop``: the controller has no halt of its own. A stop takes the controller's fault
-path (quick-stop ramp 0x6085 on every drive, the trajectory dropped) and then its fault
-reset, which enables the drives again holding where they stopped; the machine ends
-operational and still homed. The ``events`` topic shows it as ``FAULT: stop command``.
+``stop``: :meth:`MachineController.stop`. A move is braked by the master along its path
+(a jerk-limited ramp to rest, the drives staying enabled); a homing run by the CiA 402 quick
+stop and the fault reset. The reply comes once every axis stands still; the machine ends
+operational, still homed, holding where it stopped. The ``events`` topic shows
+``machine stopped``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import logging
 from collections.abc import Coroutine, Mapping
 from typing import Any
 
-from drives.cia402.state_machine import PdsState
+from fieldbus.cia402.pds import PdsState
 from master.commands import (
     AxisLimits,
     Command,
@@ -33,7 +34,7 @@ from master.commands import (
     Reset,
     Stop,
 )
-from master.machine import MachineController, MachineFault
+from master.machine import MachineController, MachineFault, MotionStopped
 from servonetd.mqtt import AxisSnapshot, MachineSnapshot
 
 log = logging.getLogger("servonet.commands")
@@ -101,8 +102,7 @@ class ControllerView:
             if c.state is MachineState.FAULT:
                 raise CommandError(f"machine in fault ({c.fault_reason}): already stopped",
                                    command.id)
-            c.fault("stop command")
-            await c.reset()
+            await c.stop()
         else:
             self._refuse_in_fault(command)
             if isinstance(command, Enable):
@@ -150,7 +150,9 @@ class ControllerView:
         if task.cancelled():
             return
         exc = task.exception()
-        if isinstance(exc, (MachineFault, CommandError, TimeoutError)):
+        if isinstance(exc, MotionStopped):
+            log.info("%s stopped", what)
+        elif isinstance(exc, (MachineFault, CommandError, TimeoutError)):
             log.warning("%s ended early: %s", what, exc)
         elif exc is not None:
             log.error("%s failed", what, exc_info=exc)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -487,11 +488,11 @@ class MqttBridge:
             final["online"] = False
             await client.publish(self.topic_state, _dumps(final), QOS_RELIABLE, retain=True)
         finally:
-            for task in (sender, receiver, stopping):
-                task.cancel()
-            for task in (sender, receiver, stopping):
+            for pending in (sender, receiver, stopping):
+                pending.cancel()
+            for pending in (sender, receiver, stopping):
                 with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                    await task
+                    await pending
 
     # -- outgoing -------------------------------------------------------------------------
 
@@ -519,9 +520,8 @@ class MqttBridge:
                 lane, item = entry
                 task = asyncio.create_task(self._publish(client, lane, item))
                 in_flight.add(task)
-                task.add_done_callback(
-                    lambda t, lane=lane, item=item: self._published(t, lane, item, in_flight, slots)
-                )
+                task.add_done_callback(functools.partial(self._published, lane=lane, item=item,
+                                                         in_flight=in_flight, slots=slots))
         finally:
             for task in in_flight:
                 task.cancel()

@@ -80,10 +80,10 @@ import can
 from fieldbus.can.link import BusEvent, BusEventKind
 from fieldbus.clock import Clock
 from fieldbus.transport import FrameTransport
+from servonetd.defaults import SOCKETCAND_HOST, SOCKETCAND_PORT
 
-DEFAULT_HOST = "127.0.0.1"
-#: socketcand's default TCP port.
-DEFAULT_PORT = 29536
+DEFAULT_HOST = SOCKETCAND_HOST
+DEFAULT_PORT = SOCKETCAND_PORT  # socketcand's own default
 DEFAULT_CHANNEL = "can0"
 #: Frames queued for one client before new ones are dropped (about 0.25 s of a fully loaded 1 Mbit/s bus).
 DEFAULT_QUEUE_LIMIT = 2048
@@ -301,8 +301,8 @@ class SocketcandBridge:
         transport.add_receiver(self._on_bus_frame)
         add_tx_listener = getattr(transport, "add_tx_listener", None)
         self._tx_confirmed = callable(add_tx_listener)
-        if self._tx_confirmed:
-            add_tx_listener(self._on_tx_done)  # type: ignore[misc]
+        if callable(add_tx_listener):
+            add_tx_listener(self._on_tx_done)
 
     # --- lifecycle ---------------------------------------------------------------------------
     @property

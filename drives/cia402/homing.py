@@ -14,8 +14,9 @@ standard's figures). Switches used by the methods:
 - methods 35, 37: the current position is home.
 
 Each method is described by the crossing that defines home: from which region
-of the switch, in which direction (the "final approach"). Home is the first
-index pulse after that crossing (1..14) or the crossing itself (17..30).
+of the switch, in which direction (the "final approach"); the table of them
+(:data:`fieldbus.cia402.homing.METHOD_SPECS`) is the profile's vocabulary. Home
+is the first index pulse after that crossing (1..14) or the crossing itself (17..30).
 
 Speeds (0x6099): sub 1 while searching for the switch, sub 2 for the final
 approach, the "search for zero". If the defining edge is first met at the
@@ -41,100 +42,9 @@ switch edge not lie close to an index pulse).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from enum import Enum, IntEnum
+from enum import Enum
 
-
-class HomingMethod(IntEnum):
-    """Values of 0x6098 (CiA 402-2, 12.x)."""
-
-    NEGATIVE_LIMIT_INDEX = 1
-    POSITIVE_LIMIT_INDEX = 2
-    POSITIVE_HOME_SWITCH_INDEX_LEFT = 3
-    POSITIVE_HOME_SWITCH_INDEX_RIGHT = 4
-    NEGATIVE_HOME_SWITCH_INDEX_RIGHT = 5
-    NEGATIVE_HOME_SWITCH_INDEX_LEFT = 6
-    HOME_SWITCH_POSITIVE_START_LEFT_EDGE_INDEX_LEFT = 7
-    HOME_SWITCH_POSITIVE_START_LEFT_EDGE_INDEX_RIGHT = 8
-    HOME_SWITCH_POSITIVE_START_RIGHT_EDGE_INDEX_LEFT = 9
-    HOME_SWITCH_POSITIVE_START_RIGHT_EDGE_INDEX_RIGHT = 10
-    HOME_SWITCH_NEGATIVE_START_RIGHT_EDGE_INDEX_RIGHT = 11
-    HOME_SWITCH_NEGATIVE_START_RIGHT_EDGE_INDEX_LEFT = 12
-    HOME_SWITCH_NEGATIVE_START_LEFT_EDGE_INDEX_RIGHT = 13
-    HOME_SWITCH_NEGATIVE_START_LEFT_EDGE_INDEX_LEFT = 14
-    NEGATIVE_LIMIT = 17
-    POSITIVE_LIMIT = 18
-    POSITIVE_HOME_SWITCH_FALLING = 19
-    POSITIVE_HOME_SWITCH_RISING = 20
-    NEGATIVE_HOME_SWITCH_FALLING = 21
-    NEGATIVE_HOME_SWITCH_RISING = 22
-    HOME_SWITCH_POSITIVE_START_LEFT_EDGE_FROM_RIGHT = 23
-    HOME_SWITCH_POSITIVE_START_LEFT_EDGE_FROM_LEFT = 24
-    HOME_SWITCH_POSITIVE_START_RIGHT_EDGE_FROM_RIGHT = 25
-    HOME_SWITCH_POSITIVE_START_RIGHT_EDGE_FROM_LEFT = 26
-    HOME_SWITCH_NEGATIVE_START_RIGHT_EDGE_FROM_LEFT = 27
-    HOME_SWITCH_NEGATIVE_START_RIGHT_EDGE_FROM_RIGHT = 28
-    HOME_SWITCH_NEGATIVE_START_LEFT_EDGE_FROM_LEFT = 29
-    HOME_SWITCH_NEGATIVE_START_LEFT_EDGE_FROM_RIGHT = 30
-    INDEX_NEGATIVE = 33
-    INDEX_POSITIVE = 34
-    CURRENT_POSITION_OBSOLETE = 35
-    CURRENT_POSITION = 37
-
-
-class Switch(Enum):
-    NEGATIVE_LIMIT = "negative limit switch"
-    POSITIVE_LIMIT = "positive limit switch"
-    POSITIVE_HOME = "home switch, active right of its edge"
-    NEGATIVE_HOME = "home switch, active left of its edge"
-    HOME_CAM = "home switch, active between a left and a right edge"
-    NONE = "no switch"
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """One method's diagram, reduced to what decides the motion.
-
-    Regions of the switch are numbered left to right: 0, 1 for one-edge
-    switches; 0 (left of the cam), 1 (on it), 2 (right of it) for the cam.
-    Home is defined by leaving region ``final_from`` in ``direction``.
-    """
-
-    switch: Switch
-    final_from: int
-    direction: int
-    index: bool
-    initial_direction: int = 0  # where the cam is unknown (7..14), or the index search (33, 34)
-    reversal_limit: int = 0  # +1 / -1: the limit switch that may reverse the search (7..14)
-
-
-def _specs() -> dict[int, MethodSpec]:
-    base: dict[int, tuple[Switch, int, int, int, int]] = {
-        1: (Switch.NEGATIVE_LIMIT, 0, +1, 0, 0),
-        2: (Switch.POSITIVE_LIMIT, 1, -1, 0, 0),
-        3: (Switch.POSITIVE_HOME, 1, -1, 0, 0),
-        4: (Switch.POSITIVE_HOME, 0, +1, 0, 0),
-        5: (Switch.NEGATIVE_HOME, 0, +1, 0, 0),
-        6: (Switch.NEGATIVE_HOME, 1, -1, 0, 0),
-        7: (Switch.HOME_CAM, 1, -1, +1, +1),  # left of the left edge
-        8: (Switch.HOME_CAM, 0, +1, +1, +1),  # right of the left edge
-        9: (Switch.HOME_CAM, 2, -1, +1, +1),  # left of the right edge
-        10: (Switch.HOME_CAM, 1, +1, +1, +1),  # right of the right edge
-        11: (Switch.HOME_CAM, 1, +1, -1, -1),  # right of the right edge
-        12: (Switch.HOME_CAM, 2, -1, -1, -1),  # left of the right edge
-        13: (Switch.HOME_CAM, 0, +1, -1, -1),  # right of the left edge
-        14: (Switch.HOME_CAM, 1, -1, -1, -1),  # left of the left edge
-    }
-    specs: dict[int, MethodSpec] = {}
-    for m, (sw, frm, d, init, rev) in base.items():
-        specs[m] = MethodSpec(sw, frm, d, True, init, rev)
-        specs[m + 16] = MethodSpec(sw, frm, d, False, init, rev)
-    specs[33] = MethodSpec(Switch.NONE, 0, -1, True, -1)
-    specs[34] = MethodSpec(Switch.NONE, 0, +1, True, +1)
-    return specs
-
-
-METHOD_SPECS: dict[int, MethodSpec] = _specs()
+from fieldbus.cia402.homing import METHOD_SPECS, Switch, is_supported
 
 
 class HomingPhase(Enum):
@@ -157,7 +67,7 @@ class Homing:
                  acceleration_counts_s2: float, home_offset_counts: int = 0, *,
                  timeout_s: float | None = None) -> None:
         m = int(method)
-        if m not in METHOD_SPECS and m not in (35, 37):
+        if not is_supported(m):
             raise ValueError(f"homing method 0x6098 = {m} is not supported (1..14, 17..30, 33, 34, 35, 37)")
         if speeds_counts_s[0] <= 0 or speeds_counts_s[1] <= 0 or acceleration_counts_s2 <= 0:
             raise ValueError("homing speeds 0x6099 and acceleration 0x609A must be positive, got "

@@ -7,21 +7,24 @@ descriptions. Units: this drive's position unit is one encoder increment
 accelerations counts/s^2, torques per mille of the motor rated torque 0x6076,
 currents per mille of the motor rated current 0x6075.
 
-SI inside, counts at the OD boundary: :class:`ScalingFactors` converts.
+SI inside, counts at the OD boundary: :class:`fieldbus.cia402.scaling.ScalingFactors`
+converts.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from drives.cia402.homing import Homing
-from drives.cia402.modes import ModesOfOperation, modes_in_mask, supported_modes_mask
 from drives.cia402.profile import ProfilePosition, ProfileVelocity
 from drives.cia402.state_machine import DeviceStateMachine
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType, Variable
+from fieldbus.cia402 import objects as cia402
+from fieldbus.cia402.modes import ModesOfOperation, modes_in_mask, supported_modes_mask
+from fieldbus.cia402.scaling import ScalingFactors
 
 I8, I16, I32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
@@ -95,18 +98,18 @@ def add_cia402_objects(od: ObjectDictionary, *, axis_defaults: AxisDefaults | No
             v.value = default
 
     # --- device control (6.4, 6.5) ------------------------------------------------
-    var(0x603F, "Error code", U16, RO, pdo=True,
+    var(cia402.ERROR_CODE, "Error code", U16, RO, pdo=True,
         description="last fault, a CiA 301 EMCY error code")
-    var(0x6040, "Controlword", U16, RWW, pdo=True)
-    var(0x6041, "Statusword", U16, RO, pdo=True)
-    var(0x605A, "Quick stop option code", I16, RW, 2, low_limit=-(2**15), high_limit=8)
-    var(0x605B, "Shutdown option code", I16, RW, 0, low_limit=-(2**15), high_limit=1)
-    var(0x605C, "Disable operation option code", I16, RW, 1, low_limit=-(2**15), high_limit=1)
-    var(0x605D, "Halt option code", I16, RW, 1, low_limit=-(2**15), high_limit=4)
-    var(0x605E, "Fault reaction option code", I16, RW, 2, low_limit=-(2**15), high_limit=4)
-    modes = var(0x6060, "Modes of operation", I8, RWW, 0, pdo=True)
-    var(0x6061, "Modes of operation display", I8, RO, 0, pdo=True)
-    var(0x6502, "Supported drive modes", U32, RO, d.supported_modes,
+    var(cia402.CONTROLWORD, "Controlword", U16, RWW, pdo=True)
+    var(cia402.STATUSWORD, "Statusword", U16, RO, pdo=True)
+    var(cia402.QUICK_STOP_OPTION_CODE, "Quick stop option code", I16, RW, 2, low_limit=-(2**15), high_limit=8)
+    var(cia402.SHUTDOWN_OPTION_CODE, "Shutdown option code", I16, RW, 0, low_limit=-(2**15), high_limit=1)
+    var(cia402.DISABLE_OPERATION_OPTION_CODE, "Disable operation option code", I16, RW, 1, low_limit=-(2**15), high_limit=1)
+    var(cia402.HALT_OPTION_CODE, "Halt option code", I16, RW, 1, low_limit=-(2**15), high_limit=4)
+    var(cia402.FAULT_REACTION_OPTION_CODE, "Fault reaction option code", I16, RW, 2, low_limit=-(2**15), high_limit=4)
+    modes = var(cia402.MODES_OF_OPERATION, "Modes of operation", I8, RWW, 0, pdo=True)
+    var(cia402.MODES_OF_OPERATION_DISPLAY, "Modes of operation display", I8, RO, 0, pdo=True)
+    var(cia402.SUPPORTED_DRIVE_MODES, "Supported drive modes", U32, RO, d.supported_modes,
         description="bit 0 pp, 2 pv, 5 hm, 7 csp, 8 csv, 9 cst")
 
     supported = {int(m) for m in modes_in_mask(d.supported_modes)}
@@ -120,84 +123,89 @@ def add_cia402_objects(od: ObjectDictionary, *, axis_defaults: AxisDefaults | No
     modes.write_hooks.append(check_mode)
 
     # --- position (6.x factor group, 11, 14) ---------------------------------------
-    var(0x6062, "Position demand value", I32, RO, pdo=True, unit="counts")
-    var(0x6063, "Position actual internal value", I32, RO, pdo=True, unit="increments")
-    var(0x6064, "Position actual value", I32, RO, pdo=True, unit="counts")
-    var(0x6065, "Following error window", U32, RW, d.following_error_window, pdo=True,
+    var(cia402.POSITION_DEMAND_VALUE, "Position demand value", I32, RO, pdo=True, unit="counts")
+    var(cia402.POSITION_ACTUAL_INTERNAL_VALUE, "Position actual internal value", I32, RO, pdo=True, unit="increments")
+    var(cia402.POSITION_ACTUAL_VALUE, "Position actual value", I32, RO, pdo=True, unit="counts")
+    var(cia402.FOLLOWING_ERROR_WINDOW, "Following error window", U32, RW, d.following_error_window, pdo=True,
         unit="counts", description="0xFFFFFFFF switches the check off")
-    var(0x6066, "Following error time out", U16, RW, d.following_error_timeout_ms, pdo=True,
+    var(cia402.FOLLOWING_ERROR_TIME_OUT, "Following error time out", U16, RW, d.following_error_timeout_ms, pdo=True,
         unit="ms")
-    var(0x6067, "Position window", U32, RW, d.position_window, pdo=True, unit="counts")
-    var(0x6068, "Position window time", U16, RW, d.position_window_time_ms, pdo=True, unit="ms")
-    var(0x607A, "Target position", I32, RWW, pdo=True, unit="counts")
-    var(0x607C, "Home offset", I32, RW, unit="counts",
+    var(cia402.POSITION_WINDOW, "Position window", U32, RW, d.position_window, pdo=True, unit="counts")
+    var(cia402.POSITION_WINDOW_TIME, "Position window time", U16, RW, d.position_window_time_ms, pdo=True, unit="ms")
+    var(cia402.TARGET_POSITION, "Target position", I32, RWW, pdo=True, unit="counts")
+    var(cia402.HOME_OFFSET, "Home offset", I32, RW, unit="counts",
         description="position actual value at the home position after homing")
-    array(0x607D, "Software position limit", I32,
+    array(cia402.SOFTWARE_POSITION_LIMIT, "Software position limit", I32,
           [("Min position limit", d.software_limit_min), ("Max position limit", d.software_limit_max)],
           unit="counts")
-    var(0x60F4, "Following error actual value", I32, RO, pdo=True, unit="counts")
+    var(cia402.FOLLOWING_ERROR_ACTUAL_VALUE, "Following error actual value", I32, RO, pdo=True, unit="counts")
+    # 0x60E4 (CiA 402-2, additional position encoders): sub 1 is the load-side encoder, in the
+    # position unit of 0x6064 (so the two compare directly: their difference is the lost
+    # motion of the transmission); 0 on an axis without one.
+    array(cia402.ADDITIONAL_POSITION_ACTUAL_VALUE, "Additional position actual value", I32, [("Additional position actual value 1", 0)],
+          access=RO, pdo=True, unit="counts")
 
     # --- velocity (13, 15) ------------------------------------------------------------
-    var(0x606B, "Velocity demand value", I32, RO, pdo=True, unit="counts/s")
-    var(0x606C, "Velocity actual value", I32, RO, pdo=True, unit="counts/s")
-    var(0x606D, "Velocity window", U16, RW, d.velocity_window, pdo=True, unit="counts/s")
-    var(0x606E, "Velocity window time", U16, RW, d.velocity_window_time_ms, pdo=True, unit="ms")
-    var(0x606F, "Velocity threshold", U16, RW, d.velocity_threshold, pdo=True, unit="counts/s")
-    var(0x6070, "Velocity threshold time", U16, RW, d.velocity_threshold_time_ms, pdo=True,
+    var(cia402.VELOCITY_DEMAND_VALUE, "Velocity demand value", I32, RO, pdo=True, unit="counts/s")
+    var(cia402.VELOCITY_ACTUAL_VALUE, "Velocity actual value", I32, RO, pdo=True, unit="counts/s")
+    var(cia402.VELOCITY_WINDOW, "Velocity window", U16, RW, d.velocity_window, pdo=True, unit="counts/s")
+    var(cia402.VELOCITY_WINDOW_TIME, "Velocity window time", U16, RW, d.velocity_window_time_ms, pdo=True, unit="ms")
+    var(cia402.VELOCITY_THRESHOLD, "Velocity threshold", U16, RW, d.velocity_threshold, pdo=True, unit="counts/s")
+    var(cia402.VELOCITY_THRESHOLD_TIME, "Velocity threshold time", U16, RW, d.velocity_threshold_time_ms, pdo=True,
         unit="ms")
-    var(0x60FF, "Target velocity", I32, RWW, pdo=True, unit="counts/s")
-    var(0x60B1, "Velocity offset", I32, RWW, pdo=True, unit="counts/s")
+    var(cia402.TARGET_VELOCITY, "Target velocity", I32, RWW, pdo=True, unit="counts/s")
+    var(cia402.VELOCITY_OFFSET, "Velocity offset", I32, RWW, pdo=True, unit="counts/s")
 
     # --- torque and current (16) -----------------------------------------------------------
-    var(0x6071, "Target torque", I16, RWW, pdo=True, unit="per mille of rated torque")
-    var(0x6072, "Max torque", U16, RWW, d.max_torque_per_mille, pdo=True,
+    var(cia402.TARGET_TORQUE, "Target torque", I16, RWW, pdo=True, unit="per mille of rated torque")
+    var(cia402.MAX_TORQUE, "Max torque", U16, RWW, d.max_torque_per_mille, pdo=True,
         unit="per mille of rated torque")
-    var(0x6073, "Max current", U16, RW, d.max_current_per_mille, pdo=True,
+    var(cia402.MAX_CURRENT, "Max current", U16, RW, d.max_current_per_mille, pdo=True,
         unit="per mille of rated current")
-    var(0x6075, "Motor rated current", U32, RW, d.rated_current_ma, unit="mA")
-    var(0x6076, "Motor rated torque", U32, RW, d.rated_torque_mnm, unit="mNm")
-    var(0x6077, "Torque actual value", I16, RO, pdo=True, unit="per mille of rated torque")
-    var(0x6078, "Current actual value", I16, RO, pdo=True, unit="per mille of rated current")
-    var(0x60B2, "Torque offset", I16, RWW, pdo=True, unit="per mille of rated torque")
+    var(cia402.MOTOR_RATED_CURRENT, "Motor rated current", U32, RW, d.rated_current_ma, unit="mA")
+    var(cia402.MOTOR_RATED_TORQUE, "Motor rated torque", U32, RW, d.rated_torque_mnm, unit="mNm")
+    var(cia402.TORQUE_ACTUAL_VALUE, "Torque actual value", I16, RO, pdo=True, unit="per mille of rated torque")
+    var(cia402.CURRENT_ACTUAL_VALUE, "Current actual value", I16, RO, pdo=True, unit="per mille of rated current")
+    var(cia402.TORQUE_OFFSET, "Torque offset", I16, RWW, pdo=True, unit="per mille of rated torque")
 
     # --- profile (11, 13) ---------------------------------------------------------------------
-    var(0x607F, "Max profile velocity", U32, RW, d.max_profile_velocity, pdo=True, unit="counts/s")
-    var(0x6080, "Max motor speed", U32, RW, d.max_motor_speed_rpm, pdo=True, unit="rpm")
-    var(0x6081, "Profile velocity", U32, RWW, d.profile_velocity, pdo=True, unit="counts/s")
-    var(0x6083, "Profile acceleration", U32, RWW, d.profile_acceleration, pdo=True,
+    var(cia402.MAX_PROFILE_VELOCITY, "Max profile velocity", U32, RW, d.max_profile_velocity, pdo=True, unit="counts/s")
+    var(cia402.MAX_MOTOR_SPEED, "Max motor speed", U32, RW, d.max_motor_speed_rpm, pdo=True, unit="rpm")
+    var(cia402.PROFILE_VELOCITY, "Profile velocity", U32, RWW, d.profile_velocity, pdo=True, unit="counts/s")
+    var(cia402.PROFILE_ACCELERATION, "Profile acceleration", U32, RWW, d.profile_acceleration, pdo=True,
         unit="counts/s^2")
-    var(0x6084, "Profile deceleration", U32, RWW, d.profile_deceleration, pdo=True,
+    var(cia402.PROFILE_DECELERATION, "Profile deceleration", U32, RWW, d.profile_deceleration, pdo=True,
         unit="counts/s^2")
-    var(0x6085, "Quick stop deceleration", U32, RW, d.quick_stop_deceleration, pdo=True,
+    var(cia402.QUICK_STOP_DECELERATION, "Quick stop deceleration", U32, RW, d.quick_stop_deceleration, pdo=True,
         unit="counts/s^2")
-    var(0x6086, "Motion profile type", I16, RW, 0, pdo=True,
+    var(cia402.MOTION_PROFILE_TYPE, "Motion profile type", I16, RW, 0, pdo=True,
         description="0 = linear ramp (trapezoidal profile)")
 
     # --- homing (12) --------------------------------------------------------------------------
-    var(0x6098, "Homing method", I8, RW, d.homing_method, pdo=True)
-    array(0x6099, "Homing speeds", U32,
+    var(cia402.HOMING_METHOD, "Homing method", I8, RW, d.homing_method, pdo=True)
+    array(cia402.HOMING_SPEEDS, "Homing speeds", U32,
           [("Speed during search for switch", d.homing_speed_switch),
            ("Speed during search for zero", d.homing_speed_zero)], unit="counts/s")
-    var(0x609A, "Homing acceleration", U32, RW, d.homing_acceleration, pdo=True,
+    var(cia402.HOMING_ACCELERATION, "Homing acceleration", U32, RW, d.homing_acceleration, pdo=True,
         unit="counts/s^2")
-    var(0x60FD, "Digital inputs", U32, RO, pdo=True,
+    var(cia402.DIGITAL_INPUTS, "Digital inputs", U32, RO, pdo=True,
         description="bit 0 negative limit switch, bit 1 positive limit switch, bit 2 home switch")
 
     # --- factor group (6.x) -------------------------------------------------------------------
-    array(0x608F, "Position encoder resolution", U32,
+    array(cia402.POSITION_ENCODER_RESOLUTION, "Position encoder resolution", U32,
           [("Encoder increments", d.encoder_increments), ("Motor revolutions", d.motor_revolutions)])
-    array(0x6091, "Gear ratio", U32,
+    array(cia402.GEAR_RATIO, "Gear ratio", U32,
           [("Motor revolutions", d.gear_motor_revolutions),
            ("Shaft revolutions", d.gear_shaft_revolutions)])
-    array(0x6092, "Feed constant", U32,
+    array(cia402.FEED_CONSTANT, "Feed constant", U32,
           [("Feed", d.feed_um), ("Shaft revolutions", d.feed_shaft_revolutions)], unit="µm")
 
     # --- interpolation (14-16) ---------------------------------------------------------------
-    od.add_record(0x60C2, "Interpolation time period", ObjectType.RECORD)
-    od.add_sub(0x60C2, 0, "Highest sub-index supported", U8, access=RO, default=2)
-    od.add_sub(0x60C2, 1, "Interpolation time period value", U8, access=RW,
+    od.add_record(cia402.INTERPOLATION_TIME_PERIOD, "Interpolation time period", ObjectType.RECORD)
+    od.add_sub(cia402.INTERPOLATION_TIME_PERIOD, 0, "Highest sub-index supported", U8, access=RO, default=2)
+    od.add_sub(cia402.INTERPOLATION_TIME_PERIOD, 1, "Interpolation time period value", U8, access=RW,
                default=d.interpolation_period_value)
-    od.add_sub(0x60C2, 2, "Interpolation time index", I8, access=RW,
+    od.add_sub(cia402.INTERPOLATION_TIME_PERIOD, 2, "Interpolation time index", I8, access=RW,
                default=d.interpolation_period_index, low_limit=-128, high_limit=63,
                description="period = value x 10^index s")
     return od
@@ -205,7 +213,7 @@ def add_cia402_objects(od: ObjectDictionary, *, axis_defaults: AxisDefaults | No
 
 def interpolation_period_s(od: ObjectDictionary) -> float:
     """0x60C2: value x 10^index seconds."""
-    return int(od.get(0x60C2, 1)) * 10.0 ** int(od.get(0x60C2, 2))
+    return int(od.get(cia402.INTERPOLATION_TIME_PERIOD, 1)) * 10.0 ** int(od.get(cia402.INTERPOLATION_TIME_PERIOD, 2))
 
 
 DIGITAL_INPUT_NEGATIVE_LIMIT = 1 << 0
@@ -220,94 +228,6 @@ def digital_inputs(*, negative_limit: bool, positive_limit: bool, home_switch: b
             | (DIGITAL_INPUT_HOME_SWITCH if home_switch else 0))
 
 
-@dataclass(frozen=True)
-class ScalingFactors:
-    """SI at the load <-> counts (encoder increments) via the factor group.
-
-    counts per metre = (0x608F:1 / 0x608F:2) x (0x6091:1 / 0x6091:2) / (feed / 0x6092:2),
-    with the feed 0x6092:1 in µm. Force at the load <-> motor torque through the
-    lead: torque = force x lead / (2 pi), lead = metres of travel per motor
-    revolution; 0x6071/0x6077 are per mille of 0x6076 (mNm).
-    """
-
-    encoder_increments: int = 10_000
-    motor_revolutions: int = 1
-    gear_motor_revolutions: int = 1
-    gear_shaft_revolutions: int = 1
-    feed_um: int = 10_000
-    feed_shaft_revolutions: int = 1
-    rated_torque_mnm: int = 1_000
-
-    def __post_init__(self) -> None:
-        for name in ("encoder_increments", "motor_revolutions", "gear_motor_revolutions",
-                     "gear_shaft_revolutions", "feed_um", "feed_shaft_revolutions",
-                     "rated_torque_mnm"):
-            if int(getattr(self, name)) <= 0:
-                raise ValueError(f"ScalingFactors.{name} must be positive, got {getattr(self, name)}")
-
-    @classmethod
-    def from_od(cls, od: ObjectDictionary) -> ScalingFactors:
-        return cls(
-            encoder_increments=int(od.get(0x608F, 1)), motor_revolutions=int(od.get(0x608F, 2)),
-            gear_motor_revolutions=int(od.get(0x6091, 1)),
-            gear_shaft_revolutions=int(od.get(0x6091, 2)),
-            feed_um=int(od.get(0x6092, 1)), feed_shaft_revolutions=int(od.get(0x6092, 2)),
-            rated_torque_mnm=int(od.get(0x6076)),
-        )
-
-    @property
-    def counts_per_motor_rev(self) -> float:
-        return self.encoder_increments / self.motor_revolutions
-
-    @property
-    def lead_m_per_motor_rev(self) -> float:
-        """Travel of the load per motor revolution."""
-        shaft_per_motor = self.gear_shaft_revolutions / self.gear_motor_revolutions
-        feed_m_per_shaft = self.feed_um * 1e-6 / self.feed_shaft_revolutions
-        return shaft_per_motor * feed_m_per_shaft
-
-    @property
-    def counts_per_m(self) -> float:
-        return self.counts_per_motor_rev / self.lead_m_per_motor_rev
-
-    # position, velocity, acceleration: the same factor; rounding only for OD integers
-    def position_to_counts(self, position_m: float) -> int:
-        return round(position_m * self.counts_per_m)
-
-    def counts_to_position(self, counts: float) -> float:
-        return counts / self.counts_per_m
-
-    def velocity_to_counts(self, velocity_m_s: float) -> int:
-        return round(velocity_m_s * self.counts_per_m)
-
-    def counts_to_velocity(self, counts_s: float) -> float:
-        return counts_s / self.counts_per_m
-
-    def acceleration_to_counts(self, acceleration_m_s2: float) -> int:
-        return round(acceleration_m_s2 * self.counts_per_m)
-
-    def counts_to_acceleration(self, counts_s2: float) -> float:
-        return counts_s2 / self.counts_per_m
-
-    @property
-    def newton_per_mille(self) -> float:
-        """Force at the load that one per mille of rated torque makes."""
-        torque_nm = self.rated_torque_mnm * 1e-3 * 1e-3
-        return torque_nm * 2.0 * math.pi / self.lead_m_per_motor_rev
-
-    def force_to_per_mille(self, force_n: float) -> int:
-        return round(force_n / self.newton_per_mille)
-
-    def per_mille_to_force(self, per_mille: float) -> float:
-        return per_mille * self.newton_per_mille
-
-    def torque_to_per_mille(self, torque_nm: float) -> int:
-        return round(torque_nm / (self.rated_torque_mnm * 1e-6))
-
-    def per_mille_to_torque(self, per_mille: float) -> float:
-        return per_mille * self.rated_torque_mnm * 1e-6
-
-
 # --- the profile objects configure the plain objects --------------------------------------------
 
 
@@ -319,7 +239,7 @@ def attach_state_machine_options(od: ObjectDictionary, machine: DeviceStateMachi
     for index, attr in attrs.items():
         var = od.find(index)
         setattr(machine, attr, int(var.get()))
-        var.change_hooks.append(lambda v, a=attr: setattr(machine, a, int(v.get())))
+        var.change_hooks.append(_option_code_hook(machine, attr))
 
 
 def profile_position_from_od(od: ObjectDictionary, scaling: ScalingFactors,
@@ -327,12 +247,12 @@ def profile_position_from_od(od: ObjectDictionary, scaling: ScalingFactors,
     """A pp generator in SI from 0x6081, 0x6083, 0x6084, 0x607F, 0x6067, 0x6068."""
     sc = scaling
     return ProfilePosition(
-        profile_velocity=sc.counts_to_velocity(od.get(0x6081)),
-        profile_acceleration=sc.counts_to_acceleration(od.get(0x6083)),
-        profile_deceleration=sc.counts_to_acceleration(od.get(0x6084)),
-        max_profile_velocity=sc.counts_to_velocity(od.get(0x607F)),
-        position_window=sc.counts_to_position(od.get(0x6067)),
-        position_window_time_s=od.get(0x6068) * 1e-3,
+        profile_velocity=sc.counts_to_velocity(od.get(cia402.PROFILE_VELOCITY)),
+        profile_acceleration=sc.counts_to_acceleration(od.get(cia402.PROFILE_ACCELERATION)),
+        profile_deceleration=sc.counts_to_acceleration(od.get(cia402.PROFILE_DECELERATION)),
+        max_profile_velocity=sc.counts_to_velocity(od.get(cia402.MAX_PROFILE_VELOCITY)),
+        position_window=sc.counts_to_position(od.get(cia402.POSITION_WINDOW)),
+        position_window_time_s=od.get(cia402.POSITION_WINDOW_TIME) * 1e-3,
         position=position_m,
     )
 
@@ -342,18 +262,25 @@ def profile_velocity_from_od(od: ObjectDictionary, scaling: ScalingFactors,
     """A pv generator in SI from 0x6083, 0x6084, 0x607F, 0x606D..0x6070."""
     sc = scaling
     return ProfileVelocity(
-        profile_acceleration=sc.counts_to_acceleration(od.get(0x6083)),
-        profile_deceleration=sc.counts_to_acceleration(od.get(0x6084)),
-        max_profile_velocity=sc.counts_to_velocity(od.get(0x607F)),
-        velocity_window=sc.counts_to_velocity(od.get(0x606D)),
-        velocity_window_time_s=od.get(0x606E) * 1e-3,
-        velocity_threshold=sc.counts_to_velocity(od.get(0x606F)),
-        velocity_threshold_time_s=od.get(0x6070) * 1e-3,
+        profile_acceleration=sc.counts_to_acceleration(od.get(cia402.PROFILE_ACCELERATION)),
+        profile_deceleration=sc.counts_to_acceleration(od.get(cia402.PROFILE_DECELERATION)),
+        max_profile_velocity=sc.counts_to_velocity(od.get(cia402.MAX_PROFILE_VELOCITY)),
+        velocity_window=sc.counts_to_velocity(od.get(cia402.VELOCITY_WINDOW)),
+        velocity_window_time_s=od.get(cia402.VELOCITY_WINDOW_TIME) * 1e-3,
+        velocity_threshold=sc.counts_to_velocity(od.get(cia402.VELOCITY_THRESHOLD)),
+        velocity_threshold_time_s=od.get(cia402.VELOCITY_THRESHOLD_TIME) * 1e-3,
         position=position_m,
     )
 
 
 def homing_from_od(od: ObjectDictionary, *, timeout_s: float | None = None) -> Homing:
     """A homing run in counts from 0x6098, 0x6099, 0x609A, 0x607C (read when homing starts)."""
-    return Homing(int(od.get(0x6098)), (float(od.get(0x6099, 1)), float(od.get(0x6099, 2))),
-                  float(od.get(0x609A)), int(od.get(0x607C)), timeout_s=timeout_s)
+    return Homing(int(od.get(cia402.HOMING_METHOD)), (float(od.get(cia402.HOMING_SPEEDS, 1)), float(od.get(cia402.HOMING_SPEEDS, 2))),
+                  float(od.get(cia402.HOMING_ACCELERATION)), int(od.get(cia402.HOME_OFFSET)), timeout_s=timeout_s)
+
+
+def _option_code_hook(machine: object, attr: str) -> Callable[[Variable], None]:
+    """A change hook that keeps ``machine.attr`` equal to its option-code object."""
+    def hook(var: Variable) -> None:
+        setattr(machine, attr, int(var.get()))
+    return hook

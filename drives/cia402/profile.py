@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drives.cia402.state_machine import ControlwordBit
+from fieldbus.cia402.pds import ControlwordBit
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,20 @@ by the twin's replay (``twin/replay.py``) and, later, by the drive's compiled pl
 - ``external_force``: a pulse train. With ``at_drive = 1`` it is added to the drive output
   voltage (``amplitude_n / gtau`` volts), so it is part of the measured voltage, as the EMPS
   pulses are; with ``at_drive = 0`` it is a force on the load, not seen in the voltage.
+- ``motor_viscous_friction``: viscous friction on the motor body of the two-mass model (the
+  motor's bearings, the screw), where ``viscous_friction`` acts on the load; integrated
+  implicitly (unconditionally stable). On a rigid plant the two are one body and add up.
+- ``linkage``: the load is a joint turned by the screw through an inverted slider-crank (a
+  trunnion-mounted screw pushing a tiller arm, the fin actuator's mechanism), so the ratio
+  depends on the angle. It needs the two-mass model (``resonance``: the compliance of the
+  transmission). The load coordinate stays in metres: ``q_load = r theta``, the joint angle
+  times the arm, i.e. the screw travel the joint would need at its zero-angle ratio; every
+  load effect (friction, spring, offset) acts on it as on a carriage, so a joint's torque
+  ``tau`` is the force ``tau / r`` and a torsional spring ``k_theta`` is ``k_theta / r^2``.
+  The motor side meets the load where the screw extension equals :func:`linkage_travel` of
+  ``q_load`` instead of ``q_load`` itself; the coupling force ``F`` acts on the joint through
+  the slope ``rho = dx/dq_load`` (virtual work: the load gets ``rho F``). Without ``linkage``
+  ``x = q_load`` and ``rho = 1``: the plain two-mass model.
 
 Parameters are exportable as a flat float64 vector (:func:`model_to_flat`) whose slots are the
 ``P_*`` constants, so a compiled kernel takes one array and stays generic.
@@ -83,7 +97,10 @@ P_LUGRE_S1 = 30  # LuGre bristle damping, N s/m
 P_LUGRE_FC = 31  # LuGre Coulomb level, N
 P_LUGRE_FS = 32  # LuGre static level, N
 P_LUGRE_VS = 33  # LuGre Stribeck velocity, m/s
-N_FLAT = 34
+P_LINK_ARM = 34  # linkage: arm radius r at the joint, m (0: no linkage, the load meets the motor 1:1)
+P_LINK_PIVOT = 35  # linkage: distance a from the screw's trunnion to the joint axis, m
+P_FV_MOTOR = 36  # viscous friction on the motor side of a two-mass transmission, N s/m
+N_FLAT = 37
 
 DEFAULT_UMAX_V = 10.0
 
@@ -101,27 +118,11 @@ def sign(v: float) -> float:
 
 
 @njit(cache=True)
-def coulomb_force(v: float, fc: float) -> float:
-    return fc * sign(v)
-
-
-@njit(cache=True)
-def viscous_force(v: float, fv: float) -> float:
-    return fv * v
-
-
-@njit(cache=True)
 def stribeck_force(v: float, fc: float, fs: float, vs: float, delta: float, fv: float) -> float:
     """Stribeck curve: (Fc + (Fs - Fc) exp(-(|v|/vs)^delta)) sign(v) + Fv v, in N."""
     if vs <= 0.0:
         return fc * sign(v) + fv * v
     return (fc + (fs - fc) * math.exp(-((abs(v) / vs) ** delta))) * sign(v) + fv * v
-
-
-@njit(cache=True)
-def asymmetric_force(v: float, dfc: float, dfv: float) -> float:
-    """Direction-dependent part: Fc+/- = Fc +/- dfc, Fv+/- = Fv +/- dfv, in N."""
-    return dfc * abs(sign(v)) + dfv * abs(v)
 
 
 @njit(cache=True)
@@ -164,6 +165,28 @@ def quantise(q: float, counts_per_m: float) -> float:
     if counts_per_m <= 0.0:
         return q
     return math.floor(q * counts_per_m + 0.5) / counts_per_m
+
+
+@njit(cache=True)
+def linkage_travel(q_load: float, arm: float, pivot: float) -> tuple[float, float]:
+    """Screw extension (m) that meets a joint at ``q_load = arm * theta``, and its slope.
+
+    Inverted slider-crank: the screw pivots on a trunnion at distance ``pivot`` (a) from the
+    joint axis; its nut drives a pin on an arm of radius ``arm`` (r), square to the screw at
+    theta = 0. The pin-to-trunnion length is ``l^2 = a^2 + r^2 - 2 r^2 cos(theta)
+    + 2 a r s sin(theta)`` with ``s = sqrt(1 - r^2/a^2)`` (law of cosines, the arm at
+    acos(r/a) + theta from the trunnion line), so ``dl/dtheta = r`` at zero: the nominal
+    ratio. Returns ``(l(theta) - l(0), (dl/dtheta) / r)``; ``arm <= 0``: ``(q_load, 1)``.
+    """
+    if arm <= 0.0:
+        return q_load, 1.0
+    th = q_load / arm
+    s = math.sqrt(max(1.0 - (arm / pivot) ** 2, 0.0))
+    l2 = pivot * pivot + arm * arm - 2.0 * arm * arm * math.cos(th) + 2.0 * pivot * arm * s * math.sin(th)
+    ln = math.sqrt(l2)
+    l0 = pivot * s
+    slope = (arm * arm * math.sin(th) + pivot * arm * s * math.cos(th)) / ln
+    return ln - l0, slope / arm
 
 
 @njit(cache=True)
@@ -220,8 +243,8 @@ def friction_body_step(v: float, fa: float, m: float, h: float, p: np.ndarray) -
     the current direction held too, the motion is linear and integrated exactly (so viscous
     friction is unconditionally stable and a coarse step is accurate). Dry friction uses a
     stick/slip switch so that sign(v) never chatters: a body whose velocity would cross zero
-    stops at the crossing, and leaves rest only when fa exceeds the breakaway force of that
-    direction (Coulomb + Stribeck excess + asymmetry).
+    stops at the crossing, and leaves rest (at once, within the same step, or later) only when
+    fa exceeds the breakaway force of that direction (Coulomb + Stribeck excess + asymmetry).
     """
     s = sign(v)
     if s == 0.0:
@@ -244,7 +267,23 @@ def friction_body_step(v: float, fa: float, m: float, h: float, p: np.ndarray) -
         tc = -(m / c) * math.log(vinf / (vinf - v)) if (vinf - v) != 0.0 and vinf / (vinf - v) > 0 else h
     tc = min(max(tc, 0.0), h)
     _, dx = _linear_motion(v, f, c, m, tc)
-    return 0.0, dx
+    # at rest for the rest of the step: breakaway decides whether it leaves the other way (a
+    # reversal under a drive force); dropping that remainder delayed every reversal by up to a
+    # step, which cost the twin's replay 0.2-2 % of the voltage at 5 sub-steps per 1 kHz sample
+    rest = h - tc
+    if rest <= 0.0:
+        return 0.0, dx
+    if fa > dry_force(1.0, 0.0, p):
+        s = 1.0
+    elif fa < dry_force(-1.0, 0.0, p):
+        s = -1.0
+    else:
+        return 0.0, dx
+    c = p[P_FV] + s * p[P_ASYM_FV]
+    vn, dx2 = _linear_motion(0.0, fa - dry_force(s, 0.0, p), c, m, rest)
+    if vn * s <= 0.0:
+        return 0.0, dx
+    return vn, dx + dx2
 
 
 @njit(cache=True)
@@ -259,7 +298,7 @@ def plant_substep(state: np.ndarray, f_drive: float, t: float, h: float, p: np.n
     if not two_mass:
         q = state[0]
         v = state[1]
-        fa = f_drive - smooth_load_force(q, v, t, p)
+        fa = f_drive - smooth_load_force(q, v, t, p) - p[P_FV_MOTOR] * v
         if p[P_LUGRE_S0] > 0.0:
             z = state[4]
             zdot_v = v - p[P_LUGRE_S0] * abs(v) * z / max(
@@ -289,20 +328,22 @@ def plant_substep(state: np.ndarray, f_drive: float, t: float, h: float, p: np.n
     mu = m1 * m2 / m
     k = w * w * mu
     c = 2.0 * zeta * w * mu
-    x = state[0] - state[2]
-    dx = state[1] - state[3]
+    # the motor side meets the load at the linkage's screw extension (q_load without one)
+    x_meet, rho = linkage_travel(state[2], p[P_LINK_ARM], p[P_LINK_PIVOT])
+    x = state[0] - x_meet
+    dx = state[1] - rho * state[3]
     half = 0.5 * p[P_BL_GAP]
     xe = dead_zone(x, half)
     fk = k * xe
     if half <= 0.0 or xe != 0.0:
         fk += c * dx
     q1 = state[0]
-    v1 = state[1] + h / m1 * (
+    v1 = (state[1] + h / m1 * (
         f_drive - fk - cogging_force(q1, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE])
-    )
+    )) / (1.0 + h * p[P_FV_MOTOR] / m1)
     q2 = state[2]
     v2 = state[3]
-    fa2 = fk - (smooth_load_force(q2, v2, t, p) - cogging_force(
+    fa2 = rho * fk - (smooth_load_force(q2, v2, t, p) - cogging_force(
         q2, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE]))
     v2n, dx2 = friction_body_step(v2, fa2, m2, h, p)
     state[1] = v1
@@ -393,6 +434,24 @@ class ViscousFriction(Effect):
 
     def to_flat(self, p: Array) -> None:
         p[P_FV] = self.fv_n_s_m
+
+
+@dataclass
+class MotorViscousFriction(Effect):
+    """Viscous friction on the motor side of a two-mass transmission (see the module doc)."""
+
+    fv_n_s_m: float = 0.0
+    name: ClassVar[str] = "motor_viscous_friction"
+    linear_params: ClassVar[tuple[str, ...]] = ("fv_n_s_m",)
+
+    def force(self, q: Array, dq: Array, t: Array) -> Array:
+        return self.fv_n_s_m * np.asarray(dq, dtype=float)
+
+    def regressors(self, q: Array, dq: Array, ddq: Array, t: Array) -> dict[str, Array]:
+        return {"fv_n_s_m": np.asarray(dq, dtype=float)}
+
+    def to_flat(self, p: Array) -> None:
+        p[P_FV_MOTOR] = self.fv_n_s_m
 
 
 @dataclass
@@ -630,6 +689,52 @@ class LuGreFriction(Effect):
         p[P_LUGRE_VS] = self.vs_m_s
 
 
+@dataclass
+class Linkage(Effect):
+    """A joint driven through an inverted slider-crank (see :func:`linkage_travel`).
+
+    ``arm_m`` is the arm radius r (the zero-angle ratio is ``2 pi r / lead`` motor radians per
+    joint radian), ``pivot_distance_m`` the trunnion-to-joint distance a (> r). The load
+    coordinate is ``r * theta`` (m); needs ``resonance`` for the transmission's compliance.
+    """
+
+    arm_m: float = 0.05
+    pivot_distance_m: float = 0.2
+    name: ClassVar[str] = "linkage"
+    structural: ClassVar[bool] = True
+
+    def to_flat(self, p: Array) -> None:
+        if not self.pivot_distance_m > self.arm_m > 0.0:
+            raise ValueError(f"linkage: pivot_distance_m ({self.pivot_distance_m}) must exceed "
+                             f"arm_m ({self.arm_m}) > 0")
+        p[P_LINK_ARM] = self.arm_m
+        p[P_LINK_PIVOT] = self.pivot_distance_m
+
+    def joint_angle_rad(self, q_load_m: float) -> float:
+        """The joint angle of a load coordinate (rad)."""
+        return q_load_m / self.arm_m
+
+    def screw_travel_m(self, q_load_m: float) -> float:
+        """The screw extension (from its zero-angle length) that meets ``q_load_m`` (m)."""
+        return float(linkage_travel(q_load_m, self.arm_m, self.pivot_distance_m)[0])
+
+    def ratio(self, q_load_m: float) -> float:
+        """d(screw travel)/d(load coordinate): 1 at zero angle."""
+        return float(linkage_travel(q_load_m, self.arm_m, self.pivot_distance_m)[1])
+
+    def load_for_travel_m(self, x_m: float) -> float:
+        """Inverse of :meth:`screw_travel_m` (Newton's method; the travel is monotonic over
+        the arm's useful range), m."""
+        q = x_m
+        for _ in range(50):
+            x, rho = linkage_travel(q, self.arm_m, self.pivot_distance_m)
+            step = (x - x_m) / rho
+            q -= step
+            if abs(step) < 1e-15:
+                break
+        return q
+
+
 EFFECTS: dict[str, type[Effect]] = {
     cls.name: cls
     for cls in (
@@ -647,6 +752,8 @@ EFFECTS: dict[str, type[Effect]] = {
         Saturation,
         Quantisation,
         LuGreFriction,
+        Linkage,
+        MotorViscousFriction,
     )
 }
 
@@ -676,12 +783,7 @@ def model_to_flat(mass_kg: float, effects: list[Effect], umax_v: float = DEFAULT
     p[P_UMAX] = umax_v
     for e in effects:
         e.to_flat(p)
+    if p[P_LINK_ARM] > 0.0 and not (p[P_RES_FREQ] > 0.0 or p[P_BL_GAP] > 0.0):
+        raise ValueError("linkage needs the two-mass model: add resonance (the transmission's "
+                         "compliance) or backlash")
     return p
-
-
-def total_force(effects: list[Effect], q: Array, dq: Array, t: Array) -> Array:
-    """Sum of the load forces of the non-structural effects (N)."""
-    out = np.zeros_like(np.asarray(q, float))
-    for e in effects:
-        out = out + e.force(q, dq, t)
-    return out

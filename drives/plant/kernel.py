@@ -51,7 +51,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -74,7 +76,7 @@ from drives.plant.effects import (
 from drives.plant.sensors import encoder_counts, gaussian, index_crossing, switch_bits
 
 
-def _compiled(fn):  # type: ignore[no-untyped-def]
+def _compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
     """drives.loops keeps plain functions; compile them here unless they already are."""
     return fn if isinstance(fn, CPUDispatcher) else njit(cache=True)(fn)
 
@@ -239,7 +241,7 @@ def _enter_mode(mode: int, prev: int, x: np.ndarray, ox: int, cmd: np.ndarray, o
 
 
 @njit(cache=True, inline="always")
-def run_drives(n_steps, n_drives, x, rng, pp, pd, cmd, out, trace,  # type: ignore[no-untyped-def]
+def run_drives(n_steps, n_drives, x, rng, pp, pd, cmd, out, trace,  # numba infers the types
                mechanics, xm, pm, mtrace):
     """Advance ``n_drives`` drives by ``n_steps`` plant steps on one mechanics; fill ``out``.
 

@@ -21,7 +21,7 @@ space-vector PWM (the PMSM default), ``1`` suits a DC motor on an H bridge.
 
 Default values: a 400-750 W class AC servo (0.6 N m/A, 1.5 ohm, 4 mH, 0.25e-4 kg m^2) on a
 10 mm lead screw, 320 V bus, 9 A peak and 3 A continuous. Reflected through the screw the
-rotor adds ~9.9 kg, so with the 15 kg carriage of :class:`drives.axis_sim.AxisConfig` the
+rotor adds ~9.9 kg, so with the 15 kg carriage of :class:`drives.axis_sim.ServoAxisConfig` the
 moving mass is ~25 kg, the peak force ~3.4 kN and the voltage-limited speed ~0.49 m/s.
 """
 

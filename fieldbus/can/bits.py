@@ -284,11 +284,6 @@ def frame_bits_reference(
     )
 
 
-def bus_bits(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> FrameBits:
-    """Hot-path entry for the link layer: no validation beyond the cache key (already-valid frames)."""
-    return _frame_bits_cached(can_id, data, extended, remote, dlc)
-
-
 @lru_cache(maxsize=8192)
 def stuffed_bits(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> int:
     """``FrameBits.stuffed_bits`` (SOF..CRC sequence after stuffing) of a frame, validated.

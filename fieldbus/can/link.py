@@ -32,7 +32,7 @@ The model, bit-accurate in time (bit time = 1 / bitrate, frame lengths from
   non-listen-only port) is an ACK error, as on a real bus: a lone node
   retransmits forever and ends up error-passive with TEC = 128. Pass
   ``require_ack=False`` to let a lone port's frames succeed.
-* **Errors** (injected by :mod:`fieldbus.faults.injector`, or the missing ACK)
+* **Errors** (injected by :mod:`fieldbus.faults.link`, or the missing ACK)
   produce an error frame (6 flag + 8 delimiter bits) at the bit where they are
   detected, the counters move by the ISO 11898-1 rules
   (:mod:`fieldbus.can.confinement`), and the frame goes back to its
@@ -581,20 +581,15 @@ class SimCanNetwork:
         self._request_arbitration()
 
     # --- outcomes ----------------------------------------------------------------------------
-    def _received_copy(self, sender: SimCanPort, msg: can.Message, t_s: float) -> can.Message:
-        # Positional arguments (timestamp, arbitration_id, is_extended_id, is_remote_frame,
-        # is_error_frame, channel, dlc, data, is_fd, is_rx): half the cost of keywords, and
-        # one copy is made per frame on the bus.
-        return _Message(t_s, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, False,
-                        sender.name, msg.dlc, msg.data, False, True)
-
     def _hand_to_receivers(
         self, sender: SimCanPort, pend: _Pending, receivers: list[SimCanPort], fault: TxFault | None, now_ns: int
     ) -> None:
         t_s = now_ns / NS_PER_S
         msg = pend.msg
         can_id = msg.arbitration_id
-        # _received_copy, inline (positional arguments, see there)
+        # The receivers' copy. Positional arguments (timestamp, arbitration_id, is_extended_id,
+        # is_remote_frame, is_error_frame, channel, dlc, data, is_fd, is_rx): half the cost of
+        # keywords, and one copy is made per frame on the bus.
         rx = _Message(t_s, can_id, msg.is_extended_id, msg.is_remote_frame, False,
                       sender.name, msg.dlc, msg.data, False, True)
         self.frames += 1

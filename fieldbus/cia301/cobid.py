@@ -29,8 +29,9 @@ class FunctionCode(IntEnum):
     NMT_ERROR_CONTROL = 0x700  # heartbeat, boot-up
 
 
-COB_ID_NMT = 0x000
-COB_ID_SYNC = 0x080
+#: The pre-defined COB-IDs of the broadcast objects: the function code with node ID 0.
+COB_ID_NMT = int(FunctionCode.NMT)
+COB_ID_SYNC = int(FunctionCode.SYNC)
 
 # Bits of a COB-ID entry in the communication objects (0x1005, 0x1014, 0x1400.., 0x1800..).
 COB_ID_INVALID = 1 << 31  # PDO/EMCY/SDO "not valid"

@@ -45,7 +45,7 @@ from fieldbus.cia301.nmt import (
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import PdoService, RpdoLengthError, RpdoTimeout, add_pdo_objects
 from fieldbus.cia301.sdo_server import SDO_SERVER_PARAMETER, SdoServer, add_sdo_server_objects
-from fieldbus.cia301.service import Event
+from fieldbus.cia301.service import Event, Service
 from fieldbus.cia301.sync import (
     COB_ID_SYNC_MESSAGE,
     SyncConsumer,
@@ -54,7 +54,7 @@ from fieldbus.cia301.sync import (
     add_sync_objects,
 )
 
-SyncHook = Callable[[int | None, float], None]
+SyncHook = Callable[[int | None, int], None]  # (SYNC counter, now_ns)
 
 DEVICE_TYPE = 0x1000
 MANUFACTURER_DEVICE_NAME = 0x1008
@@ -132,7 +132,6 @@ class CanopenDevice:
         self._sync_hooks: list[SyncHook] = []
         self._reset_hooks: list[Callable[[ResetKind], None]] = []
         self._booted = False
-        self.now_s = 0.0
         self._consume_emcy = consume_emcy
         # The acceptance filter as a set of 11-bit CAN-IDs, built on first use and dropped
         # whenever what it is made of may have changed: the PDO CAN-IDs (PdoService tells),
@@ -174,25 +173,24 @@ class CanopenDevice:
         self._reset_hooks.append(hook)
 
     def raise_error(self, code: int, register: int = ErrorRegister.GENERIC,
-                    manufacturer: bytes = b"") -> list[can.Message]:
-        return self.emcy.raise_error(code, register, manufacturer, now_s=self.now_s)
+                    manufacturer: bytes = b"", *, now_ns: int) -> list[can.Message]:
+        """The application found error ``code`` at ``now_ns``: 0x1001, 0x1003 and the EMCY frame."""
+        return self.emcy.raise_error(code, register, manufacturer, now_ns=now_ns)
 
     def drain_app_events(self) -> list[Event]:
         out, self.app_events = self.app_events, []
         return out
 
     # --- the main loop ------------------------------------------------------
-    def boot(self, now_s: float) -> list[can.Message]:
+    def boot(self, now_ns: int) -> list[can.Message]:
         """Power-on: initialisation done, send the boot-up message (CiA 301, 7.3.2.1)."""
-        self.now_s = now_s
         self._booted = True
-        out = self.nmt.boot(now_s)
-        self.heartbeat.start(now_s)
-        out += self._handle_events(now_s)
+        out = self.nmt.boot(now_ns)
+        self.heartbeat.start(now_ns)
+        out += self._handle_events(now_ns)
         return out
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
-        self.now_s = now_s
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if msg.is_error_frame or msg.is_extended_id or not self._booted:
             return []
         cob = msg.arbitration_id
@@ -200,29 +198,29 @@ class CanopenDevice:
         pdo = self.pdo
         out: list[can.Message] = []
         if cob == COB_ID_NMT:
-            out += nmt.on_frame(msg, now_s)
+            out += nmt.on_frame(msg, now_ns)
         elif cob in pdo.rpdo_ids or (msg.is_remote_frame and cob in pdo.tpdo_ids):
             # (rpdo_cob_ids()/tpdo_cob_ids(), as attributes: every frame accepted passes here)
             if nmt.allows(CommObject.PDO):
-                out += pdo.on_frame(msg, now_s)
-        elif cob == (self.sdo.cob_id_rx if self._acceptance is None else self._sdo_rx_cob):  # _sdo_rx()
+                out += pdo.on_frame(msg, now_ns)
+        # 0x1200:01 as the SDO server reads it, cached while the acceptance set is
+        elif cob == (self.sdo.cob_id_rx if self._acceptance is None else self._sdo_rx_cob):
             if nmt.allows(CommObject.SDO):
-                out += self.sdo.on_frame(msg, now_s)
+                out += self.sdo.on_frame(msg, now_ns)
         elif _HEARTBEAT_FIRST <= cob <= _HEARTBEAT_LAST:
             if nmt.allows(CommObject.ERROR_CONTROL):
-                out += self.heartbeat_consumer.on_frame(msg, now_s)
+                out += self.heartbeat_consumer.on_frame(msg, now_ns)
         else:
-            out += self.sync.on_frame(msg, now_s)
+            out += self.sync.on_frame(msg, now_ns)
             if (self._consume_emcy and _EMCY_FIRST <= cob <= _EMCY_LAST
                     and cob != self.node_id + 0x80):
-                out += self.emcy_consumer.on_frame(msg, now_s)
+                out += self.emcy_consumer.on_frame(msg, now_ns)
         if (nmt.events or self.sync.events or pdo.events or self.heartbeat_consumer.events
                 or self.emcy_consumer.events or self.sdo.events):  # _events_pending(), inline
-            out += self._handle_events(now_s)
+            out += self._handle_events(now_ns)
         return out
 
-    def process(self, now_s: float) -> list[can.Message]:
-        self.now_s = now_s
+    def process(self, now_ns: int) -> list[can.Message]:
         if not self._booted:
             return []
         # A drive calls this every cycle, and most cycles every service is idle. A service
@@ -230,27 +228,24 @@ class CanopenDevice:
         # called; the heartbeat producer always is (it also polls 0x1017, so a value written
         # past its hooks is still seen).
         nmt = self.nmt
-        out = nmt.process(now_s) if nmt.has_deadline else []
+        out = nmt.process(now_ns) if nmt.has_deadline else []
         if self._events_pending():
-            out += self._handle_events(now_s)
+            out += self._handle_events(now_ns)
         if self.sdo.has_deadline:
-            out += self.sdo.process(now_s)
-        out += self.heartbeat.process(now_s)
+            out += self.sdo.process(now_ns)
+        out += self.heartbeat.process(now_ns)
         consumer = self.heartbeat_consumer
         if consumer.has_deadline:
-            out += consumer.process(now_s)
+            out += consumer.process(now_ns)
         if self.sync.has_deadline:
-            out += self.sync.process(now_s)
-        if nmt.allows(CommObject.PDO):
-            pdo = self.pdo
-            if pdo.has_deadline:
-                out += pdo.process(now_s)
-            else:
-                pdo.now_s = now_s  # all that PdoService.process does with no timed PDO
+            out += self.sync.process(now_ns)
+        pdo = self.pdo
+        if pdo.has_deadline and nmt.allows(CommObject.PDO):
+            out += pdo.process(now_ns)
         if self._events_pending():
-            out += self._handle_events(now_s)
+            out += self._handle_events(now_ns)
         if self.emcy.has_deadline:
-            out += self.emcy.process(now_s)
+            out += self.emcy.process(now_ns)
         return out
 
     def accepts(self, cob_id: int) -> bool:
@@ -297,19 +292,13 @@ class CanopenDevice:
             return True
         return self.sync.accepts(cob_id)
 
-    def _sdo_rx(self) -> int | None:
-        """0x1200:01 as the SDO server reads it: cached while the acceptance set is."""
-        if self._acceptance is None:
-            return self.sdo.cob_id_rx
-        return self._sdo_rx_cob
-
     def _invalidate_acceptance(self) -> None:
         self._acceptance = None
 
     def _on_routing_object_written(self, var: object) -> None:
         self._acceptance = None
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if not self._booted:
             return None
         # Asked after every frame and every process call, and in a running network nearly
@@ -318,36 +307,36 @@ class CanopenDevice:
         # per idle service is, over a run, a fifth of a drive's protocol time.
         # tests/fieldbus/test_device_deadline.py holds this to the plain minimum over services.
         nmt = self.nmt
-        best = nmt.next_deadline_s() if nmt.has_deadline else None
+        best = nmt.next_deadline_ns() if nmt.has_deadline else None
         # the others written out (a loop over them costs more than the tests it makes)
-        service = self.sdo
+        service: Service = self.sdo
         if service.has_deadline:
-            d = service.next_deadline_s()
+            d = service.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         service = self.heartbeat
         if service.has_deadline:
-            d = service.next_deadline_s()
+            d = service.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         service = self.heartbeat_consumer
         if service.has_deadline:
-            d = service.next_deadline_s()
+            d = service.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         service = self.sync
         if service.has_deadline:
-            d = service.next_deadline_s()
+            d = service.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         service = self.emcy
         if service.has_deadline:
-            d = service.next_deadline_s()
+            d = service.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         pdo = self.pdo
         if pdo.has_deadline and nmt.allows(CommObject.PDO):
-            d = pdo.next_deadline_s()
+            d = pdo.next_deadline_ns()
             if d is not None and (best is None or d < best):
                 best = d
         return best
@@ -358,16 +347,16 @@ class CanopenDevice:
         return bool(self.nmt.events or self.sync.events or self.pdo.events or self.heartbeat_consumer.events
                     or self.emcy_consumer.events or self.sdo.events)
 
-    def _handle_events(self, now_s: float) -> list[can.Message]:
+    def _handle_events(self, now_ns: int) -> list[can.Message]:
         # Each list is drained only when it holds something (draining an empty one is a no-op).
         out: list[can.Message] = []
         for ev in self.nmt.drain_events() if self.nmt.events else ():
             if isinstance(ev, NmtResetRequested):
-                out += self._reset(ev.kind, now_s)
+                out += self._reset(ev.kind, now_ns)
             elif isinstance(ev, NmtStateChanged):
                 if NmtState.OPERATIONAL in (ev.old, ev.new):
                     # CiA 301: PDO timers (event timer, RPDO deadline) start on entering operational.
-                    self.pdo.reset(now_s)
+                    self.pdo.reset(now_ns)
                 self.app_events.append(ev)
         sync = self.sync
         sync_events = sync.events
@@ -376,29 +365,29 @@ class CanopenDevice:
         for ev in sync_events:
             if type(ev) is SyncReceived or isinstance(ev, SyncReceived):
                 for hook in self._sync_hooks:
-                    hook(ev.counter, now_s)
+                    hook(ev.counter, now_ns)
                 if self.nmt.allows(CommObject.PDO):
-                    out += self.pdo.on_sync(ev.counter, now_s)
+                    out += self.pdo.on_sync(ev.counter, now_ns)
                 self.app_events.append(ev)
             elif isinstance(ev, SyncLengthError):
                 out += self.emcy.raise_error(EmcyCode.UNEXPECTED_SYNC_LENGTH, ErrorRegister.COMMUNICATION,
-                                             now_s=now_s)
+                                             now_ns=now_ns)
             else:
                 self.app_events.append(ev)
         for ev in self.pdo.drain_events() if self.pdo.events else ():
             if isinstance(ev, RpdoLengthError):
                 out += self.emcy.raise_error(ev.emcy_code, ErrorRegister.COMMUNICATION,
-                                             bytes((ev.pdo,)), now_s=now_s)
+                                             bytes((ev.pdo,)), now_ns=now_ns)
             elif isinstance(ev, RpdoTimeout):
                 out += self.emcy.raise_error(EmcyCode.RPDO_TIMEOUT, ErrorRegister.COMMUNICATION,
-                                             bytes((ev.pdo,)), now_s=now_s)
+                                             bytes((ev.pdo,)), now_ns=now_ns)
                 self.app_events.append(ev)
             else:
                 self.app_events.append(ev)
         for ev in self.heartbeat_consumer.drain_events() if self.heartbeat_consumer.events else ():
             if isinstance(ev, HeartbeatTimeout):
                 out += self.emcy.raise_error(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION,
-                                             bytes((ev.node_id,)), now_s=now_s)
+                                             bytes((ev.node_id,)), now_ns=now_ns)
             self.app_events.append(ev)
         if self.emcy_consumer.events:
             self.app_events.extend(self.emcy_consumer.drain_events())
@@ -406,14 +395,14 @@ class CanopenDevice:
             self.sdo.drain_events()
         return out
 
-    def _reset(self, kind: ResetKind, now_s: float) -> list[can.Message]:
+    def _reset(self, kind: ResetKind, now_ns: int) -> list[can.Message]:
         if kind is ResetKind.NODE:
             self.od.reset_application()
         self.od.reset_communication()
-        self.emcy.reset(now_s)  # nothing is sent: the node is initialising
-        self.pdo.reset(now_s)
+        self.emcy.reset(now_ns)  # nothing is sent: the node is initialising
+        self.pdo.reset(now_ns)
         for hook in self._reset_hooks:
             hook(kind)
-        out = self.nmt.boot(now_s)
-        self.heartbeat.start(now_s)
+        out = self.nmt.boot(now_ns)
+        self.heartbeat.start(now_ns)
         return out

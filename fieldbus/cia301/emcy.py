@@ -24,8 +24,7 @@ from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.cobid import COB_ID_EXTENDED, COB_ID_INVALID, FunctionCode, check_node_id
 from fieldbus.cia301.nmt import CommObject, NmtState, service_allowed
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType, Variable
-from fieldbus.cia301.service import Event, Service
-from fieldbus.clock import NS_PER_S, s_to_ns
+from fieldbus.cia301.service import AT_ONCE_NS, Event, Service
 
 ERROR_REGISTER = 0x1001
 PRE_DEFINED_ERROR_FIELD = 0x1003
@@ -193,7 +192,7 @@ class EmcyProducer(Service):
     def _inhibit_ns(self) -> int:
         return int(self.od.get(INHIBIT_TIME_EMCY)) * _NS_PER_100_US
 
-    def _emit(self, data: bytes, now_s: float) -> list[can.Message]:
+    def _emit(self, data: bytes, now_ns: int) -> list[can.Message]:
         cob = int(self.od.get(COB_ID_EMCY))
         if cob & COB_ID_INVALID:
             return []
@@ -206,10 +205,10 @@ class EmcyProducer(Service):
         if len(self._queue) < EMCY_QUEUE_LENGTH:
             self._queue.append(msg)
             self.has_deadline = True
-        return self.process(now_s)
+        return self.process(now_ns)
 
     def raise_error(self, code: int, register_bits: int = 0, manufacturer: bytes = b"", *,
-                    now_s: float) -> list[can.Message]:
+                    now_ns: int) -> list[can.Message]:
         """Error ``code`` occurred: set its bits in 0x1001, log it in 0x1003, send EMCY."""
         code = int(code)
         if code == EmcyCode.NO_ERROR:
@@ -220,25 +219,24 @@ class EmcyProducer(Service):
             return []
         self._active[code] = int(register_bits)
         self._push_history(code)
-        return self._emit(data[:2] + bytes((self.error_register,)) + data[3:], now_s)
+        return self._emit(data[:2] + bytes((self.error_register,)) + data[3:], now_ns)
 
-    def clear_error(self, code: int, now_s: float) -> list[can.Message]:
+    def clear_error(self, code: int, now_ns: int) -> list[can.Message]:
         """Error ``code`` has gone; when none is left, send the error reset (0x0000)."""
         if self._active.pop(int(code), None) is None or self._active:
             return []
-        return self._emit(emcy_data(EmcyCode.NO_ERROR, 0), now_s)
+        return self._emit(emcy_data(EmcyCode.NO_ERROR, 0), now_ns)
 
-    def reset(self, now_s: float) -> list[can.Message]:
+    def reset(self, now_ns: int) -> list[can.Message]:
         """Clear every error (a fault reset); sends the error reset if any was active."""
         if not self._active:
             return []
         self._active.clear()
-        return self._emit(emcy_data(EmcyCode.NO_ERROR, 0), now_s)
+        return self._emit(emcy_data(EmcyCode.NO_ERROR, 0), now_ns)
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         if not self._queue:
             return []
-        now_ns = s_to_ns(now_s)
         if self._last_sent_ns is not None and now_ns < self._last_sent_ns + self._inhibit_ns():
             return []
         self._last_sent_ns = now_ns
@@ -246,12 +244,12 @@ class EmcyProducer(Service):
         self.has_deadline = bool(self._queue)
         return [msg]
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if not self._queue:
             return None
         if self._last_sent_ns is None:
-            return 0.0
-        return (self._last_sent_ns + self._inhibit_ns()) / NS_PER_S
+            return AT_ONCE_NS
+        return self._last_sent_ns + self._inhibit_ns()
 
 
 @dataclass(frozen=True)
@@ -278,7 +276,7 @@ class MalformedEmcy(Event):
 class EmcyConsumer(Service):
     """Hears the EMCY frames of the pre-defined connection set, 0x081..0x0FF."""
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         cob = msg.arbitration_id
         if msg.is_extended_id or msg.is_remote_frame or not 0x081 <= cob <= 0x0FF:
             return []

@@ -5,9 +5,10 @@ consumer watches the nodes listed in 0x1016; it starts watching a node when
 its first heartbeat arrives, and reports one timeout per loss.
 
 Both read their configuration from the object dictionary. A write to 0x1017
-restarts the producer's period at the write (the next ``process`` call, which
-a host makes at once because ``next_deadline_s`` then says "now"). A write to
-0x1016 is taken up by the consumer on its next call.
+restarts the producer's period at the next ``process`` call, which a host makes
+at once because ``next_deadline_ns`` then says
+:data:`~fieldbus.cia301.service.AT_ONCE_NS`. A write to 0x1016 is taken up by the
+consumer on its next call.
 """
 
 from __future__ import annotations
@@ -20,9 +21,15 @@ import can
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.cobid import NODE_ID_MAX, NODE_ID_MIN, FunctionCode, check_node_id
 from fieldbus.cia301.nmt import CommObject, NmtState, service_allowed
-from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType, Variable
-from fieldbus.cia301.service import Event, Service, frame
-from fieldbus.clock import NS_PER_S, s_to_ns
+from fieldbus.cia301.od import (
+    AccessType,
+    DataType,
+    ObjectDictionary,
+    ObjectEntry,
+    ObjectType,
+    Variable,
+)
+from fieldbus.cia301.service import AT_ONCE_NS, Event, Service, frame
 
 PRODUCER_HEARTBEAT_TIME = 0x1017
 CONSUMER_HEARTBEAT_TIME = 0x1016
@@ -66,7 +73,7 @@ def add_heartbeat_objects(od: ObjectDictionary, consumer_entries: int = 4) -> No
             description="Bits 16..23 node ID, bits 0..15 heartbeat time in ms (CiA 301, 7.5.2.31).",
         )
 
-        def no_duplicate_node(var: Variable, value: int, entry=entry) -> None:
+        def no_duplicate_node(var: Variable, value: int, entry: ObjectEntry = entry) -> None:
             # CiA 301 7.5.2.31: one node may be watched by one entry only.
             node_id, time_ms = split_consumer_entry(int(value))
             if not (node_id and time_ms):
@@ -116,7 +123,6 @@ class HeartbeatProducer(Service):
         self._restart = True
         self._period_ms = 0  # the value the schedule was built from
         self._next_ns: int | None = None
-        self._last_now_s: float | None = None
         self.has_deadline = True  # (Service.has_deadline) a restart pending, or a heartbeat due
 
     @property
@@ -127,23 +133,20 @@ class HeartbeatProducer(Service):
         self._restart = True
         self.has_deadline = True
 
-    def start(self, now_s: float) -> None:
-        """Start the period at ``now_s`` (after boot-up, or after the OD was reset)."""
-        self._last_now_s = now_s
+    def start(self, now_ns: int) -> None:
+        """Start the period at ``now_ns`` (after boot-up, or after the OD was reset)."""
         self._period_ms = int(self._var.get())
         self._restart = False
-        self._next_ns = s_to_ns(now_s) + self._period_ms * _NS_PER_MS if self._period_ms else None
+        self._next_ns = now_ns + self._period_ms * _NS_PER_MS if self._period_ms else None
         self.has_deadline = self._next_ns is not None
 
-    def process(self, now_s: float) -> list[can.Message]:
-        self._last_now_s = now_s
+    def process(self, now_ns: int) -> list[can.Message]:
         # An OD reset restores 0x1017 without running hooks, so compare as well.
         if self._restart or int(self._var.get()) != self._period_ms:
-            self.start(now_s)
+            self.start(now_ns)
             return []
         if self._next_ns is None:
             return []
-        now_ns = s_to_ns(now_s)
         if now_ns < self._next_ns:
             return []
         period_ns = self._period_ms * _NS_PER_MS
@@ -155,10 +158,10 @@ class HeartbeatProducer(Service):
             return []
         return [frame(FunctionCode.NMT_ERROR_CONTROL + self.node_id, bytes((int(state) & 0x7F,)))]
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if self._restart:
-            return self._last_now_s
-        return None if self._next_ns is None else self._next_ns / NS_PER_S
+            return AT_ONCE_NS  # the period (re)starts at the next call
+        return self._next_ns
 
 
 @dataclass(frozen=True)
@@ -268,7 +271,7 @@ class HeartbeatConsumer(Service):
         mon = self._monitors.get(node_id)
         return mon is not None and mon.timed_out
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         node_id = _heartbeat_node(msg)
         if node_id is None:
             return []
@@ -280,7 +283,7 @@ class HeartbeatConsumer(Service):
             state = NmtState(msg.data[0] & 0x7F)
         except ValueError:
             return []  # not a state CiA 301 defines: not a heartbeat
-        mon.deadline_ns = s_to_ns(now_s) + mon.time_ms * _NS_PER_MS
+        mon.deadline_ns = now_ns + mon.time_ms * _NS_PER_MS
         if mon.timed_out:
             mon.timed_out = False
             self.events.append(HeartbeatResumed(node_id))
@@ -292,23 +295,22 @@ class HeartbeatConsumer(Service):
             self.events.append(HeartbeatStateChanged(node_id, state))
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         if self._dirty:
             self._sync_config()
         if not self._monitors:
             return []
-        now_ns = s_to_ns(now_s)
         for node_id, mon in self._monitors.items():
             if mon.deadline_ns is not None and not mon.timed_out and now_ns >= mon.deadline_ns:
                 mon.timed_out = True
                 self.events.append(HeartbeatTimeout(node_id))
         return []
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if self._dirty:
             self._sync_config()
         if not self._monitors:
             return None
         deadlines = [m.deadline_ns for m in self._monitors.values()
                      if m.deadline_ns is not None and not m.timed_out]
-        return min(deadlines) / NS_PER_S if deadlines else None
+        return min(deadlines) if deadlines else None

@@ -26,7 +26,6 @@ from fieldbus.cia301.cobid import (
     check_node_id,
 )
 from fieldbus.cia301.service import Event, Service, frame
-from fieldbus.clock import s_to_ns
 
 
 class NmtState(IntEnum):
@@ -148,15 +147,15 @@ class NmtSlave(Service):
     ``state`` starts at INITIALISING; :meth:`boot` leaves it. After a reset
     command the slave is INITIALISING again with a boot pending: the owner
     drains :class:`NmtResetRequested`, restores its OD, and calls :meth:`boot`;
-    if it does not, ``process`` boots at once (``next_deadline_s`` says so).
+    if it does not, ``process`` boots at once (``next_deadline_ns`` says so).
     """
 
     def __init__(self, node_id: int) -> None:
         super().__init__()
         self.node_id = check_node_id(node_id)
         self.state = NmtState.INITIALISING
-        self._boot_due_s: float | None = None
-        self.has_deadline = False  # (Service.has_deadline) a boot is due: _boot_due_s is set
+        self._boot_due_ns: int | None = None
+        self.has_deadline = False  # (Service.has_deadline) a boot is due: _boot_due_ns is set
 
     def allows(self, service: CommObject) -> bool:
         # service_allowed's fast path, inline: the device asks this for every frame and deadline.
@@ -170,16 +169,16 @@ class NmtSlave(Service):
             old, self.state = self.state, new
             self.events.append(NmtStateChanged(old, new))
 
-    def boot(self, now_s: float) -> list[can.Message]:
+    def boot(self, now_ns: int) -> list[can.Message]:
         """Initialisation done: enter pre-operational and send the boot-up message."""
-        self._boot_due_s = None
+        self._boot_due_ns = None
         self.has_deadline = False
         if self.state is not NmtState.INITIALISING:
             return []
         self._set_state(NmtState.PRE_OPERATIONAL)
         return [boot_up_frame(self.node_id)]
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if msg.arbitration_id != COB_ID_NMT or msg.is_extended_id or msg.is_remote_frame:
             return []
         data = bytes(msg.data)
@@ -199,17 +198,17 @@ class NmtSlave(Service):
         if new is NmtState.INITIALISING:
             kind = ResetKind.NODE if command is NmtCommand.RESET_NODE else ResetKind.COMMUNICATION
             self.events.append(NmtResetRequested(kind))
-            self._boot_due_s = now_s
+            self._boot_due_ns = now_ns
             self.has_deadline = True
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
-        if self._boot_due_s is not None and s_to_ns(now_s) >= s_to_ns(self._boot_due_s):
-            return self.boot(now_s)
+    def process(self, now_ns: int) -> list[can.Message]:
+        if self._boot_due_ns is not None and now_ns >= self._boot_due_ns:
+            return self.boot(now_ns)
         return []
 
-    def next_deadline_s(self) -> float | None:
-        return self._boot_due_s
+    def next_deadline_ns(self) -> int | None:
+        return self._boot_due_ns
 
 
 @dataclass(frozen=True)
@@ -249,7 +248,7 @@ class NmtMaster(Service):
     def nodes(self) -> dict[int, NmtState]:
         return dict(self._states)
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         cob = msg.arbitration_id
         if msg.is_extended_id or msg.is_remote_frame or cob & 0x780 != FunctionCode.NMT_ERROR_CONTROL:
             return []

@@ -253,8 +253,8 @@ class Variable:
         for hook in self.write_hooks:
             hook(self, value)
         self.value = value
-        for hook in self.change_hooks:
-            hook(self)
+        for on_change in self.change_hooks:
+            on_change(self)
 
     def read_bytes(self) -> bytes:
         """An SDO upload: access-checked and encoded."""

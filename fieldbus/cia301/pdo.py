@@ -20,12 +20,12 @@ hooks on its records recompile it, never a frame. The device feeds it the PDO
 frames (``on_frame``), the SYNC (``on_sync``) and time (``process``), in NMT
 OPERATIONAL only, and calls :meth:`PdoService.reset` on entering OPERATIONAL
 (event timers start) or leaving it, and after restoring the dictionary (an NMT
-reset restores values without running hooks).
+reset restores values without running hooks). A record changed between calls (an
+SDO write) restarts its PDO's event timer at the next ``process``.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -44,7 +44,8 @@ from fieldbus.cia301.pdo_map import (
     compile_map,
     mapping_entry,
 )
-from fieldbus.cia301.service import Event, Service
+from fieldbus.cia301.service import AT_ONCE_NS, Event, Service
+from fieldbus.clock import NS_PER_S
 
 RPDO_COMMUNICATION = 0x1400
 RPDO_MAPPING = 0x1600
@@ -64,8 +65,8 @@ _PREDEFINED_TPDO = (FunctionCode.TPDO1, FunctionCode.TPDO2, FunctionCode.TPDO3, 
 _CAN_ID_MASK = 0x7FF
 # 11-bit COB-ID entry: bits 11..28 are zero; bit 29 would select a 29-bit identifier.
 _COB_ID_RESERVED = 0x1FFFF800
-# Comparisons allow for the clock's nanosecond rounding of a deadline.
-_EPS_S = 1e-9
+_NS_PER_MS = 1_000_000
+_NS_PER_100_US = 100_000
 
 
 class TransmissionType(IntEnum):
@@ -129,7 +130,7 @@ class RpdoTimeout(Event):
     """No RPDO within its event timer 0x1400+n:05 (deadline monitoring, EMCY 0x8250)."""
 
     pdo: int
-    timeout_s: float
+    timeout_ns: int
     emcy_code: int = EMCY_RPDO_TIMEOUT
 
 
@@ -385,7 +386,7 @@ def configure_pdo(
 
 # --- runtime -----------------------------------------------------------------------
 
-RpdoCallback = Callable[[int, float], None]
+RpdoCallback = Callable[[int, int], None]  # (pdo number, now_ns)
 
 
 class _Pdo:
@@ -424,8 +425,9 @@ class _Pdo:
         self.load()
         self.service._rebuild_dispatch()
 
-    def load(self) -> None:
-        """Read the communication and mapping records; compile the map."""
+    def load(self, now_ns: int | None = None) -> None:
+        """Read the communication and mapping records; compile the map; restart the timers at
+        ``now_ns`` (None: at the next ``process``)."""
         cob = int(self.communication[1].value)
         self.can_id = cob & _CAN_ID_MASK
         self.cob_flags = cob
@@ -440,12 +442,12 @@ class _Pdo:
             valid = False
         self.valid = valid and bool(self.map.objects)
         self._load_timing()
-        self.restart(self.service.now_s)
+        self.restart(now_ns)
 
     def _load_timing(self) -> None:
         pass
 
-    def restart(self, now_s: float) -> None:
+    def restart(self, now_ns: int | None) -> None:
         pass
 
 
@@ -457,11 +459,12 @@ class Rpdo(_Pdo):
     def __init__(self, service: PdoService, number: int) -> None:
         self.callbacks: list[RpdoCallback] = []
         self.synchronous = False
-        #: Event timer 0x1400+n:05 as a deadline, s (0: no monitoring).
-        self.timeout_s = 0.0
+        #: Event timer 0x1400+n:05 as a deadline, ns (0: no monitoring).
+        self.timeout_ns = 0
         #: The latest synchronous RPDO payload, applied at the next SYNC.
         self.buffered: bytes | None = None
-        self.deadline_s = math.inf
+        #: When the RPDO times out (None: not monitored yet).
+        self.deadline_ns: int | None = None
         self.timed_out = False
         #: 0 while lengths are right, else the EMCY code last reported.
         self.length_error = 0
@@ -469,16 +472,16 @@ class Rpdo(_Pdo):
 
     def _load_timing(self) -> None:
         self.synchronous = is_synchronous(self.transmission_type)
-        self.timeout_s = int(self.communication[5].value) / 1000.0
+        self.timeout_ns = int(self.communication[5].value) * _NS_PER_MS
 
-    def restart(self, now_s: float) -> None:
+    def restart(self, now_ns: int | None) -> None:
         self.buffered = None
         # Deadline monitoring starts with the first RPDO received (CiA 301, 7.5.2.35 sub 5).
-        self.deadline_s = math.inf
+        self.deadline_ns = None
         self.timed_out = False
         self.length_error = 0
 
-    def receive(self, data: bytes | bytearray, now_s: float) -> None:
+    def receive(self, data: bytes | bytearray, now_ns: int) -> None:
         expected = self.map.byte_length
         got = len(data)
         events = self.service.events
@@ -492,17 +495,17 @@ class Rpdo(_Pdo):
         elif self.length_error:
             self.length_error = 0
             events.append(RpdoLengthOk(self.number))
-        if self.timeout_s > 0.0:
+        if self.timeout_ns > 0:
             if self.timed_out:
                 self.timed_out = False
                 events.append(RpdoTimeoutCleared(self.number))
-            self.deadline_s = now_s + self.timeout_s
+            self.deadline_ns = now_ns + self.timeout_ns
         if self.synchronous:
             self.buffered = bytes(data)
         else:
-            self.apply(data, now_s)
+            self.apply(data, now_ns)
 
-    def apply(self, data: bytes | bytearray, now_s: float) -> None:
+    def apply(self, data: bytes | bytearray, now_ns: int) -> None:
         pdo_map = self.map
         values = pdo_map.unpack(data)
         # A value the map's struct unpacked is in its data type's range by construction: of
@@ -523,20 +526,21 @@ class Rpdo(_Pdo):
         # The device acts on a PDO as one: every mapped object holds its new value before any
         # reacts (CiA 402 PP's RPDO carries the controlword's new-set-point bit and 0x607A together).
         for var in written:
-            for hook in var.change_hooks:
-                hook(var)
+            for on_change in var.change_hooks:
+                on_change(var)
         for callback in self.callbacks:
-            callback(self.number, now_s)
+            callback(self.number, now_ns)
 
-    def on_sync(self, now_s: float) -> None:
+    def on_sync(self, now_ns: int) -> None:
         if self.buffered is not None:
             data, self.buffered = self.buffered, None
-            self.apply(data, now_s)
+            self.apply(data, now_ns)
 
-    def check_deadline(self, now_s: float) -> None:
-        if not self.timed_out and now_s + _EPS_S >= self.deadline_s:
+    def check_deadline(self, now_ns: int) -> None:
+        deadline = self.deadline_ns
+        if not self.timed_out and deadline is not None and now_ns >= deadline:
             self.timed_out = True
-            self.service.events.append(RpdoTimeout(self.number, self.timeout_s))
+            self.service.events.append(RpdoTimeout(self.number, self.timeout_ns))
 
 
 class Tpdo(_Pdo):
@@ -545,14 +549,18 @@ class Tpdo(_Pdo):
     kind = "tpdo"
 
     def __init__(self, service: PdoService, number: int) -> None:
-        self.inhibit_s = 0.0
-        self.event_time_s = 0.0
+        #: Inhibit time 0x1800+n:03 and event timer 0x1800+n:05, ns (0: none).
+        self.inhibit_ns = 0
+        self.event_time_ns = 0
         self.sync_start = 0
         self.rtr_allowed = True
         #: An application event or the event timer asks for a transmission.
         self.pending = False
-        self.inhibit_until_s = -math.inf
-        self.event_due_s = math.inf
+        #: The end of the inhibit time after the last transmission (None: none sent since restart).
+        self.inhibit_until_ns: int | None = None
+        #: When the event timer next asks for a transmission (None: it starts at the next
+        #: ``process``; unused without an event timer).
+        self.event_due_ns: int | None = None
         self.sync_countdown = 0
         self.waiting_for_start = False
         #: Type 252: the payload sampled at the last SYNC, sent on RTR.
@@ -561,38 +569,38 @@ class Tpdo(_Pdo):
 
     def _load_timing(self) -> None:
         comm = self.communication
-        self.inhibit_s = int(comm[3].value) * 100e-6
-        self.event_time_s = int(comm[5].value) / 1000.0
+        self.inhibit_ns = int(comm[3].value) * _NS_PER_100_US
+        self.event_time_ns = int(comm[5].value) * _NS_PER_MS
         self.sync_start = int(comm[6].value)
         self.rtr_allowed = not self.cob_flags & COB_ID_NO_RTR
 
-    def restart(self, now_s: float) -> None:
+    def restart(self, now_ns: int | None) -> None:
         self.pending = False
-        self.inhibit_until_s = -math.inf
-        self.event_due_s = now_s + self.event_time_s if self.event_time_s > 0.0 else math.inf
+        self.inhibit_until_ns = None
+        self.event_due_ns = None if now_ns is None or not self.event_time_ns else now_ns + self.event_time_ns
         tt = self.transmission_type
         self.sync_countdown = tt if 1 <= tt <= 240 else 0
         self.waiting_for_start = self.sync_start != 0
         self.sampled = None
 
-    def build(self, now_s: float, data: bytes | None = None) -> can.Message:
+    def build(self, now_ns: int, data: bytes | None = None) -> can.Message:
         if data is None:
             data = self.map.pack()
-        # frame(), with the timestamp, positionally (one per TPDO sent):
+        # frame(), with the timestamp (python-can's, in seconds), positionally (one per TPDO sent):
         # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data)
-        return can.Message(now_s, self.can_id, False, False, False, None, len(data), data)
+        return can.Message(now_ns / NS_PER_S, self.can_id, False, False, False, None, len(data), data)
 
     def trigger(self) -> None:
         tt = self.transmission_type
         if tt == TransmissionType.SYNC_ACYCLIC or is_event_driven(tt):
             self.pending = True
 
-    def on_sync(self, counter: int | None, now_s: float, out: list[can.Message]) -> None:
+    def on_sync(self, counter: int | None, now_ns: int, out: list[can.Message]) -> None:
         tt = self.transmission_type
         if tt == TransmissionType.SYNC_ACYCLIC:
             if self.pending:
                 self.pending = False
-                out.append(self.build(now_s))
+                out.append(self.build(now_ns))
         elif tt <= 240:
             if self.waiting_for_start and counter is not None:
                 # CiA 301 7.5.2.35 sub 6: the first transmission waits for this SYNC counter.
@@ -600,39 +608,48 @@ class Tpdo(_Pdo):
                     return
                 self.waiting_for_start = False
                 self.sync_countdown = tt
-                out.append(self.build(now_s))
+                out.append(self.build(now_ns))
                 return
             self.sync_countdown -= 1
             if self.sync_countdown <= 0:
                 self.sync_countdown = tt
-                out.append(self.build(now_s))
+                out.append(self.build(now_ns))
         elif tt == TransmissionType.RTR_SYNC:
             self.sampled = self.map.pack()
 
-    def on_rtr(self, now_s: float) -> can.Message | None:
+    def on_rtr(self, now_ns: int) -> can.Message | None:
         tt = self.transmission_type
         if not self.rtr_allowed:
             return None
         if tt == TransmissionType.RTR_EVENT:
-            return self.build(now_s)
+            return self.build(now_ns)
         if tt == TransmissionType.RTR_SYNC:
-            return self.build(now_s, self.sampled)
+            return self.build(now_ns, self.sampled)
         return None
 
-    def process(self, now_s: float, out: list[can.Message]) -> None:
-        if self.event_time_s > 0.0 and now_s + _EPS_S >= self.event_due_s:
-            self.pending = True
-        if self.pending and now_s + _EPS_S >= self.inhibit_until_s:
+    def process(self, now_ns: int, out: list[can.Message]) -> None:
+        event_time = self.event_time_ns
+        if event_time:
+            due = self.event_due_ns
+            if due is None:
+                self.event_due_ns = now_ns + event_time  # (re)started by a change of the records
+            elif now_ns >= due:
+                self.pending = True
+        if self.pending and (self.inhibit_until_ns is None or now_ns >= self.inhibit_until_ns):
             self.pending = False
-            self.inhibit_until_s = now_s + self.inhibit_s
-            if self.event_time_s > 0.0:
-                self.event_due_s = now_s + self.event_time_s
-            out.append(self.build(now_s))
+            self.inhibit_until_ns = now_ns + self.inhibit_ns
+            if event_time:
+                self.event_due_ns = now_ns + event_time
+            out.append(self.build(now_ns))
 
-    def next_deadline_s(self) -> float:
+    def next_deadline_ns(self) -> int | None:
         if self.pending:
-            return self.inhibit_until_s
-        return self.event_due_s if self.event_time_s > 0.0 else math.inf
+            until = self.inhibit_until_ns
+            return AT_ONCE_NS if until is None else until
+        if not self.event_time_ns:
+            return None
+        due = self.event_due_ns
+        return AT_ONCE_NS if due is None else due
 
 
 class PdoService(Service):
@@ -642,7 +659,6 @@ class PdoService(Service):
         super().__init__()
         self.od = od
         self.node_id = node_id if node_id is not None else od.node_id
-        self.now_s = 0.0
         self._rpdo_by_id: dict[int, Rpdo] = {}
         self._tpdo_by_id: dict[int, Tpdo] = {}
         self._sync_rpdos: list[Rpdo] = []
@@ -665,11 +681,10 @@ class PdoService(Service):
         self._rebuild_dispatch()
 
     # --- configuration ------------------------------------------------------------
-    def reset(self, now_s: float = 0.0) -> None:
+    def reset(self, now_ns: int) -> None:
         """Re-read every record and restart timers (NMT entering/leaving OPERATIONAL, after a reset)."""
-        self.now_s = now_s
         for pdo in (*self.rpdos.values(), *self.tpdos.values()):
-            pdo.load()
+            pdo.load(now_ns)
         self._rebuild_dispatch()
 
     def _rebuild_dispatch(self) -> None:
@@ -687,12 +702,12 @@ class PdoService(Service):
         valid_rx = [p for p in self.rpdos.values() if p.valid]
         valid_tx = [p for p in self.tpdos.values() if p.valid]
         self._sync_rpdos = [p for p in valid_rx if p.synchronous]
-        self._monitored_rpdos = [p for p in valid_rx if p.timeout_s > 0.0]
+        self._monitored_rpdos = [p for p in valid_rx if p.timeout_ns > 0]
         self._sync_tpdos = [p for p in valid_tx if p.transmission_type <= 240
                             or p.transmission_type == TransmissionType.RTR_SYNC]
         self._event_tpdos = [p for p in valid_tx if is_event_driven(p.transmission_type)]
         # (Service.has_deadline) only event-driven TPDOs and monitored RPDOs are timed; with
-        # none, process() only takes the time (now_s).
+        # none, process() has nothing to do.
         self.has_deadline = bool(self._event_tpdos or self._monitored_rpdos)
         for listener in self.dispatch_listeners:
             listener()
@@ -706,37 +721,35 @@ class PdoService(Service):
         return self.tpdo_ids
 
     def on_rpdo(self, number: int, callback: RpdoCallback) -> None:
-        """Call ``callback(pdo_number, now_s)`` whenever RPDO ``number``'s data took effect."""
+        """Call ``callback(pdo_number, now_ns)`` whenever RPDO ``number``'s data took effect."""
         if number not in self.rpdos:
             raise ValueError(f"RPDO{number} is not in the dictionary (0x{RPDO_COMMUNICATION + number - 1:04X})")
         self.rpdos[number].callbacks.append(callback)
 
     # --- traffic --------------------------------------------------------------------
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
-        self.now_s = now_s
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if msg.is_extended_id or msg.is_error_frame:
             return []
         cob = msg.arbitration_id
         if msg.is_remote_frame:
             tpdo = self._tpdo_by_id.get(cob)
             if tpdo is not None:
-                reply = tpdo.on_rtr(now_s)
+                reply = tpdo.on_rtr(now_ns)
                 if reply is not None:
                     return [reply]
             return []
         rpdo = self._rpdo_by_id.get(cob)
         if rpdo is not None:
-            rpdo.receive(msg.data, now_s)
+            rpdo.receive(msg.data, now_ns)
         return []
 
-    def on_sync(self, counter: int | None, now_s: float) -> list[can.Message]:
+    def on_sync(self, counter: int | None, now_ns: int) -> list[can.Message]:
         """Apply the buffered synchronous RPDOs, then send the synchronous TPDOs due at this SYNC."""
-        self.now_s = now_s
         for rpdo in self._sync_rpdos:
-            rpdo.on_sync(now_s)
+            rpdo.on_sync(now_ns)
         out: list[can.Message] = []
         for tpdo in self._sync_tpdos:
-            tpdo.on_sync(counter, now_s, out)
+            tpdo.on_sync(counter, now_ns, out)
         return out
 
     def trigger_tpdo(self, number: int) -> None:
@@ -746,25 +759,26 @@ class PdoService(Service):
         except KeyError:
             raise ValueError(f"TPDO{number} is not in the dictionary") from None
 
-    def process(self, now_s: float) -> list[can.Message]:
-        self.now_s = now_s
+    def process(self, now_ns: int) -> list[can.Message]:
         out: list[can.Message] = []
         for tpdo in self._event_tpdos:
-            tpdo.process(now_s, out)
+            tpdo.process(now_ns, out)
         for rpdo in self._monitored_rpdos:
-            rpdo.check_deadline(now_s)
+            rpdo.check_deadline(now_ns)
         return out
 
-    def next_deadline_s(self) -> float | None:
-        best = math.inf
+    def next_deadline_ns(self) -> int | None:
+        """The earliest deadline of a timed PDO (one in the past: due at once)."""
+        best: int | None = None
         for tpdo in self._event_tpdos:
-            best = min(best, tpdo.next_deadline_s())
+            d = tpdo.next_deadline_ns()
+            if d is not None and (best is None or d < best):
+                best = d
         for rpdo in self._monitored_rpdos:
-            if not rpdo.timed_out:
-                best = min(best, rpdo.deadline_s)
-        if best == math.inf:
-            return None
-        return max(best, self.now_s)
+            d = rpdo.deadline_ns
+            if d is not None and not rpdo.timed_out and (best is None or d < best):
+                best = d
+        return best
 
     def pdos(self) -> Iterable[_Pdo]:
         yield from self.rpdos.values()

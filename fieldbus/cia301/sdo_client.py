@@ -2,13 +2,12 @@
 
 :class:`SdoClient` is a pure state machine in the ``Service`` shape: starting a
 transfer returns the first frames to send, ``on_frame`` continues it, and
-``process(now_s)`` aborts it with 0x05040000 when the server stays silent for
+``process(now_ns)`` aborts it with 0x05040000 when the server stays silent for
 ``timeout_s``. The outcome is an event, :class:`SdoTransferDone` or
 :class:`SdoTransferAborted`.
 
-:class:`AsyncSdoClient` wraps it for asyncio code: ``await upload(...)`` and
-``await download(...)`` on any :class:`Clock`, raising :class:`SdoClientError`
-on abort. Its owner routes received frames to ``on_frame``.
+:class:`fieldbus.aio.AsyncSdoClient` wraps it for asyncio code (``await upload(...)``
+on a clock), raising :class:`SdoClientError` on abort.
 
 Why not ``canopen.SdoClient``: it blocks a thread on a queue with wall-clock
 timeouts, so it cannot run on simulated time or inside the master's event loop.
@@ -16,9 +15,7 @@ timeouts, so it cannot run on simulated time or inside the master's event loop.
 
 from __future__ import annotations
 
-import asyncio
 import struct
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum, auto
 
@@ -51,7 +48,7 @@ from fieldbus.cia301.sdo_server import (
     sdo_crc,
 )
 from fieldbus.cia301.service import Event, Service, frame
-from fieldbus.clock import Clock, Timer
+from fieldbus.clock import s_to_ns
 
 _MUX = struct.Struct("<BHB")
 
@@ -156,7 +153,7 @@ class SdoClient(Service):
         self._size: int | None = None
         self._toggle = 0
         self._pos = 0
-        self._deadline_s: float | None = None
+        self._deadline_ns: int | None = None
         self._crc_used = False
         self._blksize = 0
         self._seq = 0
@@ -167,11 +164,11 @@ class SdoClient(Service):
     def busy(self) -> bool:
         return self._state is not _State.IDLE
 
-    def next_deadline_s(self) -> float | None:
-        return self._deadline_s
+    def next_deadline_ns(self) -> int | None:
+        return self._deadline_ns
 
     # --- starting transfers -------------------------------------------------
-    def _start(self, index: int, sub: int, upload: bool, now_s: float) -> None:
+    def _start(self, index: int, sub: int, upload: bool, now_ns: int) -> None:
         if self.busy:
             raise RuntimeError(
                 f"node {self.node_id}: SDO client is busy with 0x{self._index:04X}:{self._sub:02X}"
@@ -180,11 +177,11 @@ class SdoClient(Service):
             raise ValueError(f"node {self.node_id}: no such OD address 0x{index:X}:{sub:X}")
         self._reset()
         self._index, self._sub, self._upload = index, sub, upload
-        self._deadline_s = now_s + self.timeout_s
+        self._deadline_ns = now_ns + s_to_ns(self.timeout_s)
 
-    def upload(self, index: int, sub: int, now_s: float, block: bool = False) -> list[can.Message]:
+    def upload(self, index: int, sub: int, now_ns: int, block: bool = False) -> list[can.Message]:
         """Start reading index:sub; returns the frames to send."""
-        self._start(index, sub, True, now_s)
+        self._start(index, sub, True, now_ns)
         if block:
             self._state = _State.BLOCK_UPLOAD_INITIATE
             cmd = (CCS_BLOCK_UPLOAD << 5) | (0x04 if self.crc else 0) | BLOCK_INITIATE
@@ -197,13 +194,13 @@ class SdoClient(Service):
         index: int,
         sub: int,
         data: bytes,
-        now_s: float,
+        now_ns: int,
         force_segmented: bool = False,
         block: bool = False,
     ) -> list[can.Message]:
         """Start writing ``data`` to index:sub; returns the frames to send."""
         data = bytes(data)
-        self._start(index, sub, False, now_s)
+        self._start(index, sub, False, now_ns)
         self._data = data
         size = struct.pack("<I", len(data))
         if block:
@@ -217,7 +214,7 @@ class SdoClient(Service):
             return self._send(_MUX.pack(cmd, index, sub) + data)
         return self._send(_MUX.pack((CCS_INITIATE_DOWNLOAD << 5) | 0x01, index, sub) + size)
 
-    def abort(self, code: int, now_s: float) -> list[can.Message]:
+    def abort(self, code: int, now_ns: int) -> list[can.Message]:
         """Abort the transfer in progress from the application side."""
         if not self.busy:
             return []
@@ -244,12 +241,12 @@ class SdoClient(Service):
         if (index, sub) != (self._index, self._sub):
             raise SdoAbortError(SdoAbortCode.GENERAL_ERROR, f"answer for 0x{index:04X}:{sub:02X}")
 
-    def process(self, now_s: float) -> list[can.Message]:
-        if self._deadline_s is not None and now_s >= self._deadline_s:
+    def process(self, now_ns: int) -> list[can.Message]:
+        if self._deadline_ns is not None and now_ns >= self._deadline_ns:
             return self._abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT)
         return []
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         if (
             self._state is _State.IDLE
             or msg.arbitration_id != self.cob_id_rx
@@ -267,7 +264,7 @@ class SdoClient(Service):
             )
             self._reset()
             return []
-        self._deadline_s = now_s + self.timeout_s
+        self._deadline_ns = now_ns + s_to_ns(self.timeout_s)
         try:
             return self._dispatch(data)
         except SdoAbortError as exc:
@@ -429,86 +426,3 @@ class SdoClient(Service):
             self._state = _State.BLOCK_DOWNLOAD_END
             return self._send(bytes([(CCS_BLOCK_DOWNLOAD << 5) | (n << 2) | BLOCK_END]) + struct.pack("<H", crc))
         return self._block_download_sub_block()
-
-
-class AsyncSdoClient:
-    """``await``-able SDO transfers on any :class:`Clock` (simulated or wall).
-
-    One transfer at a time per channel; concurrent callers queue on a lock.
-    Frames to send go to ``send``; the owner hands every received frame to
-    :meth:`on_frame` (frames for other COB-IDs are ignored).
-    """
-
-    def __init__(self, client: SdoClient, send: Callable[[can.Message], None], clock: Clock) -> None:
-        self.client = client
-        self._send = send
-        self.clock = clock
-        self._lock = asyncio.Lock()
-        self._future: asyncio.Future[bytes] | None = None
-        self._timer: Timer | None = None
-
-    async def upload(self, index: int, sub: int, block: bool = False) -> bytes:
-        """Read index:sub; raises :class:`SdoClientError` on abort."""
-        async with self._lock:
-            return await self._run(lambda now: self.client.upload(index, sub, now, block=block))
-
-    async def download(
-        self, index: int, sub: int, data: bytes, force_segmented: bool = False, block: bool = False
-    ) -> None:
-        """Write ``data`` to index:sub; raises :class:`SdoClientError` on abort."""
-        async with self._lock:
-            await self._run(
-                lambda now: self.client.download(
-                    index, sub, data, now, force_segmented=force_segmented, block=block
-                )
-            )
-
-    async def _run(self, start: Callable[[float], list[can.Message]]) -> bytes:
-        loop = asyncio.get_running_loop()
-        self._future = loop.create_future()
-        try:
-            self._emit(start(self.clock.now()))
-            return await self._future
-        finally:
-            self._future = None
-            if self.client.busy:
-                # The caller gave up (cancelled, or its own wait_for ran out): tell the
-                # server, so that neither side is left holding a half-done transfer.
-                for msg in self.client.abort(SdoAbortCode.GENERAL_ERROR, self.clock.now()):
-                    self._send(msg)
-                self.client.drain_events()
-            if self._timer is not None:
-                self._timer.cancel()
-                self._timer = None
-
-    def on_frame(self, msg: can.Message) -> None:
-        if msg.arbitration_id != self.client.cob_id_rx:
-            return
-        self._emit(self.client.on_frame(msg, self.clock.now()))
-
-    def _on_timer(self) -> None:
-        self._timer = None
-        self._emit(self.client.process(self.clock.now()))
-
-    def _emit(self, frames: list[can.Message]) -> None:
-        for msg in frames:
-            self._send(msg)
-        for ev in self.client.drain_events():
-            fut = self._future
-            if fut is None or fut.done():
-                continue
-            if isinstance(ev, SdoTransferDone):
-                fut.set_result(ev.data)
-            elif isinstance(ev, SdoTransferAborted):
-                fut.set_exception(SdoClientError(ev.code, ev.node_id, ev.index, ev.subindex))
-        self._rearm()
-
-    def _rearm(self) -> None:
-        deadline = self.client.next_deadline_s()
-        if self._timer is not None:
-            if deadline is not None and self._timer.when_s == deadline:
-                return
-            self._timer.cancel()
-            self._timer = None
-        if deadline is not None:
-            self._timer = self.clock.call_at(deadline, self._on_timer)

@@ -2,7 +2,7 @@
 
 One server channel, the default SDO of the pre-defined connection set, whose
 COB-IDs live in 0x1200 (CiA 301, 7.5.2.33). The server is a plain state
-machine: a request frame in, the response frames out; ``process(now_s)``
+machine: a request frame in, the response frames out; ``process(now_ns)``
 aborts a transfer that has stalled for ``timeout_s`` (0x05040000).
 
 Everything a frame can provoke ends as an SDO abort with the CiA code; no
@@ -28,6 +28,7 @@ from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.cobid import COB_ID_INVALID, FunctionCode, check_node_id
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType, Variable
 from fieldbus.cia301.service import Service, frame
+from fieldbus.clock import s_to_ns
 
 SDO_SERVER_PARAMETER = 0x1200
 BLOCK_SIZE_MAX = 127  # sequence numbers are 7 bits (CiA 301, 7.2.4.3.11)
@@ -204,7 +205,7 @@ class SdoServer(Service):
         self._buf = bytearray()
         self._size: int | None = None  # size indicated by the client (downloads)
         self._toggle = 0
-        self._last_activity_s = 0.0
+        self._last_activity_ns = 0
         # block transfers
         self._crc = False
         self._blksize = 0
@@ -234,24 +235,27 @@ class SdoServer(Service):
         """The protocol state (IDLE, DOWNLOAD_SEGMENTED, BLOCK_UPLOAD_SENDING, ...), for diagnostics."""
         return self._state.name
 
-    def _sub_block_deadline_s(self) -> float | None:
+    def _sub_block_deadline_ns(self) -> int | None:
         if self._state is _State.BLOCK_DOWNLOAD and self._seq > 0 and not self._stall_acked:
-            return self._last_activity_s + self.timeout_s / 2
+            return self._last_activity_ns + s_to_ns(self.timeout_s / 2)
         return None
 
-    def next_deadline_s(self) -> float | None:
+    def _timeout_deadline_ns(self) -> int:
+        return self._last_activity_ns + s_to_ns(self.timeout_s)
+
+    def next_deadline_ns(self) -> int | None:
         if self._state is _State.IDLE:
             return None
-        sub_block = self._sub_block_deadline_s()
-        return sub_block if sub_block is not None else self._last_activity_s + self.timeout_s
+        sub_block = self._sub_block_deadline_ns()
+        return sub_block if sub_block is not None else self._timeout_deadline_ns()
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         if self._state is _State.IDLE:
             return []
-        if now_s >= self._last_activity_s + self.timeout_s:
+        if now_ns >= self._timeout_deadline_ns():
             return self._abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT)
-        sub_block = self._sub_block_deadline_s()
-        if sub_block is not None and now_s >= sub_block:
+        sub_block = self._sub_block_deadline_ns()
+        if sub_block is not None and now_ns >= sub_block:
             # The end of a sub-block was lost, so the client waits for an acknowledge that
             # would never come. As CANopenNode does, acknowledge what arrived in order
             # after half the timeout; the client retransmits the rest.
@@ -260,7 +264,7 @@ class SdoServer(Service):
             return self._send(bytes([(SCS_BLOCK_DOWNLOAD << 5) | BLOCK_ACK, ackseq, self._blksize]))
         return []
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         rx = self.cob_id_rx
         if rx is None or self.cob_id_tx is None:
             return []
@@ -275,7 +279,7 @@ class SdoServer(Service):
             return []
         data = bytes(msg.data)
         try:
-            out = self._dispatch(data, now_s)
+            out = self._dispatch(data)
         except SdoAbortError as exc:
             out = self._abort(exc.code)
         except Exception:  # a hook's bug must not take the node down
@@ -283,7 +287,7 @@ class SdoServer(Service):
             # application hook is reported as a general error (0x08000000).
             out = self._abort(SdoAbortCode.GENERAL_ERROR)
         if self._state is not _State.IDLE:
-            self._last_activity_s = now_s
+            self._last_activity_ns = now_ns
         return out
 
     # --- helpers ------------------------------------------------------------
@@ -343,7 +347,7 @@ class SdoServer(Service):
         _write(self._var, bytes(self._buf))
 
     # --- the protocol -------------------------------------------------------
-    def _dispatch(self, data: bytes, now_s: float) -> list[can.Message]:
+    def _dispatch(self, data: bytes) -> list[can.Message]:
         cmd = data[0]
         if cmd == CS_ABORT << 5:
             # CiA 301 7.2.4.3.17: an abort received ends the transfer; it is never answered.
@@ -356,7 +360,7 @@ class SdoServer(Service):
             return self._block_download_segment(data)
         ccs = cmd >> 5
         if state is _State.IDLE:
-            return self._initiate(ccs, data, now_s)
+            return self._initiate(ccs, data)
         if state is _State.DOWNLOAD_SEGMENTED and ccs == CCS_DOWNLOAD_SEGMENT:
             return self._download_segment(data)
         if state is _State.UPLOAD_SEGMENTED and ccs == CCS_UPLOAD_SEGMENT:
@@ -376,7 +380,7 @@ class SdoServer(Service):
         # a client that forgot the old one) is a protocol error, as in CANopenNode.
         raise SdoAbortError(SdoAbortCode.COMMAND_SPECIFIER_INVALID, f"0x{cmd:02X} in {state.name}")
 
-    def _initiate(self, ccs: int, data: bytes, now_s: float) -> list[can.Message]:
+    def _initiate(self, ccs: int, data: bytes) -> list[can.Message]:
         cmd = data[0]
         if ccs in (CCS_INITIATE_DOWNLOAD, CCS_INITIATE_UPLOAD, CCS_BLOCK_UPLOAD, CCS_BLOCK_DOWNLOAD):
             self._take_mux(data)

@@ -7,8 +7,9 @@ overflow value: 0 means the SYNC carries no data; 2..240 means it carries a
 counter byte that runs 1..overflow.
 
 Producer and consumer read these from the OD; a write takes effect at the
-next call (for the producer, the cycle restarts at the write, since a
-``next_deadline_s`` of "now" makes a host call ``process`` at once).
+next call (for the producer, the cycle restarts at the next call after the write, since a
+``next_deadline_ns`` of :data:`~fieldbus.cia301.service.AT_ONCE_NS` makes a host call
+``process`` at once).
 """
 
 from __future__ import annotations
@@ -22,8 +23,7 @@ from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.cobid import COB_ID_EXTENDED, COB_ID_NO_RTR, COB_ID_SYNC
 from fieldbus.cia301.nmt import CommObject, NmtState, service_allowed
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
-from fieldbus.cia301.service import Event, Service
-from fieldbus.clock import NS_PER_S, s_to_ns
+from fieldbus.cia301.service import AT_ONCE_NS, Event, Service
 
 COB_ID_SYNC_MESSAGE = 0x1005
 COMMUNICATION_CYCLE_PERIOD = 0x1006
@@ -128,13 +128,13 @@ class SyncSent(Event):
     """This device sent a SYNC (its own PDOs act on it as on a received one)."""
 
     counter: int | None
-    now_s: float
+    now_ns: int
 
 
 @dataclass(frozen=True)
 class SyncReceived(Event):
     counter: int | None
-    now_s: float
+    now_ns: int
 
 
 @dataclass(frozen=True)
@@ -143,14 +143,14 @@ class SyncLengthError(Event):
 
     expected_length: int
     length: int
-    now_s: float
+    now_ns: int
 
 
 @dataclass(frozen=True)
 class SyncLost(Event):
     """No SYNC within the configured number of cycle periods."""
 
-    now_s: float
+    now_ns: int
 
 
 class SyncProducer(Service):
@@ -200,7 +200,6 @@ class SyncProducer(Service):
         self._start_ns = 0
         self._k = 0
         self._counter = 0
-        self._last_now_s: float | None = None
 
     def accepts(self, cob_id: int) -> bool:
         return False  # a producer listens to nothing
@@ -226,28 +225,25 @@ class SyncProducer(Service):
     def period_s(self) -> float:
         return int(self.od.get(COMMUNICATION_CYCLE_PERIOD)) / 1e6
 
-    def start(self, now_s: float) -> None:
-        """Restart the cycle at ``now_s``; the counter starts again at 1."""
-        self._last_now_s = now_s
+    def start(self, now_ns: int) -> None:
+        """Restart the cycle at ``now_ns``; the counter starts again at 1."""
         self._config = self._read_config()
         self._restart = False
-        self._start_ns = s_to_ns(now_s)
+        self._start_ns = now_ns
         self._k = 1
         self._counter = 0
 
     def _due_ns(self) -> int:
         return self._start_ns + self._k * self._config[1] * _NS_PER_US
 
-    def process(self, now_s: float) -> list[can.Message]:
-        self._last_now_s = now_s
+    def process(self, now_ns: int) -> list[can.Message]:
         config = self._config
         if self._restart or self._read_config() != config:
-            self.start(now_s)
+            self.start(now_ns)
             return []
         cob, period_us, overflow = config
         if not (cob & SYNC_PRODUCER_BIT and period_us > 0):  # self.active
             return []
-        now_ns = round(now_s * NS_PER_S)  # s_to_ns, inline
         period_ns = period_us * _NS_PER_US
         due = self._start_ns + self._k * period_ns  # _due_ns()
         if now_ns < due:
@@ -263,16 +259,16 @@ class SyncProducer(Service):
             data = bytes((counter,))
         ident, extended = _id_of(cob)
         if self.report_sent:
-            self.events.append(SyncSent(counter, now_s))
+            self.events.append(SyncSent(counter, now_ns))
         # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data)
         return [can.Message(0.0, ident, extended, False, False, None, len(data), data)]
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if self._restart:
-            return self._last_now_s
+            return AT_ONCE_NS  # the cycle (re)starts at the next call
         if not self.active:
             return None
-        return self._due_ns() / NS_PER_S
+        return self._due_ns()
 
 
 class SyncConsumer(Service):
@@ -325,7 +321,7 @@ class SyncConsumer(Service):
     def accepts(self, cob_id: int) -> bool:
         return cob_id == self.can_id
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         objects = self._objects
         # _SyncObjects.cob_id() and _id_of, inline for a plain variable (every SYNC received)
         var = objects._cob
@@ -348,24 +344,23 @@ class SyncConsumer(Service):
         expected = 1 if overflow >= SYNC_COUNTER_MIN else 0
         length = len(msg.data)
         if length != expected:
-            self.events.append(SyncLengthError(expected, length, now_s))
+            self.events.append(SyncLengthError(expected, length, now_ns))
             return []
-        self._last_sync_ns = round(now_s * NS_PER_S)  # s_to_ns, inline: every SYNC received
+        self._last_sync_ns = now_ns
         self._lost = False
-        self.events.append(SyncReceived(msg.data[0] if expected else None, now_s))
+        self.events.append(SyncReceived(msg.data[0] if expected else None, now_ns))
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
+    def process(self, now_ns: int) -> list[can.Message]:
         if self.loss_periods is None:
             return []
         deadline = self._loss_deadline_ns()
-        if deadline is not None and s_to_ns(now_s) >= deadline:
+        if deadline is not None and now_ns >= deadline:
             self._lost = True
-            self.events.append(SyncLost(now_s))
+            self.events.append(SyncLost(now_ns))
         return []
 
-    def next_deadline_s(self) -> float | None:
+    def next_deadline_ns(self) -> int | None:
         if self.loss_periods is None:
             return None  # not watching (the usual case): no need to read 0x1006
-        deadline = self._loss_deadline_ns()
-        return None if deadline is None else deadline / NS_PER_S
+        return self._loss_deadline_ns()

@@ -78,11 +78,11 @@ def export_eds(
     file_info: dict[str, Any] | None = None,
 ) -> None:
     """Write ``od`` as a CiA 306 EDS to a path or an open text file."""
-    if hasattr(dest, "write"):
+    if not isinstance(dest, (str, os.PathLike)):
         file_name = Path(getattr(dest, "name", "servonet.eds")).name
-        dest.write(eds_text(od, file_info=file_info, file_name=file_name))  # type: ignore[union-attr]
+        dest.write(eds_text(od, file_info=file_info, file_name=file_name))
         return
-    path = Path(dest)  # type: ignore[arg-type]
+    path = Path(dest)
     path.write_text(eds_text(od, file_info=file_info, file_name=path.name), encoding="utf-8")
 
 
@@ -239,6 +239,13 @@ def _format_default(var: Variable, section: str) -> str:
     return _format_number(dt, value, section, "DefaultValue")
 
 
+def _int_range(dt: DataType) -> tuple[int, int]:
+    rng = dt.range
+    if rng is None:
+        raise ValueError(f"{dt.name} is not an integer type")
+    return rng
+
+
 def _format_number(dt: DataType, value: Any, section: str, key: str) -> str:
     if dt.is_float:
         return repr(float(value))
@@ -246,7 +253,7 @@ def _format_number(dt: DataType, value: Any, section: str, key: str) -> str:
         return str(int(bool(value)))
     if dt.is_integer:
         v = int(value)
-        lo, hi = dt.range  # type: ignore[misc]
+        lo, hi = _int_range(dt)
         if not lo <= v <= hi:
             raise ValueError(f"[{section}] {key}: {v} does not fit {dt.name}")
         # Unsigned values in hex as most tools write them; signed ones in decimal, with their sign.
@@ -298,11 +305,11 @@ def import_eds(source: str | os.PathLike[str] | TextIO, *, node_id: int | None =
     defaults themselves stay relative, as the EDS says); a DCF's
     ``[DeviceComissioning] NodeID`` is used when no ``node_id`` is given.
     """
-    if hasattr(source, "read"):
-        text = source.read()  # type: ignore[union-attr]
+    if not isinstance(source, (str, os.PathLike)):
+        text = source.read()
         origin = str(getattr(source, "name", "<eds>"))
     else:
-        raw = Path(source).read_bytes()  # type: ignore[arg-type]
+        raw = Path(source).read_bytes()
         origin = str(source)
         try:
             text = raw.decode("utf-8-sig")
@@ -401,7 +408,7 @@ class _Reader:
             raise self.error(section, key, "is empty")
         return text
 
-    def int(self, section: _Section, key: str, default: str | None = None) -> int:
+    def integer(self, section: _Section, key: str, default: str | None = None) -> int:
         text = self.number_text(section, key, default)
         try:
             return _parse_int(text)
@@ -415,12 +422,12 @@ class _Reader:
             od.device_info = {k.name: k.value for k in self.sections["deviceinfo"].keys.values()}
         if "comments" in self.sections:
             comments = self.sections["comments"]
-            n = self.int(comments, "Lines", "0")
+            n = self.integer(comments, "Lines", "0")
             od.comments = [self.raw(comments, f"Line{i}") for i in range(1, n + 1)]
         if node_id is None and "devicecomissioning" in self.sections:
             commissioning = self.sections["devicecomissioning"]
             if "nodeid" in commissioning.keys:
-                node_id = self.int(commissioning, "NodeID")
+                node_id = self.integer(commissioning, "NodeID")
 
         for index in self.object_indices():
             od.add_entry(self.read_entry(index))
@@ -436,8 +443,8 @@ class _Reader:
             sec = self.sections.get(list_name.lower())
             if sec is None:
                 continue
-            for i in range(1, self.int(sec, "SupportedObjects") + 1):
-                index = self.int(sec, str(i))
+            for i in range(1, self.integer(sec, "SupportedObjects") + 1):
+                index = self.integer(sec, str(i))
                 if f"{index:04x}" not in self.sections:
                     raise self.error(sec, str(i), f"object 0x{index:04X} has no [{index:04X}] section")
                 listed.append(index)
@@ -448,7 +455,7 @@ class _Reader:
     def read_entry(self, index: int) -> ObjectEntry:
         sec = self.sections[f"{index:04x}"]
         name = self.raw(sec, "ParameterName")
-        code = self.int(sec, "ObjectType", "0x7")  # CiA 306 4.6.3.2: a missing ObjectType means VAR
+        code = self.integer(sec, "ObjectType", "0x7")  # CiA 306 4.6.3.2: a missing ObjectType means VAR
         try:
             object_type = ObjectType(code)
         except ValueError:
@@ -465,7 +472,7 @@ class _Reader:
         for sub in sorted(subs):
             entry.add(self.read_variable(subs[sub], index, sub, ObjectType.VAR))
         if "subnumber" in sec.keys:
-            declared = self.int(sec, "SubNumber")
+            declared = self.integer(sec, "SubNumber")
             if declared != len(subs):
                 raise self.error(sec, "SubNumber", f"says {declared} sub-indices, the file has {len(subs)}")
         return entry
@@ -496,7 +503,7 @@ class _Reader:
 
     def read_compact_array(self, sec: _Section, entry: ObjectEntry) -> None:
         """CiA 306 4.6.3.3: an ARRAY given by one section, sub-index 0 implied."""
-        n = self.int(sec, "CompactSubObj")
+        n = self.integer(sec, "CompactSubObj")
         if not 1 <= n <= 254:
             raise self.error(sec, "CompactSubObj", f"{n} is outside 1..254")
         entry.add(Variable(entry.index, 0, "Highest sub-index supported", DataType.UNSIGNED8,
@@ -512,7 +519,7 @@ class _Reader:
     def read_variable(self, sec: _Section, index: int, sub: int, object_type: ObjectType) -> Variable:
         name = self.raw(sec, "ParameterName")
         dt_default = "0x000F" if object_type is ObjectType.DOMAIN else None
-        dt_code = self.int(sec, "DataType", dt_default)
+        dt_code = self.integer(sec, "DataType", dt_default)
         try:
             dt = DataType(dt_code)
         except ValueError:
@@ -529,7 +536,7 @@ class _Reader:
             default = _empty_value(dt)  # absent or "DefaultValue=", as several tools write it
         else:
             default, relative = self.value(sec, "DefaultValue", dt)
-        pdo = self.int(sec, "PDOMapping", "0")
+        pdo = self.integer(sec, "PDOMapping", "0")
         if pdo not in (0, 1):
             raise self.error(sec, "PDOMapping", f"{pdo} is not 0 or 1")
         limits: list[int | float | None] = []
@@ -540,7 +547,9 @@ class _Reader:
                 limit, rel = self.value(sec, key, dt)
                 if rel:
                     raise self.error(sec, key, "$NODEID in a limit is not supported")
-                limits.append(limit)  # type: ignore[arg-type]
+                if not isinstance(limit, (int, float)):  # a number type reads as a number (or bool)
+                    raise self.error(sec, key, f"{limit!r} is not a number")
+                limits.append(limit)
             else:
                 limits.append(None)
         return Variable(
@@ -603,7 +612,7 @@ class _Reader:
         return (bool(v) if dt is DataType.BOOLEAN else v), False
 
     def fit(self, sec: _Section, key: str, dt: DataType, v: int, text: str) -> int:
-        lo, hi = dt.range  # type: ignore[misc]
+        lo, hi = _int_range(dt)
         bits = 8 * (dt.size or 0)
         # Signed values are often written as their two's-complement bit pattern (0xFFFF for -1).
         if lo < 0 and hi < v < (1 << bits) and text.lower().lstrip("+").startswith("0x"):

@@ -6,10 +6,12 @@ Mailbox header (6 bytes, little-endian; ETG.1000.4/.6 "mailbox header")::
     channel bits 0..5, priority bits 6..7 | type bits 0..3 (3 = CoE), counter bits 4..6 (1..7, 0 = no repeat check)
 
 CoE header (2 bytes): number bits 0..8, service bits 12..15 (2 SDO request, 3 SDO
-response, 1 emergency). The SDO service carries the 8-byte SDO frame of CiA 301
-unchanged (ETG.1000.6: "the SDO frame of CANopen"), so the slave side hands it to
-the very :class:`SdoServer` of the CAN node as a CAN frame on 0x600+node and takes
-its 0x580+node answer: one application layer, two buses.
+response, 1 emergency, 8 SDO information). The SDO service starts with the 8 bytes of the CiA 301
+SDO frame (ETG.1000.6 5.6.2), and may carry more: the SDO requests go to a
+:class:`~fieldbus.ethercat.coe_sdo.CoeSdoServer` on the device's own object dictionary (normal,
+segmented with mailbox-sized segments, complete access), and the SDO information requests to
+:class:`~fieldbus.ethercat.coe_sdo.SdoInformation` on the same OD. It is the OD of the CAN node, with
+the same access, length and range checks, so both buses refuse a write with the same abort code.
 
 The master's mailbox is SyncManager 0 (master -> slave) and the slave's is
 SyncManager 1 (slave -> master); :mod:`fieldbus.ethercat.slave` implements their
@@ -20,14 +22,13 @@ from __future__ import annotations
 
 import struct
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 
-import can
-
-from fieldbus.cia301.abort import SdoAbortCode
-from fieldbus.cia301.sdo_server import SdoServer, abort_frame
-from fieldbus.cia301.service import frame
+from fieldbus.cia301.od import Variable
+from fieldbus.cia301.sdo_server import SdoServer
+from fieldbus.ethercat.coe_sdo import CoeSdoServer, SdoInformation, WriteGuard
 
 MAILBOX_HEADER_BYTES = 6
 COE_HEADER_BYTES = 2
@@ -141,13 +142,20 @@ def mailbox_error(detail: MailboxError, *, counter: int = 0) -> Mailbox:
 class CoeServer:
     """The slave's CoE endpoint: mailbox requests in, mailbox responses queued for SyncManager 1.
 
+    ``sdo`` is the CAN node's SDO server: its node ID and its OD (the CoE SDO server works on that
+    OD). ``write_guard`` refuses writes in the present AL state; ``preop_only`` tells the SDO
+    information which objects are writable in PRE-OP only.
+
     A repeated request (same non-zero counter as the previous one, the master's
     retry after losing our answer) is answered again with the previous responses
     instead of being run twice (ETG.1000.4, mailbox "counter").
     """
 
-    def __init__(self, sdo: SdoServer, station_address: int = 0) -> None:
+    def __init__(self, sdo: SdoServer, station_address: int = 0, *, write_guard: WriteGuard | None = None,
+                 preop_only: Callable[[Variable], bool] | None = None) -> None:
         self.sdo = sdo
+        self.sdo_server = CoeSdoServer(sdo.od, timeout_s=sdo.timeout_s, write_guard=write_guard)
+        self.info = SdoInformation(sdo.od, preop_only)
         self.station_address = station_address
         self.outbox: deque[Mailbox] = deque()
         self._counter = 0
@@ -164,9 +172,13 @@ class CoeServer:
         self._counter = 0
         self._last_request_counter = 0
         self._last_responses = []
+        self.sdo_server = CoeSdoServer(self.sdo.od, timeout_s=self.sdo_server.timeout_s,
+                                       write_guard=self.sdo_server.write_guard)
 
-    def on_mailbox(self, raw: bytes, now_s: float) -> None:
-        """A complete SyncManager 0 buffer written by the master."""
+    def on_mailbox(self, raw: bytes, now_ns: int, *, reply_bytes: int | None = None) -> None:
+        """A complete SyncManager 0 buffer written by the master; ``reply_bytes`` is the size of the
+        slave's mailbox (SM1), which bounds what one response carries (default: the request's size)."""
+        capacity = (reply_bytes if reply_bytes is not None else len(raw)) - MAILBOX_HEADER_BYTES - COE_HEADER_BYTES
         try:
             mbx = Mailbox.decode(raw)
         except ValueError:
@@ -184,39 +196,39 @@ class CoeServer:
         except ValueError:
             self._remember([mailbox_error(MailboxError.SIZE_TOO_SHORT)])
             return
-        if service != CoeService.SDO_REQUEST:
-            self._remember([mailbox_error(MailboxError.SERVICE_NOT_SUPPORTED)])
+        if service == CoeService.SDO_REQUEST:
+            if len(payload) < SDO_BYTES:
+                self._remember([mailbox_error(MailboxError.SIZE_TOO_SHORT)])
+                return
+            answer = self.sdo_server.request(payload, now_ns, capacity=capacity)
+            self._remember([] if answer is None else [self._wrap(answer)])
             return
-        self._remember(self._sdo(payload, now_s))
-
-    def _sdo(self, payload: bytes, now_s: float) -> list[Mailbox]:
-        rx, tx = self.sdo.cob_id_rx, self.sdo.cob_id_tx
-        if rx is None or tx is None:
-            return [mailbox_error(MailboxError.SERVICE_NOT_SUPPORTED)]
-        if len(payload) < SDO_BYTES:
-            return [mailbox_error(MailboxError.SIZE_TOO_SHORT)]
-        if len(payload) > SDO_BYTES:
-            # CoE's "normal" transfers with more than 7 bytes per segment are not the CAN
-            # SDO frame our server speaks; refuse them the way CiA 301 refuses an unknown request.
-            index, sub = struct.unpack_from("<HB", payload, 1)
-            return [self._wrap(abort_frame(tx, index, sub, SdoAbortCode.COMMAND_SPECIFIER_INVALID))]
-        answers = self.sdo.on_frame(frame(rx, payload), now_s)
-        return [self._wrap(m) for m in answers]
+        if service == CoeService.SDO_INFORMATION:
+            fragments = self.info.request(payload, capacity=capacity - COE_HEADER_BYTES)
+            self._remember([Mailbox(MailboxType.COE, coe_header(CoeService.SDO_INFORMATION) + f)
+                            for f in fragments])
+            return
+        self._remember([mailbox_error(MailboxError.SERVICE_NOT_SUPPORTED)])
 
     def emergency(self, payload: bytes) -> None:
         """Queue a CoE emergency carrying the 8-byte EMCY ``payload`` (ETG.1000.6, 5.6.4)."""
         self._queue([emergency(payload, address=self.station_address)])
 
-    def process(self, now_s: float) -> None:
+    def process(self, now_ns: int) -> None:
         """Time passes: an SDO transfer the master left hanging is aborted (0x05040000)."""
-        for msg in self.sdo.process(now_s):
-            self._queue([self._wrap(msg)])
+        answer = self.sdo_server.process(now_ns)
+        if answer is not None:
+            self._queue([self._wrap(answer)])
 
-    def next_deadline_s(self) -> float | None:
-        return self.sdo.next_deadline_s()
+    def next_deadline_ns(self) -> int | None:
+        return self.sdo_server.next_deadline_ns()
 
-    def _wrap(self, msg: can.Message) -> Mailbox:
-        return sdo_response(bytes(msg.data), counter=0, address=self.station_address)
+    def _wrap(self, payload: bytes) -> Mailbox:
+        if payload[0] == 0x80:
+            # ETG.1000.6 5.6.2.7: "Abort SDO Transfer" is an SDO *request* (CoE service 2) whichever
+            # side sends it; a master (SOEM) tells it from a response by that.
+            return sdo_request(payload, counter=0, address=self.station_address)
+        return sdo_response(payload, counter=0, address=self.station_address)
 
     def _remember(self, responses: list[Mailbox]) -> None:
         numbered = self._queue(responses)

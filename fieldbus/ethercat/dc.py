@@ -151,6 +151,10 @@ class DcUnit:
     #: Gains of the drift loop (per compensation sample); the ESC's own filter is not published.
     KP = 0.5
     KI = 0.1
+    #: The largest rate correction, 1e-4 (100 ppm): crystal errors are tens of ppm.
+    MAX_RATE = 1e-4
+    #: Compensation samples closer than this give no rate step.
+    MIN_RATE_SAMPLE_NS = 100_000
 
     def __init__(self, clock: DcClock | None = None, jitter: JitterModel | None = None) -> None:
         self.clock = clock or DcClock()
@@ -194,8 +198,11 @@ class DcUnit:
         corr_now = self._correction(arrival_true_ns)
         if self._last_sample_true is not None:
             dt = arrival_true_ns - self._last_sample_true
-            if dt > 0:
-                self._rate -= self.KI * err / dt
+            # Samples closer than MIN_RATE_SAMPLE_NS (frames queued back to back behind a host stall
+            # on a real wire) say nothing about drift: the phase is still corrected, the rate not.
+            # The rate stays within what the ESC's clock can be trimmed by (MAX_RATE), as silicon does.
+            if dt >= self.MIN_RATE_SAMPLE_NS:
+                self._rate = max(-self.MAX_RATE, min(self.MAX_RATE, self._rate - self.KI * err / dt))
         self._corr0 = corr_now - self.KP * err
         self._corr_t0 = arrival_true_ns
         self._last_sample_true = arrival_true_ns

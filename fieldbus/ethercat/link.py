@@ -10,7 +10,8 @@ the master sends          on the line
 NMT reset (0x81/0x82)     scan, station addresses, mailboxes, INIT -> PRE-OP; a boot-up
                           (0x700 + n, 0x00) for each slave that reached PRE-OP
 SDO request 0x600 + n     a CoE SDO request mailbox (the same 8 bytes); the CoE SDO
-                          response comes back as 0x580 + n
+                          response comes back as 0x580 + n (an upload is fetched whole over
+                          CoE and handed back in CiA 301's own frames)
 NMT start                 process image from the PDO mapping written in PRE-OP, DC and
                           SYNC0 on the master's SYNC grid, SAFE-OP, OP
 NMT stop / pre-op         SAFE-OP (outputs off: the "stopped" of EtherCAT) / PRE-OP
@@ -59,7 +60,9 @@ from typing import Any
 
 import can
 
+from fieldbus.cia301.abort import SdoAbortCode
 from fieldbus.cia301.nmt import NmtCommand, NmtState
+from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.cia301.service import Event, frame
 from fieldbus.clock import Timer, s_to_ns
 from fieldbus.ethercat.al import AlState
@@ -120,6 +123,9 @@ class _Mailbox:
     requests: deque[bytes] = field(default_factory=deque)
     poll: bool = False
     task: asyncio.Task[None] | None = None
+    #: An upload the link fetched whole over CoE and now hands to the master's CAN SDO client in
+    #: 7-byte segments: (index, sub-index, data, bytes already given, next toggle).
+    upload: tuple[int, int, bytes, int, int] | None = None
 
 
 @dataclass
@@ -436,7 +442,7 @@ class EthercatLink:
         while True:
             if mb.requests:
                 request = mb.requests.popleft()
-                answer = await m.coe_sdo_request(pos, request)
+                answer = await self._coe_gateway(node, request)
                 self._take_emergencies()
                 if answer is not None:
                     self._snoop(node, request, answer)
@@ -447,6 +453,40 @@ class EthercatLink:
                 self._take_emergencies()
             else:
                 return
+
+    async def _coe_gateway(self, node: _Node, request: bytes) -> bytes | None:
+        """One CiA 301 SDO request of the master -> the 8 bytes of its answer.
+
+        Downloads and aborts pass as they are (the CoE SDO server takes the CAN forms). An upload is
+        run whole over CoE (:meth:`EthercatMaster.sdo_upload`: its normal response carries more than
+        a CAN frame), then handed to the CAN client as CiA 301 expects it: expedited up to 4 bytes,
+        else size first and 7-byte segments, served here; an abort keeps its code."""
+        mb, m, pos = node.mailbox, self.master, node.config.position
+        ccs = request[0] >> 5
+        if ccs == 2:  # initiate upload
+            index, sub = struct.unpack_from("<HB", request, 1)
+            mb.upload = None
+            try:
+                data = await m.sdo_upload(pos, index, sub)
+            except SdoClientError as err:
+                if err.code == SdoAbortCode.SDO_PROTOCOL_TIMED_OUT:
+                    return None  # nothing came back: the master's client times out, as on CAN
+                return struct.pack("<BHBI", 0x80, index, sub, err.code)
+            if 0 < len(data) <= 4:
+                return struct.pack("<BHB", 0x43 | (4 - len(data)) << 2, index, sub) + data.ljust(4, b"\x00")
+            mb.upload = (index, sub, data, 0, 0)
+            return struct.pack("<BHBI", 0x41, index, sub, len(data))
+        if ccs == 3 and mb.upload is not None:  # upload segment, served from what the link holds
+            index, sub, data, given, toggle = mb.upload
+            if (request[0] >> 4) & 0x01 != toggle:
+                mb.upload = None
+                return struct.pack("<BHBI", 0x80, index, sub, SdoAbortCode.TOGGLE_BIT_NOT_ALTERNATED)
+            chunk = data[given:given + 7]
+            last = given + len(chunk) >= len(data)
+            mb.upload = None if last else (index, sub, data, given + len(chunk), toggle ^ 1)
+            return bytes([toggle << 4 | (7 - len(chunk)) << 1 | int(last)]) + chunk.ljust(7, b"\x00")
+        mb.upload = None
+        return await m.coe_sdo_request(pos, request)
 
     def _take_emergencies(self) -> None:
         keep: list[Event] = []

@@ -383,12 +383,14 @@ class EthercatMaster:
         if answer is None or answer.type != MailboxType.COE:
             return None
         service, _, data = split_coe(answer.data)
+        if service == CoeService.SDO_REQUEST and data[:1] == b"\x80":
+            return bytes(data[:8])  # an abort comes as an SDO request (ETG.1000.6 5.6.2.7)
         return bytes(data[:8]) if service == CoeService.SDO_RESPONSE else None
 
-    async def _sdo_run(self, position: int, start: Callable[[SdoClient, float], list[can.Message]]) -> bytes:
+    async def _sdo_run(self, position: int, start: Callable[[SdoClient, int], list[can.Message]]) -> bytes:
         s = self._slave(position)
         client = self._sdo[position]
-        frames = start(client, self.clock.now())
+        frames = start(client, self.clock.now_ns())
         while True:
             for ev in client.drain_events():
                 if isinstance(ev, SdoTransferDone):
@@ -398,25 +400,74 @@ class EthercatMaster:
             if not frames:
                 if not client.busy:
                     raise EthercatError(f"slave {position} (station 0x{s.station:04X}): SDO ended without result")
-                frames = client.abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT, self.clock.now())
+                frames = client.abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT, self.clock.now_ns())
             msg = frames.pop(0)
             counter = self._next_counter(position)
             answer = await self.mailbox_exchange(position, sdo_request(bytes(msg.data), counter=counter))
             if not client.busy:
                 continue  # that was our abort: the event is waiting
             if answer is None:
-                frames = client.abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT, self.clock.now())
+                frames = client.abort(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT, self.clock.now_ns())
                 continue
             if answer.type != MailboxType.COE:
-                frames = client.abort(SdoAbortCode.GENERAL_ERROR, self.clock.now())
+                frames = client.abort(SdoAbortCode.GENERAL_ERROR, self.clock.now_ns())
                 continue
             _, _, payload = split_coe(answer.data)
             reply = can.Message(arbitration_id=client.cob_id_rx, data=payload[:8], is_extended_id=False)
-            frames = client.on_frame(reply, self.clock.now())
+            frames = client.on_frame(reply, self.clock.now_ns())
 
-    async def sdo_upload(self, position: int, index: int, subindex: int) -> bytes:
-        """CoE SDO upload (expedited or segmented); raises SdoClientError with the abort code."""
-        return await self._sdo_run(position, lambda c, now: c.upload(index, subindex, now))
+    async def sdo_upload(self, position: int, index: int, subindex: int, *,
+                         complete_access: bool = False) -> bytes:
+        """CoE SDO upload (ETG.1000.6 5.6.2): expedited, normal (the data in the initiate response,
+        as far as the mailbox holds it) or segmented (the rest in mailbox-sized segments); with
+        ``complete_access`` the whole object. Raises SdoClientError with the abort code.
+
+        Written here rather than through the CAN :class:`SdoClient`: a CoE upload response carries
+        more than the 8 bytes of a CAN SDO frame."""
+        node = self._slave(position).node_id
+
+        def fail(code: int) -> SdoClientError:
+            return SdoClientError(code, node, index, subindex)
+
+        async def ask(payload: bytes) -> bytes:
+            answer = await self.mailbox_exchange(position, sdo_request(payload, counter=self._next_counter(position)))
+            if answer is None or answer.type != MailboxType.COE:
+                # best effort: tell the slave the transfer is over, then give up
+                await self.mailbox_write(position, sdo_request(
+                    struct.pack("<BHBI", 0x80, index, subindex, SdoAbortCode.SDO_PROTOCOL_TIMED_OUT),
+                    counter=self._next_counter(position)))
+                raise fail(SdoAbortCode.SDO_PROTOCOL_TIMED_OUT)
+            service, _, data = split_coe(answer.data)
+            if len(data) < 8 or service not in (CoeService.SDO_RESPONSE, CoeService.SDO_REQUEST):
+                raise fail(SdoAbortCode.GENERAL_ERROR)
+            if data[0] == 0x80:  # an abort comes as an SDO request (ETG.1000.6 5.6.2.7)
+                raise fail(struct.unpack_from("<I", data, 4)[0])
+            if service != CoeService.SDO_RESPONSE:
+                raise fail(SdoAbortCode.GENERAL_ERROR)
+            return bytes(data)
+
+        head = await ask(struct.pack("<BHB", 0x40 | (0x10 if complete_access else 0), index, subindex) + bytes(4))
+        cmd = head[0]
+        if cmd >> 5 != 2:
+            raise fail(SdoAbortCode.COMMAND_SPECIFIER_INVALID)
+        if cmd & 0x02:  # expedited
+            n = 4 - ((cmd >> 2) & 0x03) if cmd & 0x01 else 4
+            return head[4:4 + n]
+        size = struct.unpack_from("<I", head, 4)[0]
+        data = bytearray(head[8:8 + size])
+        toggle = 0
+        while len(data) < size:
+            seg = await ask(struct.pack("<BHB", 0x60 | toggle << 4, index, subindex) + bytes(4))
+            if seg[0] >> 5 != 0 or (seg[0] >> 4) & 0x01 != toggle:
+                raise fail(SdoAbortCode.TOGGLE_BIT_NOT_ALTERNATED if seg[0] >> 5 == 0
+                           else SdoAbortCode.COMMAND_SPECIFIER_INVALID)
+            data += seg[1:8 - ((seg[0] >> 1) & 0x07)] if len(seg) == 8 else seg[1:]
+            if seg[0] & 0x01:
+                break
+            toggle ^= 1
+        if len(data) < size:
+            raise fail(SdoAbortCode.LENGTH_MISMATCH)
+        return bytes(data[:size])
 
     async def sdo_download(self, position: int, index: int, subindex: int, data: bytes, *,
                            force_segmented: bool = False) -> None:

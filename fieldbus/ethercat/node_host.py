@@ -8,7 +8,8 @@ ESC changes is the bus side:
 * its SDO server answers CoE requests (ETG.1000.6, 5.6.2: the CoE SDO carries
   the CiA 301 SDO frame), through the very :class:`SdoServer` of its device;
 * process data lies in the ESC's image, compiled from its PDO mapping
-  (0x1600../0x1A00..) when the master asks for SAFE-OP;
+  (0x1600../0x1A00..) when the master asks for SAFE-OP; the PDOs valid on CAN are the default
+  assignment (0x1C12/0x1C13, :func:`assign_valid_pdos`), re-mappable by the master in PRE-OP;
 * each process-data cycle (SYNC0 in DC mode) the node is handed a SYNC frame
   *before* the ESC applies the new outputs: what a CANopen device does at SYNC
   (CiA 301, 7.2.5). A drive there brings its plant up to the instant with the
@@ -27,12 +28,25 @@ from typing import Protocol
 import can
 
 from fieldbus.cia301.device import CanopenDevice
+from fieldbus.cia301.od import ObjectDictionary
 from fieldbus.cia301.service import frame
 from fieldbus.clock import Clock
 from fieldbus.ethercat.dc import DcClock, JitterModel
-from fieldbus.ethercat.slave import EthercatSlave
+from fieldbus.ethercat.sii import SlaveDescription, describe, encode_sii
+from fieldbus.ethercat.slave import EthercatSlave, assign_valid_pdos
 from fieldbus.host import NodeHost
 from fieldbus.transport import FrameCallback
+
+
+def slave_description(od: ObjectDictionary, node_id: int, *, dc: bool = True,
+                      product_name: str | None = None) -> SlaveDescription:
+    """What the SII of a CANopen node behind its ESC holds (and its ESI file says): the OD's
+    identity and its PDOs valid on CAN as the default assignment (:func:`assign_valid_pdos`, done
+    here if not yet), the node ID as the configured station alias. The SII describes the product
+    (every unit carries the same, but for its serial number and station alias), so it names the
+    product (``product_name``) when 0x1008 names the unit."""
+    assign_valid_pdos(od)
+    return describe(od, station_alias=node_id, dc=dc, name=product_name)
 
 
 class CanopenNode(Protocol):
@@ -40,13 +54,13 @@ class CanopenNode(Protocol):
 
     device: CanopenDevice
 
-    def boot(self, now_s: float) -> list[can.Message]: ...
+    def boot(self, now_ns: int) -> list[can.Message]: ...
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]: ...
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]: ...
 
-    def process(self, now_s: float) -> list[can.Message]: ...
+    def process(self, now_ns: int) -> list[can.Message]: ...
 
-    def next_deadline_s(self) -> float | None: ...
+    def next_deadline_ns(self) -> int | None: ...
 
 
 class _ToSlave:
@@ -66,19 +80,22 @@ class _ToSlave:
 class SlaveNodeHost:
     """Runs ``node`` behind a new :class:`EthercatSlave` (``self.slave``: attach it to a bus).
 
-    The slave's configured station alias (0x0012) is the node ID, as a CoE drive's rotary
-    switches set it, so a master finds each node whatever its place on the line.
+    The slave's configured station alias (0x0012, from its SII) is the node ID, as a CoE drive's
+    rotary switches set it, so a master finds each node whatever its place on the line.
     """
 
     def __init__(self, node: CanopenNode, clock: Clock, *, name: str = "", dc: bool = True,
-                 dc_clock: DcClock | None = None, jitter: JitterModel | None = None) -> None:
+                 dc_clock: DcClock | None = None, jitter: JitterModel | None = None,
+                 product_name: str | None = None) -> None:
         self.node = node
         self.clock = clock
         device = node.device
         # Power-on: the node's initialisation; its boot-up frame has no meaning on EtherCAT.
-        node.boot(clock.now())
+        node.boot(clock.now_ns())
+        assign_valid_pdos(device.od)
+        sii = encode_sii(slave_description(device.od, device.node_id, dc=dc, product_name=product_name))
         self.slave = EthercatSlave(device, name=name or f"node {device.node_id}", dc=dc, dc_clock=dc_clock,
-                                   jitter=jitter, station_alias=device.node_id)
+                                   jitter=jitter, sii=sii)
         self.host = NodeHost(node, clock, _ToSlave(self.slave))
         self._sync = frame(device.sync.can_id)
         self.slave.add_cycle_hook(self._on_cycle, before_outputs=True)
@@ -90,6 +107,6 @@ class SlaveNodeHost:
     def stop(self) -> None:
         self.host.stop()
 
-    def _on_cycle(self, _counter: int | None, now_s: float) -> None:
+    def _on_cycle(self, _counter: int | None, now_ns: int) -> None:
         if self.host.running:
-            self.host.emit(self.node.on_frame(self._sync, now_s))
+            self.host.emit(self.node.on_frame(self._sync, now_ns))

@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from fieldbus.cia301.device import IDENTITY, MANUFACTURER_DEVICE_NAME
-from fieldbus.cia301.od import DataType, ObjectDictionary
+from fieldbus.cia301.od import ObjectDictionary
 from fieldbus.cia301.pdo_map import split_entry
 
 # --- fixed part, word addresses -------------------------------------------------------------
@@ -88,7 +88,7 @@ DEFAULT_PDI_CONTROL = 0x0C05
 DEFAULT_SYNC_IMPULSE_10NS = 100
 
 
-def sii_crc(data: bytes) -> int:
+def sii_crc(data: bytes | bytearray) -> int:
     """CRC-8, x^8 + x^2 + x + 1, initial 0xFF, not reflected: the SII checksum of words 0..6."""
     crc = 0xFF
     for byte in data:
@@ -215,12 +215,14 @@ def _assigned(od: ObjectDictionary, assign_index: int) -> list[int]:
 
 def describe(od: ObjectDictionary, *, vendor_name: str = "servonet", group_type: str = "ServoDrives",
              group_name: str = "Servo drives", order_code: str = "", profile_no: int = 402,
-             station_alias: int = 0, dc: bool = True) -> SlaveDescription:
-    """The device as its OD defines it: identity from 0x1018, name from 0x1008, the PDOs assigned
-    in 0x1C12/0x1C13 and their mapping (the defaults: call this before a master re-maps), the
-    mailbox and SyncManager layout the ESC model uses."""
+             station_alias: int = 0, dc: bool = True, name: str | None = None) -> SlaveDescription:
+    """The device as its OD defines it: identity from 0x1018, name from 0x1008 (or ``name``: the
+    product's, when 0x1008 names the unit), the PDOs assigned in 0x1C12/0x1C13 and their mapping
+    (the defaults: call this before a master re-maps), the mailbox and SyncManager layout the ESC
+    model uses."""
     identity = od[IDENTITY]
-    name = str(od.get(MANUFACTURER_DEVICE_NAME)) if MANUFACTURER_DEVICE_NAME in od else "servonet device"
+    if name is None:
+        name = str(od.get(MANUFACTURER_DEVICE_NAME)) if MANUFACTURER_DEVICE_NAME in od else "servonet device"
     rx_indices = _assigned(od, 0x1C12)
     tx_indices = _assigned(od, 0x1C13)
     rx = tuple(_pdo_description(od, i, 2, rx=True) for i in rx_indices)
@@ -335,7 +337,7 @@ def encode_sii(desc: SlaveDescription) -> bytes:
     return image.ljust(kibit * 128, b"\xff")
 
 
-def config_area_valid(image: bytes) -> bool:
+def config_area_valid(image: bytes | bytearray) -> bool:
     """Whether the checksum of words 0..6 in word 7 matches (what the ESC checks at power-on)."""
     return len(image) >= 16 and image[2 * WORD_CHECKSUM] == sii_crc(image[:14])
 

@@ -51,19 +51,20 @@ from dataclasses import dataclass, replace
 
 import can
 
-from fieldbus.cia301.abort import SdoAbortError
+from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.device import CanopenDevice
 from fieldbus.cia301.nmt import NmtCommand, NmtState
-from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
+from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RPDO_MAPPING, TPDO_MAPPING
 from fieldbus.cia301.pdo_map import PdoMap, compile_map
 from fieldbus.cia301.sdo_server import SdoServer
 from fieldbus.cia301.service import Event, frame
-from fieldbus.clock import NS_PER_S, Clock, Timer
+from fieldbus.clock import Clock, Timer
 from fieldbus.ethercat.al import AlState, AlStateMachine, AlStatusCode
 from fieldbus.ethercat.coe import COE_SDO_MAILBOX_BYTES, CoeServer
 from fieldbus.ethercat.dc import DcClock, DcUnit, JitterModel, Sync0Event
 from fieldbus.ethercat.frame import Command, Datagram, EthercatFrame
+from fieldbus.ethercat.sii import EEP_CONFIG, EEP_END, EepromInterface, describe, encode_sii
 
 ESC_MEMORY_BYTES = 0x10000
 PROCESS_RAM_START = 0x1000
@@ -102,6 +103,7 @@ class Reg:
     DC_CYCLIC_UNIT_CONTROL = 0x0980
     DC_ACTIVATION = 0x0981
     DC_SYNC0_START_TIME = 0x0990
+    DC_SYNC_IMPULSE = 0x0982
     DC_SYNC0_CYCLE_TIME = 0x09A0
     DC_SYNC1_CYCLE_TIME = 0x09A4
 
@@ -117,6 +119,8 @@ SM_DIR_READ = 0x00
 SM_DIR_WRITE = 0x04
 SM_PDI_IRQ = 0x20
 SM_STATUS_MAILBOX_FULL = 0x08
+#: SM activate (byte 6) bit 1, written by the master; PDI control (byte 7) bit 1, the slave's acknowledge.
+SM_REPEAT_REQUEST = 0x02
 #: The control bytes a master writes for SM0..SM3 of a CoE slave.
 SM_CONTROL_MAILBOX_OUT = SM_MODE_MAILBOX | SM_DIR_WRITE | SM_PDI_IRQ  # 0x26
 SM_CONTROL_MAILBOX_IN = SM_MODE_MAILBOX | SM_DIR_READ | SM_PDI_IRQ  # 0x22
@@ -136,7 +140,7 @@ SM_COMMUNICATION_TYPE = 0x1C00
 RXPDO_ASSIGN = 0x1C12
 TXPDO_ASSIGN = 0x1C13
 
-CycleHook = Callable[[int | None, float], None]
+CycleHook = Callable[[int | None, int], None]  # (None: no SYNC counter, now_ns)
 
 # Byte ranges the master may write (everything else in 0x0000..0x0FFF is read-only from ECAT).
 _WRITABLE_RANGES = (
@@ -185,6 +189,35 @@ def add_ethercat_objects(od: ObjectDictionary, rx_pdos: list[int] | None = None,
         for sub in range(1, 9):
             od.add_sub(index, sub, f"PDO mapping index {sub}", DataType.UNSIGNED16,
                        default=pdos[sub - 1] if sub <= len(pdos) else 0)
+
+
+def assign_valid_pdos(od: ObjectDictionary) -> None:
+    """Put a CANopen device behind an ESC: its PDOs valid on CAN become the default PDO assignment.
+
+    ETG.1000.6 5.6.7.4 assigns PDOs to the process-data SyncManagers in 0x1C12/0x1C13; the CiA 301
+    COB-IDs (0x1400../0x1800.. sub 1) have no meaning on EtherCAT. So the mapping records of the
+    PDOs that are valid (COB-ID bit 31 clear) are assigned, and their COB-IDs are then marked
+    invalid: CiA 301 lets a mapping change only while its PDO is invalid, and an EtherCAT master
+    re-maps without touching CAN objects (0x1600:00 = 0, the entries, 0x1600:00 = n; in PRE-OP).
+    Nothing is done when the device has an assignment already.
+    """
+    if RXPDO_ASSIGN in od or TXPDO_ASSIGN in od:
+        return
+    rx = [RPDO_MAPPING + k for k in range(512) if RPDO_MAPPING + k in od
+          and int(od[RPDO_MAPPING + k][0].get()) and pdo_valid(od, RPDO_MAPPING + k)]
+    tx = [TPDO_MAPPING + k for k in range(512) if TPDO_MAPPING + k in od
+          and int(od[TPDO_MAPPING + k][0].get()) and pdo_valid(od, TPDO_MAPPING + k)]
+    add_ethercat_objects(od, rx, tx)
+    for mapping in (*rx, *tx):
+        cob = od[mapping - 0x200][1]
+        cob.set(int(cob.get()) | 0x80000000)
+
+
+def preop_only_object(var: Variable) -> bool:
+    """The PDO assignment (0x1C12/0x1C13) and the mapping records (0x1600..0x17FF, 0x1A00..0x1BFF):
+    written in PRE-OP only (ETG.1000.6 5.6.7.4)."""
+    i = var.index
+    return i in (RXPDO_ASSIGN, TXPDO_ASSIGN) or 0x1600 <= i < 0x1800 or 0x1A00 <= i < 0x1C00
 
 
 def pdo_valid(od: ObjectDictionary, mapping_index: int) -> bool:
@@ -239,6 +272,7 @@ class EthercatSlave:
         esc_type: int = 0x11,
         mirror_nmt: bool = True,
         station_alias: int = 0,
+        sii: bytes | None = None,
     ) -> None:
         if device is not None:
             self.od = device.od
@@ -258,9 +292,13 @@ class EthercatSlave:
         self.mem[Reg.RAM_SIZE] = (ESC_MEMORY_BYTES - PROCESS_RAM_START) // 1024
         self.mem[Reg.PORT_DESCRIPTOR] = 0x0F  # ports 0 and 1: MII
         struct.pack_into("<H", self.mem, Reg.FEATURES, 0x000C if dc else 0x0000)  # DC, 64-bit DC
-        # Loaded from the SII EEPROM at power-on: a CoE drive keeps its node address there (its
-        # rotary switches), so a master can tell the drives apart whatever their place on the line.
-        struct.pack_into("<H", self.mem, Reg.STATION_ALIAS, station_alias & 0xFFFF)
+        #: The SII EEPROM: by default the image of :func:`~fieldbus.ethercat.sii.describe` of the OD.
+        #: A CoE drive keeps its node address there (its rotary switches), so a master can tell the
+        #: drives apart whatever their place on the line.
+        self.sii = sii if sii is not None else encode_sii(describe(self.od, station_alias=station_alias, dc=dc))
+        self.eeprom = EepromInterface(self.sii, self.mem)
+        self.eeprom.on_reload = self._load_config_area
+        self._load_config_area()
         # ESC reset values: watchdog divider 2498 -> (2498 + 2) x 40 ns = 100 us; process data 1000 x 100 us
         struct.pack_into("<H", self.mem, Reg.WATCHDOG_DIVIDER, 2498)
         struct.pack_into("<H", self.mem, Reg.WATCHDOG_TIME_PROCESS_DATA, 1000)
@@ -268,11 +306,11 @@ class EthercatSlave:
         #: profile written for CANopen (e.g. CiA 402, which checks NMT) runs unchanged.
         self.mirror_nmt = mirror_nmt and device is not None
         if self.mirror_nmt and device is not None and device.state is NmtState.INITIALISING:
-            device.boot(0.0)  # the boot-up frame has no meaning on EtherCAT
+            device.boot(0)  # the boot-up frame has no meaning on EtherCAT
         self._watchdog: Timer | None = None
         self._watchdog_deadline_ns = 0
         self.al = AlStateMachine(self._check_transition)
-        self.coe = CoeServer(sdo)
+        self.coe = CoeServer(sdo, write_guard=self._write_guard, preop_only=preop_only_object)
         self.dc: DcUnit | None = DcUnit(dc_clock, jitter) if dc else None
         #: False: powered off or its cable cut; the bus closes the link in front of it.
         self.alive = True
@@ -291,8 +329,10 @@ class EthercatSlave:
         self._sms: list[_Sm] | None = None
         self._enabled_sms: list[_Sm] = []
         self._fmmus: list[_Fmmu] | None = None
+        self._last_mailbox_in: bytes | None = None
         self._now_ns = 0
         self._reset_frame_flags()
+        self._outputs_fresh = False  # an SM2 write not yet taken over by the firmware
         self._sync_al_registers()
         self._apply_state(AlState.INIT)
 
@@ -302,7 +342,7 @@ class EthercatSlave:
         self._clock = clock
 
     def add_cycle_hook(self, hook: CycleHook, *, before_outputs: bool = False) -> None:
-        """``hook(None, now_s)`` each process-data cycle, after the outputs took effect and before the
+        """``hook(None, now_ns)`` each process-data cycle, after the outputs took effect and before the
         inputs are packed: the EtherCAT counterpart of :meth:`CanopenDevice.add_sync_hook`.
 
         With ``before_outputs`` the hook runs before the new outputs are applied instead: the place
@@ -318,6 +358,23 @@ class EthercatSlave:
     @property
     def state(self) -> AlState:
         return self.al.state
+
+    def _load_config_area(self) -> None:
+        """Power-on (or an EEPROM reload command): the ESC copies the configuration area of the SII,
+        words 0..6, into its registers, only when the checksum (word 7) matches (ETG.1000.6 5.4)."""
+        if not self.eeprom.loaded:
+            return
+        sii = self.eeprom.image
+        self.mem[Reg.PDI_CONTROL:Reg.PDI_CONTROL + 2] = sii[0:2]
+        self.mem[Reg.STATION_ALIAS:Reg.STATION_ALIAS + 2] = sii[8:10]
+        self.mem[Reg.DC_SYNC_IMPULSE:Reg.DC_SYNC_IMPULSE + 2] = sii[4:6]
+
+    def _write_guard(self, var: Variable) -> None:
+        """ETG.1000.6 5.6.7.4: the PDO assignment and mapping change in PRE-OP only; in SAFE-OP and
+        OP the process image is in use, and a write is refused with 0x08000022."""
+        if preop_only_object(var) and self.al.state in (AlState.SAFE_OP, AlState.OP):
+            raise SdoAbortError(SdoAbortCode.CANNOT_TRANSFER_DEVICE_STATE,
+                                f"{var.ref()} is written in PRE-OP only ({self.name} is in {self.al.state.name})")
 
     def local_error(self, code: int, state: AlState = AlState.SAFE_OP) -> None:
         """The application reports an error (e.g. a watchdog): fall back with AL status code ``code``."""
@@ -397,19 +454,32 @@ class EthercatSlave:
         self._outputs_written = False
         self._inputs_read = False
         self._sync_config_written = False
+        self._mailbox_repeat = False
 
     def on_frame(self, frame: EthercatFrame, port0_ns: int, port1_ns: int | None) -> None:
         """The frame passes: ``port0_ns`` its arrival (bus time, ns) on port 0; ``port1_ns`` its arrival back
         on port 1, or None when port 1 is closed (the last slave). The frame is modified in place."""
+        self.pass_frame(frame, port0_ns, port1_ns)
+        self.after_frame()
+
+    def pass_frame(self, frame: EthercatFrame, port0_ns: int, port1_ns: int | None) -> None:
+        """The ESC's part alone: every datagram read or written as the frame passes. The firmware's
+        reaction (:meth:`after_frame`) comes after, once the frame has gone on: a transport on a real
+        wire sends the frame back between the two, as an ESC forwards it long before its PDI
+        interrupt has been served."""
         self._reset_frame_flags()
         self._now_ns = port0_ns
         self._port1_ns = port1_ns
-        dl = 0x0001 | 0x0010 | 0x0200  # PDI operational, link on port 0, port 0 communicating
+        # PDI operational (the EEPROM loaded correctly), link on port 0, port 0 communicating
+        dl = (0x0001 if self.eeprom.loaded else 0) | 0x0010 | 0x0200
         dl |= (0x0020 | 0x0800) if port1_ns is not None else 0x0400  # port 1 open, or loop closed
         struct.pack_into("<H", self.mem, Reg.DL_STATUS, dl)
         for dg in frame.datagrams:
             self._datagram(dg)
-        self._after_frame(port0_ns)
+
+    def after_frame(self) -> None:
+        """The firmware's reaction to what the last frame wrote (AL control, mailbox, SYNC config, cycle)."""
+        self._after_frame(self._now_ns)
 
     def _datagram(self, dg: Datagram) -> None:
         cmd = dg.cmd
@@ -540,6 +610,9 @@ class EthercatSlave:
         def hit(lo: int, size: int) -> bool:
             return addr < lo + size and end > lo
 
+        if hit(EEP_CONFIG, EEP_END - EEP_CONFIG):
+            lo = max(addr, EEP_CONFIG)
+            self.eeprom.written(lo, data[lo - addr:min(end, EEP_END) - addr], self._now_ns)
         if hit(Reg.AL_CONTROL, 2):
             self._al_control_written = True
         if hit(Reg.FMMU, FMMU_BYTES * N_FMMU):
@@ -549,6 +622,13 @@ class EthercatSlave:
             for sm in self._sm_list():
                 if not sm.enabled:
                     self._set_sm_full(sm.number, False)
+            sm1 = Reg.SM + SM_BYTES * SM_MAILBOX_IN
+            repeat = self.mem[sm1 + 6] & SM_REPEAT_REQUEST
+            if addr >= sm1 + 4 and end <= sm1 + 8:  # the master's toggle (not an SM set-up)
+                if repeat != self.mem[sm1 + 7] & SM_REPEAT_REQUEST:
+                    self._mailbox_repeat = True
+            else:  # a new set-up of SM1 starts with the acknowledge where the request is
+                self.mem[sm1 + 7] = (self.mem[sm1 + 7] & ~SM_REPEAT_REQUEST & 0xFF) | repeat
         dc = self.dc
         if dc is None:
             return
@@ -579,6 +659,8 @@ class EthercatSlave:
         self.dc.compensate(received, self._now_ns)
 
     def _refresh(self, addr: int, n: int, now_ns: int) -> None:
+        if addr < EEP_END and addr + n > EEP_CONFIG:
+            self.eeprom.refresh(now_ns)
         dc = self.dc
         if dc is None or addr >= Reg.DC_SYSTEM_TIME_DIFFERENCE + 4 or addr + n <= Reg.DC_RECEIVE_TIME_PORT0:
             return
@@ -596,7 +678,6 @@ class EthercatSlave:
 
     # --- the firmware's reaction, after the frame has passed -----------------------
     def _after_frame(self, now_ns: int) -> None:
-        now_s = now_ns / NS_PER_S
         if self._al_control_written:
             self.al.control(self._u(Reg.AL_CONTROL, 2))
             self._after_al_change()
@@ -604,13 +685,16 @@ class EthercatSlave:
             sm = self._sm_list()[SM_MAILBOX_OUT]
             raw = bytes(self.mem[sm.start:sm.end])
             self._set_sm_full(SM_MAILBOX_OUT, False)  # the firmware has taken the mail
-            self.coe.on_mailbox(raw, now_s)
-        self.coe.process(now_s)
+            self.coe.on_mailbox(raw, now_ns, reply_bytes=self._sm_list()[SM_MAILBOX_IN].length)
+        if self._mailbox_repeat:
+            self._repeat_mailbox()
+        self.coe.process(now_ns)
         self._fill_mailbox_in()
         if self._sync_config_written:
             self._configure_sync0()
         if self._outputs_written and self.al.state is AlState.OP:
             self._arm_watchdog(now_ns)
+            self._outputs_fresh = True
         if not self._dc_synchronous() and self.al.state in (AlState.SAFE_OP, AlState.OP):
             triggered = self._outputs_written if self.output_bytes else self._inputs_read
             if triggered:
@@ -628,7 +712,19 @@ class EthercatSlave:
         except ValueError:
             return
         self.mem[sm.start:sm.end] = raw
+        self._last_mailbox_in = raw
         self._set_sm_full(SM_MAILBOX_IN, True)
+
+    def _repeat_mailbox(self) -> None:
+        """ETG.1000.4 mailbox repeat: the master lost our last mailbox (its read failed) and toggled the
+        repeat request (SM1 activate bit 1); the last one is put back and the toggle acknowledged in
+        SM1's PDI control bit 1."""
+        base = Reg.SM + SM_BYTES * SM_MAILBOX_IN
+        sm = self._sm_list()[SM_MAILBOX_IN]
+        if self._last_mailbox_in is not None and sm.enabled and len(self._last_mailbox_in) == sm.length:
+            self.mem[sm.start:sm.end] = self._last_mailbox_in
+            self._set_sm_full(SM_MAILBOX_IN, True)
+        self.mem[base + 7] = (self.mem[base + 7] & ~SM_REPEAT_REQUEST & 0xFF) | (self.mem[base + 6] & SM_REPEAT_REQUEST)
 
     def _after_al_change(self) -> None:
         self._sync_al_registers()
@@ -660,7 +756,7 @@ class EthercatSlave:
             self._watchdog = None
         if self.mirror_nmt and self.device is not None:
             cmd = NmtCommand.START if state is AlState.OP else NmtCommand.ENTER_PRE_OPERATIONAL
-            self.device.on_frame(frame(0x000, bytes((cmd, self.device.node_id))), self._now_ns / NS_PER_S)
+            self.device.on_frame(frame(0x000, bytes((cmd, self.device.node_id))), self._now_ns)
 
     # --- SyncManager watchdog ---------------------------------------------------------
     def watchdog_time_ns(self) -> int:
@@ -780,13 +876,15 @@ class EthercatSlave:
         self.mem[sm.start:sm.start + len(data)] = data
 
     def _cycle(self, now_ns: int) -> None:
-        now_s = now_ns / NS_PER_S
         for hook in self.pre_output_hooks:
-            hook(None, now_s)
-        if self.al.state is AlState.OP:
+            hook(None, now_ns)
+        # The firmware takes over outputs on the SM2 buffer's write event only: after a lost
+        # frame it sees no new write (as a CANopen drive sees no RPDO), not the old one again.
+        if self.al.state is AlState.OP and self._outputs_fresh:
+            self._outputs_fresh = False
             self._apply_outputs()
         for hook in self.cycle_hooks:
-            hook(None, now_s)
+            hook(None, now_ns)
         self._pack_inputs()
         self.cycles += 1
 

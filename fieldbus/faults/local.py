@@ -1,7 +1,7 @@
-"""Fault injection on the daemon's in-process bus (:class:`fieldbus.local_bus.LocalBus`).
+"""The fault rules on the daemon's in-process bus (:class:`fieldbus.local_bus.LocalBus`).
 
-The same rules as on the simulated CAN link (:mod:`fieldbus.faults.injector`, parsed from
-``--fault`` specs by :mod:`fieldbus.faults.spec`), with the effect each has on a
+The same rules and actions as on the simulated CAN link (:mod:`fieldbus.faults.rules`, parsed
+from ``--fault`` specs by :mod:`fieldbus.faults.spec`), with the effect each has on a
 real CAN bus, as far as a bus without bit timing can show it:
 
 * ``drop``, ``corrupt``, ``error``: the frame is destroyed on the wire; every node
@@ -13,7 +13,7 @@ real CAN bus, as far as a bus without bit timing can show it:
 * ``silent-drop``: the named receivers (default all) never see the frame, a receiver
   whose RX FIFO overflowed. Reported as a fault.
 * ``delay`` and ``sync-jitter``: the frame enters the bus that much later (a timer on
-  the bus's clock, so the order of later frames is kept per sender).
+  the machine's clock, so the order of later frames is kept per sender).
 * ``duplicate``: the receivers get it twice, the way CAN duplicates a frame (an error
   in the last EOF bit: receivers have accepted it, the transmitter sends it again).
 * ``kill``: the node's controller is off: it sends and receives nothing, what it
@@ -21,25 +21,35 @@ real CAN bus, as far as a bus without bit timing can show it:
   transmitting but keeps its queue (what it tried to send goes out at the thaw), as
   ``SimCanPort.freeze`` does.
 
-Every fault is reported through ``report(text, t_s, error_frame)``: the daemon logs
-it and marks it in its traces (an error frame), so nothing injected is invisible.
-Install it after every port of the bus has its receivers.
+The fault times are on the clock given to :func:`install_on_local_bus`, the machine's
+(in the daemon its :class:`~fieldbus.clock.FrameTimeClock`, which stands still over host
+stalls, while the bus and its traces keep wall time): a rule's window and times and a node
+fault's time count from the moment of the install in the machine's time, as the machine's own
+timeouts (heartbeat, SYNC) do.
+
+Every fault is reported through ``report(text, t_s, error_frame)``, ``t_s`` on the bus's clock:
+the daemon logs it and marks it in its traces (an error frame), so nothing injected is
+invisible. Install it after every port of the bus has its receivers.
 """
 
 from __future__ import annotations
 
-import random
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import can
 
 from fieldbus.clock import Clock
-from fieldbus.faults.injector import FaultAction, FaultRule
-from fieldbus.faults.spec import FaultPlan, NodeFault
+from fieldbus.faults.rules import (
+    FaultAction,
+    FaultPlan,
+    FaultRule,
+    FaultRules,
+    NodeFault,
+)
 from fieldbus.local_bus import LocalBus, LocalPort
 
-#: ``report(text, t_s, error_frame)``: an injected fault happened.
+#: ``report(text, t_s, error_frame)``: an injected fault happened (``t_s`` on the bus's clock).
 FaultReport = Callable[[str, float, bool], None]
 
 
@@ -62,52 +72,49 @@ class _PortState:
     held: list[can.Message] = field(default_factory=list)
 
 
-class LocalBusFaults:
-    def __init__(self, bus: LocalBus, clock: Clock, plan: FaultPlan, *, seed: int = 0,
-                 report: FaultReport | None = None) -> None:
+class LocalBusFaults(FaultRules):
+    """The rules on a :class:`LocalBus`, on ``clock``'s time (see the module doc); made by
+    :func:`install_on_local_bus`."""
+
+    def __init__(self, bus: LocalBus, clock: Clock, rules: Iterable[FaultRule] = (), *, seed: int = 0,
+                 report: FaultReport | None = None, origin_s: float = 0.0) -> None:
+        super().__init__(seed, rules)
         self.bus = bus
+        #: the machine's clock, on which the rules' times are
         self.clock = clock
-        #: the plan's times count from the moment it is installed
-        self.plan = plan
-        self.rng = random.Random(seed)
+        #: the time on ``clock`` the ``--fault`` times count from (the install)
+        self.origin_s = origin_s
         self.report = report or (lambda _text, _t, _err: None)
-        self.rules: list[FaultRule] = []
         self.injected = 0
         self._ports: dict[str, _PortState] = {}
         #: frames sent under a silent drop, by id()
         self._silenced: dict[int, _Silenced] = {}
 
     # --- wiring ---------------------------------------------------------------------------------
-    def install(self) -> LocalBusFaults:
-        self.plan = self.plan.shifted(self.clock.now())
-        self.rules = list(self.plan.rules)
+    def attach(self) -> LocalBusFaults:
+        """Between every port of the bus and the bus: its sends and its receivers."""
         self.bus.add_monitor(self._watch_delivery)
         for port in self.bus.ports:
             state = _PortState(port, port.send)
             self._ports[port.name] = state
-            port.send = lambda msg, state=state: self._on_send(state, msg)  # type: ignore[method-assign]
+            # this port's send, replaced on the instance: the faults sit between it and the bus
+            setattr(port, "send", self._sender(state))  # noqa: B010
             port.receivers = [(self._receiver(state, cb), accepts) for cb, accepts in port.receivers]
-        for nf in self.plan.node_faults:
-            self._schedule(nf)
         return self
 
-    def _schedule(self, nf: NodeFault) -> None:
+    def schedule(self, nf: NodeFault) -> None:
+        """A node fault at its time (absolute, on the machine's clock)."""
         if nf.node not in self._ports:
             raise ValueError(f"fault {nf.label}: no port {nf.node!r} on the bus")
         state = self._ports[nf.node]
-        start = nf.at_s
-        if nf.kind == "kill":
-            self.clock.call_at(start, self._kill, state, nf)
-            if nf.for_s is not None:
-                self.clock.call_at(start + nf.for_s, self._revive, state, nf)
-        else:
-            self.clock.call_at(start, self._freeze, state, nf)
-            if nf.for_s is not None:
-                self.clock.call_at(start + nf.for_s, self._thaw, state, nf)
+        start, end = (self._kill, self._revive) if nf.kind == "kill" else (self._freeze, self._thaw)
+        self.clock.call_at(nf.at_s, start, state, nf)
+        if nf.end_s is not None:
+            self.clock.call_at(nf.end_s, end, state, nf)
 
     def _fault(self, text: str, *, error_frame: bool = False) -> None:
         self.injected += 1
-        self.report(text, self.clock.now(), error_frame)
+        self.report(text, self.bus.clock.now(), error_frame)
 
     # --- node faults ------------------------------------------------------------------------------
     def _kill(self, state: _PortState, nf: NodeFault) -> None:
@@ -140,6 +147,12 @@ class LocalBusFaults:
             elif entry.delivered:
                 del self._silenced[key]
 
+    def _sender(self, state: _PortState) -> Callable[[can.Message], None]:
+        def send(msg: can.Message) -> None:
+            self._on_send(state, msg)
+
+        return send
+
     def _receiver(self, state: _PortState, callback: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
         name = state.port.name
 
@@ -159,42 +172,42 @@ class LocalBusFaults:
         if state.frozen:
             state.held.append(msg)
             return
-        now = self.clock.now()
         sender = state.port.name
-        for rule in self.rules:
-            if not rule._selects(msg, sender, now) or not rule._fires(self.rng, now):
-                continue
-            rule.count += 1
-            self._apply(rule, state, msg)
+        rule = self.fire(msg, sender, self.clock.now())
+        if rule is None:
+            state.send(msg)
             return
-        state.send(msg)
-
-    def _apply(self, rule: FaultRule, state: _PortState, msg: can.Message) -> None:
-        what = f"fault {rule.label}: 0x{msg.arbitration_id:X} from {state.port.name}"
         action = rule.action
         if action is FaultAction.DELAY:
-            delay = rule.delay_s
-            if rule.jitter_s > 0.0:
-                delay += (self.rng.uniform(0.0, rule.jitter_s) if rule.jitter == "uniform"
-                          else self.rng.gauss(0.0, rule.jitter_s))
-            delay = max(0.0, delay)
-            self._fault(f"{what} delayed {delay * 1e6:.0f} us")
-            self.clock.call_later(delay, self._send_late, state, msg)
+            delay_s = self.delay_of(rule)
+            self._fault(rule.describe(msg, sender, delay_s=delay_s))
+            self.clock.call_later(delay_s, self._send_late, state, msg)
         elif action is FaultAction.SILENT_DROP:
-            who = "every receiver" if rule.receivers is None else ", ".join(sorted(rule.receivers))
-            self._fault(f"{what} missed by {who}")
+            self._fault(rule.describe(msg, sender))
             self._silenced[id(msg)] = _Silenced(msg, rule.receivers)
             state.send(msg)
         elif action is FaultAction.DUPLICATE:
-            self._fault(f"{what} duplicated (error in the last EOF bit)", error_frame=True)
+            # the receivers have the frame when the error comes: the retransmission is a second copy
+            self._fault(rule.describe(msg, sender), error_frame=True)
             state.send(msg)
             state.send(msg)
         else:  # DROP, CORRUPT, ERROR: destroyed on the wire, then retransmitted
-            kind = {FaultAction.DROP: "destroyed (stuff error)", FaultAction.CORRUPT: "corrupted (CRC error)"}.get(
-                action, f"{rule.error.value if rule.error else 'bus'} error")
-            self._fault(f"{what} {kind}, retransmitted", error_frame=True)
+            self._fault(rule.describe(msg, sender) + ", retransmitted", error_frame=True)
             state.send(msg)
 
     def _send_late(self, state: _PortState, msg: can.Message) -> None:
         if not state.killed:
             state.send(msg)
+
+
+def install_on_local_bus(plan: FaultPlan, bus: LocalBus, clock: Clock, *, seed: int = 0,
+                         report: FaultReport | None = None) -> LocalBusFaults:
+    """The plan on the in-process bus, its times counting from now on ``clock``, the machine's
+    clock (in the daemon, its :class:`~fieldbus.clock.FrameTimeClock`: see the module doc).
+    Install it after every port of the bus has its receivers."""
+    origin_s = clock.now()
+    plan = plan.shifted(origin_s)
+    faults = LocalBusFaults(bus, clock, plan.rules, seed=seed, report=report, origin_s=origin_s).attach()
+    for nf in plan.node_faults:
+        faults.schedule(nf)
+    return faults

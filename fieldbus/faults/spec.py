@@ -1,9 +1,13 @@
 """Fault injection from the command line: one ``--fault SPEC`` per rule or node fault.
 
 A spec is ``ACTION`` or ``ACTION:KEY=VALUE,KEY=VALUE,...``. The frame actions are
-those of :mod:`fieldbus.faults.injector` (``drop``, ``corrupt``, ``silent-drop``,
+those of :class:`fieldbus.faults.rules.FaultAction` (``drop``, ``corrupt``, ``silent-drop``,
 ``delay``, ``duplicate``, ``error``) plus ``sync-jitter`` (a ``delay`` of COB-ID
-0x080 by a random jitter); the node actions are ``kill`` and ``freeze``.
+0x080 by a random jitter); the node actions are ``kill`` and ``freeze``. A spec becomes a
+:class:`~fieldbus.faults.rules.FaultRule` or a :class:`~fieldbus.faults.rules.NodeFault`; the
+specs of one run a :class:`~fieldbus.faults.rules.FaultPlan`, which goes on a bus with
+:func:`fieldbus.faults.link.install_on_link` (the simulated CAN link layer) or
+:func:`fieldbus.faults.local.install_on_local_bus` (the daemon's in-process bus).
 
 Keys (times take a unit: ``s``, ``ms``, ``us``; a bare number is seconds):
 
@@ -12,7 +16,8 @@ Keys (times take a unit: ``s``, ``ms``, ``us``; a bare number is seconds):
                    every TPDO1); default every frame
 ``p``              probability per matching frame, 0..1 (default 1)
 ``at``             scheduled instead: the first matching frame at/after each time,
-                   ``at=1.5s;2.5s``
+                   ``at=1.5s;2.5s`` (every time counts from the moment the plan is
+                   installed, on the machine's clock)
 ``from``/``until`` the window in which the rule is active
 ``count``          fire at most this often
 ``sender``         only frames sent by this node (a port name such as ``X1``, or a
@@ -46,11 +51,12 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import replace
+from typing import Any
 
 from fieldbus.can.confinement import ErrorKind
-from fieldbus.can.link import SimCanNetwork
-from fieldbus.faults.injector import SYNC_COB_ID, FaultAction, FaultInjector, FaultRule, IdFilter
+from fieldbus.cia301.cobid import COB_ID_SYNC
+from fieldbus.faults.rules import FaultAction, FaultPlan, FaultRule, IdFilter, NodeFault
 
 FRAME_ACTIONS = {a.value: a for a in FaultAction}
 NODE_ACTIONS = ("kill", "freeze")
@@ -74,40 +80,6 @@ _TIME = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(s|ms|us|µs|ns
 
 class FaultSpecError(ValueError):
     """A ``--fault`` spec that cannot be understood; the message names the spec and the key."""
-
-
-@dataclass(frozen=True)
-class NodeFault:
-    """A node killed (silent, its transmissions lost) or frozen (deaf and mute) at ``at_s``."""
-
-    kind: str  # "kill" | "freeze"
-    node: str  # a port name, or a node ID as text
-    at_s: float
-    for_s: float | None = None  # revive/thaw after this long; None: never
-    name: str = ""
-
-    @property
-    def label(self) -> str:
-        return self.name or f"{self.kind} {self.node}"
-
-
-@dataclass(frozen=True)
-class FaultPlan:
-    """Every ``--fault`` of one run, parsed: frame rules and node faults."""
-
-    rules: tuple[FaultRule, ...] = ()
-    node_faults: tuple[NodeFault, ...] = ()
-
-    def __bool__(self) -> bool:
-        return bool(self.rules or self.node_faults)
-
-    def shifted(self, t0_s: float) -> FaultPlan:
-        """The plan with its times (``at``, ``from``, ``until``), which count from the moment it
-        is installed, on the clock's own scale: ``t0_s`` is that moment."""
-        rules = tuple(replace(r, at_s=tuple(t + t0_s for t in r.at_s), start_s=r.start_s + t0_s,
-                              stop_s=r.stop_s + t0_s) for r in self.rules)
-        nodes = tuple(replace(n, at_s=n.at_s + t0_s) for n in self.node_faults)
-        return FaultPlan(rules, nodes)
 
 
 def parse_time(text: str, *, spec: str, key: str) -> float:
@@ -169,13 +141,13 @@ def parse_fault(spec: str) -> FaultRule | NodeFault:
         at = t("at", 0.0)
         assert at is not None
         return NodeFault(action, f["node"], at, t("for"), name)
-    kw: dict[str, object] = {"name": name}
+    kw: dict[str, Any] = {"name": name}
     if "from" in f:
         kw["start_s"] = t("from")
     if "until" in f:
         kw["stop_s"] = t("until")
     if action == "sync-jitter":
-        filt = IdFilter.of(SYNC_COB_ID)
+        filt = IdFilter.of(COB_ID_SYNC)
         kw["name"] = name or "SYNC jitter"
         fa = FaultAction.DELAY
         if "jitter" not in f and "delay" not in f:
@@ -224,7 +196,7 @@ def parse_fault(spec: str) -> FaultRule | NodeFault:
     if "to" in f:
         kw["receivers"] = frozenset(x.strip() for x in f["to"].split("+") if x.strip())
     try:
-        return FaultRule(fa, filt, **kw)  # type: ignore[arg-type]
+        return FaultRule(fa, filt, **kw)
     except ValueError as exc:
         raise FaultSpecError(f"--fault {spec!r}: {exc}") from None
 
@@ -234,7 +206,10 @@ def parse_faults(specs: Iterable[str]) -> FaultPlan:
     nodes: list[NodeFault] = []
     for spec in specs:
         parsed = parse_fault(spec)
-        (nodes if isinstance(parsed, NodeFault) else rules).append(parsed)  # type: ignore[arg-type]
+        if isinstance(parsed, NodeFault):
+            nodes.append(parsed)
+        else:
+            rules.append(parsed)
     return FaultPlan(tuple(rules), tuple(nodes))
 
 
@@ -264,21 +239,3 @@ def resolve_names(plan: FaultPlan, ports: Iterable[str], node_names: Mapping[int
     ) for r in plan.rules)
     nodes = tuple(replace(n, node=name(n.node, "node", n.label)) for n in plan.node_faults)
     return FaultPlan(rules, nodes)
-
-
-def install_on_network(plan: FaultPlan, network: SimCanNetwork, *, seed: int = 0) -> FaultInjector:
-    """The plan on the simulated CAN link layer: its rules in a seeded :class:`FaultInjector`,
-    its node faults scheduled on the network's ports (times from the clock's now)."""
-    ports = {p.name: p for p in network.ports}
-    plan = plan.shifted(network.clock.now())
-    injector = FaultInjector(seed, plan.rules).install(network)
-    for nf in plan.node_faults:
-        port = ports.get(nf.node)
-        if port is None:
-            raise FaultSpecError(f"--fault {nf.label}: node: no port {nf.node!r} on this bus")
-        end = None if nf.for_s is None else nf.at_s + nf.for_s
-        if nf.kind == "kill":
-            injector.kill_at(port, nf.at_s, revive_at_s=end)
-        else:
-            injector.freeze_at(port, nf.at_s, thaw_at_s=end)
-    return injector

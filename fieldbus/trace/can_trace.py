@@ -1,4 +1,9 @@
-"""Bus traces: candump logs (through python-can's writer) and SocketCAN pcap files.
+"""Bus traces: candump logs (through python-can's writer and reader) and SocketCAN pcap files.
+
+Each format's writer and reader sit together, as python-can pairs its io formats:
+:class:`CandumpTrace` / :class:`CandumpReader`, :class:`PcapTrace` / :class:`PcapReader`;
+:func:`read_trace` picks the reader of a file by its suffix (python-can's ``LogReader`` for
+the formats it reads itself).
 
 Both kinds stamp frames with absolute times taken from our :class:`Clock`:
 ``timestamp = epoch_offset_s + clock time``. Under a :class:`SimClock` the
@@ -19,10 +24,11 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import struct
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, TextIO
 
@@ -48,6 +54,8 @@ CANFD_FDF = 0x04
 #: tcpdump.org link-layer header types: LINKTYPE_CAN_SOCKETCAN.
 LINKTYPE_CAN_SOCKETCAN = 227
 PCAP_MAGIC_US = 0xA1B2C3D4
+#: The nanosecond variant of the pcap format (read here; :mod:`fieldbus.trace.pcap` writes it).
+PCAP_MAGIC_NS = 0xA1B23C4D
 CAN_MTU = 16
 CANFD_MTU = 72
 
@@ -71,8 +79,8 @@ def fault_marker(data: bytes = bytes(CAN_ERR_DLC), *, error_class: int = CAN_ERR
 class Trace(ABC):
     """A frame sink with absolute timestamps from a clock, and bounded buffering.
 
-    ``record(msg, t_s)`` takes ``t_s`` in clock time (the ``now_s`` our services
-    see); without it the clock is read, and without a clock the message's own
+    ``record(msg, t_s)`` takes ``t_s`` in clock time, seconds (the instant our services
+    see as ``now_ns``); without it the clock is read, and without a clock the message's own
     timestamp is used as it is (a real bus on a python-can Notifier).
 
     The file is flushed every ``flush_every`` frames, when ``flush_interval_s``
@@ -223,6 +231,36 @@ class CandumpTrace(Trace):
             self._writer.stop()
 
 
+_CANDUMP_ERROR = re.compile(r"^\s*\(\S+\)\s+\S+\s+([0-9A-Fa-f]{8})#([0-9A-Fa-f]*)")
+
+
+class CandumpReader:
+    """The frames of a candump log, in file order: python-can's ``CanutilsLogReader``, keeping
+    what an error frame says.
+
+    python-can's reader reads an error frame (``20000080#00100400...``) as ID 0 without data; the
+    error class and the error data are taken back from the line (in file order, one per error line).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def __iter__(self) -> Iterator[can.Message]:
+        text = self.path.read_text(encoding="ascii", errors="replace")
+        errors: list[tuple[int, bytes]] = []
+        for line in text.splitlines():
+            m = _CANDUMP_ERROR.match(line)
+            if m and int(m.group(1), 16) & CAN_ERR_FLAG:
+                errors.append((int(m.group(1), 16) & CAN_EFF_MASK, bytes.fromhex(m.group(2)[: 2 * CAN_ERR_DLC])))
+        k = 0
+        for msg in can.CanutilsLogReader(io.StringIO(text)):
+            if msg.is_error_frame and k < len(errors):
+                msg.arbitration_id, data = errors[k]
+                msg.data, msg.dlc = bytearray(data), len(data)
+                k += 1
+            yield msg
+
+
 def _restamped(msg: can.Message, timestamp_s: float, channel: str) -> can.Message:
     # A copy, so the caller's message (which may be queued elsewhere) keeps its own timestamp;
     # the channel is ours, not the bus's, so one trace has one channel name.
@@ -287,12 +325,13 @@ class PcapTrace(Trace):
             clock=clock, epoch_offset_s=epoch_offset_s, flush_every=flush_every, flush_interval_s=flush_interval_s
         )
         self.name = str(getattr(file, "name", file))
-        if hasattr(file, "write"):
-            self._file: BinaryIO = file  # type: ignore[assignment]
-            self._owns_file = False
-        else:
-            self._file = Path(file).open("wb")  # type: ignore[arg-type]
+        self._file: BinaryIO
+        if isinstance(file, (str, os.PathLike)):
+            self._file = Path(file).open("wb")
             self._owns_file = True
+        else:
+            self._file = file
+            self._owns_file = False
         # Little-endian, version 2.4, UTC, snaplen, network = LINKTYPE_CAN_SOCKETCAN.
         self._file.write(struct.pack("<IHHiIII", PCAP_MAGIC_US, 2, 4, 0, 0, snaplen, LINKTYPE_CAN_SOCKETCAN))
         self._file.flush()  # an empty trace is already a valid pcap
@@ -311,6 +350,81 @@ class PcapTrace(Trace):
             self._file.close()
         else:
             self._file.flush()
+
+
+class PcapReader:
+    """The frames of a SocketCAN pcap (link type 227), in file order, as ``can.Message``.
+
+    python-can has no pcap reader; like :class:`PcapTrace` it is two fixed structs. Either byte
+    order and either timestamp resolution (microseconds, nanoseconds) are read; pcapng is not.
+    A record cut short (a writer killed mid-record) ends the trace.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def __iter__(self) -> Iterator[can.Message]:
+        path = self.path
+        with path.open("rb") as f:
+            header = f.read(24)
+            if len(header) < 24:
+                raise ValueError(f"{path}: not a pcap file (only {len(header)} bytes)")
+            magic_le = struct.unpack("<I", header[:4])[0]
+            magic_be = struct.unpack(">I", header[:4])[0]
+            magics = {PCAP_MAGIC_US: 1e-6, PCAP_MAGIC_NS: 1e-9}
+            if magic_le in magics:
+                endian, tick = "<", magics[magic_le]
+            elif magic_be in magics:
+                endian, tick = ">", magics[magic_be]
+            else:
+                raise ValueError(f"{path}: not a pcap file (magic 0x{magic_le:08X}; pcapng is not read)")
+            linktype = struct.unpack(endian + "I", header[20:24])[0] & 0x0FFFFFFF
+            if linktype != LINKTYPE_CAN_SOCKETCAN:
+                raise ValueError(f"{path}: pcap link type {linktype}, not LINKTYPE_CAN_SOCKETCAN "
+                                 f"({LINKTYPE_CAN_SOCKETCAN})")
+            while True:
+                record = f.read(16)
+                if len(record) < 16:
+                    return
+                sec, frac, incl, _orig = struct.unpack(endian + "IIII", record)
+                packet = f.read(incl)
+                if len(packet) < incl or incl < 8:
+                    return
+                # The can_id word is big-endian in this link type whatever the file's byte order.
+                can_id, length, flags = struct.unpack(">IBB", packet[:6])
+                data = packet[8 : 8 + length]
+                is_fd = incl > CAN_MTU or bool(flags & CANFD_FDF)
+                error = bool(can_id & CAN_ERR_FLAG)
+                yield can.Message(
+                    timestamp=sec + frac * tick,
+                    arbitration_id=can_id & CAN_EFF_MASK,
+                    is_extended_id=bool(can_id & CAN_EFF_FLAG) or error,
+                    is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                    is_error_frame=error,
+                    is_fd=is_fd,
+                    bitrate_switch=bool(flags & CANFD_BRS) and is_fd,
+                    error_state_indicator=bool(flags & CANFD_ESI) and is_fd,
+                    dlc=length,
+                    data=b"" if can_id & CAN_RTR_FLAG else data,
+                    check=False,
+                )
+
+
+def read_trace(path: str | os.PathLike[str]) -> Iterator[can.Message]:
+    """The frames of a trace, in file order; the reader is chosen by the suffix."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".pcap":
+        yield from PcapReader(path)
+    elif suffix == ".log":
+        yield from CandumpReader(path)
+    else:
+        try:
+            reader = can.LogReader(path)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
+        with reader:
+            yield from reader
 
 
 class TraceListener(can.Listener):

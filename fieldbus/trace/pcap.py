@@ -17,10 +17,9 @@ from typing import BinaryIO
 
 import can
 
-from fieldbus.trace.can_trace import Trace
+from fieldbus.trace.can_trace import PCAP_MAGIC_NS, Trace
 
 LINKTYPE_ETHERNET = 1
-PCAP_MAGIC_NS = 0xA1B23C4D
 SNAPLEN = 65535
 
 
@@ -28,12 +27,13 @@ class EthernetPcapWriter:
     """Writes ``(t_ns, frame bytes)`` records; ``epoch_offset_ns`` turns clock time into Unix time."""
 
     def __init__(self, file: str | os.PathLike[str] | BinaryIO, *, epoch_offset_ns: int = 0) -> None:
-        if hasattr(file, "write"):
-            self._file: BinaryIO = file  # type: ignore[assignment]
-            self._owns = False
-        else:
-            self._file = Path(file).open("wb")  # type: ignore[arg-type]
+        self._file: BinaryIO
+        if isinstance(file, (str, os.PathLike)):
+            self._file = Path(file).open("wb")
             self._owns = True
+        else:
+            self._file = file
+            self._owns = False
         self.epoch_offset_ns = epoch_offset_ns
         self.frames_written = 0
         self.closed = False

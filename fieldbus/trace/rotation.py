@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import can
-from can.io.generic import SizedMessageWriter
+from can.io.generic import FileIOMessageWriter, SizedMessageWriter
 
 from fieldbus.clock import Clock
 from fieldbus.trace.can_trace import PcapTrace, Trace, _CandumpWriter, _restamped
@@ -189,7 +189,9 @@ class RotatingTrace(Trace):
         if isinstance(writer, can.BLFWriter):
             # BLFWriter keeps frames in memory until a container is full; _flush writes one now.
             writer._flush()
-        writer.file.flush()  # type: ignore[attr-defined]
+        # the candump, ASC and BLF writers (the formats of _NumberedRotatingLogger) hold a file
+        assert isinstance(writer, FileIOMessageWriter), writer
+        writer.file.flush()
 
     def _close(self) -> None:
         self._logger.stop()

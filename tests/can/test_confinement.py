@@ -15,7 +15,8 @@ from fieldbus.can.confinement import (
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
-from fieldbus.faults.injector import FaultInjector, IdFilter
+from fieldbus.faults.link import FaultInjector
+from fieldbus.faults.rules import IdFilter
 
 US = 1e-6
 ACTIVE, PASSIVE, BUS_OFF = ErrorState.ERROR_ACTIVE, ErrorState.ERROR_PASSIVE, ErrorState.BUS_OFF

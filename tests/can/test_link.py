@@ -146,15 +146,15 @@ def test_node_host_attaches_unchanged() -> None:
     """A NodeHost-hosted object runs over a SimCanPort as over any FrameTransport."""
 
     class Echo:
-        def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+        def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
             if msg.arbitration_id == 0x201:
                 return [frame(0x181, bytes(msg.data))]
             return []
 
-        def process(self, now_s: float) -> list[can.Message]:
+        def process(self, now_ns: int) -> list[can.Message]:
             return []
 
-        def next_deadline_s(self) -> float | None:
+        def next_deadline_ns(self) -> int | None:
             return None
 
     clock, net = _net()

@@ -16,7 +16,8 @@ from collections import Counter
 from emulator.bench import make_bench
 from fieldbus.can.confinement import ErrorKind, ErrorState
 from fieldbus.can.link import BusEvent, BusEventKind
-from fieldbus.faults.injector import FaultInjector, IdFilter
+from fieldbus.faults.link import FaultInjector
+from fieldbus.faults.rules import IdFilter
 from master.commands import MachineState
 from master.config import default_config_path, parse_config, replace_in
 

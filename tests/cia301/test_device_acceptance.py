@@ -30,7 +30,7 @@ def make_device(*, consume_emcy: bool = True) -> CanopenDevice:
     configure_pdo(od, "rpdo", 1, [(0x6040, 0, 16)], transmission_type=1)
     configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16)], transmission_type=1)
     device = CanopenDevice(od, NODE, consume_emcy=consume_emcy)
-    device.boot(0.0)
+    device.boot(0)
     return device
 
 
@@ -62,7 +62,7 @@ def test_7_5_2_33_sdo_cob_id_written_moves_the_filter_and_the_routing() -> None:
     assert device.accepts(0x640) and not device.accepts(0x600 + NODE)
     assert_filter_is_the_rule(device)
     # and the device routes the new identifier to its SDO server (expedited upload of 0x1000)
-    out = device.on_frame(frame(0x640, bytes((0x40, 0x00, 0x10, 0, 0, 0, 0, 0))), 0.1)
+    out = device.on_frame(frame(0x640, bytes((0x40, 0x00, 0x10, 0, 0, 0, 0, 0))), 100_000_000)
     assert [m.arbitration_id for m in out] == [0x580 + NODE] and out[0].data[0] == 0x43
     device.od.find(0x1200, 1).set(COB_ID_INVALID | 0x640)
     assert not device.accepts(0x640)
@@ -85,7 +85,7 @@ def test_7_3_2_2_1_nmt_reset_communication_restores_the_filter() -> None:
     device.od.find(0x1005).set(0x012)
     device.od.find(0x1200, 1).set(0x640)
     assert device.accepts(0x012) and device.accepts(0x640)
-    device.on_frame(NmtMaster().command(NmtCommand.RESET_COMMUNICATION, NODE), 0.2)
+    device.on_frame(NmtMaster().command(NmtCommand.RESET_COMMUNICATION, NODE), 200_000_000)
     assert device.state is NmtState.PRE_OPERATIONAL
     assert device.accepts(0x080) and device.accepts(0x600 + NODE)
     assert not device.accepts(0x012) and not device.accepts(0x640)

@@ -18,7 +18,7 @@ from fieldbus.cia301.heartbeat import (
 )
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType
-from fieldbus.cia301.service import frame
+from fieldbus.cia301.service import AT_ONCE_NS, frame
 from fieldbus.clock import SimClock
 
 NODE = 3
@@ -30,10 +30,10 @@ def make_od(entries: int = 4) -> ObjectDictionary:
     return od
 
 
-def run(service, t_end: float) -> list[tuple[float, bytes]]:
-    """Call process at every deadline up to t_end; (time, data) of what was sent."""
+def run(service, t_end_ns: int) -> list[tuple[int, bytes]]:
+    """Call process at every deadline up to t_end_ns; (time, data) of what was sent."""
     sent = []
-    while (t := service.next_deadline_s()) is not None and t <= t_end:
+    while (t := service.next_deadline_ns()) is not None and t <= t_end_ns:
         sent += [(t, bytes(m.data)) for m in service.process(t)]
     return sent
 
@@ -59,38 +59,38 @@ def test_0x1017_producer_period_from_od() -> None:
     od = make_od()
     od.set(0x1017, 0, 100)
     prod = HeartbeatProducer(od, NODE, lambda: NmtState.OPERATIONAL)
-    prod.start(0.0)
-    assert prod.next_deadline_s() == pytest.approx(0.1)
-    sent = run(prod, 0.35)
-    assert [t for t, _ in sent] == pytest.approx([0.1, 0.2, 0.3])
+    prod.start(0)
+    assert prod.next_deadline_ns() == 100_000_000
+    sent = run(prod, 350_000_000)
+    assert [t for t, _ in sent] == [100_000_000, 200_000_000, 300_000_000]
     assert all(d == b"\x05" for _, d in sent)
-    msg = prod.process(0.4)[0]
+    msg = prod.process(400_000_000)[0]
     assert msg.arbitration_id == 0x700 + NODE and msg.dlc == 1
 
 
 def test_0x1017_zero_disables_producer() -> None:
     od = make_od()
     prod = HeartbeatProducer(od, NODE, lambda: NmtState.PRE_OPERATIONAL)
-    prod.start(0.0)
-    assert prod.next_deadline_s() is None
-    assert prod.process(10.0) == []
+    prod.start(0)
+    assert prod.next_deadline_ns() is None
+    assert prod.process(10_000_000_000) == []
 
 
 def test_0x1017_write_restarts_period_at_once() -> None:
-    """An SDO write to 0x1017 takes effect at the write, not at the old deadline."""
+    """An SDO write to 0x1017 takes effect at the next call, not at the old deadline."""
     od = make_od()
     od.set(0x1017, 0, 1000)
     prod = HeartbeatProducer(od, NODE, lambda: NmtState.PRE_OPERATIONAL)
-    prod.start(0.0)
-    assert prod.process(0.25) == []
+    prod.start(0)
+    assert prod.process(250_000_000) == []
     od.find(0x1017).write_bytes((50).to_bytes(2, "little"))  # as the SDO server does
-    assert prod.next_deadline_s() == 0.25  # "call me now"
-    assert prod.process(0.25) == []
-    assert prod.next_deadline_s() == pytest.approx(0.30)
-    assert bytes(prod.process(0.30)[0].data) == b"\x7f"
+    assert prod.next_deadline_ns() == AT_ONCE_NS  # "call me now"
+    assert prod.process(250_000_000) == []
+    assert prod.next_deadline_ns() == 300_000_000
+    assert bytes(prod.process(300_000_000)[0].data) == b"\x7f"
     od.find(0x1017).write_bytes(b"\x00\x00")
-    prod.process(0.31)
-    assert prod.next_deadline_s() is None
+    prod.process(310_000_000)
+    assert prod.next_deadline_ns() is None
 
 
 def test_0x1017_od_reset_is_taken_up() -> None:
@@ -98,19 +98,19 @@ def test_0x1017_od_reset_is_taken_up() -> None:
     od = make_od()
     od.set(0x1017, 0, 100)
     prod = HeartbeatProducer(od, NODE, lambda: NmtState.PRE_OPERATIONAL)
-    prod.start(0.0)
+    prod.start(0)
     od.reset_communication()
-    assert prod.process(0.05) == []
-    assert prod.next_deadline_s() is None
+    assert prod.process(50_000_000) == []
+    assert prod.next_deadline_ns() is None
 
 
 def test_heartbeat_grid_does_not_drift_and_skips_missed() -> None:
     od = make_od()
     od.set(0x1017, 0, 10)
     prod = HeartbeatProducer(od, NODE, lambda: NmtState.OPERATIONAL)
-    prod.process(1.0)  # first call starts the period
-    assert len(prod.process(1.035)) == 1  # late: one heartbeat, not a burst
-    assert prod.next_deadline_s() == 1.04
+    prod.process(1_000_000_000)  # first call starts the period
+    assert len(prod.process(1_035_000_000)) == 1  # late: one heartbeat, not a burst
+    assert prod.next_deadline_ns() == 1_040_000_000
 
 
 def test_7_3_2_2_no_heartbeat_while_initialising() -> None:
@@ -118,10 +118,10 @@ def test_7_3_2_2_no_heartbeat_while_initialising() -> None:
     od.set(0x1017, 0, 10)
     state = [NmtState.INITIALISING]
     prod = HeartbeatProducer(od, NODE, lambda: state[0])
-    prod.start(0.0)
-    assert prod.process(0.01) == []
+    prod.start(0)
+    assert prod.process(10_000_000) == []
     state[0] = NmtState.STOPPED
-    assert bytes(prod.process(0.02)[0].data) == b"\x04"
+    assert bytes(prod.process(20_000_000)[0].data) == b"\x04"
 
 
 def test_heartbeat_producer_on_simclock_host() -> None:
@@ -163,64 +163,64 @@ def test_0x1016_monitoring_starts_with_first_heartbeat() -> None:
     """CiA 301 7.2.8.3.2.2: no timeout before the first heartbeat is received."""
     _, cons = consumer()
     assert cons.monitored() == [9]
-    assert cons.next_deadline_s() is None
-    cons.process(100.0)
+    assert cons.next_deadline_ns() is None
+    cons.process(100_000_000_000)
     assert cons.drain_events() == []
-    cons.on_frame(hb(9, 5), 100.0)
+    cons.on_frame(hb(9, 5), 100_000_000_000)
     assert cons.drain_events() == [HeartbeatStateChanged(9, NmtState.OPERATIONAL)]
     assert cons.state_of(9) is NmtState.OPERATIONAL
-    assert cons.next_deadline_s() == pytest.approx(100.15)
+    assert cons.next_deadline_ns() == 100_150_000_000
 
 
 def test_0x1016_timeout_reported_once_then_resumed() -> None:
     _, cons = consumer()
-    cons.on_frame(hb(9, 5), 0.0)
+    cons.on_frame(hb(9, 5), 0)
     cons.drain_events()
-    cons.on_frame(hb(9, 5), 0.1)
-    cons.process(0.249)
+    cons.on_frame(hb(9, 5), 100_000_000)
+    cons.process(249_000_000)
     assert cons.drain_events() == []
-    cons.process(0.25)
+    cons.process(250_000_000)
     assert cons.drain_events() == [HeartbeatTimeout(9)]
     assert cons.is_timed_out(9)
-    assert cons.next_deadline_s() is None
-    cons.process(5.0)
+    assert cons.next_deadline_ns() is None
+    cons.process(5_000_000_000)
     assert cons.drain_events() == []  # not repeated
-    cons.on_frame(hb(9, 4), 6.0)
+    cons.on_frame(hb(9, 4), 6_000_000_000)
     assert cons.drain_events() == [HeartbeatResumed(9), HeartbeatStateChanged(9, NmtState.STOPPED)]
-    cons.process(6.15)
+    cons.process(6_150_000_000)
     assert cons.drain_events() == [HeartbeatTimeout(9)]
 
 
 def test_0x1016_boot_up_of_watched_node_is_a_heartbeat_event() -> None:
     _, cons = consumer()
-    cons.on_frame(hb(9, 5), 0.0)
+    cons.on_frame(hb(9, 5), 0)
     cons.drain_events()
-    cons.on_frame(hb(9, 0), 0.1)
+    cons.on_frame(hb(9, 0), 100_000_000)
     assert cons.drain_events() == [HeartbeatBootup(9), HeartbeatStateChanged(9, NmtState.PRE_OPERATIONAL)]
-    assert cons.next_deadline_s() == pytest.approx(0.25)
+    assert cons.next_deadline_ns() == 250_000_000
 
 
 def test_0x1016_unconfigured_and_malformed_frames_are_ignored() -> None:
     _, cons = consumer()
     for msg in (hb(8, 5), frame(0x709, b"\x05\x00"), frame(0x709, b""), hb(9, 3),
                 frame(0x709, b"\x05", remote=True)):
-        cons.on_frame(msg, 0.0)
+        cons.on_frame(msg, 0)
     assert cons.drain_events() == []
-    assert cons.next_deadline_s() is None
+    assert cons.next_deadline_ns() is None
 
 
 def test_0x1016_sdo_write_takes_effect() -> None:
     od, cons = consumer()
-    cons.on_frame(hb(9, 5), 0.0)
+    cons.on_frame(hb(9, 5), 0)
     od.find(0x1016, 2).write_bytes(consumer_entry(10, 20).to_bytes(4, "little"))
     assert cons.monitored() == [9, 10]
-    cons.on_frame(hb(10, 127), 0.0)
-    assert cons.next_deadline_s() == pytest.approx(0.02)
+    cons.on_frame(hb(10, 127), 0)
+    assert cons.next_deadline_ns() == 20_000_000
     # a longer time for node 9 moves its running deadline
     od.find(0x1016, 1).write_bytes(consumer_entry(9, 300).to_bytes(4, "little"))
     od.find(0x1016, 2).write_bytes(b"\x00\x00\x00\x00")
     assert cons.monitored() == [9]
-    assert cons.next_deadline_s() == pytest.approx(0.3)
+    assert cons.next_deadline_ns() == 300_000_000
 
 
 def test_0x1016_same_node_twice_is_refused_with_0x06040043() -> None:

@@ -32,7 +32,7 @@ def nmt(cmd: int, node: int = NODE) -> can.Message:
 
 def booted(node: int = NODE) -> NmtSlave:
     slave = NmtSlave(node)
-    slave.boot(0.0)
+    slave.boot(0)
     slave.drain_events()
     return slave
 
@@ -51,13 +51,13 @@ def test_nmt_command_specifiers() -> None:
 def test_7_2_8_3_2_3_boot_up_enters_pre_operational_and_sends_boot_up() -> None:
     slave = NmtSlave(NODE)
     assert slave.state is NmtState.INITIALISING
-    out = slave.boot(0.0)
+    out = slave.boot(0)
     assert len(out) == 1
     assert out[0].arbitration_id == 0x700 + NODE and bytes(out[0].data) == b"\x00"
     assert out[0].dlc == 1 and not out[0].is_extended_id
     assert slave.state is NmtState.PRE_OPERATIONAL
     assert slave.drain_events() == [NmtStateChanged(NmtState.INITIALISING, NmtState.PRE_OPERATIONAL)]
-    assert slave.boot(0.1) == []  # already booted: nothing more
+    assert slave.boot(100_000_000) == []  # already booted: nothing more
 
 
 @pytest.mark.parametrize(
@@ -74,23 +74,23 @@ def test_7_2_8_3_2_3_boot_up_enters_pre_operational_and_sends_boot_up() -> None:
 def test_7_3_2_1_nmt_state_transitions(start: NmtState, cmd: NmtCommand, end: NmtState) -> None:
     slave = booted()
     slave.state = start
-    assert slave.on_frame(nmt(cmd), 1.0) == []
+    assert slave.on_frame(nmt(cmd), 1_000_000_000) == []
     assert slave.state is end
     assert slave.drain_events() == [NmtStateChanged(start, end)]
 
 
 def test_7_3_2_1_command_to_the_current_state_changes_nothing() -> None:
     slave = booted()
-    slave.on_frame(nmt(NmtCommand.ENTER_PRE_OPERATIONAL), 1.0)
+    slave.on_frame(nmt(NmtCommand.ENTER_PRE_OPERATIONAL), 1_000_000_000)
     assert slave.state is NmtState.PRE_OPERATIONAL
     assert slave.drain_events() == []
 
 
 def test_7_2_8_3_1_broadcast_and_other_node() -> None:
     slave = booted()
-    slave.on_frame(nmt(NmtCommand.START, node=NODE + 1), 1.0)
+    slave.on_frame(nmt(NmtCommand.START, node=NODE + 1), 1_000_000_000)
     assert slave.state is NmtState.PRE_OPERATIONAL
-    slave.on_frame(nmt(NmtCommand.START, node=0), 1.0)
+    slave.on_frame(nmt(NmtCommand.START, node=0), 1_000_000_000)
     assert slave.state is NmtState.OPERATIONAL
 
 
@@ -111,7 +111,7 @@ def test_7_2_8_3_1_broadcast_and_other_node() -> None:
 def test_7_2_8_3_1_malformed_nmt_command_is_ignored(msg: can.Message) -> None:
     """CiA 301 gives no answer to a malformed NMT frame: no reply, no state change."""
     slave = booted()
-    assert slave.on_frame(msg, 1.0) == []
+    assert slave.on_frame(msg, 1_000_000_000) == []
     assert slave.state is NmtState.PRE_OPERATIONAL
     assert slave.drain_events() == []
 
@@ -122,21 +122,21 @@ def test_7_2_8_3_1_malformed_nmt_command_is_ignored(msg: can.Message) -> None:
 )
 def test_7_3_2_2_1_reset_asks_owner_then_boots_again(cmd: NmtCommand, kind: ResetKind) -> None:
     slave = booted()
-    slave.on_frame(nmt(NmtCommand.START), 1.0)
+    slave.on_frame(nmt(NmtCommand.START), 1_000_000_000)
     slave.drain_events()
-    assert slave.on_frame(nmt(cmd), 2.0) == []
+    assert slave.on_frame(nmt(cmd), 2_000_000_000) == []
     assert slave.state is NmtState.INITIALISING
     assert slave.drain_events() == [
         NmtStateChanged(NmtState.OPERATIONAL, NmtState.INITIALISING),
         NmtResetRequested(kind),
     ]
     # the boot is due at once; a host calls process then
-    assert slave.next_deadline_s() == 2.0
-    out = slave.process(2.0)
+    assert slave.next_deadline_ns() == 2_000_000_000
+    out = slave.process(2_000_000_000)
     assert [(m.arbitration_id, bytes(m.data)) for m in out] == [(0x700 + NODE, b"\x00")]
     assert slave.state is NmtState.PRE_OPERATIONAL
-    assert slave.next_deadline_s() is None
-    assert slave.process(3.0) == []
+    assert slave.next_deadline_ns() is None
+    assert slave.process(3_000_000_000) == []
 
 
 def test_7_3_2_2_1_owner_restores_od_then_boots() -> None:
@@ -147,21 +147,21 @@ def test_7_3_2_2_1_owner_restores_od_then_boots() -> None:
     comm.set(100)
     app.set(8)
     slave = booted()
-    slave.on_frame(nmt(NmtCommand.RESET_COMMUNICATION), 1.0)
+    slave.on_frame(nmt(NmtCommand.RESET_COMMUNICATION), 1_000_000_000)
     for ev in slave.drain_events():
         if isinstance(ev, NmtResetRequested):
             if ev.kind is ResetKind.NODE:
                 od.reset_application()
             od.reset_communication()
-            out = slave.boot(1.0)
+            out = slave.boot(1_000_000_000)
     assert comm.get() == 0 and app.get() == 8
     assert bytes(out[0].data) == b"\x00"
-    assert slave.next_deadline_s() is None  # the owner's boot took the pending one
+    assert slave.next_deadline_ns() is None  # the owner's boot took the pending one
 
 
 def test_commands_while_initialising_are_not_acted_on() -> None:
     slave = NmtSlave(NODE)
-    slave.on_frame(nmt(NmtCommand.START), 0.0)
+    slave.on_frame(nmt(NmtCommand.START), 0)
     assert slave.state is NmtState.INITIALISING
 
 
@@ -186,7 +186,7 @@ def test_7_3_2_2_nmt_states_and_communication_objects_table(state: NmtState, obj
 def test_slave_allows_follows_its_state() -> None:
     slave = booted()
     assert not slave.allows(CommObject.PDO) and slave.allows(CommObject.SDO)
-    slave.on_frame(nmt(NmtCommand.STOP), 1.0)
+    slave.on_frame(nmt(NmtCommand.STOP), 1_000_000_000)
     assert not slave.allows(CommObject.SDO) and slave.allows(CommObject.ERROR_CONTROL)
 
 
@@ -204,7 +204,7 @@ def test_master_command_frames() -> None:
 
 def test_master_command_drives_a_slave() -> None:
     master, slave = NmtMaster(), booted()
-    slave.on_frame(master.command(NmtCommand.START, NODE), 0.5)
+    slave.on_frame(master.command(NmtCommand.START, NODE), 500_000_000)
     assert slave.state is NmtState.OPERATIONAL
 
 
@@ -212,18 +212,18 @@ def test_master_tracks_boot_up_and_heartbeat_states() -> None:
     """Boot-up (state 0) means the node is now pre-operational (CiA 301 7.2.8.3.2.3)."""
     master = NmtMaster()
     assert master.state_of(NODE) is None
-    master.on_frame(frame(0x700 + NODE, b"\x00"), 0.0)
+    master.on_frame(frame(0x700 + NODE, b"\x00"), 0)
     assert master.state_of(NODE) is NmtState.PRE_OPERATIONAL
     assert master.drain_events() == [NodeBooted(NODE), NodeStateChanged(NODE, NmtState.PRE_OPERATIONAL)]
-    master.on_frame(frame(0x700 + NODE, b"\x7f"), 0.1)
+    master.on_frame(frame(0x700 + NODE, b"\x7f"), 100_000_000)
     assert master.drain_events() == []  # same state: no event
-    master.on_frame(frame(0x700 + NODE, b"\x05"), 0.2)
+    master.on_frame(frame(0x700 + NODE, b"\x05"), 200_000_000)
     assert master.state_of(NODE) is NmtState.OPERATIONAL
     assert master.drain_events() == [NodeStateChanged(NODE, NmtState.OPERATIONAL)]
     # a boot-up from a node already pre-operational is still reported
-    master.on_frame(frame(0x700 + NODE, b"\x7f"), 0.3)
+    master.on_frame(frame(0x700 + NODE, b"\x7f"), 300_000_000)
     master.drain_events()
-    master.on_frame(frame(0x700 + NODE, b"\x00"), 0.4)
+    master.on_frame(frame(0x700 + NODE, b"\x00"), 400_000_000)
     assert master.drain_events() == [NodeBooted(NODE)]
     assert master.nodes == {NODE: NmtState.PRE_OPERATIONAL}
 
@@ -235,5 +235,5 @@ def test_master_tracks_boot_up_and_heartbeat_states() -> None:
 )
 def test_master_ignores_malformed_error_control(msg: can.Message) -> None:
     master = NmtMaster()
-    master.on_frame(msg, 0.0)
+    master.on_frame(msg, 0)
     assert master.nodes == {} and master.drain_events() == []

@@ -24,6 +24,7 @@ from fieldbus.cia301.pdo import (
     configure_pdo,
 )
 from fieldbus.cia301.pdo_map import PdoMap, compile_map, mapping_entry
+from fieldbus.cia301.service import AT_ONCE_NS
 
 NODE = 5
 RPDO1_MAP = [(0x6040, 0, 16), (0x607A, 0, 32), (0x60B2, 0, 16)]
@@ -116,7 +117,7 @@ def test_configure_pdo_sets_profile_defaults_that_survive_reset_communication() 
     invalidate(od, 0x1800)
     sdo_write(od, 0x1A00, 0, 0)
     od.reset_communication()
-    svc.reset(0.0)
+    svc.reset(0)
     assert od.get(0x1800, 1) == 0x185
     assert od.get(0x1A00, 0) == 3
     assert od.get(0x1A00, 2) == 0x6064_0020
@@ -151,7 +152,7 @@ def test_tpdo1_default_mapping_packs_statusword_position_torque() -> None:
     od[0x6064].variable.value = -5
     od[0x6077].variable.value = 100
     svc = PdoService(od)
-    (msg,) = svc.on_sync(None, 0.001)
+    (msg,) = svc.on_sync(None, 1_000_000)
     assert msg.arbitration_id == 0x185
     assert bytes(msg.data) == bytes([0x37, 0x12, 0xFB, 0xFF, 0xFF, 0xFF, 0x64, 0x00])
     assert od.get(0x1A00, 1) == 0x6041_0010
@@ -164,15 +165,15 @@ def test_tpdo_payload_uses_live_read_hook() -> None:
     od[0x6064].variable.read_hook = lambda var: position[0]
     svc = PdoService(od)
     position[0] = 0x01020304
-    (msg,) = svc.on_sync(None, 0.001)
+    (msg,) = svc.on_sync(None, 1_000_000)
     assert bytes(msg.data[2:6]) == bytes([0x04, 0x03, 0x02, 0x01])
 
 
 def test_rpdo1_default_mapping_unpacks_into_controlword_target_torque_offset() -> None:
     od = drive_od()
     svc = PdoService(od)
-    svc.on_frame(rx(0x205, bytes([0x0F, 0x00, 0x00, 0x00, 0x01, 0x80, 0xF6, 0xFF])), 0.0005)
-    svc.on_sync(None, 0.001)
+    svc.on_frame(rx(0x205, bytes([0x0F, 0x00, 0x00, 0x00, 0x01, 0x80, 0xF6, 0xFF])), 500_000)
+    svc.on_sync(None, 1_000_000)
     assert od.get(0x6040) == 0x000F
     assert od.get(0x607A) == -(2**31) + 0x10000
     assert od.get(0x60B2) == -10
@@ -188,9 +189,9 @@ def test_bitwise_mapping_boolean_as_one_bit() -> None:
     od[0x2002].variable.value = True
     od[0x6060].variable.value = -1
     svc = PdoService(od)
-    frames = {m.arbitration_id: bytes(m.data) for m in svc.on_sync(None, 0.001)}
+    frames = {m.arbitration_id: bytes(m.data) for m in svc.on_sync(None, 1_000_000)}
     assert frames[0x285] == bytes([0b1111_1110, 0b0000_0011])
-    svc.on_frame(rx(0x305, bytes([0b0000_0101, 0b0000_0000])), 0.002)
+    svc.on_frame(rx(0x305, bytes([0b0000_0101, 0b0000_0000])), 2_000_000)
     assert od.get(0x2001) is True and od.get(0x2002) is False and od.get(0x6060) == 1
     assert not svc.tpdos[2].map.byte_aligned
 
@@ -212,7 +213,7 @@ def test_rpdo_dummy_mapping_skips_bytes() -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 2, [(0x0006, 0, 16), (0x6060, 0, 8)], transmission_type=254)
     svc = PdoService(od)
-    svc.on_frame(rx(0x305, bytes([0xAA, 0xBB, 0x03])), 0.0)
+    svc.on_frame(rx(0x305, bytes([0xAA, 0xBB, 0x03])), 0)
     assert od.get(0x6060) == 3
 
 
@@ -225,15 +226,15 @@ def test_rpdo_synchronous_takes_effect_at_next_sync_only(tt: int) -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 1, RPDO1_MAP, transmission_type=tt)
     svc = PdoService(od)
-    calls: list[tuple[int, float]] = []
+    calls: list[tuple[int, int]] = []
     svc.on_rpdo(1, lambda n, t: calls.append((n, t)))
-    svc.on_frame(rx(0x205, bytes([1, 0, 0, 0, 0, 0, 0, 0])), 0.0002)
-    svc.on_frame(rx(0x205, bytes([7, 0, 0, 0, 0, 0, 0, 0])), 0.0004)
+    svc.on_frame(rx(0x205, bytes([1, 0, 0, 0, 0, 0, 0, 0])), 200_000)
+    svc.on_frame(rx(0x205, bytes([7, 0, 0, 0, 0, 0, 0, 0])), 400_000)
     assert od.get(0x6040) == 0 and calls == []
-    svc.on_sync(None, 0.001)
-    assert od.get(0x6040) == 7 and calls == [(1, 0.001)]
-    svc.on_sync(None, 0.002)
-    assert calls == [(1, 0.001)]
+    svc.on_sync(None, 1_000_000)
+    assert od.get(0x6040) == 7 and calls == [(1, 1_000_000)]
+    svc.on_sync(None, 2_000_000)
+    assert calls == [(1, 1_000_000)]
 
 
 @pytest.mark.parametrize("tt", [254, 255])
@@ -241,7 +242,7 @@ def test_rpdo_event_driven_takes_effect_on_receipt(tt: int) -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 1, RPDO1_MAP, transmission_type=tt)
     svc = PdoService(od)
-    svc.on_frame(rx(0x205, bytes([6, 0, 0, 0, 0, 0, 0, 0])), 0.0)
+    svc.on_frame(rx(0x205, bytes([6, 0, 0, 0, 0, 0, 0, 0])), 0)
     assert od.get(0x6040) == 6
 
 
@@ -249,7 +250,7 @@ def test_rpdo_value_refused_by_object_is_an_event_not_an_exception() -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 2, [(0x2003, 0, 16), (0x6060, 0, 8)], transmission_type=254)
     svc = PdoService(od)
-    svc.on_frame(rx(0x305, (2000).to_bytes(2, "little") + bytes([4])), 0.0)
+    svc.on_frame(rx(0x305, (2000).to_bytes(2, "little") + bytes([4])), 0)
     assert od.get(0x2003) == 0 and od.get(0x6060) == 4
     assert svc.drain_events() == [RpdoWriteRefused(2, 0x2003, 0, SdoAbortCode.VALUE_TOO_HIGH)]
 
@@ -263,7 +264,7 @@ def test_rpdo_objects_all_hold_their_new_values_before_any_reacts() -> None:
     seen: list[int] = []
     od.find(0x6040, 0).change_hooks.append(lambda var: seen.append(od.get(0x607A)))
     svc.on_frame(rx(0x205, bytes([0x1F, 0x00]) + (90000).to_bytes(4, "little", signed=True)
-                    + bytes(2)), 0.0)
+                    + bytes(2)), 0)
     assert seen == [90000]
 
 
@@ -272,11 +273,11 @@ def test_tpdo_type0_acyclic_synchronous() -> None:
     od = drive_od()
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=0)
     svc = PdoService(od)
-    assert svc.on_sync(None, 0.001) == []
+    assert svc.on_sync(None, 1_000_000) == []
     svc.trigger_tpdo(1)
-    assert svc.process(0.0015) == []
-    assert len(svc.on_sync(None, 0.002)) == 1
-    assert svc.on_sync(None, 0.003) == []
+    assert svc.process(1_500_000) == []
+    assert len(svc.on_sync(None, 2_000_000)) == 1
+    assert svc.on_sync(None, 3_000_000) == []
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 240])
@@ -284,7 +285,7 @@ def test_tpdo_cyclic_synchronous_every_nth_sync(n: int) -> None:
     od = drive_od()
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=n)
     svc = PdoService(od)
-    sent = [k for k in range(1, 3 * n + 1) if svc.on_sync(None, k * 1e-3)]
+    sent = [k for k in range(1, 3 * n + 1) if svc.on_sync(None, k * 1_000_000)]
     assert sent == [n, 2 * n, 3 * n]
 
 
@@ -293,7 +294,7 @@ def test_tpdo_sync_start_value_0x1800_06() -> None:
     od = drive_od()
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=2, sync_start_value=3)
     svc = PdoService(od)
-    sent = [c for c in range(1, 11) if svc.on_sync(c, c * 1e-3)]
+    sent = [c for c in range(1, 11) if svc.on_sync(c, c * 1_000_000)]
     assert sent == [3, 5, 7, 9]
 
 
@@ -301,7 +302,7 @@ def test_tpdo_sync_start_value_ignored_without_sync_counter() -> None:
     od = drive_od()
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=2, sync_start_value=3)
     svc = PdoService(od)
-    assert [k for k in range(1, 5) if svc.on_sync(None, k * 1e-3)] == [2, 4]
+    assert [k for k in range(1, 5) if svc.on_sync(None, k * 1_000_000)] == [2, 4]
 
 
 def test_tpdo_type252_rtr_returns_data_sampled_at_sync() -> None:
@@ -309,10 +310,10 @@ def test_tpdo_type252_rtr_returns_data_sampled_at_sync() -> None:
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=252)
     svc = PdoService(od)
     od[0x6041].variable.value = 0x11
-    assert svc.on_sync(None, 0.001) == []
+    assert svc.on_sync(None, 1_000_000) == []
     od[0x6041].variable.value = 0x22
     (reply,) = svc.on_frame(can.Message(arbitration_id=0x185, is_remote_frame=True, dlc=8,
-                                        is_extended_id=False), 0.0015)
+                                        is_extended_id=False), 1_500_000)
     assert reply.arbitration_id == 0x185 and reply.data[0] == 0x11
 
 
@@ -323,11 +324,11 @@ def test_tpdo_type253_rtr_returns_current_data_unless_rtr_not_allowed() -> None:
     svc = PdoService(od)
     od[0x6041].variable.value = 0x33
     rtr = can.Message(arbitration_id=0x185, is_remote_frame=True, dlc=8, is_extended_id=False)
-    (reply,) = svc.on_frame(rtr, 0.0)
+    (reply,) = svc.on_frame(rtr, 0)
     assert reply.data[0] == 0x33
     configure_pdo(od, "tpdo", 1, TPDO1_MAP, transmission_type=253, cob_id=0x185)
     sdo_write(od, 0x1800, 1, 0x4000_0185)
-    assert svc.on_frame(rtr, 0.0) == []
+    assert svc.on_frame(rtr, 0) == []
 
 
 @pytest.mark.parametrize("tt", [254, 255])
@@ -335,48 +336,48 @@ def test_tpdo_event_driven_sends_on_application_event(tt: int) -> None:
     od = drive_od()
     configure_pdo(od, "tpdo", 2, [(0x6041, 0, 16)], transmission_type=tt)
     svc = PdoService(od)
-    assert svc.process(0.0) == [] and svc.next_deadline_s() is None
+    assert svc.process(0) == [] and svc.next_deadline_ns() is None
     svc.trigger_tpdo(2)
-    assert svc.next_deadline_s() == 0.0
-    (msg,) = svc.process(0.0)
+    assert svc.next_deadline_ns() == AT_ONCE_NS
+    (msg,) = svc.process(0)
     assert msg.arbitration_id == 0x285
-    assert svc.process(0.001) == []
-    assert all(m.arbitration_id != 0x285 for m in svc.on_sync(None, 0.002))
+    assert svc.process(1_000_000) == []
+    assert all(m.arbitration_id != 0x285 for m in svc.on_sync(None, 2_000_000))
 
 
 def test_tpdo_inhibit_time_0x1800_03() -> None:
     """A burst of events yields frames no closer than the inhibit time (10 x 100 us = 1 ms)."""
     od = drive_od()
     svc = make_event_tpdo(od, inhibit_time_100us=10)
-    sent: list[float] = []
-    t = 0.0
+    sent: list[int] = []
+    t = 0
     for k in range(40):  # an event every 0.1 ms for 4 ms
-        t = k * 1e-4
+        t = k * 100_000
         svc.trigger_tpdo(2)
-        deadline = svc.next_deadline_s()
+        deadline = svc.next_deadline_ns()
         assert deadline is not None
         if deadline <= t:
             sent += [t for _ in svc.process(t)]
     gaps = [b - a for a, b in zip(sent, sent[1:], strict=False)]
-    assert len(sent) == 4 and all(g >= 1e-3 - 1e-9 for g in gaps)
+    assert len(sent) == 4 and all(g >= 1_000_000 for g in gaps)
     svc.trigger_tpdo(2)
-    assert svc.next_deadline_s() == pytest.approx(sent[-1] + 1e-3)
+    assert svc.next_deadline_ns() == sent[-1] + 1_000_000
 
 
 def test_tpdo_event_timer_0x1800_05_starts_on_reset_and_restarts_on_event() -> None:
     """Event timer 10 ms: a frame every 10 ms from entering OPERATIONAL; an event restarts the period."""
     od = drive_od()
     svc = make_event_tpdo(od, event_timer_ms=10)
-    svc.reset(1.0)
-    times: list[float] = []
+    svc.reset(1_000_000_000)
+    times: list[int] = []
     for _ in range(3):
-        deadline = svc.next_deadline_s()
+        deadline = svc.next_deadline_ns()
         assert deadline is not None
         times += [deadline for _ in svc.process(deadline)]
-    assert times == pytest.approx([1.01, 1.02, 1.03])
+    assert times == [1_010_000_000, 1_020_000_000, 1_030_000_000]
     svc.trigger_tpdo(2)
-    assert len(svc.process(1.035)) == 1
-    assert svc.next_deadline_s() == pytest.approx(1.045)
+    assert len(svc.process(1_035_000_000)) == 1
+    assert svc.next_deadline_ns() == 1_045_000_000
 
 
 def test_tpdo_inhibit_and_sync_start_rules_apply_only_while_invalid() -> None:
@@ -399,13 +400,13 @@ def test_remap_procedure_step_by_step_over_sdo() -> None:
     od[0x6061].variable.value = 8
     od[0x6064].variable.value = 1
     sdo_write(od, 0x1800, 1, 0x8000_0185)  # (1) invalid
-    assert svc.on_sync(None, 0.001) == []
+    assert svc.on_sync(None, 1_000_000) == []
     sdo_write(od, 0x1A00, 0, 0)  # (2) mapping disabled
     sdo_write(od, 0x1A00, 1, 0x6061_0008)  # (3) entries
     sdo_write(od, 0x1A00, 2, 0x6064_0020)
     sdo_write(od, 0x1A00, 0, 2)  # (4) mapping enabled
     sdo_write(od, 0x1800, 1, 0x0000_0185)  # (5) valid
-    (msg,) = svc.on_sync(None, 0.002)
+    (msg,) = svc.on_sync(None, 2_000_000)
     assert bytes(msg.data) == bytes([8, 1, 0, 0, 0])
 
 
@@ -417,7 +418,7 @@ def test_remap_rpdo_new_cob_id_updates_dispatch() -> None:
     sdo_write(od, 0x1400, 1, 0x0000_0222)
     assert svc.rpdo_cob_ids() == {0x222}
     sdo_write(od, 0x1400, 2, 255)
-    svc.on_frame(rx(0x222, bytes([9, 0, 0, 0, 0, 0, 0, 0])), 0.0)
+    svc.on_frame(rx(0x222, bytes([9, 0, 0, 0, 0, 0, 0, 0])), 0)
     assert od.get(0x6040) == 9
 
 
@@ -528,11 +529,11 @@ def test_restored_mapping_that_cannot_be_used_is_an_event() -> None:
 def test_rpdo_short_is_not_processed_emcy_0x8210() -> None:
     od = drive_od()
     svc = PdoService(od)
-    svc.on_frame(rx(0x205, bytes([5, 0, 0])), 0.0)
-    svc.on_sync(None, 0.001)
+    svc.on_frame(rx(0x205, bytes([5, 0, 0])), 0)
+    svc.on_sync(None, 1_000_000)
     assert od.get(0x6040) == 0
     assert svc.drain_events() == [RpdoLengthError(1, 8, 3, EMCY_PDO_LENGTH_ERROR)]
-    svc.on_frame(rx(0x205, bytes([5, 0, 0])), 0.002)
+    svc.on_frame(rx(0x205, bytes([5, 0, 0])), 2_000_000)
     assert svc.drain_events() == []  # reported on the change, not per frame
 
 
@@ -540,10 +541,10 @@ def test_rpdo_long_is_processed_emcy_0x8220_then_ok() -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 2, [(0x6060, 0, 8)], transmission_type=254)
     svc = PdoService(od)
-    svc.on_frame(rx(0x305, bytes([3, 0xFF, 0xFF])), 0.0)
+    svc.on_frame(rx(0x305, bytes([3, 0xFF, 0xFF])), 0)
     assert od.get(0x6060) == 3
     assert svc.drain_events() == [RpdoLengthError(2, 1, 3, EMCY_PDO_LENGTH_EXCEEDED)]
-    svc.on_frame(rx(0x305, bytes([4])), 0.001)
+    svc.on_frame(rx(0x305, bytes([4])), 1_000_000)
     assert svc.drain_events() == [RpdoLengthOk(2)]
 
 
@@ -552,29 +553,29 @@ def test_rpdo_event_timer_0x1400_05_deadline_monitoring_emcy_0x8250() -> None:
     od = drive_od()
     configure_pdo(od, "rpdo", 1, RPDO1_MAP, transmission_type=1, event_timer_ms=100)
     svc = PdoService(od)
-    assert svc.next_deadline_s() is None
-    svc.process(1.0)
+    assert svc.next_deadline_ns() is None
+    svc.process(1_000_000_000)
     assert svc.drain_events() == []
-    svc.on_frame(rx(0x205, bytes(8)), 1.0)
-    assert svc.next_deadline_s() == pytest.approx(1.1)
-    svc.process(1.099)
+    svc.on_frame(rx(0x205, bytes(8)), 1_000_000_000)
+    assert svc.next_deadline_ns() == 1_100_000_000
+    svc.process(1_099_000_000)
     assert svc.drain_events() == []
-    svc.process(1.1)
-    assert svc.drain_events() == [RpdoTimeout(1, 0.1, EMCY_RPDO_TIMEOUT)]
-    assert svc.next_deadline_s() is None
-    svc.process(1.5)
+    svc.process(1_100_000_000)
+    assert svc.drain_events() == [RpdoTimeout(1, 100_000_000, EMCY_RPDO_TIMEOUT)]
+    assert svc.next_deadline_ns() is None
+    svc.process(1_500_000_000)
     assert svc.drain_events() == []
-    svc.on_frame(rx(0x205, bytes(8)), 1.6)
+    svc.on_frame(rx(0x205, bytes(8)), 1_600_000_000)
     assert svc.drain_events() == [RpdoTimeoutCleared(1)]
 
 
 def test_frames_that_are_not_pdos_are_ignored() -> None:
     od = drive_od()
     svc = PdoService(od)
-    assert svc.on_frame(can.Message(arbitration_id=0x205, is_extended_id=True, data=bytes(8)), 0.0) == []
-    assert svc.on_frame(rx(0x206, bytes(8)), 0.0) == []
-    assert svc.on_frame(can.Message(arbitration_id=0x205, is_remote_frame=True, is_extended_id=False), 0.0) == []
-    svc.on_sync(None, 0.001)
+    assert svc.on_frame(can.Message(arbitration_id=0x205, is_extended_id=True, data=bytes(8)), 0) == []
+    assert svc.on_frame(rx(0x206, bytes(8)), 0) == []
+    assert svc.on_frame(can.Message(arbitration_id=0x205, is_remote_frame=True, is_extended_id=False), 0) == []
+    svc.on_sync(None, 1_000_000)
     assert od.get(0x6040) == 0 and svc.drain_events() == []
 
 

@@ -1,4 +1,4 @@
-"""SdoClient and AsyncSdoClient (CiA 301, 7.2.4), against our SdoServer and against crafted responses.
+"""SdoClient and ``fieldbus.aio.AsyncSdoClient`` (CiA 301, 7.2.4), against our SdoServer and against crafted responses.
 
 Pure: frames are passed by hand (or on a SimClock); no bus, no threads.
 """
@@ -12,10 +12,10 @@ from collections.abc import Callable
 import can
 import pytest
 
+from fieldbus.aio import AsyncSdoClient
 from fieldbus.cia301.abort import SdoAbortCode
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.sdo_client import (
-    AsyncSdoClient,
     SdoClient,
     SdoClientError,
     SdoTransferAborted,
@@ -54,9 +54,9 @@ def loop(client: SdoClient, server: SdoServer, frames: list[can.Message], drop: 
             if drop is not None and drop(n, msg):
                 continue
             if msg.arbitration_id == RX:
-                nxt += server.on_frame(msg, 0.0)
+                nxt += server.on_frame(msg, 0)
             else:
-                nxt += client.on_frame(msg, 0.0)
+                nxt += client.on_frame(msg, 0)
         frames = nxt
     return client.drain_events()
 
@@ -97,9 +97,9 @@ def abort_code(data: bytes) -> int:
 @pytest.mark.parametrize("block", [False, True], ids=["normal", "block"])
 def test_7_2_4_3_upload_expedited_segmented_and_block(pair: tuple[SdoClient, SdoServer], block: bool) -> None:
     client, server = pair
-    assert done(loop(client, server, client.upload(0x1000, 0, 0.0, block=block))).data == struct.pack("<I", 0x00020192)
-    assert done(loop(client, server, client.upload(0x2003, 0, 0.0, block=block))).data == b"hello world"
-    ev = done(loop(client, server, client.upload(0x2004, 0, 0.0, block=block)))
+    assert done(loop(client, server, client.upload(0x1000, 0, 0, block=block))).data == struct.pack("<I", 0x00020192)
+    assert done(loop(client, server, client.upload(0x2003, 0, 0, block=block))).data == b"hello world"
+    ev = done(loop(client, server, client.upload(0x2004, 0, 0, block=block)))
     assert ev.data == DOMAIN and ev.upload and (ev.index, ev.subindex) == (0x2004, 0)
 
 
@@ -113,32 +113,32 @@ def test_7_2_4_3_download_segmented_and_block(
 ) -> None:
     client, server = pair
     blob = bytes(range(256)) * 9 + b"xyz"
-    frames = client.download(0x2004, 0, blob, 0.0, **kw)
+    frames = client.download(0x2004, 0, blob, 0, **kw)
     assert sent(frames)[0][0] == first_cmd
     assert not done(loop(client, server, frames)).upload
     assert od.get(0x2004) == blob
-    done(loop(client, server, client.download(0x2003, 0, b"", 0.0, **kw)))
+    done(loop(client, server, client.download(0x2003, 0, b"", 0, **kw)))
     assert od.get(0x2003) == ""
 
 
 def test_7_2_4_3_3_expedited_download(od: ObjectDictionary, pair: tuple[SdoClient, SdoServer]) -> None:
     client, server = pair
-    frames = client.download(0x2000, 0, b"\x2A", 0.0)
+    frames = client.download(0x2000, 0, b"\x2A", 0)
     assert sent(frames) == [struct.pack("<BHB", 0x2F, 0x2000, 0) + b"\x2A\x00\x00\x00"]
     done(loop(client, server, frames))
     assert od.get(0x2000) == 42
-    done(loop(client, server, client.download(0x2000, 0, b"\x07", 0.0, force_segmented=True)))
+    done(loop(client, server, client.download(0x2000, 0, b"\x07", 0, force_segmented=True)))
     assert od.get(0x2000) == 7
 
 
 def test_7_2_4_3_12_client_follows_protocol_switch(od: ObjectDictionary) -> None:
     """With pst set, a server may answer a block upload request with a normal upload."""
     client, server = SdoClient(NODE, protocol_switch_threshold=32), SdoServer(od, NODE)
-    frames = client.upload(0x2003, 0, 0.0, block=True)
+    frames = client.upload(0x2003, 0, 0, block=True)
     assert sent(frames)[0][5] == 32
     assert done(loop(client, server, frames)).data == b"hello world"
-    assert done(loop(client, server, client.upload(0x2000, 0, 0.0, block=True))).data == b"\x03"
-    assert done(loop(client, server, client.upload(0x2004, 0, 0.0, block=True))).data == DOMAIN
+    assert done(loop(client, server, client.upload(0x2000, 0, 0, block=True))).data == b"\x03"
+    assert done(loop(client, server, client.upload(0x2004, 0, 0, block=True))).data == DOMAIN
 
 
 # --- retransmission ----------------------------------------------------------------------
@@ -158,13 +158,13 @@ def test_7_2_4_3_13_block_upload_retransmission_after_lost_segment(pair: tuple[S
     acks: list[bytes] = []
     orig = server.on_frame
 
-    def spy(msg: can.Message, now_s: float) -> list[can.Message]:
+    def spy(msg: can.Message, now_ns: int) -> list[can.Message]:
         if msg.data[0] == 0xA2:
             acks.append(bytes(msg.data))
-        return orig(msg, now_s)
+        return orig(msg, now_ns)
 
     server.on_frame = spy  # type: ignore[method-assign]
-    assert done(loop(client, server, client.upload(0x2004, 0, 0.0, block=True), drop)).data == DOMAIN
+    assert done(loop(client, server, client.upload(0x2004, 0, 0, block=True), drop)).data == DOMAIN
     assert lost and acks[0][1] < 16  # the first ack reported a short sub-block
 
 
@@ -182,7 +182,7 @@ def test_7_2_4_3_10_block_download_retransmission_after_lost_segment(
             return True
         return False
 
-    done(loop(client, server, client.download(0x2004, 0, blob, 0.0, block=True), drop))
+    done(loop(client, server, client.download(0x2004, 0, blob, 0, block=True), drop))
     assert state["dropped"] and od.get(0x2004) == blob
 
 
@@ -191,18 +191,18 @@ def test_7_2_4_3_10_block_download_retransmission_after_lost_segment(
 
 def test_7_2_4_3_17_server_abort_is_reported_with_its_code(pair: tuple[SdoClient, SdoServer]) -> None:
     client, server = pair
-    events = loop(client, server, client.upload(0x3000, 0, 0.0))
+    events = loop(client, server, client.upload(0x3000, 0, 0))
     assert events == [SdoTransferAborted(NODE, 0x3000, 0, True, 0x06020000, by_server=True)]
-    events = loop(client, server, client.download(0x1000, 0, b"\0\0\0\0", 0.0))
+    events = loop(client, server, client.download(0x1000, 0, b"\0\0\0\0", 0))
     assert isinstance(events[0], SdoTransferAborted) and events[0].code == 0x06010002
     assert not client.busy
 
 
 def test_0x05030000_client_aborts_on_toggle_error_in_upload() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2004, 0, 0.0)
-    assert sent(client.on_frame(resp(struct.pack("<BHBI", 0x41, 0x2004, 0, 20)), 0.0)) == [b"\x60" + bytes(7)]
-    out = sent(client.on_frame(resp(b"\x10abcdefg"), 0.0))  # toggle 1 where 0 was due
+    client.upload(0x2004, 0, 0)
+    assert sent(client.on_frame(resp(struct.pack("<BHBI", 0x41, 0x2004, 0, 20)), 0)) == [b"\x60" + bytes(7)]
+    out = sent(client.on_frame(resp(b"\x10abcdefg"), 0))  # toggle 1 where 0 was due
     assert abort_code(out[0]) == 0x05030000
     (ev,) = client.drain_events()
     assert isinstance(ev, SdoTransferAborted) and ev.code == 0x05030000 and not ev.by_server
@@ -210,79 +210,79 @@ def test_0x05030000_client_aborts_on_toggle_error_in_upload() -> None:
 
 def test_0x05030000_client_aborts_on_toggle_error_in_download() -> None:
     client = SdoClient(NODE)
-    client.download(0x2004, 0, b"x" * 20, 0.0)
-    client.on_frame(resp(struct.pack("<BHB", 0x60, 0x2004, 0)), 0.0)
-    out = sent(client.on_frame(resp(b"\x30"), 0.0))
+    client.download(0x2004, 0, b"x" * 20, 0)
+    client.on_frame(resp(struct.pack("<BHB", 0x60, 0x2004, 0)), 0)
+    out = sent(client.on_frame(resp(b"\x30"), 0))
     assert abort_code(out[0]) == 0x05030000
 
 
 def test_0x05040004_client_aborts_on_block_upload_crc_error() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2004, 0, 0.0, block=True)
+    client.upload(0x2004, 0, 0, block=True)
     data = b"0123456789"
-    assert sent(client.on_frame(resp(struct.pack("<BHBI", 0xC6, 0x2004, 0, 10)), 0.0)) == [b"\xA3" + bytes(7)]
-    assert client.on_frame(resp(b"\x01" + data[:7]), 0.0) == []
-    assert sent(client.on_frame(resp(b"\x82" + data[7:]), 0.0)) == [bytes([0xA2, 2, 127]) + bytes(5)]
+    assert sent(client.on_frame(resp(struct.pack("<BHBI", 0xC6, 0x2004, 0, 10)), 0)) == [b"\xA3" + bytes(7)]
+    assert client.on_frame(resp(b"\x01" + data[:7]), 0) == []
+    assert sent(client.on_frame(resp(b"\x82" + data[7:]), 0)) == [bytes([0xA2, 2, 127]) + bytes(5)]
     bad = struct.pack("<BH", 0xC1 | 4 << 2, sdo_crc(data) ^ 0xFFFF)
-    out = sent(client.on_frame(resp(bad), 0.0))
+    out = sent(client.on_frame(resp(bad), 0))
     assert abort_code(out[0]) == 0x05040004
 
 
 def test_0x05040001_client_aborts_on_unexpected_response() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2000, 0, 0.0)
-    out = sent(client.on_frame(resp(struct.pack("<BHB", 0x60, 0x2000, 0)), 0.0))  # a download response
+    client.upload(0x2000, 0, 0)
+    out = sent(client.on_frame(resp(struct.pack("<BHB", 0x60, 0x2000, 0)), 0))  # a download response
     assert abort_code(out[0]) == 0x05040001
 
 
 def test_0x05040002_client_aborts_on_invalid_block_size_from_server() -> None:
     client = SdoClient(NODE)
-    client.download(0x2004, 0, b"x" * 20, 0.0, block=True)
-    out = sent(client.on_frame(resp(struct.pack("<BHBB", 0xA4, 0x2004, 0, 0)), 0.0))
+    client.download(0x2004, 0, b"x" * 20, 0, block=True)
+    out = sent(client.on_frame(resp(struct.pack("<BHBB", 0xA4, 0x2004, 0, 0)), 0))
     assert abort_code(out[0]) == 0x05040002
 
 
 def test_0x05040003_client_aborts_on_ack_beyond_segments_sent() -> None:
     client = SdoClient(NODE)
-    client.download(0x2004, 0, b"x" * 20, 0.0, block=True)
-    segs = sent(client.on_frame(resp(struct.pack("<BHBB", 0xA4, 0x2004, 0, 10)), 0.0))
+    client.download(0x2004, 0, b"x" * 20, 0, block=True)
+    segs = sent(client.on_frame(resp(struct.pack("<BHBB", 0xA4, 0x2004, 0, 10)), 0))
     assert [s[0] for s in segs] == [1, 2, 0x83]
-    out = sent(client.on_frame(resp(bytes([0xA2, 4, 10])), 0.0))
+    out = sent(client.on_frame(resp(bytes([0xA2, 4, 10])), 0))
     assert abort_code(out[0]) == 0x05040003
 
 
 def test_0x06070010_client_checks_indicated_size_of_upload() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2004, 0, 0.0)
-    client.on_frame(resp(struct.pack("<BHBI", 0x41, 0x2004, 0, 10)), 0.0)
-    out = sent(client.on_frame(resp(bytes([0x01 | 4 << 1]) + b"abc"), 0.0))
+    client.upload(0x2004, 0, 0)
+    client.on_frame(resp(struct.pack("<BHBI", 0x41, 0x2004, 0, 10)), 0)
+    out = sent(client.on_frame(resp(bytes([0x01 | 4 << 1]) + b"abc"), 0))
     assert abort_code(out[0]) == 0x06070010
 
 
 def test_0x05040000_client_timeout_sends_abort() -> None:
     client = SdoClient(NODE, timeout_s=0.5)
-    client.upload(0x2000, 0, 3.0)
-    assert client.next_deadline_s() == pytest.approx(3.5)
-    assert client.process(3.4) == []
-    out = sent(client.process(3.5))
+    client.upload(0x2000, 0, 3_000_000_000)
+    assert client.next_deadline_ns() == 3_500_000_000
+    assert client.process(3_400_000_000) == []
+    out = sent(client.process(3_500_000_000))
     assert abort_code(out[0]) == 0x05040000 and struct.unpack_from("<HB", out[0], 1) == (0x2000, 0)
     assert client.drain_events() == [SdoTransferAborted(NODE, 0x2000, 0, True, 0x05040000, by_server=False)]
-    assert client.next_deadline_s() is None and not client.busy
+    assert client.next_deadline_ns() is None and not client.busy
 
 
 def test_client_ignores_other_cob_ids_and_short_frames() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2000, 0, 0.0)
-    assert client.on_frame(frame(TX + 1, struct.pack("<BHBI", 0x4F, 0x2000, 0, 1)), 0.0) == []
-    assert client.on_frame(frame(TX, b"\x4F\x00\x20"), 0.0) == []
+    client.upload(0x2000, 0, 0)
+    assert client.on_frame(frame(TX + 1, struct.pack("<BHBI", 0x4F, 0x2000, 0, 1)), 0) == []
+    assert client.on_frame(frame(TX, b"\x4F\x00\x20"), 0) == []
     assert client.busy and client.drain_events() == []
 
 
 def test_client_busy_is_a_user_error() -> None:
     client = SdoClient(NODE)
-    client.upload(0x2000, 0, 0.0)
+    client.upload(0x2000, 0, 0)
     with pytest.raises(RuntimeError, match="node 9"):
-        client.download(0x2000, 0, b"\x01", 0.0)
+        client.download(0x2000, 0, b"\x01", 0)
 
 
 # --- AsyncSdoClient on simulated time ----------------------------------------------------
@@ -301,7 +301,7 @@ def sim_link(
         box["client"].on_frame(msg)
 
     def deliver(msg: can.Message) -> None:
-        for out in server.on_frame(msg, clock.now()):
+        for out in server.on_frame(msg, clock.now_ns()):
             clock.call_later(latency_s, to_client, out)
 
     def send(msg: can.Message) -> None:
@@ -361,7 +361,7 @@ def test_0x05040000_async_client_times_out_on_simulated_time(od: ObjectDictionar
         return exc.value.code
 
     assert clock.run(main()) == 0x05040000
-    assert clock.now() == pytest.approx(0.25)
+    assert clock.now_ns() == 250_000_000
     assert abort_code(lost[-1]) == 0x05040000
 
 
@@ -383,5 +383,5 @@ def test_async_client_cancelled_by_caller_aborts_the_transfer(od: ObjectDictiona
             await asyncio.wait_for(client.upload(0x2000, 0), 0.1)
 
     clock.run(main())
-    assert not sm.busy and sm.next_deadline_s() is None
+    assert not sm.busy and sm.next_deadline_ns() is None
     assert abort_code(lost[-1]) == 0x08000000

@@ -1,6 +1,6 @@
 """SdoServer against crafted request frames (CiA 301, 7.2.4: SDO protocols; table 22: abort codes).
 
-Pure: no bus, no threads; time is the ``now_s`` argument.
+Pure: no bus, no threads; time is the ``now_ns`` argument.
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ def srv(od: ObjectDictionary) -> SdoServer:
     return SdoServer(od, NODE, timeout_s=1.0)
 
 
-def req(srv: SdoServer, data: bytes, now_s: float = 0.0) -> list[bytes]:
+def req(srv: SdoServer, data: bytes, now_ns: int = 0) -> list[bytes]:
     """Send one request; every answer must be an eight-byte frame on 0x580 + node."""
-    out = srv.on_frame(frame(RX, data.ljust(8, b"\x00")), now_s)
+    out = srv.on_frame(frame(RX, data.ljust(8, b"\x00")), now_ns)
     for msg in out:
         assert msg.arbitration_id == TX and msg.dlc == 8 and not msg.is_extended_id
     return [bytes(m.data) for m in out]
@@ -90,10 +90,10 @@ def test_0x1200_server_reads_its_cob_ids_from_the_od(od: ObjectDictionary, srv: 
     od.find(0x1200, 1).value = 0x640
     od.find(0x1200, 2).value = 0x5C0
     assert req(srv, mux(0x40, 0x2000)) == []  # 0x605 is no longer the server's
-    out = srv.on_frame(frame(0x640, mux(0x40, 0x2000).ljust(8, b"\x00")), 0.0)
+    out = srv.on_frame(frame(0x640, mux(0x40, 0x2000).ljust(8, b"\x00")), 0)
     assert [m.arbitration_id for m in out] == [0x5C0]
     od.find(0x1200, 1).value = 0x80000000 | 0x640
-    assert srv.on_frame(frame(0x640, mux(0x40, 0x2000).ljust(8, b"\x00")), 0.0) == []
+    assert srv.on_frame(frame(0x640, mux(0x40, 0x2000).ljust(8, b"\x00")), 0) == []
 
 
 def test_server_needs_0x1200_in_the_od() -> None:
@@ -282,44 +282,44 @@ def test_7_2_4_3_17_abort_from_client_ends_transfer_silently(od: ObjectDictionar
     req(srv, mux(0x21, 0x2003, 0, struct.pack("<I", 14)))
     req(srv, b"\x00abcdefg")
     assert req(srv, mux(0x80, 0x2003, 0, struct.pack("<I", 0x08000000))) == []
-    assert not srv.busy and srv.next_deadline_s() is None
+    assert not srv.busy and srv.next_deadline_ns() is None
     assert od.get(0x2003) == "hello world"
     assert req(srv, mux(0x40, 0x2000)) == [mux(0x4F, 0x2000, 0, b"\x11\x00\x00\x00")]
 
 
 def test_0x05040000_timeout_from_process(srv: SdoServer) -> None:
     """A transfer with no request for timeout_s is aborted by the server."""
-    req(srv, mux(0x40, 0x2004), now_s=10.0)
-    assert srv.next_deadline_s() == pytest.approx(11.0)
-    assert srv.process(10.5) == []
-    req(srv, b"\x60", now_s=10.5)  # activity re-arms the timeout
-    assert srv.next_deadline_s() == pytest.approx(11.5)
-    assert srv.process(11.4) == []
-    out = srv.process(11.5)
+    req(srv, mux(0x40, 0x2004), now_ns=10_000_000_000)
+    assert srv.next_deadline_ns() == 11_000_000_000
+    assert srv.process(10_500_000_000) == []
+    req(srv, b"\x60", now_ns=10_500_000_000)  # activity re-arms the timeout
+    assert srv.next_deadline_ns() == 11_500_000_000
+    assert srv.process(11_400_000_000) == []
+    out = srv.process(11_500_000_000)
     assert len(out) == 1 and out[0].arbitration_id == TX
     assert aborted([bytes(out[0].data)], 0x2004) == 0x05040000
-    assert not srv.busy and srv.process(20.0) == []
+    assert not srv.busy and srv.process(20_000_000_000) == []
 
 
 def test_idle_server_has_no_deadline(srv: SdoServer) -> None:
-    assert srv.next_deadline_s() is None
-    assert srv.process(100.0) == []
+    assert srv.next_deadline_ns() is None
+    assert srv.process(100_000_000_000) == []
 
 
 @pytest.mark.parametrize("dlc", [0, 1, 4, 7])
 def test_7_2_4_3_frames_with_dlc_other_than_8_are_ignored(srv: SdoServer, dlc: int) -> None:
     """CiA 301 SDO frames carry eight bytes; shorter ones are dropped (as CANopenNode does),
     and do not disturb a transfer in progress."""
-    assert srv.on_frame(frame(RX, mux(0x40, 0x2000, 0, b"\0\0\0\0")[:dlc]), 0.0) == []
+    assert srv.on_frame(frame(RX, mux(0x40, 0x2000, 0, b"\0\0\0\0")[:dlc]), 0) == []
     req(srv, mux(0x40, 0x2004))
-    assert srv.on_frame(frame(RX, b"\x70\x00\x00\x00\x00\x00\x00\x00"[:dlc]), 0.0) == []
+    assert srv.on_frame(frame(RX, b"\x70\x00\x00\x00\x00\x00\x00\x00"[:dlc]), 0) == []
     assert srv.busy
     assert len(req(srv, b"\x60")) == 1
 
 
 def test_other_cob_ids_and_remote_frames_are_ignored(srv: SdoServer) -> None:
-    assert srv.on_frame(frame(0x606, mux(0x40, 0x2000, 0, bytes(4))), 0.0) == []
-    assert srv.on_frame(frame(RX, bytes(8), remote=True, dlc=8), 0.0) == []
+    assert srv.on_frame(frame(0x606, mux(0x40, 0x2000, 0, bytes(4))), 0) == []
+    assert srv.on_frame(frame(RX, bytes(8), remote=True, dlc=8), 0) == []
 
 
 # --- block download ----------------------------------------------------------------------
@@ -511,9 +511,9 @@ def test_0x05040001_block_upload_expects_start(srv: SdoServer) -> None:
 
 
 def test_0x05040000_block_upload_timeout_waiting_for_ack(srv: SdoServer) -> None:
-    req(srv, mux(0xA4, 0x2004, 0, bytes([4, 0])), now_s=1.0)
-    req(srv, b"\xA3", now_s=1.1)
-    out = srv.process(2.1)
+    req(srv, mux(0xA4, 0x2004, 0, bytes([4, 0])), now_ns=1_000_000_000)
+    req(srv, b"\xA3", now_ns=1_100_000_000)
+    out = srv.process(2_100_000_000)
     assert aborted([bytes(out[0].data)], 0x2004) == 0x05040000
 
 
@@ -528,18 +528,18 @@ def test_7_2_4_3_10_block_download_stalled_sub_block_is_acknowledged(od: ObjectD
     the segments received in order, so the client retransmits instead of waiting for the abort."""
     srv = SdoServer(od, NODE, timeout_s=1.0, block_size=4)
     data = bytes(range(40, 68))  # 4 segments
-    req(srv, mux(0xC6, 0x2004, 0, struct.pack("<I", len(data))), now_s=0.0)
+    req(srv, mux(0xC6, 0x2004, 0, struct.pack("<I", len(data))), now_ns=0)
     segs = block_segments(data, 0, 4)
-    req(srv, segs[0], now_s=0.1)
-    req(srv, segs[1], now_s=0.2)  # segments 3 and 4 are lost
-    assert srv.next_deadline_s() == pytest.approx(0.7)
-    assert srv.process(0.69) == []
-    (ack,) = srv.process(0.7)
+    req(srv, segs[0], now_ns=100_000_000)
+    req(srv, segs[1], now_ns=200_000_000)  # segments 3 and 4 are lost
+    assert srv.next_deadline_ns() == 700_000_000
+    assert srv.process(690_000_000) == []
+    (ack,) = srv.process(700_000_000)
     assert bytes(ack.data) == bytes([0xA2, 2, 4]) + bytes(5)
-    assert srv.next_deadline_s() == pytest.approx(1.2)  # then only the abort timeout is left
+    assert srv.next_deadline_ns() == 1_200_000_000  # then only the abort timeout is left
     out: list[bytes] = []
     for s in block_segments(data, 14, 4):
-        out = req(srv, s, now_s=0.8)
+        out = req(srv, s, now_ns=800_000_000)
     assert out == [bytes([0xA2, 2, 4]) + bytes(5)]
-    assert req(srv, bytes([0xC1]) + struct.pack("<H", sdo_crc(data)), now_s=0.9) == [b"\xA1" + bytes(7)]
+    assert req(srv, bytes([0xC1]) + struct.pack("<H", sdo_crc(data)), now_ns=900_000_000) == [b"\xA1" + bytes(7)]
     assert od.get(0x2004) == data

@@ -10,9 +10,10 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.app import app
-from cli.dump import decode, load_dbc, read_trace
+from cli.dump import load_dbc
 from emulator.demo import run_demo
-from fieldbus.trace.can_trace import CandumpTrace, PcapTrace, fault_marker
+from fieldbus.trace.can_trace import CandumpTrace, PcapTrace, fault_marker, read_trace
+from fieldbus.trace.decode import decode
 
 runner = CliRunner()
 

@@ -20,10 +20,10 @@ import canopen
 import pytest
 
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
-from fieldbus.cia301.hosted import HostedDevice
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia306.eds import export_eds
+from fieldbus.host import HostedDevice
 
 NODE_ID = 5
 TIMEOUT_S = 5.0

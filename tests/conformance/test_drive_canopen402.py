@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -24,8 +24,9 @@ import canopen
 import pytest
 
 from drives.node import DriveConfig, DriveNode
-from fieldbus.cia301.hosted import HostedDevice
 from fieldbus.cia306.eds import export_eds
+from fieldbus.cia402.pds import PdsState
+from fieldbus.host import HostedDevice
 
 NODE_ID = 7
 PERIOD_S = 0.005
@@ -66,6 +67,15 @@ class Peer:
     def transitions(self) -> list[int]:
         return self.hosted.call(lambda: list(self.drive.sm.transitions))
 
+    def wait_until(self, cond: Callable[[DriveNode], bool], timeout_s: float = 10.0) -> bool:
+        """Whether ``cond(drive)`` comes true (a generous bound: only a stuck drive misses it)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.hosted.call(lambda: cond(self.drive)):
+                return True
+            time.sleep(0.01)
+        return False
+
     def close(self) -> None:
         self.network.sync.stop()
         for pdo in self.node.rpdo.values():
@@ -92,7 +102,15 @@ def test_setup_402_state_machine_finds_our_default_pdos(peer: Peer) -> None:
 
 
 def test_state_transitions_to_operation_enabled_and_back_follow_the_cia402_table(peer: Peer) -> None:
-    """Transitions 2, 3, 4 up; 5, 6, 7 down; 4 again then 9 (disable voltage); 11 then 12 (quick stop)."""
+    """Transitions 2, 3, 4 up; 5, 6, 7 down; 4 again then 9 (disable voltage); 11 then 12 (quick stop).
+
+    The quick stop twice, by the two readings of 0x605A (CiA 402-2, quick stop option code):
+    6, "quick stop ramp and stay in QUICK STOP ACTIVE", where the peer leaves the state by
+    disable voltage (12); and 2, the default, "quick stop ramp, then SWITCH ON DISABLED",
+    where the drive takes 12 itself once the ramp is done. With 2 the QUICK STOP ACTIVE state
+    lasts until the axis is at rest, a few cycles here, so the test waits for the outcome
+    (the drive in SWITCH ON DISABLED) rather than catch the state in passing.
+    """
     node = peer.node
     node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
     before = len(peer.transitions())
@@ -104,11 +122,24 @@ def test_state_transitions_to_operation_enabled_and_back_follow_the_cia402_table
     node.state = "OPERATION ENABLED"
     node.state = "SWITCH ON DISABLED"  # from operation enabled: disable voltage
     assert peer.transitions()[-4:] == [2, 3, 4, 9]
+
+    node.sdo[0x605A].raw = 6  # quick stop ramp, then stay
     node.state = "OPERATION ENABLED"
     node.state = "QUICK STOP ACTIVE"
     assert peer.transitions()[-1] == 11
+    # the ramp ends (the motion layer reports it done) and the drive stays in QUICK STOP ACTIVE
+    assert peer.wait_until(lambda d: d.sm.stop_action is None)
+    assert peer.hosted.call(lambda: peer.drive.sm.state) is PdsState.QUICK_STOP_ACTIVE
+    assert peer.transitions()[-1] == 11
+    node.state = "SWITCH ON DISABLED"  # disable voltage
+    assert peer.transitions()[-2:] == [11, 12]
+
+    node.sdo[0x605A].raw = 2  # quick stop ramp, then switch on disabled
+    node.state = "OPERATION ENABLED"
+    node.controlword = 0x0002  # quick stop (CiA 402-2, command coding 0 x01x)
+    assert peer.wait_until(lambda d: d.sm.state is PdsState.SWITCH_ON_DISABLED), peer.transitions()
+    assert peer.transitions()[-5:] == [2, 3, 4, 11, 12]
     node.state = "SWITCH ON DISABLED"
-    assert peer.transitions()[-1] == 12
     assert node.state == "SWITCH ON DISABLED"
 
 

@@ -72,22 +72,22 @@ def _well_formed_command(msg: can.Message) -> NmtCommand | None:
     return NmtCommand(msg.data[0])
 
 
-steps = st.lists(st.tuples(frames, st.floats(0.0, 0.5)), min_size=1, max_size=40)
+steps = st.lists(st.tuples(frames, st.integers(0, 500_000_000)), min_size=1, max_size=40)  # (frame, dt_ns)
 # only well-formed commands to us or to all: walks the whole state diagram in a few examples
 command_steps = st.lists(
     st.tuples(st.builds(lambda c, n: can.Message(arbitration_id=0, data=bytes((c, n)), is_extended_id=False),
                         st.sampled_from(NmtCommand), st.sampled_from([0, NODE])),
-              st.floats(0.0, 0.5)),
+              st.integers(0, 500_000_000)),
     min_size=2, max_size=20,
 )
 
 
 @SETTINGS
 @given(st.one_of(steps, command_steps))
-def test_nmt_slave_only_moves_along_the_state_diagram(seq: list[tuple[can.Message, float]]) -> None:
+def test_nmt_slave_only_moves_along_the_state_diagram(seq: list[tuple[can.Message, int]]) -> None:
     slave = NmtSlave(NODE)
-    slave.boot(0.0)
-    now = 0.0
+    slave.boot(0)
+    now = 0
     for msg, dt in seq:
         now += dt
         before = slave.state
@@ -106,12 +106,12 @@ def test_nmt_slave_only_moves_along_the_state_diagram(seq: list[tuple[can.Messag
             boot = slave.process(now)
             assert [(m.arbitration_id, bytes(m.data)) for m in boot] == [(0x700 + NODE, b"\x00")]
             assert slave.state is NmtState.PRE_OPERATIONAL
-        assert slave.next_deadline_s() is None
+        assert slave.next_deadline_ns() is None
 
 
 @SETTINGS
 @given(steps)
-def test_consumers_never_raise(seq: list[tuple[can.Message, float]]) -> None:
+def test_consumers_never_raise(seq: list[tuple[can.Message, int]]) -> None:
     od = ObjectDictionary(node_id=1)
     add_heartbeat_objects(od)
     add_sync_objects(od)
@@ -122,13 +122,13 @@ def test_consumers_never_raise(seq: list[tuple[can.Message, float]]) -> None:
     hb = HeartbeatConsumer(od)
     sync = SyncConsumer(od, loss_periods=2)
     emcy = EmcyConsumer()
-    now = 0.0
+    now = 0
     for msg, dt in seq:
         now += dt
         for service in (hb, sync, emcy):
             assert service.on_frame(msg, now) == []
             assert service.process(now) == []
-            deadline = service.next_deadline_s()
+            deadline = service.next_deadline_ns()
             assert deadline is None or deadline > now
         for state in (hb.state_of(NODE), hb.state_of(9)):
             assert state is None or isinstance(state, NmtState)

@@ -65,7 +65,7 @@ steps = st.lists(
     st.one_of(
         st.tuples(st.just("frame"), frames()),
         st.tuples(st.just("sync"), st.one_of(st.none(), st.integers(1, 240))),
-        st.tuples(st.just("time"), st.floats(0.0, 0.01)),
+        st.tuples(st.just("time"), st.integers(0, 10_000_000)),  # ns
         st.tuples(st.just("event"), st.sampled_from([1, 2])),
     ),
     max_size=40,
@@ -91,7 +91,7 @@ def assert_valid(var: Variable) -> None:
 
 
 def run(svc: PdoService, script: list[tuple[str, object]]) -> None:
-    now = 0.0
+    now = 0
     for kind, arg in script:
         if kind == "frame":
             assert isinstance(arg, can.Message)
@@ -102,12 +102,12 @@ def run(svc: PdoService, script: list[tuple[str, object]]) -> None:
             svc.trigger_tpdo(arg)  # type: ignore[arg-type]
             out = svc.process(now)
         else:
-            now += float(arg)  # type: ignore[arg-type]
+            now += int(arg)  # type: ignore[call-overload]
             out = svc.process(now)
         for msg in out:
             assert len(msg.data) <= 8 and not msg.is_extended_id
-        deadline = svc.next_deadline_s()
-        assert deadline is None or deadline >= now - 1e-12
+        deadline = svc.next_deadline_ns()
+        assert deadline is None or deadline >= now
     svc.drain_events()
 
 

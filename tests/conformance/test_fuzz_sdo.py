@@ -57,8 +57,8 @@ def check_od_consistent(od: ObjectDictionary) -> None:
             var.check_value(value)  # in the type's range and the entry's limits
 
 
-def send(srv: SdoServer, msg: can.Message, now_s: float = 0.0) -> list[bytes]:
-    out = srv.on_frame(msg, now_s)
+def send(srv: SdoServer, msg: can.Message, now_ns: int = 0) -> list[bytes]:
+    out = srv.on_frame(msg, now_ns)
     for m in out:
         assert m.arbitration_id == TX and m.dlc == 8 and len(m.data) == 8
         assert not m.is_extended_id and not m.is_remote_frame
@@ -166,9 +166,9 @@ def segment_for(draw: st.DrawFn, state: str) -> can.Message:
 def test_fuzz_server_never_raises_and_answers_only_valid_sdo_frames(data: st.DataObject) -> None:
     od = make_od()
     srv = SdoServer(od, NODE, timeout_s=1.0, block_size=8)
-    now = 0.0
+    now = 0
     for _ in range(data.draw(st.integers(1, 40))):
-        now += data.draw(st.sampled_from([0.0, 0.001, 0.3, 1.2]))
+        now += data.draw(st.sampled_from([0, 1_000_000, 300_000_000, 1_200_000_000]))
         for m in srv.process(now):
             # time alone yields a timeout abort, or the acknowledge of a stalled sub-block
             assert m.arbitration_id == TX and m.dlc == 8
@@ -188,7 +188,7 @@ def test_fuzz_server_never_raises_and_answers_only_valid_sdo_frames(data: st.Dat
         if msg.arbitration_id != RX or msg.dlc != 8:
             assert out == []
         check_od_consistent(od)
-        deadline = srv.next_deadline_s()
+        deadline = srv.next_deadline_ns()
         assert (deadline is None) == (not srv.busy)
 
 

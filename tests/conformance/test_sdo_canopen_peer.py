@@ -23,10 +23,11 @@ import canopen
 import canopen.objectdictionary as cod
 import pytest
 
+from fieldbus.aio import AsyncSdoClient
 from fieldbus.background import BackgroundLoop
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
-from fieldbus.cia301.sdo_client import AsyncSdoClient, SdoClient, SdoClientError
+from fieldbus.cia301.sdo_client import SdoClient, SdoClientError
 from fieldbus.cia301.sdo_server import SdoServer, add_sdo_server_objects
 from fieldbus.clock import WallClock
 from fieldbus.host import NodeHost

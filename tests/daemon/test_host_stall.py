@@ -2,7 +2,7 @@
 
 On wall time the host can stop the process for tens of milliseconds (on this project's
 2-core VM a bare busy loop sees 3..50 ms gaps a few times a minute). The emulated drives
-and master share one clock (:class:`fieldbus.local_bus.FrameTimeClock`) that slips over
+and master share one clock (:class:`fieldbus.clock.FrameTimeClock`) that slips over
 such a stall, so the master's cycle (CiA 301 SYNC, 7.2.5), the heartbeats both ways
 (CiA 301, 7.2.8.3.2: 150 ms / 200 ms consumer times) and the drives' following-error
 supervision (CiA 402 0x6065/0x6066) never see it. The stalls here are injected with a
@@ -18,8 +18,9 @@ import time
 import can
 
 from benchmarks.wall_cycle import fast_homing_config
+from fieldbus.cia301.cobid import COB_ID_SYNC
 from master.commands import MachineState
-from servonetd.daemon import SYNC_COB_ID, Daemon, DaemonOptions
+from servonetd.daemon import Daemon, DaemonOptions
 
 STALLS_S = (0.03, 0.12, 0.25)  # the last one longer than the master's heartbeat consumer time
 
@@ -30,7 +31,7 @@ async def _run_with_stalls() -> dict[str, object]:
     sync_wall_s: list[float] = []
 
     def on_frame(msg: can.Message, t_s: float) -> None:
-        if msg.arbitration_id == SYNC_COB_ID:
+        if msg.arbitration_id == COB_ID_SYNC:
             sync_wall_s.append(t_s)
 
     daemon.bus.add_monitor(on_frame)

@@ -104,8 +104,10 @@ def test_mqtt_telemetry_move_and_refusals(tmp_path: Path, daemons: Callable[...,
                          ({"id": "l", "cmd": "move", "targets": {"X1": 0.95}}, "beyond the software limit")):
             reply = probe.command(bad)
             assert reply["ok"] is False and why in reply["error"], reply
-        time.sleep(0.3)
-        assert abs(probe.position("X1") - x1) < 20e-6 and abs(probe.position("Y") - y) < 20e-6
+        # 0.3 s of the machine's time after the refusals: nothing moved
+        t_refused = float(probe.wait_for("axis/X1", lambda _: True, 5.0, probe.mark())["t_s"])
+        later = probe.wait_for("axis/Y", lambda a: a["t_s"] >= t_refused + 0.3, 10.0, probe.mark())
+        assert abs(probe.position("X1") - x1) < 20e-6 and abs(later["position_m"] - y) < 20e-6
 
         reply = probe.command({"id": 7, "cmd": "move", "targets": {"X1": x1 + 0.05, "Y": y + 0.02},
                                "v_max": 0.2})
@@ -115,16 +117,20 @@ def test_mqtt_telemetry_move_and_refusals(tmp_path: Path, daemons: Callable[...,
         probe.wait_for("axis/Y", lambda a: abs(a["position_m"] - (y + 0.02)) < 50e-6, 10.0, mark)
         probe.wait_for("state", lambda s: s["state"] == "operational", 10.0, mark)
 
-        # stop: a long move is cut short; the machine ends operational, homed, holding
+        # stop: a long move is cut short; the machine ends operational, homed, holding. The stop
+        # is done when the axes are at rest: from the instant the machine says so (its own
+        # clock, t_s), every X1 sample over the next 0.3 s of machine time is one position
+        # (within a few counts of a resting encoder), whatever the host's speed.
         assert probe.command({"id": 8, "cmd": "move", "targets": {"X1": 0.7}, "v_max": 0.2})["ok"]
         probe.wait_for("axis/X1", lambda a: a["position_m"] > x1 + 0.1, 10.0, probe.mark())
-        assert probe.command({"id": 9, "cmd": "stop"}) == {"id": 9, "ok": True}
         mark = probe.mark()
-        probe.wait_for("state", lambda s: s["state"] == "operational" and s["homed"], 10.0, mark)
-        stopped = probe.position("X1")
-        assert x1 + 0.1 < stopped < 0.7 - 0.01
-        time.sleep(0.3)
-        assert abs(probe.position("X1") - stopped) < 20e-6
+        assert probe.command({"id": 9, "cmd": "stop"}) == {"id": 9, "ok": True}
+        done = probe.wait_for("state", lambda s: s["state"] == "operational" and s["homed"], 10.0, mark)
+        t_done = float(done["t_s"])
+        probe.wait_for("axis/X1", lambda a: a["t_s"] >= t_done + 0.3, 10.0, mark)
+        after = [a["position_m"] for a in probe.on("axis/X1") if t_done <= a["t_s"] <= t_done + 0.3]
+        assert after and x1 + 0.1 < after[0] < 0.7 - 0.01
+        assert max(after) - min(after) < 5e-6, (min(after), max(after))
     finally:
         probe.close()
     assert d.terminate() == 0
@@ -234,9 +240,11 @@ def test_drives_only_answers_the_canopen_package_over_socketcand(
     network = canopen.Network()
     network.connect(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
     try:
-        time.sleep(0.2)
+        # No pause after connecting: the bridge holds what comes during its handshake (issue 12).
         for name, node_id in NODE_IDS.items():
             node = network.add_node(node_id, canopen.objectdictionary.ObjectDictionary())
+            # canopen's 0.3 s default is a wall-clock verdict on the host's speed, not the drive's.
+            node.sdo.RESPONSE_TIMEOUT = 10.0
             assert int.from_bytes(node.sdo.upload(0x1000, 0), "little") == DEVICE_TYPE_402_SERVO
             assert name in node.sdo.upload(0x1008, 0).decode()
     finally:

@@ -15,15 +15,16 @@ from ruckig import InputParameter, OutputParameter, Result, Ruckig
 
 from drives.axis_sim import (
     AxisCommand,
-    AxisConfig,
     LoopConfig,
     LoopMode,
+    ServoAxisConfig,
     ServoAxisSim,
 )
-from drives.cia402.modes import ModesOfOperation, loop_setpoints
+from drives.cia402.modes import loop_setpoints
 from drives.plant.effects import CoulombFriction, ViscousFriction
 from drives.plant.motor import LinearMotor, RotaryMotor, backlash_between, i2t_limit_a2s
 from drives.plant.sensors import SensorConfig
+from fieldbus.cia402.modes import ModesOfOperation
 
 CYCLE_S = 1e-3
 
@@ -108,7 +109,7 @@ def test_ramp_to_stop_stops_within_v2_over_2a_and_holds() -> None:
 def test_disabled_axis_coasts_on_friction_alone() -> None:
     """Power stage off: no current; M v' = -Fc - Fv v gives the coasting distance."""
     fc, fv, v0 = 20.0, 100.0, 0.2
-    cfg = AxisConfig(effects=(CoulombFriction(fc_n=fc), ViscousFriction(fv_n_s_m=fv)))
+    cfg = ServoAxisConfig(effects=(CoulombFriction(fc_n=fc), ViscousFriction(fv_n_s_m=fv)))
     sim = ServoAxisSim(cfg)
     for _ in range(300):
         sim.advance(CYCLE_S, AxisCommand.velocity(v0))
@@ -126,7 +127,7 @@ def test_disabled_axis_coasts_on_friction_alone() -> None:
 def test_current_limit_sets_internal_limit_active() -> None:
     """Statusword bit 11: a torque demand beyond 0x6073 is clamped and flagged."""
     motor = RotaryMotor()
-    cfg = AxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),))  # held
+    cfg = ServoAxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),))  # held
     sim = ServoAxisSim(cfg)
     a = sim.advance(CYCLE_S, AxisCommand.torque(0.5 * motor.max_current_a * motor.force_constant_n_a))
     assert not a.internal_limit_active
@@ -149,7 +150,7 @@ def test_csp_step_saturates_current_and_flags_limit() -> None:
 def test_i2t_accumulates_above_continuous_current() -> None:
     """I2t grows as (I^2 - I_cont^2) t; the ratio reaches 1 after the motor's i2t_time_s."""
     motor = RotaryMotor()
-    sim = ServoAxisSim(AxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),)))
+    sim = ServoAxisSim(ServoAxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),)))
     for _ in range(500):
         a = sim.advance(CYCLE_S, AxisCommand.torque(1e5))
     expected = (motor.max_current_a**2 - motor.continuous_current_a**2) * 0.5
@@ -189,7 +190,7 @@ def test_index_pulse_latched_once_per_motor_revolution_at_exact_position() -> No
     """Touch probe on the index (0x60B8/0x60BA): the mark's exact position, once per rev."""
     motor = RotaryMotor()  # 10 mm per revolution
     sensors = SensorConfig(index_offset_m=0.0025)
-    sim = ServoAxisSim(AxisConfig(motor=motor, sensors=sensors))
+    sim = ServoAxisSim(ServoAxisConfig(motor=motor, sensors=sensors))
     latched = []
     for _ in range(700):  # 0.05 m/s for ~0.7 s: crosses 2.5, 12.5, 22.5, 32.5 mm
         a = sim.advance(CYCLE_S, AxisCommand.velocity(0.05))
@@ -207,7 +208,7 @@ def test_limit_and_home_switches_in_digital_inputs() -> None:
     """0x60FD: bit 0 negative limit, bit 1 positive limit, bit 2 home switch; home edge."""
     sensors = SensorConfig(negative_limit_m=-0.05, positive_limit_m=0.05,
                            home_switch_low_m=-1.0, home_switch_high_m=0.0)
-    cfg = AxisConfig(sensors=sensors)
+    cfg = ServoAxisConfig(sensors=sensors)
     sim = ServoAxisSim(cfg, position_m=0.06)
     a = sim.advance(CYCLE_S, AxisCommand.disabled())
     assert a.positive_limit and not a.negative_limit and not a.home_switch and a.digital_inputs == 2
@@ -228,7 +229,7 @@ def test_limit_and_home_switches_in_digital_inputs() -> None:
 def test_measurement_noise_is_seeded_per_drive() -> None:
     """Same seed, same trace; another seed, another trace; drives do not share a stream."""
     def trace(seed: int, other: ServoAxisSim | None = None) -> list[int]:
-        cfg = AxisConfig(sensors=SensorConfig(position_noise_m=0.5e-6, current_noise_a=0.01,
+        cfg = ServoAxisConfig(sensors=SensorConfig(position_noise_m=0.5e-6, current_noise_a=0.01,
                                               seed=seed))
         sim = ServoAxisSim(cfg)
         counts = []
@@ -238,7 +239,7 @@ def test_measurement_noise_is_seeded_per_drive() -> None:
             counts.append(sim.advance(CYCLE_S, AxisCommand.position(0.0)).position_counts)
         return counts
 
-    noisy_neighbour = ServoAxisSim(AxisConfig(sensors=SensorConfig(position_noise_m=1e-6, seed=9)))
+    noisy_neighbour = ServoAxisSim(ServoAxisConfig(sensors=SensorConfig(position_noise_m=1e-6, seed=9)))
     assert trace(1) == trace(1, noisy_neighbour)
     assert trace(1) != trace(2)
     assert len(set(trace(1))) > 1  # the noise shows as count flicker
@@ -249,19 +250,19 @@ def test_configurable_rates_and_invalid_rates() -> None:
     loops = LoopConfig(position_rate_hz=2_000.0, velocity_rate_hz=8_000.0,
                        plant_steps_per_current=2, velocity_bandwidth_hz=150.0,
                        position_bandwidth_hz=30.0)
-    sim = ServoAxisSim(AxisConfig(loops=loops))
+    sim = ServoAxisSim(ServoAxisConfig(loops=loops))
     assert math.isclose(sim.plant_step_s, 1 / 32_000)
     _, fe = run_csp(sim, ruckig_move(0.05))
     assert np.max(np.abs(fe)) < 20e-6
     with pytest.raises(ValueError, match="velocity_rate_hz"):
-        ServoAxisSim(AxisConfig(loops=LoopConfig(velocity_rate_hz=3_000.0)))
+        ServoAxisSim(ServoAxisConfig(loops=LoopConfig(velocity_rate_hz=3_000.0)))
     with pytest.raises(ValueError, match="cycle_s"):
         sim.advance(1.1e-5, AxisCommand.disabled())
 
 
 def test_linear_motor_axis_follows_csp_move() -> None:
     """The book's linear motor (K_f = 50 N/A) on a 1 um scale follows the same move."""
-    cfg = AxisConfig(motor=LinearMotor(), load_mass_kg=12.0,
+    cfg = ServoAxisConfig(motor=LinearMotor(), load_mass_kg=12.0,
                      sensors=SensorConfig(linear_scale_counts_per_m=1e6))
     sim = ServoAxisSim(cfg)
     _, fe = run_csp(sim, ruckig_move(0.1))
@@ -278,7 +279,7 @@ def test_position_loop_on_load_encoder_puts_the_load_on_target() -> None:
                CoulombFriction(fc_n=10.0), ViscousFriction(fv_n_s_m=50.0))
     sensors = SensorConfig(load_encoder_counts_per_m=5e6)
     for feedback in ("motor", "load"):
-        cfg = AxisConfig(motor=motor, effects=effects, sensors=sensors,
+        cfg = ServoAxisConfig(motor=motor, effects=effects, sensors=sensors,
                          loops=LoopConfig(position_feedback=feedback, position_bandwidth_hz=5.0))
         sim = ServoAxisSim(cfg)
         run_csp(sim, ruckig_move(0.01, v_max=0.05), settle_cycles=600)
@@ -293,7 +294,7 @@ def test_position_loop_on_load_encoder_puts_the_load_on_target() -> None:
 def test_runtime_current_limit_and_bumpless_enable() -> None:
     """0x6073 written at run time lowers the clamp; enabling csp at the actual position does
     not kick the axis (the interpolator starts from the first demand, integrators at zero)."""
-    sim = ServoAxisSim(AxisConfig(effects=(CoulombFriction(fc_n=1e6),)))
+    sim = ServoAxisSim(ServoAxisConfig(effects=(CoulombFriction(fc_n=1e6),)))
     sim.set_current_limit_a(2.0)
     for _ in range(10):
         a = sim.advance(CYCLE_S, AxisCommand.torque(1e4))

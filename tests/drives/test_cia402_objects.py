@@ -8,9 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drives.cia402.modes import ModesOfOperation, loop_setpoints_from_od, modes_in_mask
+from drives.cia402.modes import loop_setpoints_from_od
 from drives.cia402.objects import (
-    ScalingFactors,
     add_cia402_objects,
     attach_state_machine_options,
     homing_from_od,
@@ -21,6 +20,8 @@ from drives.cia402.objects import (
 from drives.cia402.state_machine import AfterStop, DeviceStateMachine
 from fieldbus.cia301.abort import SdoAbortCode, SdoAbortError
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, ObjectType
+from fieldbus.cia402.modes import ModesOfOperation, modes_in_mask
+from fieldbus.cia402.scaling import ScalingFactors
 
 I8, I16, I32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import struct
 
-from drives.axis_sim import AxisConfig
-from drives.cia402.state_machine import PdsState
+from drives.axis_sim import ServoAxisConfig
 from drives.node import DriveConfig, DriveNode
 from drives.plant.effects import CoulombFriction, ViscousFriction
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.service import frame
+from fieldbus.cia402.pds import PdsState
 
 CYCLE_S = 0.001
+CYCLE_NS = 1_000_000
 
 
 class Harness:
@@ -26,22 +27,22 @@ class Harness:
 
     def __init__(self, config: DriveConfig | None = None, node_id: int = 4) -> None:
         self.drive = DriveNode(node_id, config)
-        self.t = 0.0
+        self.t_ns = 0
         self.sent: list = []
-        self.sent += self.drive.boot(0.0)
+        self.sent += self.drive.boot(0)
         self.feed(NmtMaster().command(NmtCommand.START, node_id))
 
     def feed(self, msg) -> None:  # type: ignore[no-untyped-def]
-        self.sent += self.drive.on_frame(msg, self.t)
+        self.sent += self.drive.on_frame(msg, self.t_ns)
 
     def run(self, seconds: float, *, sync: bool = True, each=None) -> None:  # type: ignore[no-untyped-def]
         for _ in range(round(seconds / CYCLE_S)):
-            self.t += CYCLE_S
+            self.t_ns += CYCLE_NS
             if each is not None:
                 each(self)
             if sync:
                 self.feed(frame(0x080))
-            self.sent += self.drive.process(self.t)
+            self.sent += self.drive.process(self.t_ns)
 
     def enable(self, mode: int) -> None:
         od = self.drive.od
@@ -105,7 +106,7 @@ def test_hardware_limit_switch_in_the_direction_of_travel_gives_emcy_0xff01() ->
 
 def test_sustained_over_current_beyond_the_i2t_budget_gives_emcy_0x2310() -> None:
     """Peak current held (cst at the current limit against heavy viscous load) exhausts I2t."""
-    axis = AxisConfig(effects=(CoulombFriction(fc_n=20.0), ViscousFriction(fv_n_s_m=1.0e5)))
+    axis = ServoAxisConfig(effects=(CoulombFriction(fc_n=20.0), ViscousFriction(fv_n_s_m=1.0e5)))
     h = Harness(DriveConfig(axis=axis))
     h.enable(10)  # cst
     h.drive.od.find(0x6071).set(3000)  # per mille of rated torque: the 9 A peak
@@ -132,7 +133,7 @@ def test_heartbeat_consumer_timeout_of_the_master_gives_emcy_0x8130() -> None:
     h = Harness(DriveConfig(master_heartbeat=(0x7F, 50)))
     h.enable(8)
     heartbeat = frame(0x77F, b"\x05")
-    h.run(0.2, each=lambda hh: hh.feed(heartbeat) if round(hh.t * 1000) % 20 == 0 else None)
+    h.run(0.2, each=lambda hh: hh.feed(heartbeat) if hh.t_ns // CYCLE_NS % 20 == 0 else None)
     assert h.drive.state is PdsState.OPERATION_ENABLED
     h.run(0.2)
     _stop_and_check(h, 0x8130)

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import pytest
 
-from drives.cia402.homing import Homing, HomingMethod, HomingPhase, index_between
+from drives.cia402.homing import Homing, HomingPhase, index_between
+from fieldbus.cia402.homing import HomingMethod
 
 NEG_LIMIT, POS_LIMIT, EDGE, CAM_LOW, CAM_HIGH, INDEX = -20500, 20500, 3500, 3500, 7500, 1000
 DT = 2e-3

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from ruckig import InputParameter, OutputParameter, Result, Ruckig
 
-from drives.axis_sim import Actuals, AxisCommand, AxisConfig
+from drives.axis_sim import Actuals, AxisCommand, ServoAxisConfig
 from drives.machine_sim import GantryParams, GantrySim
 from drives.plant import machine as MK
 from drives.plant.effects import CoulombFriction, Resonance, ViscousFriction
@@ -32,16 +32,16 @@ Y_MOTOR = RotaryMotor(torque_constant_nm_a=0.45, back_emf_v_s_rad=0.45, resistan
                       continuous_current_a=2.0)
 
 
-def x_axis(fc_n: float = 12.0, fv_n_s_m: float = 30.0, **kw: object) -> AxisConfig:
+def x_axis(fc_n: float = 12.0, fv_n_s_m: float = 30.0, **kw: object) -> ServoAxisConfig:
     effects = tuple(e for e in (CoulombFriction(fc_n=fc_n), ViscousFriction(fv_n_s_m=fv_n_s_m))
                     if next(iter(e.params().values())) != 0.0)
-    return AxisConfig(load_mass_kg=22.5, effects=effects, **kw)  # type: ignore[arg-type]
+    return ServoAxisConfig(load_mass_kg=22.5, effects=effects, **kw)  # type: ignore[arg-type]
 
 
-def y_axis(fc_n: float = 4.0, fv_n_s_m: float = 10.0, **kw: object) -> AxisConfig:
+def y_axis(fc_n: float = 4.0, fv_n_s_m: float = 10.0, **kw: object) -> ServoAxisConfig:
     effects = tuple(e for e in (CoulombFriction(fc_n=fc_n), ViscousFriction(fv_n_s_m=fv_n_s_m))
                     if next(iter(e.params().values())) != 0.0)
-    return AxisConfig(motor=Y_MOTOR, load_mass_kg=5.0, effects=effects, **kw)  # type: ignore[arg-type]
+    return ServoAxisConfig(motor=Y_MOTOR, load_mass_kg=5.0, effects=effects, **kw)  # type: ignore[arg-type]
 
 
 def gantry(damping: float = 7.0) -> GantryParams:
@@ -300,10 +300,10 @@ def test_member_interface_for_the_cia402_nodes() -> None:
 
 def test_configuration_errors_name_the_member() -> None:
     with pytest.raises(ValueError, match="member X2: effect 'resonance'"):
-        GantrySim(x_axis(), AxisConfig(effects=(Resonance(),)), y_axis(), gantry())
+        GantrySim(x_axis(), ServoAxisConfig(effects=(Resonance(),)), y_axis(), gantry())
     from drives.axis_sim import LoopConfig
 
-    slow = AxisConfig(motor=Y_MOTOR, loops=LoopConfig(current_rate_hz=8_000.0,
+    slow = ServoAxisConfig(motor=Y_MOTOR, loops=LoopConfig(current_rate_hz=8_000.0,
                                                       velocity_rate_hz=4_000.0))
     with pytest.raises(ValueError, match="one plant step"):
         GantrySim(x_axis(), x_axis(), slow, gantry())

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from scipy.signal import lombscargle
 
-from drives.axis_sim import AxisCommand, AxisConfig, LoopConfig, ServoAxisSim
+from drives.axis_sim import AxisCommand, LoopConfig, ServoAxisConfig, ServoAxisSim
 from drives.plant import kernel as K
 from drives.plant.effects import (
     Cogging,
@@ -45,7 +45,7 @@ def test_current_loop_step_reaches_63_percent_after_one_over_wc() -> None:
     motor = RotaryMotor()
     loops = LoopConfig(current_bandwidth_hz=800.0)
     # a locked rotor (friction far above the force) isolates the armature circuit
-    sim = ServoAxisSim(AxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),), loops=loops))
+    sim = ServoAxisSim(ServoAxisConfig(motor=motor, effects=(CoulombFriction(fc_n=1e6),), loops=loops))
     kp, ki = design_current_pi(motor.inductance_h, motor.resistance_ohm, 800.0)
     assert math.isclose(sim.gains.current_kp_v_a, kp) and math.isclose(sim.gains.current_ki_v_as, ki)
     i_step = 2.0
@@ -61,7 +61,7 @@ def test_current_loop_step_reaches_63_percent_after_one_over_wc() -> None:
 def test_rigid_axis_under_constant_force_accelerates_at_f_over_m() -> None:
     """M x'' = F with M = carriage + J n^2 (rotor inertia reflected through the screw)."""
     motor = RotaryMotor()
-    cfg = AxisConfig(motor=motor, load_mass_kg=15.0, effects=())
+    cfg = ServoAxisConfig(motor=motor, load_mass_kg=15.0, effects=())
     m_total = 15.0 + motor.rotor_inertia_kg_m2 * (2 * math.pi / motor.lead_m) ** 2
     assert math.isclose(cfg.moving_mass_kg, m_total)
     sim = ServoAxisSim(cfg)
@@ -97,7 +97,7 @@ def test_two_mass_axis_rings_at_free_free_frequency() -> None:
     motor = RotaryMotor()
     m1, m2, k = motor.reflected_mass_kg, 15.0, 2e6
     res = two_mass_resonance(m1, m2, k, damping_ratio=0.002)
-    sim = ServoAxisSim(AxisConfig(motor=motor, load_mass_kg=m2, effects=(res,)))
+    sim = ServoAxisSim(ServoAxisConfig(motor=motor, load_mass_kg=m2, effects=(res,)))
     run_traced(sim, AxisCommand.torque(200.0), 0.005)
     tr = run_traced(sim, AxisCommand.disabled(), 0.2)
     t = tr[:, K.T_T]
@@ -115,7 +115,7 @@ def test_two_mass_axis_rings_at_free_free_frequency() -> None:
 def test_coulomb_friction_breakaway() -> None:
     """Below Fc the axis stays at rest; above it accelerates at (F - Fc) / M."""
     fc = 30.0
-    cfg = AxisConfig(load_mass_kg=15.0, effects=(CoulombFriction(fc_n=fc),))
+    cfg = ServoAxisConfig(load_mass_kg=15.0, effects=(CoulombFriction(fc_n=fc),))
     below = ServoAxisSim(cfg)
     run_traced(below, AxisCommand.torque(0.9 * fc), 0.1)
     assert below.truth().motor_position_m == 0.0 and below.truth().motor_velocity_m_s == 0.0
@@ -138,7 +138,7 @@ def test_backlash_dead_band_between_motor_and_load_encoders_equals_gap() -> None
     m1, m2 = motor.reflected_mass_kg, 15.0
     gap, k, fc, fv, v = 40e-6, 5e6, 5.0, 20.0, 0.005123  # not whole counts per cycle
     counts_per_m = 5e6
-    cfg = AxisConfig(
+    cfg = ServoAxisConfig(
         motor=motor, load_mass_kg=m2,
         effects=(backlash_between(m1, m2, gap, k), CoulombFriction(fc_n=fc),
                  ViscousFriction(fv_n_s_m=fv)),
@@ -163,7 +163,7 @@ def test_backlash_dead_band_between_motor_and_load_encoders_equals_gap() -> None
 
 def _cogging_spectrum(velocity: float, period_m: float) -> tuple[float, float]:
     """(spatial period m, temporal frequency Hz) of the force ripple at constant speed."""
-    cfg = AxisConfig(effects=(Cogging(amplitude_n=10.0, period_m=period_m),
+    cfg = ServoAxisConfig(effects=(Cogging(amplitude_n=10.0, period_m=period_m),
                               ViscousFriction(fv_n_s_m=50.0)))
     sim = ServoAxisSim(cfg)
     t, q, f = [], [], []
@@ -195,7 +195,7 @@ def test_cogging_is_periodic_in_position_not_in_time() -> None:
 def test_linear_motor_force_is_kf_times_current() -> None:
     """Book form: K_e x' + L I' + R I = u and M x'' = K_f I; torque reported as force."""
     motor = LinearMotor()
-    cfg = AxisConfig(motor=motor, load_mass_kg=10.0, effects=())
+    cfg = ServoAxisConfig(motor=motor, load_mass_kg=10.0, effects=())
     sim = ServoAxisSim(cfg)
     tr = run_traced(sim, AxisCommand.torque(100.0), 0.05)
     a = sim.advance(CYCLE_S, AxisCommand.torque(100.0))
@@ -209,7 +209,7 @@ def test_linear_motor_force_is_kf_times_current() -> None:
 def test_back_emf_without_voltage_reserve_limits_speed() -> None:
     """With the voltage limit reached, K_e v + R I = U_max bounds the speed."""
     motor = RotaryMotor()
-    cfg = AxisConfig(motor=motor, effects=(ViscousFriction(fv_n_s_m=100.0),))
+    cfg = ServoAxisConfig(motor=motor, effects=(ViscousFriction(fv_n_s_m=100.0),))
     sim = ServoAxisSim(cfg)
     for _ in range(400):
         a = sim.advance(CYCLE_S, AxisCommand.velocity(2.0))

@@ -8,13 +8,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drives.cia402.modes import ModesOfOperation, loop_setpoints
+from drives.cia402.modes import loop_setpoints
 from drives.cia402.profile import (
     FollowingErrorMonitor,
     ProfilePosition,
     ProfileVelocity,
     plan_trapezoid,
 )
+from fieldbus.cia402.modes import ModesOfOperation
 
 NEW_SETPOINT, CHANGE_IMMEDIATELY, RELATIVE, HALT = 1 << 4, 1 << 5, 1 << 6, 1 << 8
 ENABLED = 0x0F

@@ -13,16 +13,13 @@ from hypothesis import strategies as st
 
 from drives.cia402.state_machine import (
     AfterStop,
-    Command,
-    Controlword,
     DeviceStateMachine,
-    PdsState,
     StopRamp,
     fault_reaction_action,
     halt_action,
     quick_stop_action,
-    state_from_statusword,
 )
+from fieldbus.cia402.pds import Command, Controlword, PdsState, state_from_statusword
 
 S = PdsState
 

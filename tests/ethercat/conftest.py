@@ -46,16 +46,16 @@ class Line:
     master: EthercatMaster
     slaves: list[EthercatSlave]
     devices: list[CanopenDevice]
-    hook_calls: list[list[float]] = field(default_factory=list)
+    hook_calls: list[list[int]] = field(default_factory=list)
 
     def run(self, coro):  # noqa: ANN001, ANN201 - a coroutine and its result
         return self.clock.run(coro)
 
 
-def _echo_hook(od: ObjectDictionary, calls: list[float]) -> Callable[[int | None, float], None]:
+def _echo_hook(od: ObjectDictionary, calls: list[int]) -> Callable[[int | None, int], None]:
     # The "application": each cycle, Actual := 2 * Target (a drive would advance its plant here).
-    def hook(_counter: int | None, now_s: float) -> None:
-        calls.append(now_s)
+    def hook(_counter: int | None, now_ns: int) -> None:
+        calls.append(now_ns)
         od.set(ACTUAL, 0, 2 * int(od.get(TARGET)))
 
     return hook
@@ -77,7 +77,7 @@ def make_line() -> Callable[..., Line]:
                 dc_clock=DcClock(start_ns=1_000_000_007 * (i + 3), drift_ppm=0.0 if drift_ppm is None else drift_ppm[i]),
                 jitter=JitterModel(sigma_ns=jitter_ns, seed=100 + i),
             )
-            c: list[float] = []
+            c: list[int] = []
             slave.add_cycle_hook(_echo_hook(od, c))
             bus.attach(slave, cable_delay_ns=None if cables_ns is None else cables_ns[i])
             slaves.append(slave)

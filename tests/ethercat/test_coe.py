@@ -58,9 +58,9 @@ def test_coe_server_is_the_can_nodes_sdo_server(make_line) -> None:  # noqa: ANN
     assert slave.coe.sdo is dev.sdo
     # the same request as a CAN frame on 0x601 and in a mailbox gives the same 8 answer bytes
     req = bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])  # initiate upload 0x1000:00
-    dev.boot(0.0)
-    (can_answer,) = dev.on_frame(can.Message(arbitration_id=0x601, data=req, is_extended_id=False), 0.0)
-    slave.coe.on_mailbox(sdo_request(req, counter=1).encode(), 0.0)
+    dev.boot(0)
+    (can_answer,) = dev.on_frame(can.Message(arbitration_id=0x601, data=req, is_extended_id=False), 0)
+    slave.coe.on_mailbox(sdo_request(req, counter=1).encode(), 0)
     coe_answer = slave.coe.outbox.popleft()
     assert coe_answer.type == MailboxType.COE
     service, _, payload = split_coe(coe_answer.data)
@@ -124,27 +124,27 @@ def test_repeated_counter_gets_the_same_answer_without_running_twice(make_line) 
     coe: CoeServer = line.slaves[0].coe
     od = line.devices[0].od
     req = bytes([0x23]) + struct.pack("<HB", GAIN, 0) + struct.pack("<I", 11)
-    coe.on_mailbox(sdo_request(req, counter=3).encode(), 0.0)
+    coe.on_mailbox(sdo_request(req, counter=3).encode(), 0)
     first = coe.outbox.popleft()
     od.set(GAIN, 0, 99)
-    coe.on_mailbox(sdo_request(req, counter=3).encode(), 0.0)
+    coe.on_mailbox(sdo_request(req, counter=3).encode(), 0)
     assert coe.outbox.popleft() == first
     assert od.get(GAIN) == 99  # not written again
-    coe.on_mailbox(sdo_request(req, counter=4).encode(), 0.0)
+    coe.on_mailbox(sdo_request(req, counter=4).encode(), 0)
     coe.outbox.popleft()
     assert od.get(GAIN) == 11
 
 
 def test_other_mailbox_protocols_get_an_error_reply(make_line) -> None:  # noqa: ANN001
-    """ETG.1000.6 5.3: an unsupported mailbox type (FoE here) is answered with type 0, detail 0x0002."""
+    """ETG.1000.6 5.3: an unsupported mailbox type (FoE here) is answered with type 0, detail 0x0002;
+    a CoE service the slave does not offer (TxPDO over the mailbox, 5.6.5) with detail 0x0004."""
     line = make_line(1)
     coe = line.slaves[0].coe
-    coe.on_mailbox(Mailbox(MailboxType.FOE, bytes(8), counter=1).encode(), 0.0)
+    coe.on_mailbox(Mailbox(MailboxType.FOE, bytes(8), counter=1).encode(), 0)
     reply = coe.outbox.popleft()
     assert reply.type == MailboxType.ERR
     assert struct.unpack("<HH", reply.data) == (0x01, MailboxError.UNSUPPORTED_PROTOCOL)
-    coe.on_mailbox(Mailbox(MailboxType.COE, coe_header(CoeService.SDO_INFORMATION) + bytes(8), counter=2).encode(),
-                   0.0)
+    coe.on_mailbox(Mailbox(MailboxType.COE, coe_header(CoeService.TXPDO) + bytes(8), counter=2).encode(), 0)
     assert struct.unpack("<HH", coe.outbox.popleft().data) == (0x01, MailboxError.SERVICE_NOT_SUPPORTED)
 
 
@@ -154,11 +154,11 @@ def test_device_emcy_arrives_as_a_coe_emergency(make_line) -> None:  # noqa: ANN
     line = pre_op(make_line, 1)
     m = line.master
     dev, slave = line.devices[0], line.slaves[0]
-    slave.forward(dev.raise_error(0x7310, 0x01, b"\x01\x02\x03"))
+    slave.forward(dev.raise_error(0x7310, 0x01, b"\x01\x02\x03", now_ns=line.clock.now_ns()))
     assert line.run(m.sdo_upload(0, GAIN, 0)) == struct.pack("<I", 10)
     (emcy,) = [e for e in m.events if isinstance(e, CoeEmergency)]
     assert (emcy.position, emcy.error_code, emcy.error_register) == (0, 0x7310, 0x01)
     assert emcy.data[:3] == b"\x01\x02\x03"
-    slave.forward(dev.raise_error(0x8110, 0x11))
+    slave.forward(dev.raise_error(0x8110, 0x11, now_ns=line.clock.now_ns()))
     line.run(m.poll_mailbox(0))
     assert [e.error_code for e in m.events if isinstance(e, CoeEmergency)] == [0x7310, 0x8110]

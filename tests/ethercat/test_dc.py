@@ -90,7 +90,7 @@ def test_sync0_events_at_the_cycle_time_in_every_slave(make_line) -> None:  # no
         assert max(abs(d) for d in period_deviations(ev[10:], 1_000_000)) <= 10
     # the application runs at SYNC0 in DC mode: one cycle hook call per SYNC0 once in SAFE-OP/OP
     for s, calls in zip(line.slaves, line.hook_calls, strict=True):
-        assert calls == [e.true_ns / 1e9 for e in s.sync0_events]
+        assert calls == [e.true_ns for e in s.sync0_events]
 
 
 def test_sync0_jitter_statistics_follow_the_model(make_line) -> None:  # noqa: ANN001

@@ -12,9 +12,9 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 
-from drives.cia402.state_machine import PdsState, state_from_statusword
 from drives.node import DEVICE_TYPE_CIA402_SERVO, DriveConfig, DriveNode
 from fieldbus.cia301.nmt import NmtState
+from fieldbus.cia402.pds import PdsState, state_from_statusword
 from fieldbus.clock import SimClock
 from fieldbus.ethercat.al import AlState
 from fieldbus.ethercat.bus import EthercatBus
@@ -83,8 +83,9 @@ def test_the_node_id_is_the_station_alias_and_sdo_runs_over_coe() -> None:
 
 
 def test_the_image_holds_the_valid_pdos_only() -> None:
-    """No 0x1C12/0x1C13 in a CANopen drive: RxPDO1/TxPDO1 (8 bytes each) make the image; RPDO2/TPDO2
-    are mapped but their COB-IDs are invalid (0x1401:01 / 0x1801:01 bit 31), so they do not exist."""
+    """Behind its ESC the CANopen drive's PDOs valid on CAN are the PDO assignment (ETG.1000.6 5.6.7.4,
+    0x1C12/0x1C13): RxPDO1/TxPDO1 (8 bytes each) make the image; RPDO2/TPDO2 are mapped but their
+    COB-IDs were invalid (0x1401:01 / 0x1801:01 bit 31), so they are not assigned."""
     rig = Rig()
 
     async def main() -> None:
@@ -97,6 +98,8 @@ def test_the_image_holds_the_valid_pdos_only() -> None:
     assert [(p.mapping_index, p.cob_id) for p in s.rx_pdos] == [(0x1600, 0x200 + NODE_ID)]
     assert [(p.mapping_index, p.cob_id) for p in s.tx_pdos] == [(0x1A00, 0x180 + NODE_ID)]
     assert (rig.slave.output_bytes, rig.slave.input_bytes) == (8, 8)
+    assert [rig.drive.od.get(0x1C12, k) for k in range(2)] == [1, 0x1600]
+    assert [rig.drive.od.get(0x1C13, k) for k in range(2)] == [1, 0x1A00]
     assert rig.drive.device.state is NmtState.OPERATIONAL
 
 

@@ -167,7 +167,7 @@ def test_slave_without_pdo_assignment_objects_and_input_only(make_line) -> None:
                     default=0xA5)
     configure_pdo(od, "tpdo", 1, [(0x6000, 0, 8)])
     sensor = EthercatSlave(od=od, node_id=9)
-    ticks: list[float] = []
+    ticks: list[int] = []
     sensor.add_cycle_hook(lambda _c, t: ticks.append(t))
     line.bus.attach(sensor)
     m = line.master

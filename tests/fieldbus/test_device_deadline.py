@@ -1,6 +1,6 @@
 """CanopenDevice asks only the services that may have a deadline: the answer is the plain minimum.
 
-``CanopenDevice.next_deadline_s`` and ``process`` skip a service that says it has no timed
+``CanopenDevice.next_deadline_ns`` and ``process`` skip a service that says it has no timed
 work (``Service.has_deadline`` False: idle SDO server, no heartbeat, no monitoring, no EMCY
 queued, no timed PDO). These tests drive each CiA 301 service into the state where it does
 have a deadline and back, and check at every step that a service saying False has no
@@ -17,7 +17,7 @@ from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
 from fieldbus.cia301.nmt import CommObject, NmtCommand, NmtMaster
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
-from fieldbus.cia301.service import Service, frame
+from fieldbus.cia301.service import AT_ONCE_NS, Service, frame
 from fieldbus.cia301.sync import SyncLost
 
 NODE = 5
@@ -31,7 +31,7 @@ def _device(*, sync_loss_periods: float | None = None) -> CanopenDevice:
     configure_pdo(od, "rpdo", 1, [(0x6040, 0, 16)], transmission_type=255, event_timer_ms=20)
     configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16)], transmission_type=254, event_timer_ms=7)
     device = CanopenDevice(od, NODE, sync_loss_periods=sync_loss_periods)
-    device.boot(0.0)
+    device.boot(0)
     return device
 
 
@@ -40,7 +40,7 @@ def _services(device: CanopenDevice) -> list[Service]:
             device.emcy, device.pdo]
 
 
-def deadline_by_asking_all(device: CanopenDevice) -> float | None:
+def deadline_by_asking_all(device: CanopenDevice) -> int | None:
     """The device's next deadline the plain way: every service asked (PDOs only where NMT
     allows them, CiA 301 7.3.2.2), the minimum taken."""
     if not device._booted:
@@ -49,15 +49,15 @@ def deadline_by_asking_all(device: CanopenDevice) -> float | None:
                                device.sync, device.emcy]
     if device.nmt.allows(CommObject.PDO):
         services.append(device.pdo)
-    deadlines = [d for d in (s.next_deadline_s() for s in services) if d is not None]
+    deadlines = [d for d in (s.next_deadline_ns() for s in services) if d is not None]
     return min(deadlines) if deadlines else None
 
 
-def _same_deadline(device: CanopenDevice) -> float | None:
+def _same_deadline(device: CanopenDevice) -> int | None:
     for service in _services(device):
         if not service.has_deadline:
-            assert service.next_deadline_s() is None, type(service).__name__
-    fast, plain = device.next_deadline_s(), deadline_by_asking_all(device)
+            assert service.next_deadline_ns() is None, type(service).__name__
+    fast, plain = device.next_deadline_ns(), deadline_by_asking_all(device)
     assert fast == plain
     return fast
 
@@ -71,13 +71,13 @@ def test_idle_pre_operational_device_has_no_deadline() -> None:
 def test_operational_event_timer_tpdo_and_rpdo_deadline() -> None:
     """0x1800:05 event timer and 0x1400:05 RPDO deadline monitoring give the deadlines."""
     device = _device()
-    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0.0)
-    assert _same_deadline(device) == 0.007
-    device.on_frame(frame(0x200 + NODE, struct.pack("<H", 6)), 0.001)
-    device.process(0.007)
+    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0)
+    assert _same_deadline(device) == 7_000_000
+    device.on_frame(frame(0x200 + NODE, struct.pack("<H", 6)), 1_000_000)
+    device.process(7_000_000)
     assert _same_deadline(device) is not None
     for k in range(2, 40):
-        device.process(k * 0.001)
+        device.process(k * 1_000_000)
         _same_deadline(device)
     assert any(isinstance(ev, RpdoTimeout) for ev in device.drain_app_events())
 
@@ -86,10 +86,10 @@ def test_heartbeat_producer_deadline_follows_0x1017() -> None:
     """0x1017 producer heartbeat time: written, the producer restarts and is next due one period on."""
     device = _device()
     device.od.find(0x1017).set(50)
-    assert _same_deadline(device) == 0.0  # restart pending: process at once
-    device.process(0.01)
-    assert _same_deadline(device) == 0.06
-    assert [m.arbitration_id for m in device.process(0.06)] == [0x700 + NODE]
+    assert _same_deadline(device) == AT_ONCE_NS  # restart pending: process at once
+    device.process(10_000_000)
+    assert _same_deadline(device) == 60_000_000
+    assert [m.arbitration_id for m in device.process(60_000_000)] == [0x700 + NODE]
 
 
 def test_heartbeat_consumer_deadline_and_timeout() -> None:
@@ -97,9 +97,9 @@ def test_heartbeat_consumer_deadline_and_timeout() -> None:
     device = _device()
     device.od.find(0x1016, 1).set(consumer_entry(9, 30))
     _same_deadline(device)
-    device.on_frame(frame(0x709, b"\x05"), 0.1)
-    assert _same_deadline(device) == 0.13
-    device.process(0.13)
+    device.on_frame(frame(0x709, b"\x05"), 100_000_000)
+    assert _same_deadline(device) == 130_000_000
+    device.process(130_000_000)
     assert any(isinstance(ev, HeartbeatTimeout) for ev in device.drain_app_events())
     _same_deadline(device)
 
@@ -108,12 +108,12 @@ def test_emcy_inhibit_time_queues_and_releases() -> None:
     """0x1015 inhibit time (100 us units): the second EMCY waits in the queue until it has passed."""
     device = _device()
     device.od.find(0x1015).set(100)  # 10 ms
-    first = device.raise_error(0x5000)
+    first = device.raise_error(0x5000, now_ns=0)
     assert [m.arbitration_id for m in first] == [0x80 + NODE]
-    assert device.raise_error(0x6000) == []
+    assert device.raise_error(0x6000, now_ns=0) == []
     assert _same_deadline(device) is not None
-    assert device.process(0.005) == []
-    sent = device.process(_same_deadline(device) or 0.0)
+    assert device.process(5_000_000) == []
+    sent = device.process(_same_deadline(device) or 0)
     assert [m.arbitration_id for m in sent] == [0x80 + NODE]
     assert _same_deadline(device) is None
 
@@ -122,10 +122,10 @@ def test_sdo_transfer_in_progress_times_out() -> None:
     """CiA 301 7.2.4.3: a segmented upload left hanging is aborted after the SDO timeout."""
     device = _device()
     # initiate upload of 0x1008 (device name, longer than 4 bytes: segmented)
-    reply = device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0.0)
+    reply = device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0)
     assert [m.data[0] & 0xE0 for m in reply] == [0x40]
-    assert _same_deadline(device) == 1.0
-    aborted = device.process(1.0)
+    assert _same_deadline(device) == 1_000_000_000
+    aborted = device.process(1_000_000_000)
     assert [m.data[0] for m in aborted] == [0x80]
     assert _same_deadline(device) is None
 
@@ -134,11 +134,11 @@ def test_sync_loss_watching() -> None:
     """0x1006 and the drive's SYNC-loss watch: the deadline is k periods after the last SYNC."""
     device = _device(sync_loss_periods=3)
     device.od.find(0x1006).set(1000)
-    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0.0)
-    device.on_frame(frame(0x080), 0.010)
+    device.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0)
+    device.on_frame(frame(0x080), 10_000_000)
     assert _same_deadline(device) is not None
     for k in range(11, 20):
-        device.process(k * 0.001)
+        device.process(k * 1_000_000)
         _same_deadline(device)
     assert any(isinstance(ev, SyncLost) for ev in device.drain_app_events())
 
@@ -146,10 +146,10 @@ def test_sync_loss_watching() -> None:
 def test_nmt_reset_pending_boots_in_process() -> None:
     """CiA 301 7.3.2.2.1: after a reset command the node boots again (boot-up 0x700 + ID)."""
     device = _device()
-    device.on_frame(NmtMaster().command(NmtCommand.RESET_COMMUNICATION, NODE), 0.2)
+    device.on_frame(NmtMaster().command(NmtCommand.RESET_COMMUNICATION, NODE), 200_000_000)
     _same_deadline(device)
     # The device handles the reset at once (restores the OD, boots): no boot pending after it.
-    assert device.nmt.next_deadline_s() is None
+    assert device.nmt.next_deadline_ns() is None
     assert _same_deadline(device) is None
 
 
@@ -161,21 +161,21 @@ def test_has_deadline_flags_follow_the_services() -> None:
     device = _device()
     device.od.find(0x1015).set(100)  # 10 ms inhibit
     assert not device.emcy.has_deadline and not device.sdo.has_deadline and not device.nmt.has_deadline
-    device.raise_error(0x5000)
-    device.raise_error(0x6000)  # inhibited: queued
+    device.raise_error(0x5000, now_ns=0)
+    device.raise_error(0x6000, now_ns=0)  # inhibited: queued
     assert device.emcy.has_deadline
-    device.process(0.010)
+    device.process(10_000_000)
     assert not device.emcy.has_deadline
-    device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0.0)
+    device.on_frame(frame(0x600 + NODE, bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0])), 0)
     assert device.sdo.has_deadline
-    device.process(1.0)  # the transfer times out and is aborted
+    device.process(1_000_000_000)  # the transfer times out and is aborted
     assert not device.sdo.has_deadline
     device.od.find(0x1017).set(20)
     assert device.heartbeat.has_deadline
-    device.process(1.0)
-    assert device.heartbeat.has_deadline and _same_deadline(device) == 1.02
+    device.process(1_000_000_000)
+    assert device.heartbeat.has_deadline and _same_deadline(device) == 1_020_000_000
     device.od.find(0x1017).set(0)
-    device.process(1.01)
+    device.process(1_010_000_000)
     assert not device.heartbeat.has_deadline and _same_deadline(device) is None
 
 

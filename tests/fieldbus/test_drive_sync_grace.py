@@ -40,19 +40,19 @@ class _CspMaster:
     def accepts(self, cob_id: int) -> bool:
         return False
 
-    def on_frame(self, msg: can.Message, now_s: float) -> list[can.Message]:
+    def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
         return []
 
-    def process(self, now_s: float) -> list[can.Message]:
-        out = self.sync.process(now_s)
+    def process(self, now_ns: int) -> list[can.Message]:
+        out = self.sync.process(now_ns)
         if out:
             self.k += 1
             x = 0.02 * (1.0 - math.cos(math.pi * self.k * CYCLE_S))
             out.append(frame(0x200 + NODE, struct.pack("<HiH", 0x000F, round(x * self.cpm), 0)))
         return out
 
-    def next_deadline_s(self) -> float | None:
-        return self.sync.next_deadline_s()
+    def next_deadline_ns(self) -> int | None:
+        return self.sync.next_deadline_ns()
 
 
 def _run(grace_ns: int, monkeypatch: pytest.MonkeyPatch) -> tuple[list[tuple[int, int, bytes]], list[str], int]:
@@ -65,15 +65,15 @@ def _run(grace_ns: int, monkeypatch: pytest.MonkeyPatch) -> tuple[list[tuple[int
     calls = [0]
     process = drive.process
 
-    def counted(now_s: float) -> list[can.Message]:
+    def counted(now_ns: int) -> list[can.Message]:
         calls[0] += 1
-        return process(now_s)
+        return process(now_ns)
 
     drive.process = counted  # type: ignore[method-assign]
     host = NodeHost(drive, clock, bus.attach("drive"))
     host.start()
-    host.emit(drive.boot(0.0))
-    drive.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0.0)
+    host.emit(drive.boot(0))
+    drive.on_frame(NmtMaster().command(NmtCommand.START, NODE), 0)
     drive.od.find(0x6060).set(8)
     for cw in (0x06, 0x07, 0x0F):
         drive.od.find(0x6040).set(cw)
@@ -109,7 +109,7 @@ def test_free_running_drive_keeps_its_cycle_grid_after_the_sync_stops(monkeypatc
     drive = DriveNode(NODE)
     host = NodeHost(drive, clock, bus.attach("drive"))
     host.start()
-    host.emit(drive.boot(0.0))
+    host.emit(drive.boot(0))
     master_host = NodeHost(_CspMaster(drive.cpm), clock, bus.attach("master"))
     master_host.start()
     clock.advance(0.0101)

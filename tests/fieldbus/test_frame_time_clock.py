@@ -12,8 +12,8 @@ from typing import Any
 
 import can
 
-from fieldbus.clock import Clock, Timer
-from fieldbus.local_bus import FrameTimeClock, LocalBus
+from fieldbus.clock import Clock, FrameTimeClock, Timer
+from fieldbus.local_bus import LocalBus
 
 MS = 1_000_000
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import can
 import pytest
 
-from cli.dump import read_trace
 from fieldbus.clock import SimClock
+from fieldbus.trace.can_trace import read_trace
 from fieldbus.trace.rotation import RotatingTrace, flush_periodically, numbered_name
 
 REPO = Path(__file__).resolve().parents[2]

@@ -1,15 +1,17 @@
-"""The machine configuration: the shipped gantry loads, and every bad value names its key."""
+"""The machine configuration: the shipped gantry loads, and every bad value names its key.
+
+The hardware tables (loops, motor, plant) are data here; their meaning is checked against the
+drive by ``emulator.machine_file`` (tests/emulator/test_machine_file.py).
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from drives.plant.effects import Cogging, CoulombFriction, ViscousFriction
 from master.config import (
     ConfigError,
     MachineConfig,
@@ -65,25 +67,16 @@ def test_default_gantry_mechanics_homing_and_feedforward() -> None:
     assert cfg.axis("Y").homing.method == 1 and cfg.axis("Y").homing.negative_limit_m is not None
     ff = x1.feedforward
     assert ff.velocity and ff.acceleration and ff.friction and ff.cogging
-    assert x1.motor.lead_m == pytest.approx(0.010)  # from the scaling's feed
-    assert x1.moving_mass_kg == pytest.approx(22.5 + 0.25e-4 * (2 * 3.141592653589793 / 0.01) ** 2)
-    assert ff.mass_kg == x1.moving_mass_kg
-    kinds = {type(e) for e in x1.plant.effects}
-    assert {CoulombFriction, ViscousFriction, Cogging} <= kinds
-    # the feed-forward model is a copy: fitting it does not move the plant
-    assert ff.effects[0] == x1.plant.effects[0] and ff.effects[0] is not x1.plant.effects[0]
+    # the file leaves the model out: not in the file, so None (the emulator fills it)
+    assert ff.mass_kg is None and ff.effects is None
+    # the hardware as data: the motor's data sheet, the plant's effects by name
+    assert x1.motor.kind == "rotary" and x1.motor.params["rotor_inertia_kg_m2"] == 0.25e-4
+    assert [(e.name, dict(e.params)) for e in x1.plant.effects] == [
+        ("coulomb_friction", {"fc_n": 12.0}), ("viscous_friction", {"fv_n_s_m": 30.0}),
+        ("cogging", {"amplitude_n": 1.5, "period_m": 0.0025, "phase_rad": 0.0})]
+    assert cfg.axis("Y").loops["position_bandwidth_hz"] == 25.0
     assert [p.length_bytes for p in x1.pdo.rpdo] == [8]
     assert [p.length_bytes for p in x1.pdo.tpdo] == [8]
-
-
-def test_loops_build_the_drives_loop_config() -> None:
-    """The loop keys are drives.axis_sim.LoopConfig's names, so the drive takes them as they are."""
-    from drives.axis_sim import LoopConfig as DriveLoopConfig
-
-    loops = default_config().axis("Y").loops
-    drive = DriveLoopConfig(**dataclasses.asdict(loops))
-    assert (drive.position_bandwidth_hz, drive.velocity_bandwidth_hz) == (25.0, 120.0)
-    assert drive.position_kp_1_s is None  # designed by the drive from the bandwidth
 
 
 def test_home_switch_window_follows_the_method() -> None:
@@ -106,7 +99,15 @@ def test_feedforward_model_may_list_cogging_harmonics() -> None:
     harmonics = [{"amplitude_n": 1.0, "period_m": 0.0025}, {"amplitude_n": 0.3, "period_m": 0.00125}]
     cfg = parse_config(_with("axes.X1.feedforward.effects", {"cogging": harmonics}))
     cogs = cfg.axis("X1").feedforward.effects
-    assert [c.period_m for c in cogs] == [0.0025, 0.00125]  # type: ignore[attr-defined]
+    assert cogs is not None and [c.params()["period_m"] for c in cogs] == [0.0025, 0.00125]
+
+
+def test_hardware_tables_are_kept_as_data_for_the_emulator() -> None:
+    """A plant effect the master has never heard of is data to it (the emulator refuses it)."""
+    cfg = parse_config(_with("axes.X1.plant.effects.colomb_friction", {"fc_n": 1.0}))
+    assert "colomb_friction" in [e.name for e in cfg.axis("X1").plant.effects]
+    cfg = parse_config(_with("axes.X1.loops.position_bandwith_hz", 20.0))
+    assert cfg.axis("X1").loops["position_bandwith_hz"] == 20.0
 
 
 BAD_CASES = [
@@ -116,7 +117,8 @@ BAD_CASES = [
     ("axes.X1.node_id", "1", r"^axes\.X1\.node_id: expected an integer, got a string"),
     ("axes.X2.node_id", 1, r"^axes\.X2\.node_id: 1 is already used by axes\.X1"),
     ("axes", DELETE, r"^axes: missing"),
-    ("axes.X1.mode", "cst", r"^axes\.X1\.mode: 'cst' is not one of 'csp', 'csv'"),
+    ("axes.X1.mode", "pv", r"^axes\.X1\.mode: 'pv' is not one of 'csp', 'csv', 'cst'"),
+    ("axes.X1.mode", "cst", r"^axes\.X1\.pdo\.rpdo: mode cst needs target_torque \(0x6071\) mapped"),
     ("bus.kind", "profibus", r"^bus\.kind: 'profibus' is not one of 'can', 'ethercat'"),
     ("bus.bitrate", 1_234_567, r"^bus\.bitrate: 1234567 bit/s is not a CAN bit rate"),
     ("bus.interface", "virtul", r"^bus\.interface: 'virtul' is not a python-can interface \(did you mean 'virtual'\?\)"),
@@ -126,18 +128,16 @@ BAD_CASES = [
     ("axes.X1.limits.velocity_m_s", -0.5, r"^axes\.X1\.limits\.velocity_m_s: -0\.5 must be positive"),
     ("axes.X1.limits.jerk_m_s3", True, r"^axes\.X1\.limits\.jerk_m_s3: expected a number, got a boolean"),
     ("axes.X1.limits.velocty_m_s", 0.5, r"^axes\.X1\.limits\.velocty_m_s: unknown key \(did you mean velocity_m_s\?\)"),
-    ("axes.X1.loops.position_bandwidth_hz", 200.0, r"^axes\.X1\.loops\.position_bandwidth_hz: 200 Hz must be below velocity_bandwidth_hz"),
-    ("axes.X1.loops.velocity_rate_hz", 3000.0, r"^axes\.X1\.loops\.velocity_rate_hz: 3000 Hz does not divide current_rate_hz"),
     ("axes.X1.motor.kind", "stepper", r"^axes\.X1\.motor\.kind: 'stepper' is not one of 'rotary', 'linear'"),
     ("axes.X1.motor.lead_m", 0.005, r"^axes\.X1\.motor\.lead_m: set by the scaling"),
-    ("axes.X1.motor.resistance_ohm", -1.0, r"^axes\.X1\.motor\.resistance_ohm: RotaryMotor\.resistance_ohm must be positive"),
-    ("axes.X1.motor.torque_constant", 0.6, r"^axes\.X1\.motor\.torque_constant: unknown key \(did you mean torque_constant_nm_a\?\)"),
-    ("axes.X1.plant.effects.colomb_friction", {"fc_n": 1.0}, r"^axes\.X1\.plant\.effects\.colomb_friction: unknown effect \(did you mean coulomb_friction\?\)"),
-    ("axes.X1.plant.effects.coulomb_friction", {"fc": 1.0}, r"^axes\.X1\.plant\.effects\.coulomb_friction\.fc: unknown key \(did you mean fc_n\?\)"),
-    ("axes.X1.plant.effects.coulomb_friction", {"fc_n": -1.0}, r"^axes\.X1\.plant\.effects\.coulomb_friction\.fc_n: -1 must not be negative"),
-    ("axes.X1.plant.effects.cogging", [{"amplitude_n": 1.0}, {"amplitude_n": 2.0}], r"^axes\.X1\.plant\.effects\.cogging: the drive plant models one cogging harmonic"),
     ("axes.X1.plant.mass_kg", 0.0, r"^axes\.X1\.plant\.mass_kg: 0 must be positive"),
     ("axes.X1.feedforward.effects", {"resonance": {"frequency_hz": 9.2}}, r"^axes\.X1\.feedforward\.effects\.resonance: resonance is not a load force"),
+    ("axes.X1.feedforward.effects", {"colomb_friction": {"fc_n": 1.0}}, r"^axes\.X1\.feedforward\.effects\.colomb_friction: .*\(did you mean coulomb_friction\?\)"),
+    ("axes.X1.feedforward.effects", {"coulomb_friction": {"fc": 1.0}}, r"^axes\.X1\.feedforward\.effects\.coulomb_friction\.fc: unknown key \(did you mean fc_n\?\)"),
+    ("axes.X1.feedforward.effects", {"cogging": {"period_m": 0.0}}, r"^axes\.X1\.feedforward\.effects\.cogging\.period_m: 0 must be positive"),
+    ("axes.X1.feedforward.effects", {"viscous_friction": [{"fv_n_s_m": 1.0}]}, r"^axes\.X1\.feedforward\.effects\.viscous_friction: only cogging may list several harmonics"),
+    ("axes.X1.plant.effects.cogging", 3.0, r"^axes\.X1\.plant\.effects\.cogging: expected a table of parameters, got a number"),
+    ("axes.X1.motor.rotor_inertia_kg_m2", "big", r"^axes\.X1\.motor\.rotor_inertia_kg_m2: expected a number, got a string"),
     ("axes.X1.feedforward.velocity", "yes", r"^axes\.X1\.feedforward\.velocity: expected true or false"),
     ("axes.X1.homing.method", 15, r"^axes\.X1\.homing\.method: 15 is not a supported 0x6098 homing method"),
     ("axes.X1.homing.home_switch_m", DELETE, r"^axes\.X1\.homing\.home_switch_m: missing: homing method 3 uses the home switch"),

@@ -8,8 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from drives.cia402.objects import ScalingFactors
-from drives.plant.effects import (
+from emulator.machine_file import default_machine
+from fieldbus.cia402.scaling import ScalingFactors
+from master.config import FeedForwardConfig
+from master.feedforward import FeedForward, FeedForwardTerms, smooth_sign_weight
+from master.load_model import (
     Cogging,
     CoulombFriction,
     ForceOffset,
@@ -17,8 +20,6 @@ from drives.plant.effects import (
     StribeckFriction,
     ViscousFriction,
 )
-from master.config import FeedForwardConfig, default_config
-from master.feedforward import FeedForward, FeedForwardTerms, smooth_sign_weight
 
 M, FV, FC, V_EPS = 22.5, 30.0, 12.0, 0.001
 COGS = (Cogging(1.5, 0.0025, 0.3), Cogging(0.4, 0.00125, -1.0))
@@ -55,8 +56,8 @@ def test_friction_term_is_coulomb_with_a_tanh_sign() -> None:
     assert abs(ff.force_n(X, 3 * V_EPS, 0.0) - FC) < 0.005 * FC
 
 
-def test_friction_term_uses_the_effect_objects_force() -> None:
-    """Any dry-friction effect of drives/plant/effects.py, smoothed by tanh(|v|/v_eps)."""
+def test_friction_term_uses_the_models_force() -> None:
+    """Any dry-friction term of the master's model (master/load_model.py), smoothed by tanh(|v|/v_eps)."""
     strib = StribeckFriction(dfs_n=4.0, vs_m_s=0.01, delta=2.0)
     ff = FeedForward(_config(effects=(CoulombFriction(FC), strib)),
                      terms=FeedForwardTerms.only("friction"))
@@ -115,7 +116,7 @@ def test_vectorised_over_a_sampled_move() -> None:
 
 def test_drive_offsets_0x60b1_counts_and_0x60b2_per_mille() -> None:
     """0x60B1 velocity offset in counts/s, 0x60B2 torque offset in per mille of 0x6076."""
-    axis = default_config().axis("X1")
+    axis = default_machine().axis("X1")
     ff = FeedForward(axis)
     scaling = axis.scaling.factors()
     off = ff.drive_offsets(0.1, 0.3, 2.0)
@@ -137,6 +138,14 @@ def test_torque_offset_is_limited_to_integer16() -> None:
 def test_command_in_volts_is_force_over_drive_gain() -> None:
     ff = FeedForward(_config())
     assert ff.command_v(X, V, A, gtau_n_v=35.0) == pytest.approx(ff.force_n(X, V, A) / 35.0)
+
+
+def test_a_model_left_out_of_the_file_is_refused_not_guessed() -> None:
+    """master.config keeps "not in the file" as None; only the emulator knows the plant."""
+    with pytest.raises(ValueError, match="mass_kg not set"):
+        FeedForward(FeedForwardConfig(effects=()))
+    with pytest.raises(ValueError, match="effects not set"):
+        FeedForward(FeedForwardConfig(mass_kg=M))
 
 
 def test_smooth_sign_is_odd_bounded_and_zero_at_rest() -> None:

@@ -7,18 +7,20 @@ FAULT that needs a reset. Figures of merit are asserted only as orderings.
 
 from __future__ import annotations
 
+import asyncio
 import random
 import struct
 from typing import Any
 
 import pytest
 
-from drives.cia402.state_machine import PdsState
 from emulator.bench import Bench, make_bench
+from emulator.machine_file import parse_machine
 from fieldbus.cia301.emcy import EmcyCode
+from fieldbus.cia402.pds import PdsState
 from master.commands import CommandError, MachineState
-from master.config import default_config, default_config_path, parse_config, replace_in
-from master.machine import MachineFault
+from master.config import default_config, default_config_path, replace_in
+from master.machine import MachineFault, MotionStopped
 
 try:
     import tomllib
@@ -30,7 +32,7 @@ def config_with(**changes: Any):  # type: ignore[no-untyped-def]
     data = tomllib.loads(default_config_path().read_text())
     for dotted, value in changes.items():
         data = replace_in(data, dotted.replace("__", "."), value)
-    return parse_config(data, "test")
+    return parse_machine(data, "test")
 
 
 def fast_homing_config():  # type: ignore[no-untyped-def]
@@ -259,6 +261,39 @@ def test_estop_stops_every_axis_within_the_quick_stop_ramp() -> None:
     bench.move_with_fault({"X1": 0.3, "Y": 0.2}, m.estop)
     assert m.fault_reason == "E-stop"
     _assert_stopped_in_fault(bench)
+
+
+def test_a_stop_brakes_the_move_and_returns_with_every_axis_at_rest() -> None:
+    """``stop`` mid-move: the master brakes the set-points within the axes' acceleration and jerk
+    limits, every drive stays in OPERATION ENABLED (no CiA 402 transition taken), the move's
+    caller learns it was stopped, and ``stop`` returns only once every axis is at rest: the
+    physical axes (the plant's truth, which the master cannot see) move no more after it."""
+    bench = _homed_bench()
+    m = bench.master
+
+    async def run() -> None:
+        x0 = m.axes["X1"].position_m
+        move = asyncio.ensure_future(m.move({"X1": x0 + 0.5, "Y": 0.4}, v_max=0.2))
+        await m.wait_cycles(lambda: m.axes["X1"].position_m > x0 + 0.1, 10.0)
+        v, x_stop = m.axes["X1"].velocity_m_s, bench.truth_m("X1")
+        assert v > 0.1  # cruising
+        taken = {n: len(d.sm.transitions) for n, d in bench.drives.items()}
+        await m.stop()
+        assert m.state is MachineState.OPERATIONAL and m.homed
+        with pytest.raises(MotionStopped):
+            await move
+        assert {n: len(d.sm.transitions) for n, d in bench.drives.items()} == taken
+        assert all(d.state is PdsState.OPERATION_ENABLED for d in bench.drives.values())
+        # braked at the limits: at most v^2 / (2 a) plus the jerk phase's v a / j, and 50 um of lag
+        lim = m.axes["X1"].config.limits
+        travel = bench.truth_m("X1") - x_stop
+        assert 0.0 < travel < v**2 / (2 * lim.acceleration_m_s2) + v * lim.acceleration_m_s2 / lim.jerk_m_s3 + 50e-6
+        at_rest = {n: bench.truth_m(n) for n in bench.drives}
+        await bench.clock.sleep(0.3)
+        assert {n: bench.truth_m(n) for n in bench.drives} == pytest.approx(at_rest, abs=2e-6)
+        await m.move({"X1": x0})  # and the machine moves again
+
+    bench.run(run())
 
 
 def test_default_machine_fits_the_bus_budget_and_runs_without_overruns() -> None:

@@ -18,8 +18,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.app import app
-from drives.cia402.state_machine import PdsState
 from emulator.bench import Bench, make_bench
+from fieldbus.cia402.pds import PdsState
 from fieldbus.ethercat.al import AlState, AlStatusCode
 from fieldbus.ethercat.coe import CoeService, Mailbox, MailboxType, split_coe
 from fieldbus.ethercat.frame import Command, EthercatFrame

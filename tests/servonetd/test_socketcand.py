@@ -61,7 +61,7 @@ class BusRig:
             configure_pdo(device.od, "tpdo", 1, [(SAMPLE_COUNTER, 0, 16)], transmission_type=1)
             node = NodeHost(device, clock, net.attach(f"node{NODE_ID}"))
             node.start()
-            node.emit(device.boot(clock.now()))
+            node.emit(device.boot(clock.now_ns()))
             sync = NodeHost(SyncProducer(period_s=SYNC_PERIOD_S), clock, net.attach("sync"))
             sync.start()
             self.bridge = SocketcandBridge(net.attach("socketcand"), clock, port=0, **self._bridge_kw)

@@ -10,15 +10,9 @@ from fieldbus.can.confinement import ErrorKind
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
-from fieldbus.faults.injector import FaultAction, FaultRule, IdFilter
-from fieldbus.faults.spec import (
-    FaultSpecError,
-    NodeFault,
-    install_on_network,
-    parse_fault,
-    parse_faults,
-    resolve_names,
-)
+from fieldbus.faults.link import install_on_link
+from fieldbus.faults.rules import FaultAction, FaultRule, IdFilter, NodeFault
+from fieldbus.faults.spec import FaultSpecError, parse_fault, parse_faults, resolve_names
 
 
 def rule(spec: str) -> FaultRule:
@@ -100,7 +94,7 @@ def _line(specs: list[str]) -> tuple[SimClock, list[BusEvent], list[can.Message]
     drive.add_receiver(got.append)
     for k in range(10):
         clock.call_at(0.1 + k * 1e-3, lambda: master.send(frame(0x080)))
-    install_on_network(parse_faults(specs), net, seed=1)
+    install_on_link(parse_faults(specs), net, seed=1)
     return clock, events, got, master
 
 

@@ -11,7 +11,8 @@ from fieldbus.can.confinement import ErrorKind
 from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
-from fieldbus.faults.injector import FaultAction, FaultInjector, FaultRule, IdFilter
+from fieldbus.faults.link import FaultInjector
+from fieldbus.faults.rules import FaultAction, FaultRule, IdFilter
 
 US = 1e-6
 

@@ -1,6 +1,7 @@
 """``--fault`` on the daemon's in-process bus: each action with the effect it has on a real CAN bus
 (ISO 11898-1 automatic retransmission, an RX overflow, a late or killed node), and every injected
-fault reported, so the trace can mark it."""
+fault reported, so the trace can mark it; the fault times on the machine's clock, which stands still
+over a host stall while the bus keeps its own time."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import can
 import pytest
 
 from fieldbus.cia301.service import frame
-from fieldbus.clock import SimClock
-from fieldbus.faults.local import LocalBusFaults
+from fieldbus.clock import FrameTimeClock, SimClock
+from fieldbus.faults.local import install_on_local_bus
 from fieldbus.faults.spec import parse_faults
 from fieldbus.local_bus import LocalBus
 
@@ -23,8 +24,8 @@ class Line:
         for port in (self.master, self.x1, self.x2):
             port.add_receiver(lambda m, name=port.name: self.got[name].append((self.clock.now(), m.arbitration_id)))
         self.reports: list[tuple[str, float, bool]] = []
-        self.faults = LocalBusFaults(self.bus, self.clock, parse_faults(specs), seed=seed,
-                                     report=lambda *r: self.reports.append(r)).install()
+        self.faults = install_on_local_bus(parse_faults(specs), self.bus, self.clock, seed=seed,
+                                           report=lambda *r: self.reports.append(r))
 
     def ids(self, name: str) -> list[int]:
         return [i for _t, i in self.got[name]]
@@ -102,3 +103,34 @@ def test_freeze_holds_a_nodes_frames_until_the_thaw() -> None:
     assert line.ids("master") == []
     line.clock.advance(0.005)
     assert line.got["master"] == [(pytest.approx(0.005), 0x182)]
+
+
+def test_fault_times_count_on_the_machines_clock_which_stands_still_over_a_host_stall() -> None:
+    """The daemon's case (``servonet run --fault``): the bus and its trace on wall time, the machine
+    on a :class:`FrameTimeClock` that does not pass a host stall on. Here the host stalls for
+    51 ms (no clock reading between 29.5 and 80.5 ms): the machine's time slips by 49 ms (2 ms
+    gaps allowed), and the faults come at their times in the machine's time, 49 ms later on the
+    bus's."""
+    base = SimClock()
+    bus = LocalBus(base)
+    machine = FrameTimeClock(base, bus, max_gap_s=0.002)
+    master, x1 = bus.attach("master"), bus.attach("X1")
+    tpdo1: list[float] = []
+    master.add_receiver(lambda m: tpdo1.append(machine.now()) if m.arbitration_id == 0x181 else None)
+
+    def cycle() -> None:  # X1's TPDO1 (CiA 301 7.3.5) every 1 ms, none while the host stalls
+        if not 0.030 <= base.now() < 0.080:
+            x1.send(frame(0x181, bytes(8)))
+        base.call_later(0.001, cycle)
+
+    base.call_at(0.0005, cycle)
+    reports: list[tuple[float, float, str]] = []
+    faults = install_on_local_bus(parse_faults(["drop:id=0x181,at=100ms", "kill:node=X1,at=200ms"]), bus,
+                                  machine, report=lambda text, t_s, _err: reports.append((machine.now(), t_s, text)))
+    base.advance(0.4)
+    assert faults.origin_s == 0.0 and machine.slipped_s == pytest.approx(0.049)
+    (drop_machine_s, drop_bus_s, drop), (kill_machine_s, kill_bus_s, kill) = reports
+    assert "destroyed" in drop and drop_machine_s == pytest.approx(0.1005) and drop_bus_s == pytest.approx(0.1495)
+    assert "killed" in kill and kill_machine_s == pytest.approx(0.200) and kill_bus_s == pytest.approx(0.249)
+    # X1 was heard until the kill at 200 ms of the machine's time (not at 200 ms on the bus's clock)
+    assert tpdo1[-1] == pytest.approx(0.1995)
