@@ -9,6 +9,9 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+#: the public EMPS recordings shipped with the repository (see ``data/emps/README.md``)
+EMPS_DIR = Path(__file__).resolve().parents[1] / "data" / "emps"
+
 SIGNALS = ("t", "qg", "qm", "vir")
 CONSTANTS = ("kp", "kv", "gtau")
 
@@ -73,12 +76,8 @@ def load_mat(path: str | Path) -> Experiment:
     if known is not None:
         sig["pulses_N"] = known
     _check_lengths(path.name, sig)
-    return Experiment(
-        **{k: sig[k] for k in SIGNALS},
-        **{k: float(np.ravel(d[k])[0]) for k in CONSTANTS},
-        known_v=known,
-        name=path.stem,
-    )
+    consts = {k: float(np.ravel(d[k])[0]) for k in CONSTANTS}
+    return _experiment(sig, consts, known, path.stem)
 
 
 def load_csv(path: str | Path) -> Experiment:
@@ -113,7 +112,14 @@ def load_csv(path: str | Path) -> Experiment:
             raise ValueError(f"{path.name}: column {k!r} is empty")
         consts[k] = float(v[0])
     known = np.nan_to_num(np.asarray(data["pulses_N"])) if "pulses_N" in data else None
-    return Experiment(**sig, **consts, known_v=known, name=path.stem)
+    return _experiment(sig, consts, known, path.stem)
+
+
+def _experiment(sig: dict[str, np.ndarray], consts: dict[str, float], known: np.ndarray | None,
+                name: str) -> Experiment:
+    """The recording from its signals (:data:`SIGNALS`) and constants (:data:`CONSTANTS`)."""
+    return Experiment(t=sig["t"], qg=sig["qg"], qm=sig["qm"], vir=sig["vir"],
+                      kp=consts["kp"], kv=consts["kv"], gtau=consts["gtau"], known_v=known, name=name)
 
 
 def save_csv(exp: Experiment, path: str | Path) -> None:
