@@ -627,12 +627,17 @@ class MachineController:
 
     async def wait_standstill(self, timeout_s: float = 2.0) -> None:
         """Wait until every axis has stayed within :data:`STANDSTILL_COUNTS` counts for
-        :data:`STANDSTILL_CYCLES` cycles in a row (by the positions the drives report)."""
+        :data:`STANDSTILL_CYCLES` cycles in a row (by the positions the drives report).
+
+        Only a cycle whose TPDO1 came in time counts: on a host that stalls, the master's copy of
+        a position stays what it was while the axis moves on, and ten stale copies of one
+        reading are no standstill."""
         windows = {n: deque[int](maxlen=STANDSTILL_CYCLES) for n in self.axes}
 
         def at_rest() -> bool:
             for n, ax in self.axes.items():
-                windows[n].append(ax.position_counts)
+                if ax.tpdo_cycle == self._k:
+                    windows[n].append(ax.position_counts)
             return all(len(w) == STANDSTILL_CYCLES and max(w) - min(w) <= STANDSTILL_COUNTS
                        for w in windows.values())
 

@@ -296,6 +296,27 @@ def test_a_stop_brakes_the_move_and_returns_with_every_axis_at_rest() -> None:
     bench.run(run())
 
 
+def test_standstill_is_judged_on_fresh_tpdos_only() -> None:
+    """A standstill is a fact about the axes: Y cut off the bus mid-move (its TPDO1, CiA 301
+    7.2.2, no longer reaches the master) leaves the master's copy of its position frozen while
+    the axis still moves, and ten cycles of that stale copy must not pass for standstill."""
+    bench = _homed_bench()
+    m = bench.master
+
+    async def run() -> None:
+        y0 = m.axes["Y"].position_m
+        move = asyncio.ensure_future(m.move({"Y": y0 + 0.3}, v_max=0.2))
+        await m.wait_cycles(lambda: m.axes["Y"].velocity_m_s > 0.1, 10.0)
+        bench.net.port("Y").kill("unplugged")
+        with pytest.raises(TimeoutError, match="standstill"):
+            await m.wait_standstill(0.05)
+        bench.net.port("Y").revive()
+        with pytest.raises((MachineFault, MotionStopped)):
+            await move
+
+    bench.run(run())
+
+
 def test_default_machine_fits_the_bus_budget_and_runs_without_overruns() -> None:
     bench = _homed_bench()
     m = bench.master
