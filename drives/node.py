@@ -70,6 +70,11 @@ EMCY_SYNC_LOST = 0xFF03
 #: Manufacturer object: gain of the csp velocity feed-forward the drive derives from the
 #: target's difference, per mille (1000 = the full difference quotient; 0 = off).
 CSP_VELOCITY_FEEDFORWARD = 0x2100
+#: The longest gap between csp targets the drive bridges, in interpolation periods: a target after
+#: a gap has its feed-forward spread over at most this many periods, and a feed-forward lasts at
+#: most this long without a new target (a master that has stopped writing brings the demand to
+#: rest at its last target, not on a velocity held for ever).
+CSP_MAX_GAP_PERIODS = 8
 
 _HALT = 0x0100
 _CSP, _CSV, _CST = (ModesOfOperation.CYCLIC_SYNC_POSITION, ModesOfOperation.CYCLIC_SYNC_VELOCITY,
@@ -379,6 +384,10 @@ class DriveNode:
         mode = self.mode
         if mode == _CSP:
             target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
+            last_ns = self._csp_prev_target_ns
+            if self._csp_velocity_ff_m_s and last_ns is not None and self.t_ns - last_ns \
+                    > CSP_MAX_GAP_PERIODS * self._interp_period_s * NS_PER_S:
+                self._csp_velocity_ff_m_s = 0.0  # no target for longer than a gap: the master stopped
             return AxisCommand(LoopMode.POSITION, target_m, self._csp_velocity_ff_m_s, 0.0,
                                self._v_vel_offset.value / self.cpm,
                                self._v_torque_offset.value * self._n_per_mille)
@@ -545,7 +554,7 @@ class DriveNode:
             period = self._interp_period_s
             last = self._csp_prev_target_ns
             if last is not None and self.t_ns - last > 1.5 * period * NS_PER_S:
-                period *= min(8, round((self.t_ns - last) / NS_PER_S / self._interp_period_s))
+                period *= min(CSP_MAX_GAP_PERIODS, round((self.t_ns - last) / NS_PER_S / self._interp_period_s))
             self._csp_prev_target_ns = self.t_ns
             self._csp_velocity_ff_m_s = gain * (target - self._csp_prev_target) / self.cpm / period
             self._csp_prev_target = target

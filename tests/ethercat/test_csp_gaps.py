@@ -23,31 +23,41 @@ RXPDO = struct.Struct("<Hih")
 TXPDO = struct.Struct("<Hih")
 
 
-def test_feedforward_spreads_a_target_step_over_the_cycles_it_covers() -> None:
+def csp_line() -> tuple[SimClock, DriveNode, EthercatMaster]:
     clock = SimClock()
     bus = EthercatBus(clock)
     drive = DriveNode(4, DriveConfig(start_position_m=0.02))
     host = SlaveNodeHost(drive, clock)
     bus.attach(host.slave)
     host.start()
-    m = EthercatMaster(bus)
+    return clock, drive, EthercatMaster(bus)
+
+
+async def enable_in_csp(m: EthercatMaster) -> int:
+    """Bring the line to OP with SYNC0 at 1 ms, the drive enabled in csp; its position in counts."""
+    await m.assign_station_addresses(await m.scan())
+    await m.configure_mailboxes()
+    await m.request_state(AlState.PRE_OP)
+    await m.sdo_download(0, 0x6060, 0, struct.pack("<b", 8))
+    await m.configure_process_data()
+    await m.configure_dc()
+    await m.configure_sync0(CYCLE_S)
+    await m.request_state(AlState.SAFE_OP)
+    await m.request_state(AlState.OP)
+    await m.run_cyclic(CYCLE_S, 3)
+    start: int = TXPDO.unpack(bytes(m.input_image(0)))[1]
+    for cw in (0x06, 0x07, 0x0F):
+        m.output_image(0)[:] = RXPDO.pack(cw, start, 0)
+        await m.run_cyclic(CYCLE_S, 4)
+    return start
+
+
+def test_feedforward_spreads_a_target_step_over_the_cycles_it_covers() -> None:
+    clock, drive, m = csp_line()
     ff: list[tuple[int, float]] = []
 
     async def main() -> None:
-        await m.assign_station_addresses(await m.scan())
-        await m.configure_mailboxes()
-        await m.request_state(AlState.PRE_OP)
-        await m.sdo_download(0, 0x6060, 0, struct.pack("<b", 8))
-        await m.configure_process_data()
-        await m.configure_dc()
-        await m.configure_sync0(CYCLE_S)
-        await m.request_state(AlState.SAFE_OP)
-        await m.request_state(AlState.OP)
-        await m.run_cyclic(CYCLE_S, 3)
-        start = TXPDO.unpack(bytes(m.input_image(0)))[1]
-        for cw in (0x06, 0x07, 0x0F):
-            m.output_image(0)[:] = RXPDO.pack(cw, start, 0)
-            await m.run_cyclic(CYCLE_S, 4)
+        start = await enable_in_csp(m)
         step = 30  # counts per 3 cycles
         period_ns = round(CYCLE_S * 1e9)
         t0 = (clock.now_ns() // period_ns + 1) * period_ns
@@ -62,3 +72,23 @@ def test_feedforward_spreads_a_target_step_over_the_cycles_it_covers() -> None:
     peak = max(abs(v) for _k, v in ff[6:])
     speed = 30 / drive.cpm / (3 * CYCLE_S)  # the trajectory's: 30 counts per 3 ms (gain 0x2100 = 1000 per mille)
     assert abs(peak - speed) < 0.15 * speed, (peak, speed)  # not 3 x speed for one cycle
+
+
+def test_a_master_that_stops_writing_leaves_the_axis_at_its_last_target() -> None:
+    """A ramp of csp targets, then none (the master stopped, SYNC0 goes on): the feed-forward
+    derived from the last difference lasts no longer than the longest gap the drive bridges,
+    and the axis comes to rest on its last target (0x6064 = 0x607A), not a velocity-over-gain
+    lag beyond it (20 counts/ms against a position loop of ~150/s: ~130 counts) for ever."""
+    clock, drive, m = csp_line()
+
+    async def main() -> tuple[int, int]:
+        start = await enable_in_csp(m)
+        for k in range(1, 101):
+            m.output_image(0)[:] = RXPDO.pack(0x0F, start + 20 * k, 0)
+            await m.run_cyclic(CYCLE_S, 1)
+        await clock.sleep(0.05)  # no frames (within the SM watchdog): the drive runs on SYNC0 alone
+        await m.run_cyclic(CYCLE_S, 2)
+        return start + 2000, TXPDO.unpack(bytes(m.input_image(0)))[1]
+
+    target, actual = clock.run(main())
+    assert abs(actual - target) <= 3, (actual, target)
