@@ -97,6 +97,12 @@ class DriveConfig:
         homing_timeout_s: a homing run not attained within this time ends in homing error.
         device_name: 0x1008.
         axis_defaults: overrides of CiA 402 object defaults (profile speeds, windows, homing).
+        reset_node_s, reset_communication_s: how long an NMT reset node / reset communication
+            keeps the drive initialising before its boot-up. A real drive restarts its firmware
+            (a fraction of a second to seconds) or its CAN stack (milliseconds) first; a master
+            that sends the reset and then starts waiting for the boot-up (the ``canopen``
+            package's ``nmt.state = "RESET"`` then ``wait_for_bootup``) relies on that time.
+            0 (the default): the boot-up at once, as the emulated machines' own master expects.
     """
 
     axis: ServoAxisConfig = field(default_factory=ServoAxisConfig)
@@ -107,6 +113,8 @@ class DriveConfig:
     homing_timeout_s: float = 60.0
     device_name: str = "servonet CiA 402 drive"
     axis_defaults: dict[str, int] = field(default_factory=dict)
+    reset_node_s: float = 0.0
+    reset_communication_s: float = 0.0
 
 
 def factor_group(axis: ServoAxisConfig) -> dict[str, int]:
@@ -175,7 +183,8 @@ class DriveNode:
         self.machine = machine
         self.od = build_drive_od(node_id, config)
         self.device = CanopenDevice(self.od, node_id, sync_loss_periods=config.sync_loss_periods,
-                                     consume_emcy=False)
+                                     consume_emcy=False, reset_node_s=config.reset_node_s,
+                                     reset_communication_s=config.reset_communication_s)
         self.scaling = ScalingFactors.from_od(self.od)
         self.sim = sim if sim is not None else ServoAxisSim(config.axis, position_m=config.start_position_m)
         self.cpm = self.scaling.counts_per_m

@@ -69,6 +69,11 @@ READY_TEXT = "servonet ready"
 #: beyond it is slipped over. A quarter cycle is the jitter a real-time master may show (and
 #: the p99 target of the wall-time benchmark), and leaves the step its half cycle of work.
 LATE_WAKE_TOLERANCE_CYCLES = 0.1
+#: With --drives-only, how long an NMT reset node (and the power-on) and a reset communication
+#: keep a drive initialising before its boot-up: of the order of what a servo drive's firmware
+#: and its CAN stack take to restart (CiA 301 sets no time).
+DRIVES_ONLY_RESET_NODE_S = 0.2
+DRIVES_ONLY_RESET_COMMUNICATION_S = 0.02
 #: A full garbage collection (the old generation too) this often.
 FULL_GC_INTERVAL_S = 60.0
 #: The suffix of a trace file for each ``[trace] formats`` name.
@@ -274,6 +279,12 @@ class Daemon:
             self.uplink = PythonCanUplink(self.bus, bus, loop)
             log.info("bus bridged to python-can %s channel %s", b.interface, b.channel)
         self.drives = build_drives(config)
+        if opts.drives_only:
+            # An external master meets the drives as it would meet real ones: an NMT reset takes
+            # them a while (a master that sends it, then starts waiting for the boot-up, relies
+            # on that); the master in the process waits for the boot-ups it asked for.
+            for drive in self.drives.values():
+                drive.device.set_reset_times(DRIVES_ONLY_RESET_NODE_S, DRIVES_ONLY_RESET_COMMUNICATION_S)
         # One host for all drives, on the frames' time: coupled drives (a gantry) run in step.
         # The in-process master runs on the same clock, so a host stall stops the whole emulated
         # machine at once instead of reaching it as overruns, SYNC loss and lost heartbeats.

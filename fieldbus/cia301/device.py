@@ -53,6 +53,7 @@ from fieldbus.cia301.sync import (
     SyncReceived,
     add_sync_objects,
 )
+from fieldbus.clock import s_to_ns
 
 SyncHook = Callable[[int | None, int], None]  # (SYNC counter, now_ns)
 
@@ -113,8 +114,13 @@ class CanopenDevice:
     """The CiA 301 services of one node, fed frames and time, returning frames."""
 
     def __init__(self, od: ObjectDictionary, node_id: int, *, sdo_timeout_s: float = 1.0,
-                 sync_loss_periods: float | None = None, consume_emcy: bool = True) -> None:
+                 sync_loss_periods: float | None = None, consume_emcy: bool = True,
+                 reset_node_s: float = 0.0, reset_communication_s: float = 0.0) -> None:
         self.od = od
+        #: How long each NMT reset keeps the device initialising before its boot-up (CiA 301
+        #: 7.3.2.1 sets no time; a real device restarts its firmware, or its CAN stack, first).
+        self.reset_time_ns: dict[ResetKind, int] = {}
+        self.set_reset_times(reset_node_s, reset_communication_s)
         self.node_id = check_node_id(node_id)
         if od.node_id != node_id:
             od.set_node_id(node_id)
@@ -157,6 +163,11 @@ class CanopenDevice:
         self._consume_emcy = value
         self._acceptance = None
 
+    def set_reset_times(self, reset_node_s: float, reset_communication_s: float) -> None:
+        """How long a reset node (and the power-on) and a reset communication take, in s."""
+        self.reset_time_ns = {ResetKind.NODE: s_to_ns(reset_node_s),
+                              ResetKind.COMMUNICATION: s_to_ns(reset_communication_s)}
+
     # --- application side ---------------------------------------------------
     def _state(self) -> NmtState:
         return self.nmt.state
@@ -183,8 +194,13 @@ class CanopenDevice:
 
     # --- the main loop ------------------------------------------------------
     def boot(self, now_ns: int) -> list[can.Message]:
-        """Power-on: initialisation done, send the boot-up message (CiA 301, 7.3.2.1)."""
+        """Power-on (CiA 301, 7.3.2.1): the boot-up message once initialisation is done, which
+        takes as long as a reset node does (``reset_node_s``: then ``process`` sends it)."""
         self._booted = True
+        delay_ns = self.reset_time_ns[ResetKind.NODE]
+        if delay_ns > 0:
+            self.nmt.schedule_boot(now_ns + delay_ns)
+            return self._handle_events(now_ns)
         out = self.nmt.boot(now_ns)
         self.heartbeat.start(now_ns)
         out += self._handle_events(now_ns)
@@ -229,6 +245,8 @@ class CanopenDevice:
         # past its hooks is still seen).
         nmt = self.nmt
         out = nmt.process(now_ns) if nmt.has_deadline else []
+        if out:  # the boot-up at the end of a reset's initialisation
+            self.heartbeat.start(now_ns)
         if self._events_pending():
             out += self._handle_events(now_ns)
         if self.sdo.has_deadline:
@@ -403,6 +421,10 @@ class CanopenDevice:
         self.pdo.reset(now_ns)
         for hook in self._reset_hooks:
             hook(kind)
+        delay_ns = self.reset_time_ns[kind]
+        if delay_ns > 0:
+            self.nmt.schedule_boot(now_ns + delay_ns)  # process() boots and starts the heartbeat
+            return []
         out = self.nmt.boot(now_ns)
         self.heartbeat.start(now_ns)
         return out

@@ -169,6 +169,11 @@ class NmtSlave(Service):
             old, self.state = self.state, new
             self.events.append(NmtStateChanged(old, new))
 
+    def schedule_boot(self, due_ns: int) -> None:
+        """Initialisation ends at ``due_ns``: ``process`` then boots (a device's reset takes time)."""
+        self._boot_due_ns = due_ns
+        self.has_deadline = True
+
     def boot(self, now_ns: int) -> list[can.Message]:
         """Initialisation done: enter pre-operational and send the boot-up message."""
         self._boot_due_ns = None

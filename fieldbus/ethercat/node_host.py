@@ -90,7 +90,10 @@ class SlaveNodeHost:
         self.node = node
         self.clock = clock
         device = node.device
-        # Power-on: the node's initialisation; its boot-up frame has no meaning on EtherCAT.
+        # Power-on: the node's initialisation; its boot-up frame has no meaning on EtherCAT, where
+        # the ESC's state machine (ETG.1000.6 6.4), not NMT, says when the device is up: no NMT
+        # reset time, the CANopen side is ready at once.
+        device.set_reset_times(0.0, 0.0)
         node.boot(clock.now_ns())
         assign_valid_pdos(device.od)
         sii = encode_sii(slave_description(device.od, device.node_id, dc=dc, product_name=product_name))
