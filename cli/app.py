@@ -27,6 +27,7 @@ def _mount() -> None:
     from cli.esi import esi
     from cli.reproduce import app as reproduce_app
     from cli.run import run
+    from cli.tune import app as tune_app
     from cli.twin import app as twin_app
 
     app.command("demo")(demo)
@@ -39,6 +40,7 @@ def _mount() -> None:
                   help="Many emulated runs on Dask: random fault scenarios, parameter sweeps.")
     app.add_typer(reproduce_app, name="reproduce",
                   help="A seed machine's published results, run on its emulated machine.")
+    app.add_typer(tune_app, name="tune", help="Identify an axis on its emulated machine (relay).")
 
 
 _mount()
