@@ -20,7 +20,7 @@ from canopen.profiles.p402 import BaseNode402
 
 from drives.eds import shipped_eds_path
 
-#: Over-the-wire suite (issue 12): not yet green on a loaded 2-core host at a 1 ms SYNC; `make wire`.
+#: Over-the-wire suite (issue 12): `make wire`, run by .ci/run after `make test`.
 pytestmark = pytest.mark.wire
 
 NODE = 3

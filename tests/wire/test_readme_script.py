@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-#: Over-the-wire suite (issue 12): not yet green on a loaded 2-core host at a 1 ms SYNC; `make wire`.
+#: Over-the-wire suite (issue 12): `make wire`, run by .ci/run after `make test`.
 pytestmark = pytest.mark.wire
 
 README = Path(__file__).resolve().parents[2] / "README.md"
