@@ -40,6 +40,7 @@ from emulator.build import build_drives
 from emulator.machine_file import emulated
 from fieldbus.can.bits import frame_bits
 from fieldbus.cia301.cobid import COB_ID_SYNC
+from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia402.pds import PdsState
 from fieldbus.clock import FrameTimeClock, WallClock
 from fieldbus.faults.local import LocalBusFaults, install_on_local_bus
@@ -338,6 +339,10 @@ class Daemon:
         else:
             if opts.mqtt is not None and opts.mqtt.enabled:
                 log.warning("--drives-only: no master, so no MQTT telemetry or commands")
+            # ready once the drives have booted up (their power-on takes the reset node time):
+            # an outside master's first SDO must find them listening
+            while any(d.device.state is NmtState.INITIALISING for d in self.drives.values()):
+                await self.machine_clock.sleep(0.01)
             self._ready_now()
             log.info("%s: %d drive(s) %s, no master (--drives-only)", READY_TEXT, len(self.drives),
                      ", ".join(f"{n}=node {d.node_id}" for n, d in self.drives.items()))
