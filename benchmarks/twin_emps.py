@@ -1,6 +1,6 @@
 """Benchmark: the twin on the real EMPS data (wall time, errors vs published, flexible mode).
 
-Run: .venv/bin/python benchmarks/twin_emps.py [path/to/shared/data/emps]
+Run: .venv/bin/python -m benchmarks.twin_emps [path/to/emps]  (default: data/emps, shipped)
 
 1. Wall time of the full fit (DATA_EMPS.mat, validated on DATA_EMPS_PULSES.mat with the pulses
    known); target < 30 s on the 2-core machine. Numba compilation is timed separately (first
@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 from drives.plant.effects import Resonance
-from twin.datasets import load
-from twin.diagnose import identify, residuals, test_resonance
+from twin.datasets import EMPS_DIR, load
+from twin.diagnose import detect_resonance, identify, residuals
 from twin.fit import Model, errors, sim_fit
 
 PUBLISHED_VALIDATION = {"q": 0.0080, "v": 0.479, "a": 19.8, "u": 8.94}
@@ -30,8 +30,7 @@ def _row(name: str, e: dict[str, float]) -> str:
 
 
 def main() -> None:
-    here = Path(__file__).resolve().parents[1]
-    data = Path(sys.argv[1]) if len(sys.argv) > 1 else here.parent / "shared" / "data" / "emps"
+    data = Path(sys.argv[1]) if len(sys.argv) > 1 else EMPS_DIR
     est = load(data / "DATA_EMPS.mat")
     val = load(data / "DATA_EMPS_PULSES.mat")
 
@@ -63,13 +62,15 @@ def main() -> None:
     t0 = time.perf_counter()
     model = ident.final
     r = residuals(model, val)
-    cand = test_resonance(model, r, val)
+    cand = detect_resonance(model, r, val)
     if cand is None:
         print("  no resonance candidate")
         return
     print(f"  evidence: {cand.evidence}")
     # start from the scan's best and from a light, damped mode near the residual peaks
-    starts = [cand.effect, Resonance(85.0, 0.2, 0.15), Resonance(50.0, 0.1, 0.15),
+    first = cand.effect
+    assert isinstance(first, Resonance)
+    starts = [first, Resonance(85.0, 0.2, 0.15), Resonance(50.0, 0.1, 0.15),
               Resonance(100.0, 0.1, 0.15)]
     rigid = sim_fit(model, val, None, max_nfev=30)
     print("                                             q         v         a         u")

@@ -1,11 +1,11 @@
-"""Residual diagnosis: one test per effect of the vocabulary, and the identification loop.
+"""Residual diagnosis: one detector per effect of the vocabulary, and the identification loop.
 
 Three residuals are examined after each model step:
 
-- ``r_id``: the inverse-dynamic residual ``gtau*vir - (M ddq + sum of load forces)`` (N) of the
-  current model, on the filtered measured kinematics (samples at rest are left out: dry
+- ``r_id``: the inverse-dynamic residual ``gtau*vir(k - d) - (M ddq + sum of load forces)`` (N)
+  of the current model, on the filtered measured kinematics (samples at rest are left out: dry
   friction there is anything below breakaway). Friction-like effects (Coulomb, asymmetry,
-  Stribeck, cogging, spring, offset) and a drive delay show there; a test's regression
+  Stribeck, cogging, spring, offset) and a drive delay show there; a detector's regression
   coefficient is the candidate's starting value.
 - ``r_u``: the replay residual ``vir - u_sim`` (V). Structural effects (resonance, backlash,
   load-side external force) show there.
@@ -13,32 +13,54 @@ Three residuals are examined after each model step:
   from the measured position alone. It is zero up to noise unless something is injected at the
   drive output (EMPS pulses) or the output clips (saturation). It does not depend on the plant.
 
-Each test returns a candidate effect initialised from the evidence, plus a one-line evidence
-string. Structural candidates (resonance, backlash) are seeded by a coarse replay scan, since
-their parameters enter far from linearly. Candidates are then made comparable by one score:
-the relative reduction of the estimation-set voltage error ``u`` (replay, in %) achieved by a
-quick trial fit of the current model plus the candidate (a short replay fit of every parameter,
-from the current values and, for linear candidates, also from a fresh IDIM-LS start; the
-better one counts). ``score = 1 - relerr_u(trial) / relerr_u(current)``, so 0.3 means the
-candidate removes 30 % of the remaining voltage error, whatever the effect.
+Each detector returns a candidate effect initialised from the evidence, plus a one-line
+evidence string. Structural candidates (resonance, backlash) are seeded by a coarse replay scan,
+since their parameters enter far from linearly; the best few scan points are all tried. A drive
+delay is found by inverse dynamics: the shift of the force record that the rigid model explains
+best, which needs no replay and so works even when the loop limit-cycles. Candidates are made
+comparable by one score: the relative reduction of the estimation-set voltage error ``u``
+(replay, in %) achieved by a quick trial fit of the current model plus the candidate.
+``score = 1 - relerr_u(trial) / relerr_u(current)``.
 
-The best candidate is added, every parameter is refitted (replay fit from the trial model),
-and the step is kept by :func:`accept`: the validation ``u`` error (when a validation set is
-given) must fall by ``ACCEPT_REL_GAIN`` = 5 % of its value, or the estimation error must fall by
-5 % while the validation error does not rise by more than 1 %. Below 5 %, measurement noise and
-over-fitting are as likely as a real cause. If the best candidate is refused the next two are
-tried. Candidates that did not help are set aside until the model changes; more specific
-hypotheses wait for the simpler one they extend (``PREREQUISITES``: asymmetry after the offset,
-Stribeck after Coulomb). The loop stops when no candidate passes, or when the estimation error
-is within ``NOISE_STOP`` = 1.3x the floor that the voltage noise alone sets (:func:`noise_floor_u`,
-from the spread of ``r_c``), since nothing is left to explain there. A last longer replay fit
-polishes the final model.
+**What admits an effect.** Only the estimation recording: the best candidate is added, every
+parameter is refitted, and the step is kept when the estimation ``u`` error falls by
+``ACCEPT_REL_GAIN`` = 5 % (``STRUCTURAL_REL_GAIN`` for the two-mass structures, whose three free
+non-linear parameters absorb some of any model mismatch). A validation recording never admits an
+effect. It can only remove one: once the forward selection stops, every effect is taken out in
+turn and the rest refitted on the estimation run (:func:`backward_check`). The effect stays only
+if it still explains ``ACCEPT_REL_GAIN`` of the estimation error that the others do not, and, with
+a validation run, if it also lowers the validation error by ``VAL_MIN_GAIN``: a cause that is
+real on one run of a machine shows on another.
+
+**What the validation run shows by itself.** A disturbance present in the validation run and not
+in the estimation run (EMPS: the pulses of ``DATA_EMPS_PULSES.mat`` when ``pulses_N`` is not
+given) is reported as a finding of its own (:func:`validation_findings`: effect, evidence,
+parameters fitted on the validation run with the estimation model held, and the validation
+errors with it). The estimation model is not bent to absorb it, and the backward check judges
+the effects on the validation run with the findings accounted for.
+
+**When the replay cannot judge.** A loop that limit-cycles against the voltage limit does not
+repeat, so no replay follows its record, the true model's included (:func:`replay_lost`). Then
+the same forward selection and backward check run on the IDIM-LS force error of the estimation
+run (:func:`_identify_inverse`, ``Identification.criterion == "inverse_dynamics"``), over the
+effects the inverse dynamics can see: the linear load forces and a drive delay.
+
+**A fit outside the effect's meaning is no step.** A two-mass fit that comes out over-damped,
+above the band looked at, or with the load mass fraction at its bound is a low-pass filter
+standing in for something else, not a flexible mode (:func:`implausible`).
+
+The loop stops when no candidate passes, or when the estimation error is within ``NOISE_STOP`` =
+1.1x the floor that the measurement alone sets (:func:`noise_floor_u`: the voltage record's
+noise and the encoder's quantisation seen through the controller law), since nothing is left to
+explain there. More specific hypotheses wait for the simpler one they extend
+(``PREREQUISITES``: asymmetry after the offset, Stribeck after Coulomb).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.signal import welch
@@ -58,16 +80,20 @@ from drives.plant.effects import (
     TimeDelay,
 )
 from twin.datasets import Experiment
+from twin.defaults import MAX_STEPS
 from twin.fit import (
     IdimData,
     IdimResult,
     Model,
+    delayed,
     errors,
     idim_data,
     idim_fit,
     inverse_residual,
+    regressor_matrix,
     replay,
     rest_speed,
+    rigid_mask,
     sim_fit,
 )
 from twin.metrics import relerr
@@ -75,15 +101,41 @@ from twin.replay import simulate_batch_u
 
 _EDGE = 30
 ACCEPT_REL_GAIN = 0.05
-#: stop when the estimation u error is within this factor of the voltage-noise floor
-NOISE_STOP = 1.3
-VAL_TOLERANCE = 0.01
+#: the gain a two-mass structure (resonance, backlash) must bring on the estimation run
+STRUCTURAL_REL_GAIN = 0.10
+STRUCTURAL = {"resonance", "backlash"}
+#: the validation-error gain an effect must bring, in the backward check, to stay
+VAL_MIN_GAIN = 0.01
+#: stop when the estimation u error is within this factor of the measurement floor. At 1.3
+#: a noisy record (floor 3.4 %) stopped at u 4.0 %, i.e. with a model error of 2 % beside the
+#: noise, and left a 110 Hz mode unexamined (tuning seed)
+NOISE_STOP = 1.1
 MIN_SCORE = 0.01
-MAX_STEPS = 8
-TRIAL_NFEV = 8
-REFIT_NFEV = 12
+#: candidates per stage given a trial fit, ranked by :func:`predicted_gain`
+TRIAL_TOP = 3
+TRIAL_NFEV = 6
+REFIT_NFEV = 10
+#: refit of the model without one effect in the backward check (it starts from the full fit)
+BACKWARD_NFEV = 6
 TRIAL_SAMPLES = 8000
-SCAN_SAMPLES = 5000
+SCAN_SAMPLES = 3000
+#: structural scans are skipped when the estimation error is this close to the floor
+SCAN_ABOVE_FLOOR = 1.15
+#: highest flexible mode looked for: a fifth of the 1 kHz sampling rate, ten times the loop
+#: bandwidth of a motion axis; above, a mode is barely seen in closed-loop position data and
+#: the two-mass replay needs many sub-steps
+RESONANCE_MAX_HZ = 200.0
+#: drive-delay scan of the inverse dynamics, samples
+DELAY_GRID = np.arange(0.0, 10.01, 0.25)
+#: the replay judges a model only while it follows the record. A loop that limit-cycles
+#: against the voltage limit (a drive delay near the stability margin) does not repeat: a model
+#: off by a little, even the true one, drifts out of phase with the record (on one generated
+#: case the true model replays at u 132 %, the rigid baseline at 91 %). Above this baseline u
+#: error (%), on a record at the voltage limit on ``LIMIT_CYCLE_SATURATED`` of its samples,
+#: the steps are judged on the inverse dynamics instead, which take the recorded voltage as
+#: the input and need no replay
+REPLAY_LOST_U = 50.0
+LIMIT_CYCLE_SATURATED = 0.05
 
 
 def controller_law(exp: Experiment) -> np.ndarray:
@@ -118,13 +170,15 @@ class Residuals:
 
 
 def residuals(model: Model, exp: Experiment, use_known: bool = True) -> Residuals:
-    d = idim_data(exp)
+    d = idim_data(exp, model.delay_samples)
     r_id = inverse_residual(model, d)
     sim = replay(model, exp, use_known=use_known)
     known = exp.known_v if (use_known and exp.known_v is not None) else 0.0
     law = controller_law(exp)
-    r_c = exp.vir - known - np.clip(law, -model.umax_v, model.umax_v)
-    moving = np.abs(d.dq) > rest_speed(d.dq)
+    sat = model.effects.get("saturation")
+    umax = float(getattr(sat, "umax_v", model.umax_v)) if sat is not None else model.umax_v
+    r_c = exp.vir - known - np.clip(law, -umax, umax)
+    moving = (np.abs(d.dq) > rest_speed(d.dq)) & rigid_mask(model, d)
     moving[:_EDGE] = False
     moving[-_EDGE:] = False
     return Residuals(d, r_id, exp.vir - sim.u, exp.qm - sim.q, r_c, law, d.tau - r_id, moving)
@@ -135,17 +189,23 @@ class Candidate:
     effect: Effect
     evidence: str
     strength: float
-    #: effects whose parameters the trial fit may move (default: the candidate only)
+    #: effects whose parameters the trial fit may move (default: every parameter)
     trial_names: list[str] = field(default_factory=list)
     #: parameters the data cannot separate from others, held at their initial value
     fixed: set[str] = field(default_factory=set)
     #: restart the linear parameters from IDIM-LS in the trial (when the current replay fit
-    #: is far off because the candidate's structure was missing, e.g. clipping)
+    #: is far off because the candidate's structure was missing, e.g. clipping or a delay)
     reinit_linear: bool = False
+    #: further starting points of the same effect (the next best points of a replay scan)
+    alternatives: list[Effect] = field(default_factory=list)
+    #: the model the candidate extends, when not the current one: the current model with
+    #: ``companions`` added (see :func:`with_companions`)
+    base: Model | None = None
+    companions: list[str] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------------------------------
-# Tests, one per effect
+# Detectors, one per effect
 # ----------------------------------------------------------------------------------------------
 def _core(x: np.ndarray) -> np.ndarray:
     return x[_EDGE:-_EDGE]
@@ -155,32 +215,47 @@ def _mov(r: Residuals, x: np.ndarray) -> np.ndarray:
     return x[r.moving]
 
 
-def test_coulomb(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
-    col = np.sign(r.d.dq)
-    r2, c = _r2(_mov(r, r.r_id), _mov(r, col)[:, None])
-    return Candidate(CoulombFriction(float(c[0])),
-                     f"inverse-dynamic residual correlates with sign(dq): R2={r2:.3f} "
-                     f"(coefficient {c[0]:.3g} N on the current model)", r2)
+def _partial_r2(model: Model, r: Residuals, cols: np.ndarray) -> tuple[float, np.ndarray]:
+    """What new regressor columns explain of the force that the current structure does not.
+
+    Both fits are IDIM-LS on the moving samples with every linear parameter free (so the
+    current values, which a replay fit may have bent to stand in for the missing effect, do
+    not matter): ``1 - ||r_with||^2 / ||r_without||^2``, and the new columns' coefficients."""
+    _, x = regressor_matrix(model, r.d)
+    x, y = x[r.moving], r.d.tau[r.moving]
+    c = np.atleast_2d(cols.T).T[r.moving]
+    coef0, *_ = np.linalg.lstsq(x, y, rcond=None)
+    r0 = y - x @ coef0
+    xc = np.column_stack([x, c])
+    coef1, *_ = np.linalg.lstsq(xc, y, rcond=None)
+    r1 = y - xc @ coef1
+    return 1.0 - float(r1 @ r1) / max(float(r0 @ r0), 1e-300), coef1[x.shape[1]:]
 
 
-def test_offset(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
-    col = np.ones_like(r.d.q)
-    r2, c = _r2(_mov(r, r.r_id), _mov(r, col)[:, None])
+def detect_coulomb(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+    r2, c = _partial_r2(model, r, np.sign(r.d.dq))
+    return Candidate(CoulombFriction(max(float(c[0]), 0.0)),
+                     f"sign(dq) explains {100 * r2:.2g} % of the inverse-dynamic force error the "
+                     f"current structure leaves (Fc ~ {c[0]:.3g} N by IDIM-LS)", r2)
+
+
+def detect_offset(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+    r2, c = _partial_r2(model, r, np.ones_like(r.d.q))
     return Candidate(ForceOffset(float(c[0])),
-                     f"inverse-dynamic residual has a constant part: mean {c[0]:.3g} N, R2={r2:.3f}", r2)
+                     f"a constant force explains {100 * r2:.2g} % of the inverse-dynamic force "
+                     f"error the current structure leaves ({c[0]:.3g} N by IDIM-LS)", r2)
 
 
-def test_spring(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_spring(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     q = r.d.q
     q0 = float(np.mean(_mov(r, q)))
-    cols = np.column_stack([q - q0, np.ones_like(q)])
-    r2, c = _r2(_mov(r, r.r_id), cols[r.moving])
+    r2, c = _partial_r2(model, r, np.column_stack([q - q0, np.ones_like(q)]))
     return Candidate(PositionSpring(float(c[0]), q0),
-                     f"inverse-dynamic residual proportional to position: slope {c[0]:.3g} N/m, "
-                     f"R2={r2:.3f}", r2)
+                     f"position explains {100 * r2:.2g} % of the inverse-dynamic force error the "
+                     f"current structure leaves (slope {c[0]:.3g} N/m by IDIM-LS)", r2)
 
 
-def test_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     dq = r.d.dq
     pos = _mov(r, dq > 0)
     rr = _mov(r, r.r_id)
@@ -188,10 +263,10 @@ def test_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     # the data tell it from a force offset only through breakaway, so with an offset in the
     # model it is held at 0 and the offset carries it
     fixed = {"asymmetric_friction.dfc_n"} if "force_offset" in model.effects else set()
-    cols = np.column_stack([np.abs(np.sign(dq)), np.abs(dq)])[r.moving]
+    cols = np.column_stack([np.abs(np.sign(dq)), np.abs(dq)])
     if fixed:
         cols = cols[:, 1:]
-    r2, c = _r2(rr, cols)
+    r2, c = _partial_r2(model, r, cols)
     dfc, dfv = (0.0, float(c[0])) if fixed else (float(c[0]), float(c[1]))
     # the literal test: separate viscous fits of the friction force for dq>0 and dq<0
     ff = rr + _mov(r, model.effects["viscous_friction"].force(r.d.q, dq, r.d.t)
@@ -207,7 +282,7 @@ def test_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
                      f"R2={r2:.3f}", r2, fixed=fixed)
 
 
-def test_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     dq = _mov(r, r.d.dq)
     rr = _mov(r, r.r_id)
     vmax = float(np.max(np.abs(dq)))
@@ -241,7 +316,7 @@ def _period_scan(x: np.ndarray, r: np.ndarray, periods: np.ndarray) -> tuple[flo
     return best_r2, best_p, best_c
 
 
-def test_cogging(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_cogging(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     dec = 4
     q = _core(r.d.q)[::dec]
     t = _core(r.d.t)[::dec]
@@ -270,22 +345,24 @@ def test_cogging(model: Model, r: Residuals, exp: Experiment) -> Candidate | Non
                      f"(best in time {pt:.3g} s, R2={r2t:.3f})", score)
 
 
-def _scan(model: Model, exp: Experiment, effects: list[Effect]) -> tuple[Effect, float]:
-    """Replay each candidate structure on the scan part; (best, its relative u gain)."""
+def _scan(model: Model, exp: Experiment, effects: list[Effect],
+          keep: int = 3) -> tuple[list[Effect], float]:
+    """Replay each candidate structure on the scan part: the best ``keep`` (best first), and
+    the relative u gain of the best."""
     part = exp.slice(0, min(exp.n, SCAN_SAMPLES))
     e0 = relerr(part.vir, replay(model, part).u)
     ps = np.array([model.with_effect(e).flat() for e in effects])
     u = simulate_batch_u(part, ps)
-    errs = [relerr(part.vir, ui) for ui in u]
-    i = int(np.argmin(errs))
-    return effects[i], 1.0 - errs[i] / e0
+    errs = np.array([relerr(part.vir, ui) for ui in u])
+    order = np.argsort(errs)[:keep]
+    return [effects[i] for i in order], 1.0 - float(errs[order[0]]) / e0
 
 
-def test_resonance(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_resonance(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     fs = 1.0 / exp.ts
     x = _core(r.r_u)
     f, pxx = welch(x - x.mean(), fs=fs, nperseg=min(1024, len(x)))
-    band = (f >= 5.0) & (f <= 0.35 * fs)
+    band = (f >= 5.0) & (f <= RESONANCE_MAX_HZ)
     if not band.any():
         return None
     # peaks of the residual spectrum relative to its own smooth background
@@ -295,15 +372,24 @@ def test_resonance(model: Model, r: Residuals, exp: Experiment) -> Candidate | N
     prom = np.where(band, logp - bg, -np.inf)
     peaks = [float(f[i]) for i in np.argsort(prom)[::-1][:3]]
     # the closed loop shifts the visible peak away from the free-free frequency, so the
-    # spectral peaks seed a coarse replay scan over frequency and mass ratio
-    grid = sorted(set(peaks) | set(np.geomspace(8.0, 0.3 * fs, 10).tolist()))
-    cands: list[Effect] = [Resonance(fr, 0.05, ratio) for fr in grid for ratio in (0.2, 0.5, 0.8)]
-    best, gain = _scan(model, exp, cands)
-    assert isinstance(best, Resonance)
-    return Candidate(best, f"spectral peak(s) in the voltage residual at "
+    # spectral peaks seed a coarse replay scan over frequency, mass ratio and damping
+    grid = sorted(set(peaks) | set(np.geomspace(8.0, RESONANCE_MAX_HZ, 10).tolist()))
+    cands: list[Effect] = [Resonance(fr, 0.05, ratio) for fr in grid for ratio in (0.2, 0.45, 0.7)]
+    coarse, _ = _scan(model, exp, cands, keep=2)
+    # then damping and mass ratio around the two best points
+    fine: list[Effect] = list(coarse)
+    for c in coarse:
+        assert isinstance(c, Resonance)
+        fine += [Resonance(c.frequency_hz * fm, z, min(max(c.load_mass_fraction + dr, 0.1), 0.9))
+                 for fm in (0.9, 1.1) for z in (0.02, 0.05, 0.15) for dr in (-0.1, 0.0, 0.1)
+                 if not (fm == 1.0 and z == 0.05 and dr == 0.0)]
+    best, gain = _scan(model, exp, fine)
+    b = best[0]
+    assert isinstance(b, Resonance)
+    return Candidate(b, f"spectral peak(s) in the voltage residual at "
                      f"{', '.join(f'{p:.3g}' for p in peaks)} Hz; two-mass replay scan best at "
-                     f"{best.frequency_hz:.3g} Hz (u {100 * gain:.2g} % lower)",
-                     gain, ["resonance", "mass"])
+                     f"{b.frequency_hz:.3g} Hz (u {100 * gain:.2g} % lower)",
+                     gain, alternatives=best[1:])
 
 
 def _reversals(dq: np.ndarray) -> np.ndarray:
@@ -316,7 +402,7 @@ def _reversals(dq: np.ndarray) -> np.ndarray:
     return flips
 
 
-def test_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     flips = _reversals(r.d.dq)
     w = int(round(0.03 / exp.ts))
     mask = np.zeros(exp.n, bool)
@@ -328,33 +414,63 @@ def test_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | No
     ratio = inside / max(outside, 1e-300)
     stroke = float(np.ptp(exp.qm))
     # the gap also acts at every start from rest, not only at reversals, so the scan runs
-    # whatever the reversal ratio says; the replay error is sharp in gap and mass ratio (impacts), so the scan is fine-grained
+    # whatever the reversal ratio says; the replay error is sharp in gap, mass ratio and
+    # contact stiffness (impacts), so the scan covers all three
     cands: list[Effect] = [Backlash(g, ratio_m, 150.0)
-                           for g in np.geomspace(stroke * 2e-5, stroke * 1e-2, 16)
-                           for ratio_m in (0.2, 0.35, 0.5, 0.65, 0.8)]
-    best, gain = _scan(model, exp, cands)
-    assert isinstance(best, Backlash)
-    return Candidate(best, f"voltage residual at {len(flips)} velocity reversals is {ratio:.3g}x "
-                     f"the rest; dead-zone replay scan best at gap {best.gap_m * 1e6:.3g} um "
-                     f"(u {100 * gain:.2g} % lower)", gain, ["backlash", "mass"])
+                           for g in np.geomspace(stroke * 5e-5, stroke * 1e-2, 12)
+                           for ratio_m in (0.3, 0.55, 0.8)]
+    coarse, _ = _scan(model, exp, cands, keep=2)
+    fine: list[Effect] = list(coarse)
+    for c in coarse:
+        assert isinstance(c, Backlash)
+        fine += [Backlash(c.gap_m * gm, min(max(c.load_mass_fraction + dr, 0.1), 0.9), fc)
+                 for gm in (0.8, 1.0, 1.25) for dr in (-0.1, 0.0, 0.1) for fc in (80.0, 250.0)]
+    best, gain = _scan(model, exp, fine)
+    b = best[0]
+    assert isinstance(b, Backlash)
+    return Candidate(b, f"voltage residual at {len(flips)} velocity reversals is {ratio:.3g}x "
+                     f"the rest; dead-zone replay scan best at gap {b.gap_m * 1e6:.3g} um "
+                     f"(u {100 * gain:.2g} % lower)", gain, alternatives=best[1:])
 
 
-def test_delay(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
-    tau = _core(r.d.tau)
-    fm = _core(r.model_force)
-    lags = np.arange(-8, 9)
-    c = np.array([np.dot(tau[8 + lg: len(tau) - 8 + lg], fm[8: len(fm) - 8]) for lg in lags])
-    i = int(np.argmax(c))
-    lag = float(lags[i])
-    if 0 < i < len(c) - 1:
-        den = c[i - 1] - 2 * c[i] + c[i + 1]
-        if den != 0:
-            lag += 0.5 * (c[i - 1] - c[i + 1]) / den
-    # tau(k - d) matches the motion at k: tau leads the model force by d samples
-    d = -lag
-    return Candidate(TimeDelay(max(d, 0.0)),
-                     f"measured force leads the model force by {d:.3g} samples (cross-correlation)",
-                     abs(d), ["time_delay", "mass"])
+def detect_delay(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+    """The shift of the force record that the inverse-dynamic model explains best.
+
+    The drive force held over sample k acts at k + 0.5 on average (zero-order hold), so the
+    undelayed record is best explained at a shift of 0.5 sample; a drive delay d moves the
+    best shift to d + 0.5. The regression uses the current structure's columns and the
+    measured kinematics only, so it does not need a replay that matches (a loop that
+    limit-cycles because of the delay is no obstacle).
+    """
+    d = r.d
+    _, x = regressor_matrix(model, d)
+    m = r.moving.copy()
+    m[: int(DELAY_GRID[-1]) + 2] = False
+    if m.sum() < 50:
+        return None
+    x = x[m]
+    tau = exp.gtau * exp.vir
+    errs = []
+    for s in DELAY_GRID:
+        y = delayed(tau, float(s))[m]
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        errs.append(float(np.linalg.norm(y - x @ coef)))
+    e = np.array(errs)
+    i = int(np.argmin(e))
+    s = float(DELAY_GRID[i])
+    if 0 < i < len(e) - 1:
+        den = e[i - 1] - 2 * e[i] + e[i + 1]
+        if den > 0:
+            s += 0.5 * (e[i - 1] - e[i + 1]) / den * (DELAY_GRID[1] - DELAY_GRID[0])
+    delay = s - 0.5
+    e_zoh = float(np.interp(0.5, DELAY_GRID, e))
+    gain = 1.0 - float(e[i]) / e_zoh
+    if delay < 0.3:
+        return None
+    return Candidate(TimeDelay(delay),
+                     f"the inverse dynamics fit the force record best {delay:.3g} samples late "
+                     f"(force error {100 * gain:.2g} % lower than undelayed)", gain,
+                     reinit_linear=True)
 
 
 def _segments(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -363,21 +479,141 @@ def _segments(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(dm == 1)[0], np.nonzero(dm == -1)[0], strict=True))
 
 
-def test_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def _sampled_train_timing(bursts: list[list[int]], full: np.ndarray, period_s: float,
+                          ts: float) -> tuple[float, float, float] | None:
+    """Onset, period and width of a pulse train that reproduce the sampled bursts exactly.
+
+    A pulse sampled at k*Ts covers sample k when ``onset + n*P <= k*Ts < onset + n*P + W``, so
+    each burst [a, b) bounds ``onset + n*P`` to ``((a-1) Ts, a Ts]`` and its end to
+    ``((b-1) Ts, b Ts]``. A least-squares line through the burst onsets is only good to a
+    fraction of a sample per pulse, which adds up over a train; the linear programme below
+    (scipy's ``linprog``) finds the timing with the largest margin inside every bound, so the
+    replayed train covers the same samples as the recorded one, on this record and on any
+    other of the same timing. None when the bursts admit no such train.
+    """
+    from scipy.optimize import linprog
+
+    a0 = bursts[0][0]
+    rows, rhs = [], []
+    for (a, b), whole in zip(bursts, full, strict=True):
+        n = round((a - a0) * ts / period_s)
+        rows += [[-1.0, -n, 0.0, 1.0], [1.0, n, 0.0, 1.0]]
+        rhs += [-(a - 1) * ts, a * ts]
+        if whole:
+            rows += [[-1.0, -n, -1.0, 1.0], [1.0, n, 1.0, 1.0]]
+            rhs += [-(b - 1) * ts, b * ts]
+    res = linprog([0.0, 0.0, 0.0, -1.0], A_ub=np.array(rows), b_ub=np.array(rhs),
+                  bounds=[(None, None), (0.0, None), (0.0, None), (None, ts)], method="highs")
+    if not res.success or res.x[3] <= 0.0 or res.x[2] <= 0.0:
+        return None
+    return float(res.x[0]), float(res.x[1]), float(res.x[2])
+
+
+def _two_levels(xs: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """Samples at the minority level of a signal that switches between two levels (a pulse
+    train on a base), or none when it does not.
+
+    Two-means on the samples in ``where``; the levels must be apart by 4 times the spread
+    within them, and the minority level must hold 2-60 % of the samples. A threshold on a
+    robust spread of the whole signal would not do: the pulses themselves widen it."""
+    v = xs[where]
+    if len(v) < 50:
+        return np.zeros(len(xs), bool)
+    lo, hi = np.percentile(v, [10, 90])
+    for _ in range(20):
+        split = 0.5 * (lo + hi)
+        a, b = v[v <= split], v[v > split]
+        if len(a) == 0 or len(b) == 0:
+            return np.zeros(len(xs), bool)
+        lo, hi = float(np.median(a)), float(np.median(b))
+    spread = max(_robust_sigma(a), _robust_sigma(b))
+    minority_high = len(b) < len(a)
+    share = min(len(a), len(b)) / len(v)
+    if hi - lo < 4 * spread or not 0.02 <= share <= 0.6:
+        return np.zeros(len(xs), bool)
+    split = 0.5 * (lo + hi)
+    return xs > split if minority_high else xs <= split
+
+
+def _load_force_residual(model: Model, r: Residuals, exp: Experiment) -> np.ndarray:
+    """The force (as drive volts) that IDIM-LS of the current structure, with Coulomb friction
+    and an offset, leaves over: a force pushing on the load shows there as ``-F / gtau``,
+    whatever the replay fit did with it. The bursts are left out of a second fit, so that the
+    offset does not take their mean."""
+    comp = model.copy()
+    for e in (CoulombFriction(), ForceOffset()):
+        if e.name not in comp.effects:
+            comp.effects[e.name] = e
+    _, x = regressor_matrix(comp, r.d)
+    tau = r.d.tau
+    use = r.moving.copy()
+    res = tau.copy()
+    for _ in range(2):
+        if use.sum() < 50:
+            break
+        coef, *_ = np.linalg.lstsq(x[use], tau[use], rcond=None)
+        res = tau - x @ coef
+        bursts = _two_levels(np.convolve(res, np.ones(25) / 25, mode="same"), r.moving)
+        use = r.moving & ~bursts
+    return res / exp.gtau
+
+
+def _fragmented_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
+                      ts: float) -> tuple[float, float, float, int] | None:
+    """(first onset, period, width, index of the last pulse) of a regular pulse train seen
+    through gaps, or None.
+
+    A force on the load shows in the inverse dynamics only while the axis moves: a pulse that
+    arrives while the axis rests on its dry friction is lost in part or whole, so the bursts
+    are a regular train with some pulses missing and some cut in pieces. The whole bursts
+    (at least 60 % of the widest) carry the timing: their onset differences must be whole
+    multiples of the smallest one (to 5 %); every other piece must lie inside a pulse of the
+    train so placed."""
+    if len(onsets) < 3 or not full.any():
+        return None
+    wmax = float(np.max(widths[full]))
+    strong = full & (widths >= 0.6 * wmax)
+    if strong.sum() < 2:
+        return None
+    so = onsets[strong]
+    gaps = np.diff(so)
+    p0 = float(np.min(gaps))
+    if p0 <= 2 * wmax * 0.5 or np.any(np.abs(gaps / p0 - np.round(gaps / p0)) > 0.05):
+        return None
+    n = np.round((so - so[0]) / p0)
+    period, onset0 = (float(v) for v in np.polyfit(n, so, 1))
+    width = float(np.median(widths[strong]))
+    tol = 0.05 * period + 3 * ts
+    for o, w in zip(onsets, widths, strict=True):
+        k = round((o - onset0) / period)
+        start = onset0 + k * period
+        if o < start - tol or o + w > start + width + tol:
+            return None
+    last = int(round((float(onsets[-1]) - onset0) / period))
+    return onset0, period, width, last
+
+
+def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     at_drive = True
     x = r.r_c
-    sig = _robust_sigma(x)
+    sig = _robust_sigma(np.diff(x)) / math.sqrt(2)
     kern = np.ones(5) / 5
     xs = np.convolve(x, kern, mode="same")
     mask = np.abs(xs) > max(8 * sig / np.sqrt(5), 1e-9)
     segs = [s for s in _segments(mask) if s[1] - s[0] >= 10]
     if not segs:
+        # on the load: the force the inverse dynamics cannot place (in volts, as r_u), and
+        # failing that the replay residual
         at_drive = False
-        x = r.r_u
-        sig = _robust_sigma(x)
-        xs = np.convolve(x, np.ones(25) / 25, mode="same")
-        mask = np.abs(xs) > 6 * sig
+        x = _load_force_residual(model, r, exp)
+        mask = _two_levels(np.convolve(x, np.ones(25) / 25, mode="same"), r.moving)
         segs = [s for s in _segments(mask) if s[1] - s[0] >= 25]
+        if not segs:
+            x = r.r_u
+            sig = _robust_sigma(x)
+            xs = np.convolve(x, np.ones(25) / 25, mode="same")
+            mask = np.abs(xs) > 6 * sig
+            segs = [s for s in _segments(mask) if s[1] - s[0] >= 25]
         if not segs or sum(b - a for a, b in segs) > 0.6 * exp.n:
             return None
     # merge gaps shorter than 10 ms (noise crossings inside one burst)
@@ -405,18 +641,41 @@ def test_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | No
     # half a sample early: the pulse is sampled at k*Ts, so its edges fall between samples
     onsets = np.array([(a - 0.5) * exp.ts for a, _ in merged])
     widths = np.array([(b - a) * exp.ts for a, b in merged])
+    # a burst cut by the end of the record has no width of its own
+    full = np.array([b < exp.n - 2 for _, b in merged])
+    width = float(np.median(widths[full])) if full.any() else float(np.median(widths))
     period = 0.0
     count = 1.0
-    if len(onsets) >= 3:
+    regular = False
+    if len(onsets) >= 2:
         dt = np.diff(onsets)
-        if np.std(dt) < 0.05 * np.mean(dt):
-            i = np.arange(len(onsets))
-            period, onset0 = np.polyfit(i, onsets, 1)
-            count = float(len(onsets))
-            onsets = np.array([onset0])
-    amp_v = float(np.mean(np.concatenate([x[a:b] for a, b in merged])))
+        similar = bool(np.all(np.abs(widths[full] - width) < 0.25 * width + 2 * exp.ts))
+        regular = similar and (len(dt) == 1 or float(np.std(dt)) < 0.05 * float(np.mean(dt)))
+    last = len(onsets) - 1
+    train = None if (regular or at_drive) else _fragmented_train(onsets, widths, full, exp.ts)
+    if regular:
+        i = np.arange(len(onsets))
+        period, onset0 = (float(v) for v in np.polyfit(i, onsets, 1)) if len(onsets) > 2 else (
+            float(onsets[1] - onsets[0]), float(onsets[0]))
+    elif train is not None:
+        onset0, period, width, last = train
+        regular = True
+    if regular:
+        # a train that runs to the end of the record is taken to go on (its timing carries
+        # over to another recording of the same length or longer); one that stopped, stopped
+        ends_early = exp.t[-1] - (onset0 + last * period) > 1.5 * period
+        count = float(last + 1) if ends_early else 0.0
+        if at_drive:
+            exact = _sampled_train_timing(merged, full, period, exp.ts)
+            if exact is not None:
+                onset0, period, width = exact
+        onsets = np.array([onset0])
+    inside_x = np.concatenate([x[a:b] for a, b in merged])
+    amp_v = float(np.mean(inside_x))
     amp = amp_v * exp.gtau if at_drive else -amp_v * exp.gtau
-    eff = ExternalForce(amp, float(onsets[0]), float(np.median(widths)), float(period),
+    # what the bursts hold of the residual: the share of its energy a step of amp_v explains
+    share = float(len(inside_x) * amp_v**2) / max(float(x @ x), 1e-300)
+    eff = ExternalForce(amp, float(onsets[0]), width, float(period),
                         count if period > 0 else 1.0, 1.0 if at_drive else 0.0)
     where = "the controller residual (injected at the drive)" if at_drive else "the replay residual"
     per = f", period {period:.4g} s" if period > 0 else ""
@@ -424,11 +683,11 @@ def test_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | No
     # of the plant model: its amplitude is held there rather than traded against the mass
     fixed = {"external_force.amplitude_n"} if at_drive else set()
     return Candidate(eff, f"{len(merged)} burst(s) in {where}: first onset {eff.onset_s:.4g} s, "
-                     f"width {eff.width_s:.4g} s{per}, amplitude {amp:.4g} N", float(len(merged)),
-                     ["external_force"], fixed=fixed)
+                     f"width {eff.width_s:.4g} s{per}, amplitude {amp:.4g} N", min(share, 1.0),
+                     fixed=fixed)
 
 
-def test_saturation(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_saturation(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     vmax = float(np.max(np.abs(exp.vir)))
     sig = _robust_sigma(r.r_c)
     known = exp.known_v if exp.known_v is not None else 0.0
@@ -439,30 +698,37 @@ def test_saturation(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         return None
     umax = float(np.median(np.abs(exp.vir[clipped])))
     return Candidate(Saturation(umax), f"voltage clips at {umax:.4g} V on {n} samples while the "
-                     "controller asks for more", float(n), ["saturation"], reinit_linear=True)
+                     "controller asks for more", float(n), reinit_linear=True)
 
 
-TESTS: dict[str, Callable[[Model, Residuals, Experiment], Candidate | None]] = {
-    "coulomb_friction": test_coulomb,
-    "force_offset": test_offset,
-    "asymmetric_friction": test_asymmetric,
-    "stribeck_friction": test_stribeck,
-    "cogging": test_cogging,
-    "position_spring": test_spring,
-    "time_delay": test_delay,
-    "external_force": test_external,
-    "saturation": test_saturation,
-    "resonance": test_resonance,
-    "backlash": test_backlash,
+DETECTORS: dict[str, Callable[[Model, Residuals, Experiment], Candidate | None]] = {
+    "coulomb_friction": detect_coulomb,
+    "force_offset": detect_offset,
+    "asymmetric_friction": detect_asymmetric,
+    "stribeck_friction": detect_stribeck,
+    "cogging": detect_cogging,
+    "position_spring": detect_spring,
+    "time_delay": detect_delay,
+    "external_force": detect_external,
+    "saturation": detect_saturation,
+    "resonance": detect_resonance,
+    "backlash": detect_backlash,
 }
 
-#: evidence gates: below these the test is not worth a trial fit (keeps the loop fast)
+#: evidence gates: below these the detector's candidate is not worth a trial fit
 GATES = {
     "resonance": 0.02,  # relative u gain of the replay scan
     "backlash": 0.02,  # relative u gain of the replay scan
-    "time_delay": 0.3,  # samples
+    # relative gain of the inverse-dynamic force error: a delay the model lacks lowers it by a
+    # third or more (0.33-0.93 on generated delays of 0.8-3.2 samples, tuning seeds); without
+    # a delay, a missing Stribeck term let a replay fit take a 0.8-sample delay on 0.022
+    "time_delay": 0.05,
     "cogging": 0.01,  # R2 in position, and above the best time periodicity
     "stribeck_friction": 0.01,
+    "coulomb_friction": 0.002,  # R2 of the inverse-dynamic residual
+    "force_offset": 0.002,
+    "position_spring": 0.002,
+    "asymmetric_friction": 0.002,
 }
 #: nested hypotheses: the more specific effect is only tested once the simpler one is in the
 #: model or has been rejected. A direction-dependent friction residual has a mean, which a
@@ -470,26 +736,82 @@ GATES = {
 PREREQUISITES = {"asymmetric_friction": "force_offset", "stribeck_friction": "coulomb_friction"}
 LINEAR = {"coulomb_friction", "force_offset", "asymmetric_friction", "stribeck_friction",
           "cogging", "position_spring"}
-#: parameters the trial fit moves besides the IDIM ones
-TRIAL_NONLINEAR = {"stribeck_friction": ["stribeck_friction"], "cogging": ["cogging"]}
 
 
 def diagnose(model: Model, exp: Experiment, use_known: bool = True,
-             exclude: set[str] | None = None) -> tuple[list[Candidate], Residuals]:
-    """Run every test for the effects not yet in the model; return the candidates."""
-    r = residuals(model, exp, use_known)
+             exclude: set[str] | None = None, only: set[str] | None = None,
+             r: Residuals | None = None) -> tuple[list[Candidate], Residuals]:
+    """Run every detector (or those in ``only``) for the effects not yet in the model; return
+    the candidates that pass their evidence gate."""
+    r = r or residuals(model, exp, use_known)
     out = []
-    for name, test in TESTS.items():
+    for name, detector in DETECTORS.items():
         if name in model.effects or (exclude and name in exclude):
             continue
+        if only is not None and name not in only:
+            continue
+        if name in STRUCTURAL and (model.effects.keys() & STRUCTURAL):
+            continue  # one coupling between motor and load
         pre = PREREQUISITES.get(name)
         if pre and pre not in model.effects and not (exclude and pre in exclude):
             continue
-        c = test(model, r, exp)
+        c = detector(model, r, exp)
         if c is None or c.strength < GATES.get(name, 0.0):
             continue
         out.append(c)
     return out, r
+
+
+def predicted_gain(c: Candidate) -> float:
+    """One yardstick to rank candidates before any trial fit: the relative reduction of the
+    residual's norm that the evidence promises (from an R2, ``1 - sqrt(1 - R2)``)."""
+    name = c.effect.name
+    if name in STRUCTURAL or name == "time_delay":
+        return c.strength  # already a relative norm gain (replay scan, inverse dynamics)
+    if name == "saturation":
+        return 1.0  # clipping the replay ignores is always worth a trial
+    return 1.0 - math.sqrt(1.0 - min(max(c.strength, 0.0), 1.0))
+
+
+def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Model:
+    """Onset, width and period of a load-side pulse train by a 1-D replay scan each (steps of
+    a quarter sample): the replay error is piecewise constant in them, which a gradient step
+    does not see."""
+    ext = model.effects.get("external_force")
+    if not isinstance(ext, ExternalForce) or ext.at_drive >= 0.5:
+        return model  # at the drive the bursts fix the timing to the sample (no replay needed)
+    pulses = max((exp.t[-1] - ext.onset_s) / ext.period_s, 1.0) if ext.period_s > 0 else 1.0
+    for fld in ("onset_s", "width_s", "period_s"):
+        if fld == "period_s" and ext.period_s <= 0:
+            continue
+        # a quarter sample on the edges; on the period, a quarter sample over the train
+        step = exp.ts / 4 / (pulses if fld == "period_s" else 1.0)
+        base = float(getattr(ext, fld))
+        vals = base + step * np.arange(-8, 9)
+        ps = []
+        for v in vals:
+            m = model.copy()
+            setattr(m.effects["external_force"], fld, float(v))
+            ps.append(m.flat())
+        u = simulate_batch_u(exp, np.array(ps), use_known=use_known)
+        errs = [relerr(exp.vir, ui) for ui in u]
+        best = float(vals[int(np.argmin(errs))])
+        model = model.copy()
+        setattr(model.effects["external_force"], fld, best)
+        ext = model.effects["external_force"]
+        assert isinstance(ext, ExternalForce)
+    return model
+
+
+def _zeroed(eff: Effect) -> Effect:
+    """The same effect with its linear (force) parameters at zero, shape parameters kept."""
+    import copy
+
+    e = copy.deepcopy(eff)
+    for k in ("fc_n", "offset_n", "k_n_m", "dfc_n", "dfv_n_s_m", "dfs_n", "amplitude_n"):
+        if hasattr(e, k):
+            setattr(e, k, 0.0)
+    return e
 
 
 def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True) -> Model:
@@ -498,26 +820,66 @@ def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True
     The replay fit moves the candidate's parameters together with the current model's (so that
     the trial is compared with a model fitted the same way) and runs on the first
     ``TRIAL_SAMPLES`` only, for speed; the score is measured on the whole record, so it stays
-    comparable across candidates.
+    comparable across candidates. Every alternative start of the candidate is tried.
     """
-    m = model.with_effect(cand.effect)
-    m.fixed |= cand.fixed
     part = exp.slice(0, min(exp.n, TRIAL_SAMPLES))
-    starts = [m]
-    if cand.reinit_linear or cand.effect.name in LINEAR:
-        # a second start with every linear parameter from IDIM-LS: when the current replay fit
-        # compensated for the missing effect (e.g. a viscous term absorbing Coulomb under
-        # clipping) its values are a poor start for the extended model
-        m2 = m.copy()
-        idim_fit(m2, exp)
-        starts.append(m2)
-    best, best_err = m, np.inf
+    starts = []
+    base = cand.base if cand.base is not None else model
+    for eff in [cand.effect, *cand.alternatives]:
+        m = base.with_effect(eff)
+        m.fixed |= cand.fixed
+        if cand.reinit_linear or eff.name in LINEAR:
+            # other starts: every linear parameter from IDIM-LS (when the current replay fit
+            # compensated for the missing effect, e.g. a viscous term absorbing Coulomb under
+            # clipping, its values are a poor start for the extended model), and the current
+            # model with the candidate at zero (when the inverse dynamics are biased, e.g. by
+            # backlash at the reversals, and so is the detector's value); the best of them on
+            # the trial part is fitted
+            m2 = m.copy()
+            idim_fit(m2, exp)
+            options = [m, m2]
+            if eff.name in LINEAR:
+                m0 = base.with_effect(_zeroed(eff))
+                m0.fixed |= cand.fixed
+                options.append(m0)
+            u = simulate_batch_u(part, np.array([o.flat() for o in options]), use_known=use_known)
+            m = options[int(np.argmin([relerr(part.vir, ui) for ui in u]))]
+        starts.append(m)
+    best, best_err = starts[0], np.inf
+    names = cand.trial_names or None
     for s in starts:
-        f = sim_fit(s, part, None, max_nfev=TRIAL_NFEV, use_known=use_known)
+        if cand.effect.name == "external_force":
+            s = _refine_pulse_timing(s, part, use_known)
+        f = sim_fit(s, part, names, max_nfev=TRIAL_NFEV, use_known=use_known)
         e = errors(f, exp, use_known=use_known)["u"]
         if e < best_err:
             best, best_err = f, e
     return best
+
+
+#: the dry-friction terms a structural scan is also run with, when the model lacks them
+COMPANIONS = ("coulomb_friction", "force_offset")
+
+
+def with_companions(model: Model, exp: Experiment) -> tuple[Model, list[str]] | None:
+    """The current model plus Coulomb friction and the offset, every linear parameter from
+    IDIM-LS; None when it has them already.
+
+    A structural effect (backlash, resonance) and dry friction can hide each other: a replay
+    fit without the structure compensates dry friction with viscous friction, and a scan of
+    the structure on that compensated model sees little. Scanned from the IDIM-LS friction
+    instead, the structure shows (a 230 um gap: 7 % gain from the compensated model, 66 %
+    from this one). Such a candidate brings its companions with it into the model; each of
+    them has to pass the backward check on its own.
+    """
+    names = [n for n in COMPANIONS if n not in model.effects]
+    if not names:
+        return None
+    m = model.copy()
+    for n in names:
+        m = m.with_effect(CoulombFriction() if n == "coulomb_friction" else ForceOffset())
+    idim_fit(m, exp)
+    return m, names
 
 
 def refit(model: Model, exp: Experiment, use_known: bool = True,
@@ -525,6 +887,21 @@ def refit(model: Model, exp: Experiment, use_known: bool = True,
     # the trial model is the start: its candidate was initialised from the residual and
     # already moved with everything else on part of the record
     return sim_fit(model, exp, None, max_nfev=max_nfev, use_known=use_known)
+
+
+def _refit_with_restart(model: Model, exp: Experiment,
+                        use_known: bool) -> tuple[Model, dict[str, float]]:
+    """The replay refit of a step, from the trial's values and from a fresh IDIM-LS of the
+    whole structure; the better one. A chain of replay fits can drift into compensations
+    (clipping on one record: 8.5 % from the chain, 0.74 % from IDIM-LS) that a restart of the
+    linear parameters leaves behind."""
+    a = refit(model, exp, use_known)
+    ea = errors(a, exp, use_known=use_known)
+    b = model.copy()
+    idim_fit(b, exp)
+    b = refit(b, exp, use_known)
+    eb = errors(b, exp, use_known=use_known)
+    return (b, eb) if eb["u"] < ea["u"] else (a, ea)
 
 
 @dataclass
@@ -545,6 +922,19 @@ class Step:
 
 
 @dataclass
+class Finding:
+    """Something the validation run shows that the estimation run does not."""
+
+    effect: str
+    evidence: str
+    params: dict[str, float]
+    #: validation errors of the estimation model, without and with the finding
+    validation_relerr_without: dict[str, float]
+    validation_relerr_with: dict[str, float]
+    model_effect: Effect
+
+
+@dataclass
 class Identification:
     baseline: Model
     baseline_relerr: dict[str, float]
@@ -556,36 +946,76 @@ class Identification:
     rejected: list[tuple[str, float, str]]
     idim: IdimResult  # IDIM-LS of the final structure (values, std)
     sensor: dict[str, float]
+    validation_findings: list[Finding] = field(default_factory=list)
+    #: effects the backward check took out again: (effect, reason)
+    removed: list[tuple[str, str]] = field(default_factory=list)
+    noise_floor_u: float = 0.0
+    #: measured gain of the known disturbance per run (:func:`calibrate_known`), when not 1
+    known_disturbance_gain: dict[str, float] = field(default_factory=dict)
+    #: what judged the steps: ``replay`` (the replayed voltage error u), or
+    #: ``inverse_dynamics`` (the IDIM-LS force error) when the replay cannot follow the record
+    #: (:func:`replay_lost`)
+    criterion: str = "replay"
 
 
-def accept(est_before: float, est_after: float, val_before: float | None,
-           val_after: float | None) -> bool:
-    """Keep a step? Errors are relative u errors in %.
+#: a flexible mode is a resonance only while under-damped: at a damping ratio of 1/sqrt(2) and
+#: above, the two-mass compliance shows no peak and acts as a low-pass filter on the drive
+#: force, which stands in for any lag or smoothing the model lacks (a fit to 239 Hz, damping
+#: 0.87, 5 % of the mass on the load, on a plant with none: tuning seed)
+RESONANCE_MAX_DAMPING = 0.5
 
-    Without validation: the estimation error must fall by ACCEPT_REL_GAIN (relative). With
-    validation: the validation error must fall by ACCEPT_REL_GAIN, or the estimation error
-    must and the validation error must not rise by more than VAL_TOLERANCE. The second branch
-    is for validation sets dominated by another, still missing effect (e.g. clipping that only
-    the validation run reaches), which would otherwise block every first step.
-    """
-    est_gain = est_after <= (1.0 - ACCEPT_REL_GAIN) * est_before
-    if val_before is None or val_after is None:
-        return est_gain
-    if val_after <= (1.0 - ACCEPT_REL_GAIN) * val_before:
-        return True
-    return est_gain and val_after <= (1.0 + VAL_TOLERANCE) * val_before
+
+def implausible(name: str, model: Model) -> str:
+    """Why a fitted effect is outside its own meaning (empty when it is not): the fit then
+    uses its freedom to stand in for something else, and the step is not taken."""
+    e = model.effects.get(name)
+    if isinstance(e, Resonance):
+        lo, hi = 0.05, 0.95  # the bounds of load_mass_fraction in twin.fit.FREE
+        if e.damping_ratio > RESONANCE_MAX_DAMPING:
+            return f"is over-damped (damping ratio {e.damping_ratio:.2g})"
+        if e.frequency_hz > 1.25 * RESONANCE_MAX_HZ:
+            return f"left the band looked at ({e.frequency_hz:.3g} Hz)"
+        if not lo + 0.01 < e.load_mass_fraction < hi - 0.01:
+            return f"put the load mass fraction at its bound ({e.load_mass_fraction:.2g})"
+    return ""
+
+
+def required_gain(name: str) -> float:
+    return STRUCTURAL_REL_GAIN if name in STRUCTURAL else ACCEPT_REL_GAIN
+
+
+def accept(name: str, est_before: float, est_after: float, companions: int = 0) -> bool:
+    """Keep a step? Only the estimation run decides (relative u errors in %): the error must
+    fall by ``required_gain(name)``, plus ``ACCEPT_REL_GAIN`` for each companion effect that
+    comes with it. Below 5 %, measurement noise and over-fitting are as likely as a real
+    cause."""
+    need = required_gain(name) + companions * ACCEPT_REL_GAIN
+    return est_after <= (1.0 - need) * est_before
 
 
 def noise_floor_u(exp: Experiment, umax_v: float, use_known: bool = True) -> float:
-    """Relative u error (%) that the voltage noise alone causes.
+    """Relative u error (%) that the measurement alone causes, whatever the model.
 
-    The controller residual ``r_c`` is the recorded voltage minus the controller law applied to
-    the recorded position: its robust spread is the noise of the voltage record, independent
-    of any plant model.
+    Two parts, independent of any plant model: the noise of the voltage record, from the
+    controller residual ``r_c`` (the recorded voltage minus the controller law applied to the
+    recorded position; the robust spread of its first differences, so that a burst injected at
+    the drive only counts by its edges), and the encoder's quantisation seen through the
+    controller law. The latter is white and uniform (variance step^2/12) while the position
+    moves, and reaches the voltage through the law's taps ``kp*kv + kv/(2 Ts)`` and
+    ``-kv/(2 Ts)``; the replay has no quantisation, so it cannot reproduce it.
     """
     known = exp.known_v if (use_known and exp.known_v is not None) else 0.0
     r_c = exp.vir - known - np.clip(controller_law(exp), -umax_v, umax_v)
-    return 100.0 * _robust_sigma(r_c) * np.sqrt(exp.n) / float(np.linalg.norm(exp.vir))
+    sig_v = _robust_sigma(np.diff(r_c)) / math.sqrt(2)
+    energy = exp.n * sig_v**2
+    cpm = encoder_resolution(exp)
+    if cpm > 0:
+        step = 1.0 / cpm
+        h1 = exp.kv / (2 * exp.ts)
+        var = step**2 / 12 * ((exp.kp * exp.kv + h1) ** 2 + h1**2)
+        moving = np.concatenate([[False, False], exp.qm[2:] != exp.qm[:-2]])
+        energy += var * float(moving.sum())
+    return 100.0 * math.sqrt(energy) / float(np.linalg.norm(exp.vir))
 
 
 def encoder_resolution(exp: Experiment) -> float:
@@ -601,62 +1031,248 @@ def encoder_resolution(exp: Experiment) -> float:
     return 0.0
 
 
+def _with_findings(model: Model, findings: list[Finding]) -> Model:
+    m = model
+    for f in findings:
+        if f.effect not in m.effects:
+            m = m.with_effect(f.model_effect)
+    return m
+
+
+def validation_findings(model: Model, val: Experiment, use_known: bool = True) -> list[Finding]:
+    """Disturbances in the validation run that the estimation model does not have.
+
+    The bursts detector runs on the validation residuals of the estimation model; a burst train
+    found there is fitted on the validation run alone (amplitude, then timing), the estimation
+    model held. It is reported when it lowers the validation u error by ``ACCEPT_REL_GAIN``.
+    """
+    out: list[Finding] = []
+    if "external_force" in model.effects:
+        return out
+    r = residuals(model, val, use_known)
+    cand = detect_external(model, r, val)
+    if cand is None:
+        return out
+    before = errors(model, val, use_known=use_known)
+    m = model.with_effect(cand.effect)
+    m.fixed |= cand.fixed
+    m = _refine_pulse_timing(m, val, use_known)
+    m = sim_fit(m, val, ["external_force"], max_nfev=REFIT_NFEV, use_known=use_known)
+    after = errors(m, val, use_known=use_known)
+    if after["u"] <= (1.0 - ACCEPT_REL_GAIN) * before["u"]:
+        eff = m.effects["external_force"]
+        out.append(Finding("external_force", "validation run only: " + cand.evidence,
+                           m.effect_params("external_force"), before, after, eff))
+    return out
+
+
+def backward_check(model: Model, est: Experiment, val: Experiment | None,
+                   findings: list[Finding], use_known: bool = True,
+                   say: Callable[[str], None] = lambda s: None) -> tuple[Model, list[tuple[str, str]]]:
+    """Take out, one at a time, every effect that does not pull its weight in the full model.
+
+    Each effect (except the baseline's viscous friction) is removed and the rest refitted on
+    the estimation run. The effect stays if it explains ``required_gain`` of the estimation
+    error the others do not, and, with a validation run, lowers the validation error (with the
+    findings accounted for) by ``VAL_MIN_GAIN``. The weakest offender goes first, then the
+    check runs again on what is left.
+    """
+    removed: list[tuple[str, str]] = []
+    if len(model.effects) <= 1:
+        return model, removed
+    # the refits without one effect run on the trial part (they start from the full fit);
+    # the errors that decide are on the whole records
+    part = est.slice(0, min(est.n, TRIAL_SAMPLES))
+    est_u = errors(model, est, use_known=use_known)["u"]
+    val_u = (errors(_with_findings(model, findings), val, use_known=use_known)["u"]
+             if val is not None else None)
+    clear: set[str] = set()  # effects far above both thresholds: not re-examined
+    for _ in range(len(model.effects)):
+        worst: tuple[float, str, Model, str] | None = None
+        for name in list(model.effects):
+            if name == "viscous_friction" or name in clear:
+                continue
+            reduced = sim_fit(model.without(name), part, None, max_nfev=BACKWARD_NFEV,
+                              use_known=use_known)
+            e_red = errors(reduced, est, use_known=use_known)["u"]
+            gain = 1.0 - est_u / max(e_red, 1e-12)
+            reason = ""
+            if gain < required_gain(name):
+                reason = (f"explains {100 * gain:.2g} % of the estimation u error the others "
+                          f"do not ({est_u:.3g} vs {e_red:.3g} % without it)")
+            else:
+                vgain = np.inf
+                if val is not None and val_u is not None:
+                    v_red = errors(_with_findings(reduced, findings), val,
+                                   use_known=use_known)["u"]
+                    vgain = 1.0 - val_u / max(v_red, 1e-12)
+                    if vgain < VAL_MIN_GAIN:
+                        reason = (f"does not carry over to the validation run (u {val_u:.3g} % "
+                                  f"with it, {v_red:.3g} % without)")
+                        gain = min(gain, vgain)
+                if gain > 3 * required_gain(name) and vgain > 3 * VAL_MIN_GAIN:
+                    clear.add(name)
+            if reason and (worst is None or gain < worst[0]):
+                worst = (gain, name, reduced, reason)
+        if worst is None:
+            break
+        _, name, model, reason = worst
+        say(f"  removed {name}: {reason}")
+        removed.append((name, reason))
+        est_u = errors(model, est, use_known=use_known)["u"]
+        if val is not None:
+            val_u = errors(_with_findings(model, findings), val, use_known=use_known)["u"]
+    return model, removed
+
+
+def calibrate_known(exp: Experiment, umax_v: float) -> tuple[Experiment, float]:
+    """The known disturbance at the amplitude the drive output shows, and that gain.
+
+    ``vir - clip(law)`` is what was added to the controller output; regressed on the recorded
+    ``known_v`` (unclipped samples), it measures the injection the record actually holds,
+    without any plant model (EMPS: ``pulses_N`` says 5 V, the drive output carries 5.07 V on
+    every pulse). The gain is applied only when the regression pins it down (the known signal
+    non-zero on at least 1 % of the samples) and it differs from 1 by more than 0.2 %.
+    """
+    if exp.known_v is None or np.count_nonzero(exp.known_v) < 0.01 * exp.n:
+        return exp, 1.0
+    law = np.clip(controller_law(exp), -umax_v, umax_v)
+    ok = np.abs(exp.vir) < umax_v * 0.999
+    k = exp.known_v[ok]
+    gain = float(np.dot(k, (exp.vir - law)[ok]) / max(float(np.dot(k, k)), 1e-300))
+    if not np.isfinite(gain) or abs(gain - 1.0) < 2e-3:
+        return exp, 1.0
+    return replace(exp, known_v=exp.known_v * gain), gain
+
+
+def baseline_model(est: Experiment, umax_v: float, use_known: bool = True) -> Model:
+    """Mass and viscous friction: IDIM-LS, then a replay fit from there."""
+    model = Model.baseline(umax_v)
+    idim_fit(model, est)
+    return sim_fit(model, est, None, max_nfev=REFIT_NFEV, use_known=use_known)
+
+
 def identify(est: Experiment, val: Experiment | None = None, umax_v: float = 10.0,
              use_known: bool = True, max_steps: int = MAX_STEPS,
              log: Callable[[str], None] | None = None) -> Identification:
-    """Baseline rigid model, then add the best-scoring effect while it helps (see module doc)."""
+    """Baseline rigid model, then add the best-scoring effect while it helps (see module doc).
+
+    BLAS runs single-threaded meanwhile (threadpoolctl): the twin's linear algebra is on tall,
+    narrow matrices (samples x a dozen regressors) where BLAS threads spend more on
+    synchronising than they save (a 25000 x 6 least-squares solve: 8.4 ms of CPU with the
+    default threads, 2.3 ms with one, on the 2-core machine); the twin's parallelism is across
+    replays (numba's ``prange``).
+    """
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _identify(est, val, umax_v, use_known, max_steps, log)
+
+
+def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known: bool,
+              max_steps: int, log: Callable[[str], None] | None) -> Identification:
     say = log or (lambda s: None)
-    model = Model.baseline(umax_v)
-    idim_fit(model, est)
-    model = sim_fit(model, est, None, max_nfev=REFIT_NFEV, use_known=use_known)
+    gains: dict[str, float] = {}
+    if use_known:
+        est, gains["estimation"] = calibrate_known(est, umax_v)
+        if val is not None:
+            val, gains["validation"] = calibrate_known(val, umax_v)
+        for which, g in gains.items():
+            if g != 1.0:
+                say(f"known disturbance of the {which} run measured at {g:.4g}x its record")
+    model = baseline_model(est, umax_v, use_known)
     base = model.copy()
     err = errors(model, est, use_known=use_known)
-    verr = errors(model, val, use_known=use_known) if val is not None else None
-    base_err, base_verr = err, verr
+    base_err = err
+    base_verr = errors(model, val, use_known=use_known) if val is not None else None
     floor = noise_floor_u(est, umax_v, use_known)
-    say(f"baseline {model.names}: u {err['u']:.3g} % (noise floor {floor:.3g} %)")
+    say(f"baseline {model.names}: u {err['u']:.3g} % (measurement floor {floor:.3g} %)")
+    if replay_lost(est, err["u"], umax_v):
+        say(f"  the replay does not follow the record (u {err['u']:.3g} %, "
+            f"{100 * saturated_share(est, umax_v):.2g} % of the samples at the voltage limit): "
+            "steps judged on the inverse dynamics")
+        ident = _identify_inverse(est, val, umax_v, use_known, max_steps, say)
+        ident.baseline, ident.baseline_relerr, ident.baseline_validation_relerr = (
+            base, base_err, base_verr)
+        ident.noise_floor_u = floor
+        ident.known_disturbance_gain = {k: g for k, g in gains.items() if g != 1.0}
+        return ident
     steps: list[Step] = []
     rejected: list[tuple[str, float, str]] = []
     excluded: set[str] = set()
-    for _ in range(max_steps + len(TESTS)):
+    part = est.slice(0, min(est.n, TRIAL_SAMPLES))
+    for _ in range(max_steps + len(DETECTORS)):
         if len(steps) >= max_steps or err["u"] < NOISE_STOP * floor:
             break
-        cands, _r = diagnose(model, est, use_known, excluded)
-        scored = []
-        for c in cands:
-            tm = trial(model, c, est, use_known)
-            e_after = errors(tm, est, use_known=use_known)["u"]
-            score = 1.0 - e_after / err["u"]
-            scored.append((score, c, tm))
-            say(f"  candidate {c.effect.name}: score {score:.4f} ({c.evidence})")
-        scored.sort(key=lambda s: -s[0])
+        # the yardstick of the step: the current model given the same extra fitting a trial
+        # gets, so that no candidate is credited with what more iterations alone would bring
+        more = sim_fit(model, part, None, max_nfev=TRIAL_NFEV, use_known=use_known)
+        more_err = errors(more, est, use_known=use_known)
+        if more_err["u"] < err["u"]:
+            say(f"  current model refitted: u {err['u']:.3g} -> {more_err['u']:.3g} %")
+            model, err = more, more_err
+        r = residuals(model, est, use_known)
         accepted = False
         tried: set[str] = set()
-        for score, c, tm in scored[:3]:
-            if score < MIN_SCORE:
+        scored: list[tuple[float, Candidate, Model]] = []
+        # cheap hypotheses first; the replay scans of the two-mass structures only when none
+        # of them earns a step (and the error is well above the floor)
+        stages: list[set[str] | None] = [set(DETECTORS) - STRUCTURAL]
+        if err["u"] > SCAN_ABOVE_FLOOR * floor:
+            stages.append(STRUCTURAL)
+        for only in stages:
+            cands, _r = diagnose(model, est, use_known, excluded, only, r)
+            comp = with_companions(model, est) if only is STRUCTURAL else None
+            if comp is not None:
+                cands_c, _ = diagnose(comp[0], est, use_known, excluded, only)
+                for c in cands_c:
+                    c.base, c.companions = comp
+                    c.evidence += f" (scanned with {' and '.join(comp[1])} from IDIM-LS)"
+                cands += cands_c
+            cands = sorted(cands, key=predicted_gain, reverse=True)[:TRIAL_TOP]
+            stage_scored = []
+            for c in cands:
+                tm = trial(model, c, est, use_known)
+                e_after = errors(tm, est, use_known=use_known)["u"]
+                score = 1.0 - e_after / err["u"]
+                stage_scored.append((score, c, tm))
+                say(f"  candidate {c.effect.name}: score {score:.4f} ({c.evidence})")
+            stage_scored.sort(key=lambda x: -x[0])
+            scored += stage_scored
+            for score, c, tm in stage_scored[:2]:
+                if score < MIN_SCORE:
+                    break
+                tried.add(c.effect.name)
+                new, new_err = _refit_with_restart(tm, est, use_known)
+                odd = implausible(c.effect.name, new)
+                if odd:
+                    rejected.append((c.effect.name, float(score), f"{c.evidence}; fit {odd}"))
+                    excluded.add(c.effect.name)
+                    say(f"  rejected {c.effect.name}: the fit {odd}")
+                    continue
+                if accept(c.effect.name, err["u"], new_err["u"], len(c.companions)):
+                    idim = idim_fit(new.copy(), est)
+                    verr = errors(model, val, use_known=use_known) if val is not None else None
+                    new_verr = errors(new, val, use_known=use_known) if val is not None else None
+                    steps.append(Step(c.effect.name, c.evidence, float(score),
+                                      new.effect_params(c.effect.name), err, new_err, verr,
+                                      new_verr, new, [(x.effect.name, float(sc), x.evidence)
+                                                      for sc, x, _ in stage_scored],
+                                      idim.values, idim.std))
+                    for extra in c.companions:
+                        steps[-1].params.update(new.effect_params(extra))
+                    with_ = f" (with {', '.join(c.companions)})" if c.companions else ""
+                    say(f"step +{c.effect.name}{with_}: u {err['u']:.3g} -> {new_err['u']:.3g} %")
+                    model, err = new, new_err
+                    excluded.clear()
+                    accepted = True
+                    break
+                rejected.append((c.effect.name, float(score), c.evidence))
+                excluded.add(c.effect.name)
+                say(f"  rejected {c.effect.name}: estimation u {err['u']:.3g} -> "
+                    f"{new_err['u']:.3g} %")
+            if accepted:
                 break
-            tried.add(c.effect.name)
-            new = refit(tm, est, use_known)
-            new_err = errors(new, est, use_known=use_known)
-            new_verr = errors(new, val, use_known=use_known) if val is not None else None
-            ref_before = verr["u"] if verr is not None else err["u"]
-            ref_after = new_verr["u"] if new_verr is not None else new_err["u"]
-            if accept(err["u"], new_err["u"],
-                      None if verr is None else verr["u"],
-                      None if new_verr is None else new_verr["u"]):
-                idim = idim_fit(new.copy(), est)
-                steps.append(Step(c.effect.name, c.evidence, float(score),
-                                  new.effect_params(c.effect.name), err, new_err, verr, new_verr,
-                                  new, [(s.effect.name, float(sc), s.evidence)
-                                        for sc, s, _ in scored], idim.values, idim.std))
-                say(f"step +{c.effect.name}: u {err['u']:.3g} -> {new_err['u']:.3g} %")
-                model, err, verr = new, new_err, new_verr
-                excluded.clear()
-                accepted = True
-                break
-            rejected.append((c.effect.name, float(score), c.evidence))
-            excluded.add(c.effect.name)
-            say(f"  rejected {c.effect.name}: acceptance u {ref_before:.3g} -> {ref_after:.3g} %")
         if not accepted:
             # what did not help now is out until the model changes; that may unlock the
             # more specific hypotheses (PREREQUISITES)
@@ -664,16 +1280,165 @@ def identify(est: Experiment, val: Experiment | None = None, umax_v: float = 10.
                 if c.effect.name not in tried:
                     rejected.append((c.effect.name, float(_sc), c.evidence))
                 excluded.add(c.effect.name)
-        if not accepted and not any(PREREQUISITES.get(n) in excluded for n in TESTS
+        if not accepted and not any(PREREQUISITES.get(n) in excluded for n in DETECTORS
                                     if n not in excluded and n not in model.effects):
             break
+    findings = validation_findings(model, val, use_known) if val is not None else []
+    for f in findings:
+        say(f"validation finding: {f.effect}: {f.evidence}")
+    removed: list[tuple[str, str]] = []
     if steps:
-        # a last, longer replay fit of everything together
-        polished = sim_fit(model, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
-        p_err = errors(polished, est, use_known=use_known)
-        if p_err["u"] < err["u"]:
-            model, err = polished, p_err
-            verr = errors(model, val, use_known=use_known) if val is not None else None
+        model, removed = backward_check(model, est, val, findings, use_known, say)
+        for name, reason in removed:
+            rejected.append((name, 0.0, reason))
+        # a last, longer replay fit of everything together; a load-side pulse train's timing
+        # (which the gradient does not see) first, on the whole record rather than the part
+        # the trials used
+        polished = _refine_pulse_timing(model, est, use_known)
+        polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
+        if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
+            model = polished
+    err = errors(model, est, use_known=use_known)
+    verr = errors(model, val, use_known=use_known) if val is not None else None
     idim = idim_fit(model.copy(), est)
     return Identification(base, base_err, base_verr, steps, model, err, verr, rejected, idim,
-                          {"quantisation.counts_per_m": encoder_resolution(est)})
+                          {"quantisation.counts_per_m": encoder_resolution(est)}, findings,
+                          removed, floor, {k: g for k, g in gains.items() if g != 1.0})
+
+
+def saturated_share(exp: Experiment, umax_v: float) -> float:
+    """Share of the samples whose recorded voltage is at the limit (within 1 %)."""
+    return float(np.mean(np.abs(exp.vir) >= 0.99 * umax_v))
+
+
+def replay_lost(exp: Experiment, baseline_u: float, umax_v: float) -> bool:
+    """Whether the replay error cannot judge models on this record (see ``REPLAY_LOST_U``)."""
+    return baseline_u > REPLAY_LOST_U and saturated_share(exp, umax_v) > LIMIT_CYCLE_SATURATED
+
+
+#: the drive force held over a sample acts half a sample late on average (zero-order hold)
+ZOH_SHIFT = 0.5
+
+
+def _idim_refit(model: Model, exp: Experiment) -> tuple[Model, float]:
+    """IDIM-LS of the model's structure from scratch: the fitted copy and its force error (%).
+
+    The force record is shifted by the model's delay plus the zero-order hold's half sample
+    (see :func:`detect_delay`), so that the delay is judged where it acts."""
+    m = model.copy()
+    return m, idim_fit(m, exp, idim_data(exp, m.delay_samples + ZOH_SHIFT)).relerr
+
+
+def _inverse_validation_error(model: Model, val: Experiment) -> float:
+    """Force error (%) of the inverse dynamics on another run, the model's values held."""
+    d = idim_data(val, model.delay_samples + ZOH_SHIFT)
+    moving = (np.abs(d.dq) > rest_speed(d.dq)) & rigid_mask(model, d)
+    moving[:_EDGE] = False
+    moving[-_EDGE:] = False
+    return relerr(d.tau[moving], (d.tau - inverse_residual(model, d))[moving])
+
+
+def _refine_delay(model: Model, exp: Experiment) -> tuple[Model, float]:
+    """The drive delay that the whole structure's IDIM-LS explains best (steps of 0.05)."""
+    best = _idim_refit(model, exp)
+    eff = model.effects.get("time_delay")
+    if not isinstance(eff, TimeDelay):
+        return best
+    for d in np.arange(max(eff.delay_samples - 1.0, 0.0), eff.delay_samples + 1.0, 0.05):
+        m = model.copy()
+        tde = m.effects["time_delay"]
+        assert isinstance(tde, TimeDelay)
+        tde.delay_samples = float(d)
+        fitted = _idim_refit(m, exp)
+        if fitted[1] < best[1]:
+            best = fitted
+    return best
+
+
+def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, use_known: bool,
+                      max_steps: int, say: Callable[[str], None]) -> Identification:
+    """The forward selection and backward check of :func:`identify`, judged on the IDIM-LS
+    force error of the estimation run instead of the replay (see ``REPLAY_LOST_U``).
+
+    Only the effects the inverse dynamics can see are looked for: the linear load forces and a
+    drive delay. An injection at the drive is part of the recorded voltage, so it is no force
+    the inverse dynamics miss; the two-mass structures need a replay."""
+    only = LINEAR | {"time_delay"}
+    model, e = _idim_refit(Model.baseline(umax_v), est)
+    say(f"inverse dynamics of {model.names}: force error {e:.3g} %")
+    steps: list[Step] = []
+    rejected: list[tuple[str, float, str]] = []
+    excluded: set[str] = set()
+    err = errors(model, est, use_known=use_known)
+    verr = errors(model, val, use_known=use_known) if val is not None else None
+    while len(steps) < max_steps:
+        r = residuals(model, est, use_known)
+        cands, _ = diagnose(model, est, use_known, excluded, only, r)
+        trials = []
+        for c in cands:
+            m = model.with_effect(c.effect)
+            m.fixed |= c.fixed
+            m2, e2 = _refine_delay(m, est) if c.effect.name == "time_delay" else _idim_refit(m, est)
+            trials.append((e2, c, m2))
+            say(f"  candidate {c.effect.name}: force error {e:.3g} -> {e2:.3g} % ({c.evidence})")
+        trials.sort(key=lambda x: x[0])
+        if trials and trials[0][0] <= (1.0 - ACCEPT_REL_GAIN) * e:
+            e2, c, new = trials[0]
+            new_err = errors(new, est, use_known=use_known)
+            new_verr = errors(new, val, use_known=use_known) if val is not None else None
+            idim = idim_fit(new.copy(), est)
+            steps.append(Step(c.effect.name, c.evidence, 1.0 - e2 / e,
+                              new.effect_params(c.effect.name), err, new_err, verr, new_verr,
+                              new, [(x.effect.name, 1.0 - ex / e, x.evidence)
+                                    for ex, x, _ in trials], idim.values, idim.std))
+            say(f"step +{c.effect.name}: force error {e:.3g} -> {e2:.3g} %")
+            model, e, err, verr = new, e2, new_err, new_verr
+            excluded.clear()
+            continue
+        for ex, c, _ in trials:
+            rejected.append((c.effect.name, 1.0 - ex / e, c.evidence))
+            excluded.add(c.effect.name)
+        if not any(PREREQUISITES.get(n) in excluded for n in only
+                   if n not in excluded and n not in model.effects):
+            break
+    # the delay again, now against the whole structure (it was placed with the effects found
+    # before it)
+    if "time_delay" in model.effects:
+        model, e = _refine_delay(model, est)
+    # backward check on the inverse dynamics: each effect must explain ACCEPT_REL_GAIN of the
+    # force error the others leave, and, with a validation run, lower its force error (the
+    # estimation values held) by VAL_MIN_GAIN
+    removed: list[tuple[str, str]] = []
+    while True:
+        v_full = _inverse_validation_error(model, val) if val is not None else 0.0
+        worst: tuple[float, str, Model, float, str] | None = None
+        for name in model.effects:
+            if name == "viscous_friction":
+                continue
+            reduced, e_red = _idim_refit(model.without(name), est)
+            gain = 1.0 - e / max(e_red, 1e-12)
+            reason = ""
+            if gain < ACCEPT_REL_GAIN:
+                reason = (f"explains {100 * gain:.2g} % of the inverse-dynamic force error the "
+                          f"others do not ({e:.3g} vs {e_red:.3g} % without it)")
+            elif val is not None:
+                v_red = _inverse_validation_error(reduced, val)
+                vgain = 1.0 - v_full / max(v_red, 1e-12)
+                if vgain < VAL_MIN_GAIN:
+                    reason = (f"does not carry over to the validation run (force error "
+                              f"{v_full:.3g} % with it, {v_red:.3g} % without)")
+                    gain = min(gain, vgain)
+            if reason and (worst is None or gain < worst[0]):
+                worst = (gain, name, reduced, e_red, reason)
+        if worst is None:
+            break
+        _, name, model, e, reason = worst
+        say(f"  removed {name}: {reason}")
+        removed.append((name, reason))
+        rejected.append((name, 0.0, reason))
+    err = errors(model, est, use_known=use_known)
+    verr = errors(model, val, use_known=use_known) if val is not None else None
+    idim = idim_fit(model.copy(), est)
+    return Identification(model, err, verr, steps, model, err, verr, rejected, idim,
+                          {"quantisation.counts_per_m": encoder_resolution(est)}, [], removed,
+                          0.0, {}, "inverse_dynamics")

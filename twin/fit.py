@@ -39,8 +39,9 @@ INF = np.inf
 #: 10 % of the current value (for strictly positive shape parameters)
 FREE: dict[str, list[tuple[str, float | None, float, float]]] = {
     "mass": [("mass_kg", 5.0, 1e-3, INF)],
-    "viscous_friction": [("fv_n_s_m", 10.0, -INF, INF)],
-    "coulomb_friction": [("fc_n", 2.0, -INF, INF)],
+    # friction resists motion: a negative Fv or Fc is a structure standing in for another
+    "viscous_friction": [("fv_n_s_m", 10.0, 0.0, INF)],
+    "coulomb_friction": [("fc_n", 2.0, 0.0, INF)],
     "force_offset": [("offset_n", 1.0, -INF, INF)],
     "asymmetric_friction": [("dfc_n", 1.0, -INF, INF), ("dfv_n_s_m", 5.0, -INF, INF)],
     "stribeck_friction": [("dfs_n", 2.0, 0.0, INF), ("vs_m_s", None, 1e-5, 1.0)],
@@ -49,7 +50,8 @@ FREE: dict[str, list[tuple[str, float | None, float, float]]] = {
     "position_spring": [("k_n_m", 10.0, -INF, INF)],
     "external_force": [("amplitude_n", 10.0, -INF, INF)],
     "time_delay": [("delay_samples", 0.3, 0.0, 50.0)],
-    "backlash": [("gap_m", None, 1e-8, 0.05), ("load_mass_fraction", 0.05, 0.05, 0.95)],
+    "backlash": [("gap_m", None, 1e-8, 0.05), ("load_mass_fraction", 0.05, 0.05, 0.95),
+                 ("contact_frequency_hz", None, 20.0, 1000.0)],
     "resonance": [("frequency_hz", None, 1.0, 400.0), ("damping_ratio", 0.02, 0.002, 1.0),
                   ("load_mass_fraction", 0.05, 0.05, 0.95)],
     "saturation": [("umax_v", 0.05, 0.05, INF)],
@@ -95,6 +97,18 @@ class Model:
                 out[f"{name}.{k}"] = v
         return out
 
+    @property
+    def delay_samples(self) -> float:
+        """The drive-force delay of the model, samples (0 without ``time_delay``)."""
+        e = self.effects.get("time_delay")
+        return float(getattr(e, "delay_samples", 0.0)) if e is not None else 0.0
+
+    def without(self, name: str) -> Model:
+        m = self.copy()
+        m.effects.pop(name, None)
+        m.fixed = {k for k in m.fixed if not k.startswith(f"{name}.")}
+        return m
+
     def effect_params(self, name: str) -> dict[str, float]:
         return {f"{name}.{k}": v for k, v in self.effects[name].params().items()}
 
@@ -118,9 +132,19 @@ class IdimData:
     t: np.ndarray
 
 
-def idim_data(exp: Experiment) -> IdimData:
+def delayed(x: np.ndarray, delay_samples: float) -> np.ndarray:
+    """x(k - d) by linear interpolation, the first value held before the record."""
+    if delay_samples == 0.0:
+        return x
+    k = np.arange(len(x), dtype=float)
+    return np.interp(k - delay_samples, k, x)
+
+
+def idim_data(exp: Experiment, delay_samples: float = 0.0) -> IdimData:
+    """Filtered kinematics and the drive force; with a drive delay ``d`` the force that moves
+    the axis at sample k is ``gtau * vir(k - d)``."""
     q, dq, ddq = kinematics(exp.qm, exp.ts)
-    return IdimData(q, dq, ddq, exp.gtau * exp.vir, exp.t)
+    return IdimData(q, dq, ddq, exp.gtau * delayed(exp.vir, delay_samples), exp.t)
 
 
 def regressor_matrix(model: Model, d: IdimData) -> tuple[list[tuple[str, str]], np.ndarray]:
@@ -175,6 +199,28 @@ def rest_speed(dq: np.ndarray) -> float:
     return 2e-3 * float(np.max(np.abs(dq)))
 
 
+#: time either side of a velocity reversal or a start from rest where a backlash gap may be
+#: open (the motor moving alone), s
+CONTACT_GUARD_S = 0.03
+
+
+def rigid_mask(model: Model, d: IdimData) -> np.ndarray:
+    """Samples where the rigid inverse dynamics hold for this model's structure.
+
+    All of them, except with backlash: around every velocity reversal and start from rest the
+    gap opens and the motor moves alone, so ``tau = M ddq + friction`` does not hold there and
+    would bias every linear estimate (a 130 um gap turned the IDIM-LS Coulomb friction to
+    -17 N where the plant has +4 N)."""
+    ok = np.ones(len(d.dq), bool)
+    if "backlash" not in model.effects:
+        return ok
+    w = int(round(CONTACT_GUARD_S / float(d.t[1] - d.t[0])))
+    s = np.sign(np.where(np.abs(d.dq) > rest_speed(d.dq), d.dq, 0.0))
+    for k in np.nonzero(np.diff(s) != 0)[0]:
+        ok[max(0, k - w): k + w + 1] = False
+    return ok
+
+
 def inverse_residual(model: Model, d: IdimData) -> np.ndarray:
     """tau - (M ddq + sum of the effects' load forces) with the model's current values (N)."""
     f = model.mass_kg * d.ddq
@@ -186,7 +232,7 @@ def inverse_residual(model: Model, d: IdimData) -> np.ndarray:
 def idim_fit(model: Model, exp: Experiment, d: IdimData | None = None,
              nd: int = IDIM_DECIMATION) -> IdimResult:
     """Fit every linear parameter of ``model`` by IDIM-LS, in place; return the estimates."""
-    d = d or idim_data(exp)
+    d = d or idim_data(exp, model.delay_samples)
     labels, x = regressor_matrix(model, d)
     # the record ends are spoiled by the filter transients
     edge = 20
@@ -194,7 +240,7 @@ def idim_fit(model: Model, exp: Experiment, d: IdimData | None = None,
     yd = _decimate(d.tau[edge:-edge], nd)
     # at rest dry friction is anything below breakaway: those samples carry no friction law
     dqd = _decimate(d.dq[edge:-edge], nd)
-    moving = np.abs(dqd) > rest_speed(d.dq)
+    moving = (np.abs(dqd) > rest_speed(d.dq)) & rigid_mask(model, d)[edge:-edge][::nd][: len(dqd)]
     xd, yd = xd[moving], yd[moving]
     keep = _independent_columns(xd)
     keep = [j for j in keep if labels[j][0] == "mass"
@@ -295,9 +341,13 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
     def resid(x: np.ndarray) -> np.ndarray:
         return (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
 
+    # forward differences, all perturbed replays in one parallel call. Impacts in a backlash
+    # gap make the replay jump when a contact moves by a sub-step, so there the step is a
+    # secant over 1 % of each scale instead of a tangent over 0.1 %
+    rel = 1e-2 if "backlash" in model.effects else 1e-3
+
     def jac(x: np.ndarray) -> np.ndarray:
-        # forward differences, all perturbed replays in one parallel call
-        h = 1e-3 * np.maximum(1.0, np.abs(x))
+        h = rel * np.maximum(1.0, np.abs(x))
         h = np.where(x + h <= hi, h, -h)  # step inwards at an upper bound
         xs = [x] + [x + h[i] * (np.arange(len(x)) == i) for i in range(len(x))]
         u = simulate_batch_u(exp, np.array([flat_of(xi) for xi in xs]), nsub, use_known)

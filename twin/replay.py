@@ -11,10 +11,14 @@ Per sample k (period Ts, 1 kHz for EMPS), in this order:
 4. the drive force ``gtau * u(k - delay)`` is held for one sample (zero-order hold) while the
    mechanics advance in ``nsub`` fixed sub-steps (:func:`drives.plant.effects.plant_substep`).
    On the rigid body each sub-step is the exact solution of ``M dv/dt = F - Fv v - F_dry``
-   with the position-dependent forces held, plus a stick/slip switch for dry friction; so the
-   default of 5 sub-steps per 1 kHz sample matches 50 sub-steps to 0.1 % of the errors. The
-   two-mass structures (resonance, backlash) raise the sub-step count so that
-   ``omega * h <= 0.1``.
+   with the position-dependent forces held, plus a stick/slip switch for dry friction; so a
+   rigid body under forces that hold over the sample (mass, viscous and Coulomb friction,
+   asymmetry, offset, a drive-side pulse) is integrated exactly in one step, reversals
+   included; with position- or speed-dependent forces (cogging, spring, Stribeck) the default
+   of 5 sub-steps matches 20 to about 0.05 % of the voltage. Time-dependent load forces
+   (a load-side pulse train) are taken at the middle of each sub-step, so a pulse edge is
+   placed to within half a sub-step without bias. The two-mass structures (resonance,
+   backlash) raise the sub-step count so that ``omega * h <= 0.1``.
 
 Everything is fixed-step and deterministic; the whole record runs in one compiled call, and
 :func:`replay_batch` runs many parameter vectors in parallel (finite-difference Jacobians and
@@ -33,9 +37,15 @@ from drives.plant.effects import (
     DEFAULT_UMAX_V,
     P_BL_FREQ,
     P_BL_GAP,
+    P_COG_AMP,
     P_DELAY,
+    P_EXT_AMP,
+    P_EXT_AT_DRIVE,
+    P_LUGRE_S0,
     P_QUANT,
     P_RES_FREQ,
+    P_SPRING_K,
+    P_STR_DFS,
     Effect,
     drive_voltage,
     model_to_flat,
@@ -78,6 +88,13 @@ def replay_kernel(
     elif p[P_BL_GAP] > 0.0:
         w = 2.0 * math.pi * p[P_BL_FREQ]
     nsub = max(nsub, int(math.ceil(10.0 * w * ts)))
+    # a rigid body whose forces do not change with position, speed or time inside a sample is
+    # integrated exactly by one step (plant_substep: exact linear motion, stick/slip and a
+    # reversal inside the step): sub-steps only for cogging, a spring, Stribeck friction,
+    # LuGre and a load-side pulse train
+    if (w == 0.0 and p[P_COG_AMP] == 0.0 and p[P_SPRING_K] == 0.0 and p[P_STR_DFS] == 0.0
+            and p[P_LUGRE_S0] == 0.0 and not (p[P_EXT_AMP] != 0.0 and p[P_EXT_AT_DRIVE] < 0.5)):
+        nsub = 1
     h = ts / nsub
     d = max(p[P_DELAY], 0.0)
     d0 = int(math.floor(d))
@@ -96,7 +113,7 @@ def replay_kernel(
         ub = u_out[ib] if ib >= 0 else u_out[0]
         f = gtau * ((1.0 - frac) * ua + frac * ub)
         for j in range(nsub):
-            plant_substep(state, f, t + j * h, h, p)
+            plant_substep(state, f, t + (j + 0.5) * h, h, p)
         qm2 = qm1
         qm1 = qmk
     return qm_out, u_out

@@ -60,6 +60,20 @@ def to_json(ident: Identification, meta: dict[str, Any] | None = None) -> dict[s
         "idim": {"values": ident.idim.values, "std": ident.idim.std,
                  "force_relerr": ident.idim.relerr},
         "sensor": ident.sensor,
+        "noise_floor_u": float(ident.noise_floor_u),
+        "criterion": ident.criterion,
+        "known_disturbance_gain": ident.known_disturbance_gain,
+        "removed": [{"effect": n, "reason": why} for n, why in ident.removed],
+        "validation_findings": [
+            {
+                "effect": f.effect,
+                "evidence": f.evidence,
+                "params": f.params,
+                "validation_relerr_without": _err(f.validation_relerr_without),
+                "validation_relerr_with": _err(f.validation_relerr_with),
+            }
+            for f in ident.validation_findings
+        ],
     }
     if meta:
         out["meta"] = meta
@@ -101,6 +115,14 @@ def print_summary(ident: Identification, console: Console | None = None) -> None
     console.print(table)
     fp = ", ".join(f"{k}={_fmt(v)}" for k, v in ident.final.params().items())
     console.print(f"[bold]final[/bold]: {fp}")
+    for name, why in ident.removed:
+        console.print(f"[bold]removed[/bold] {name}: {why}")
+    for f in ident.validation_findings:
+        params = ", ".join(f"{k.split('.', 1)[1]}={_fmt(v)}" for k, v in f.params.items())
+        console.print(f"[bold]validation finding: {f.effect}[/bold] {params}")
+        console.print(f"    evidence: {f.evidence}; validation u "
+                      f"{f.validation_relerr_without['u']:.3g} % -> "
+                      f"{f.validation_relerr_with['u']:.3g} % with it")
 
 
 def plot(ident: Identification, est: Experiment, path: str | Path,
@@ -113,6 +135,11 @@ def plot(ident: Identification, est: Experiment, path: str | Path,
 
     exp = val if val is not None else est
     which = "validation" if val is not None else "estimation"
+    g = ident.known_disturbance_gain.get(which, 1.0)
+    if use_known and exp.known_v is not None and g != 1.0:
+        from dataclasses import replace
+
+        exp = replace(exp, known_v=exp.known_v * g)
     sb = replay(ident.baseline, exp, use_known=use_known)
     sf = replay(ident.final, exp, use_known=use_known)
     fig, ax = plt.subplots(5, 1, figsize=(11, 14), constrained_layout=True,

@@ -1,6 +1,6 @@
 """The twin on the real EMPS recordings (Janot, Gautier, Brunot 2019), against the published figures.
 
-The data live beside the repository in ``shared/data/emps`` (``<repo>/../shared/data/emps``).
+The recordings ship with the repository in ``data/emps`` (``twin.datasets.EMPS_DIR``).
 Published anchors (README of the data set): IDIM-LS M = 95.1089 kg, Fv = 203.5034 N s/m,
 Fc = 20.3935 N, offset = -3.1648 N; closed-loop simulation errors on the validation set
 position 0.0080 %, velocity 0.479 %, acceleration 19.8 %, force 8.94 %.
@@ -8,14 +8,12 @@ position 0.0080 %, velocity 0.479 %, acceleration 19.8 %, force 8.94 %.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
-from twin.datasets import Experiment, load
+from twin.datasets import EMPS_DIR, Experiment, load
 from twin.diagnose import Identification, identify
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "emps"
+DATA = EMPS_DIR
 PUBLISHED_VALIDATION = {"q": 0.0080, "v": 0.479, "a": 19.8, "u": 8.94}
 
 
@@ -88,3 +86,37 @@ def test_emps_hidden_pulses_are_named_external_force(hidden_pulses: Identificati
     assert p["external_force.width_s"] == pytest.approx(0.5, rel=0.05)
     assert p["external_force.amplitude_n"] == pytest.approx(5.0 * 35.15, rel=0.1)
     assert p["external_force.at_drive"] == 1.0
+
+
+@pytest.fixture(scope="module")
+def pulses_unknown(estimation: Experiment, validation: Experiment) -> Identification:
+    """What a user does: fit on the normal run, check on the pulse run without ``pulses_N``."""
+    return identify(estimation, validation.without_known_disturbance())
+
+
+def test_emps_validation_only_pulses_are_a_finding_not_a_cause(
+        validated: Identification, pulses_unknown: Identification) -> None:
+    """Issue 14: the pulses only the validation run has are reported as a validation finding
+    (external force, ~176 N for 0.5 s every 1 s, injected at the drive) and the estimation
+    model is the one the run with the pulses known gives: nothing bent to absorb them."""
+    findings = {f.effect: f for f in pulses_unknown.validation_findings}
+    assert set(findings) == {"external_force"}
+    p = findings["external_force"].params
+    assert p["external_force.amplitude_n"] == pytest.approx(5.0 * 35.15, rel=0.03)
+    assert p["external_force.width_s"] == pytest.approx(0.5, abs=0.002)
+    assert p["external_force.period_s"] == pytest.approx(1.0, abs=0.001)
+    assert p["external_force.at_drive"] == 1.0
+    f = findings["external_force"]
+    assert f.validation_relerr_with["u"] < 0.3 * f.validation_relerr_without["u"]
+    assert pulses_unknown.final.names == validated.final.names
+    assert not {"external_force", "cogging", "backlash", "resonance"} & set(pulses_unknown.final.names)
+    for key, value in validated.final.params().items():
+        assert pulses_unknown.final.params()[key] == pytest.approx(value, rel=0.01, abs=1e-3), key
+
+
+def test_emps_cogging_does_not_carry_over(validated: Identification) -> None:
+    """The estimation run shows a force periodic in position (one motor revolution, 2.5 mm),
+    but with another phase on the validation run: the backward check takes it out."""
+    assert "cogging" in [s.effect for s in validated.steps]
+    assert "validation run" in dict(validated.removed)["cogging"]
+    assert "cogging" not in validated.final.names

@@ -81,14 +81,7 @@ def measure(hidden: list[Effect], seeds: tuple[int, int]) -> tuple[Experiment, E
     return runs[0], runs[1], Model(MASS_KG, effs, umax)
 
 
-#: Backlash: named, but its validation u came out 1.90 % against 2 x the oracle's 0.90 % on
-#: this stop's tree (a margin case; issue 14 rebuilds the diagnosis on independent data).
-_MARGINAL = {"backlash"}
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    reason="issue 14: backlash fit at the 2x-oracle margin", strict=False)) if n in _MARGINAL else n
-    for n in sorted(CASES)])
+@pytest.mark.parametrize("name", sorted(CASES))
 def test_twin_names_the_hidden_effect(name: str) -> None:
     hidden, keys, seeds = CASES[name]
     est, val, true = measure(hidden, seeds)

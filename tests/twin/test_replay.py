@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -14,12 +12,12 @@ from drives.plant.effects import (
     TimeDelay,
     ViscousFriction,
 )
-from twin.datasets import load
+from twin.datasets import EMPS_DIR, load
 from twin.diagnose import controller_law
 from twin.metrics import relative_errors
 from twin.replay import bang_bang_reference, simulate, synthesize
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "emps"
+DATA = EMPS_DIR
 PUBLISHED = [ViscousFriction(203.5034), CoulombFriction(20.3935), ForceOffset(-3.1648)]
 
 
@@ -62,7 +60,7 @@ def test_time_delay_shifts_the_drive_force() -> None:
         return np.interp(np.arange(len(tau)) - d, np.arange(len(tau)), tau)
 
     err = {d: float(np.linalg.norm((shifted(d) - model)[core])) for d in np.arange(0, 5, 0.25)}
-    assert min(err, key=err.get) == pytest.approx(2.5, abs=0.25)
+    assert min(err, key=lambda d: err[d]) == pytest.approx(2.5, abs=0.25)
 
 
 def test_published_model_replays_emps_within_the_published_errors() -> None:

@@ -10,7 +10,8 @@ discontinuity of the input.
 
 ``scipy.integrate.ode`` (ODEPACK's LSODA) is used rather than ``solve_ivp(method="LSODA")``:
 the algorithm is the same, but one solver object is re-started at every hold interval, which
-costs about 0.1 ms per sample instead of 0.5 ms for building a new ``solve_ivp`` problem.
+costs about 0.1 ms per sample instead of 0.5 ms for building a new ``solve_ivp`` problem. The
+right-hand sides are compiled with numba (their own code, nothing of the drive's kernels).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.integrate import ode
 
 from tests.twin.generators.spec import Loop, Plant, Sensors
@@ -55,6 +57,50 @@ def _edges(t0: float, t1: float, onset: float, width: float, period: float, coun
     return sorted(out)
 
 
+F_DRIVE, F_EXT = 19, 20
+
+
+@njit(cache=True)
+def _friction(v: float, p: np.ndarray) -> float:
+    """Smooth friction of the body that carries it (N): sign(v) -> tanh(v / V_EPS_M_S)."""
+    s = math.tanh(v / V_EPS_M_S)
+    f = p[6] * v + p[7] * s + p[8] * abs(s) + p[9] * v * s
+    if p[10] != 0.0:
+        f += p[10] * math.exp(-((abs(v) / p[11]) ** p[12])) * s
+    return f
+
+
+@njit(cache=True)
+def _cogging(q: float, p: np.ndarray) -> float:
+    return p[13] * math.sin(2 * math.pi * q / p[14] + p[15]) if p[13] != 0.0 else 0.0
+
+
+@njit(cache=True)
+def _rhs_rigid(_t: float, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q, v = y[0], y[1]
+    a = (p[F_DRIVE] + p[F_EXT] - _friction(v, p) - _cogging(q, p) - p[16] * (q - p[17]) - p[18]) / p[0]
+    return np.array([v, a])
+
+
+@njit(cache=True)
+def _rhs_two_mass(_t: float, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Motor (drive force, encoder, cogging) and load (friction, spring, offset, external
+    force) coupled by a spring-damper; with a gap the coupling is a dead zone and its damping
+    acts in contact only."""
+    q1, v1, q2, v2 = y[0], y[1], y[2], y[3]
+    x = q1 - q2
+    half = p[5]
+    if x > half:
+        fk = p[3] * (x - half) + p[4] * (v1 - v2)
+    elif x < -half:
+        fk = p[3] * (x + half) + p[4] * (v1 - v2)
+    else:
+        fk = 0.0
+    a1 = (p[F_DRIVE] - fk - _cogging(q1, p)) / p[1]
+    a2 = (fk + p[F_EXT] - _friction(v2, p) - p[16] * (q2 - p[17]) - p[18]) / p[2]
+    return np.array([v1, a1, v2, a2])
+
+
 def simulate(plant: Plant, loop: Loop, sensors: Sensors, qg: np.ndarray, seed: int,
              rtol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop run: (measured position qm in m, recorded voltage vir in V)."""
@@ -78,48 +124,17 @@ def simulate(plant: Plant, loop: Loop, sensors: Sensors, qg: np.ndarray, seed: i
     kp, kv, gtau, umax, ts = loop.kp_1_s, loop.kv_v_s_m, loop.gtau_n_v, loop.umax_v, loop.ts_s
     cpm = sensors.counts_per_m
 
-    def friction(v: float) -> float:
-        s = math.tanh(v / V_EPS_M_S)
-        f = fv * v + fc * s + dfc * abs(s) + dfv * v * s
-        if dfs != 0.0:
-            f += dfs * math.exp(-((abs(v) / vs) ** delta)) * s
-        return f
-
-    def cogging(q: float) -> float:
-        return cog_a * math.sin(2 * math.pi * q / cog_p + cog_ph) if cog_a else 0.0
-
-    inp = [0.0, 0.0]  # drive force, load-side external force (N), held over the piece
-
-    if two:
-        m1, m2 = m * (1 - r), m * r
-        mu = m1 * m2 / m
-        k_c, c_c = w * w * mu, 2 * zeta * w * mu
-        half = 0.5 * gap
-
-        def rhs(_t: float, y: list[float]) -> list[float]:
-            q1, v1, q2, v2 = y
-            x = q1 - q2
-            if x > half:
-                fk = k_c * (x - half) + c_c * (v1 - v2)
-            elif x < -half:
-                fk = k_c * (x + half) + c_c * (v1 - v2)
-            else:
-                fk = 0.0
-            a1 = (inp[0] - fk - cogging(q1)) / m1
-            a2 = (fk + inp[1] - friction(v2) - k_sp * (q2 - q0_sp) - off) / m2
-            return [v1, a1, v2, a2]
-
-        y = np.zeros(4)
-    else:
-
-        def rhs(_t: float, y: list[float]) -> list[float]:
-            q, v = y
-            return [v, (inp[0] + inp[1] - friction(v) - cogging(q) - k_sp * (q - q0_sp) - off) / m]
-
-        y = np.zeros(2)
+    two_m = bool(two)
+    m1, m2 = (m * (1 - r), m * r) if two_m else (m, m)
+    mu = m1 * m2 / m
+    # the right-hand side's constants; the last two slots are the inputs held over a piece
+    prm = np.array([m, m1, m2, w * w * mu, 2 * zeta * w * mu, 0.5 * gap, fv, fc, dfc, dfv, dfs,
+                    vs, delta, cog_a, cog_p, cog_ph, k_sp, q0_sp, off, 0.0, 0.0])
+    y = np.zeros(4 if two_m else 2)
+    solver = ode(_rhs_two_mass if two_m else _rhs_rigid)
     # max_step keeps LSODA from stepping over a short stick transient at the start of a piece
-    solver = ode(rhs).set_integrator("lsoda", rtol=rtol, atol=1e-10, nsteps=100000,
-                                     max_step=ts / 2)
+    solver.set_integrator("lsoda", rtol=rtol, atol=1e-10, nsteps=100000, max_step=ts / 2)
+    solver.set_f_params(prm)
     n = len(qg)
     qm = np.empty(n)
     u = np.empty(n)
@@ -145,8 +160,8 @@ def simulate(plant: Plant, loop: Loop, sensors: Sensors, qg: np.ndarray, seed: i
         if not at_drive and ext_amp:
             cuts = sorted(set(cuts + _edges(tk, tk + ts, *ext_args)))
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):
-            inp[0] = gtau * (ua if (frac > 0.0 and a < tk + frac * ts - 1e-15) else ub)
-            inp[1] = _pulse(0.5 * (a + b), ext_amp, *ext_args) if not at_drive else 0.0
+            prm[F_DRIVE] = gtau * (ua if (frac > 0.0 and a < tk + frac * ts - 1e-15) else ub)
+            prm[F_EXT] = _pulse(0.5 * (a + b), ext_amp, *ext_args) if not at_drive else 0.0
             solver.set_initial_value(y, a)
             y = solver.integrate(b)
             if not solver.successful():

@@ -102,7 +102,8 @@ def multisine(t: np.ndarray, rng: np.random.Generator, stroke_m: float, speed_m_
     nf = int(rng.integers(5, 15))
     freqs = np.geomspace(rng.uniform(0.15, 0.4), rng.uniform(2.0, 5.0), nf)
     phases = -np.pi * np.arange(nf) * (np.arange(nf) + 1) / nf  # Schroeder (low crest factor)
-    q = sum(np.sin(2 * np.pi * fk * t + ph) / fk for fk, ph in zip(freqs, phases, strict=True))
+    q = np.asarray(sum(np.sin(2 * np.pi * fk * t + ph) / fk
+                       for fk, ph in zip(freqs, phases, strict=True)), dtype=float)
     q = (q - q[0]) * _fade_in(t)
     return _fit(np.asarray(q), ts, stroke_m, accel_m_s2)
 

@@ -1,0 +1,29 @@
+"""The twin's view of a generated case: its true model, replayed or fitted by the twin (oracle).
+
+This is the only module of the package that imports the twin: the oracle is what the twin's
+own replay achieves with the true structure and parameters, so that a fitted model is judged
+against the best the vocabulary can do on the same data, not against zero.
+"""
+
+from __future__ import annotations
+
+from drives.plant.effects import effect_from_dict
+from tests.twin.generators.cases import Case
+from twin.datasets import Experiment
+from twin.fit import Model, errors, sim_fit
+
+
+def true_model(case: Case) -> Model:
+    effects = {name: effect_from_dict(name, params) for name, params in case.plant.effects.items()}
+    return Model(case.plant.mass_kg, effects, case.loop.umax_v)
+
+
+def oracle_u(case: Case, est: Experiment, val: Experiment, polish_nfev: int = 8) -> float:
+    """Validation u error (%) of the true model: the better of its replay with the true values
+    and of the twin's replay fit of the true structure on the estimation run, started there."""
+    true = true_model(case)
+    best = errors(true, val)["u"]
+    if polish_nfev > 0:
+        fitted = sim_fit(true, est, None, max_nfev=polish_nfev)
+        best = min(best, errors(fitted, val)["u"])
+    return best
