@@ -35,7 +35,7 @@ def measure(workers: int, machine: dict[str, Any], source: str, runs: int, seed:
         # before the clock starts: what is timed is the runs and Dask around them
         engine.on_every_worker(warm_up, machine, source)
         tasks = fault_tasks(machine, source, runs, seed, float(base["moves_s"]),
-                            limits_of(base), moves=MOVES)
+                            limits_of(base, machine), moves=MOVES)
         t1 = time.perf_counter()
         rows = engine.map(execute, tasks)
         wall_s = time.perf_counter() - t1

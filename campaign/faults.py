@@ -57,11 +57,16 @@ def baseline(engine: Engine, machine: Mapping[str, Any], source: str,
     return row
 
 
-def limits_of(base: Mapping[str, Any]) -> Limits:
+def limits_of(base: Mapping[str, Any], machine: Mapping[str, Any] | None = None) -> Limits:
+    """The limits from the baseline's row; with the ``machine`` file's data, each axis's floor
+    from its following-error window too."""
     fe = {k.split(".", 1)[1]: v for k, v in base.items() if k.startswith("following_error_peak_m.")}
+    axes = (machine or {}).get("axes", {})
+    windows = {name: float(axis["limits"]["following_error_window_m"]) for name, axis in axes.items()
+               if "following_error_window_m" in axis.get("limits", {})}
     return Limits.from_baseline({"following_error_peak_m": fe,
                                  "inter_axis_offset_peak_m": base["inter_axis_offset_peak_m"],
-                                 "overruns": base["overruns"]})
+                                 "overruns": base["overruns"]}, windows)
 
 
 def actions_of(faults: str) -> list[str]:
@@ -96,6 +101,7 @@ def summary(rows: Sequence[Mapping[str, Any]], *, workers: int, wall_s: float, s
         "lost_frames": sum(int(r.get("lost_frames") or 0) for r in rows),
         "lost_frames_unexplained": sum(int(r.get("lost_frames_unexplained") or 0) for r in rows),
         "errors": sum(r["verdict"] == "error" for r in rows),
+        "tx_queue_drops": sum(int(r.get("tx_queue_drops") or 0) for r in rows),
         "by_verdict": dict(sorted(Counter(r["verdict"] for r in rows).items())),
         "by_action": dict(sorted(by_action.items())),
         "required_stops": sum(bool(r.get("required_stop")) for r in rows),
@@ -124,7 +130,7 @@ def run_fault_campaign(engine: Engine, machine: Mapping[str, Any], source: str, 
     then the runs; (rows, summary)."""
     clock = Stopwatch()
     base = baseline(engine, machine, source, moves, workers)
-    limits = limits_of(base)
+    limits = limits_of(base, machine)
     window_s = float(base["moves_s"])
     tasks = fault_tasks(machine, source, runs, seed, window_s, limits, moves=moves, actions=actions,
                         fixed=fixed)

@@ -7,14 +7,18 @@ a transmitter bus-off is not. The run *requires a stop* when the observer saw
 * a heartbeat gap at a consumer longer than its consumer time (0x1016, CiA 301 7.2.8.3.2) plus
   two cycles -- the consumer must have timed out (a node killed, frozen, bus-off, or its
   heartbeats destroyed, for long enough);
+* an axis's TPDO1 (SYNC-driven, one a cycle: CiA 301 7.2.2.2) missing at the master for
+  ``[bus] missing_tpdo_cycles`` cycles in a row, begun before the master latched -- the drive is
+  cut off from it (killed, bus-off, its frames destroyed), and the master must not go on blind;
 * a controller in bus-off (ISO 11898-1 12.1.4; with 0x1029's default a CANopen device reacts to
   it as a communication error, CiA 301 7.5.2.32);
 * an axis's physical following error (the set-point in force against the plant's truth) beyond
   its window 0x6065 for longer than 0x6066 while moving (CiA 402-2's following error);
-* the gantry's skew beyond ``[gantry] max_skew_m``, which the machine file says the master
-  faults on.
+* the gantry's skew beyond ``[gantry] max_skew_m`` (by more than one encoder count of each
+  carriage: the master sees no finer), which the machine file says the master faults on.
 
-Each gives a *deadline*: onset + consumer time + 3 cycles for a heartbeat gap; onset + the
+Each gives a *deadline*: onset + consumer time + 3 cycles for a heartbeat gap; onset (the last
+TPDO1 received) + ``missing_tpdo_cycles`` + 1 cycles for a TPDO1 gap; onset + the
 longest consumer time for bus-off; onset + 0x6066 (10 ms) + 10 cycles for a following error;
 onset + 3 cycles for the skew. When the master itself could not transmit at that onset (killed,
 frozen, bus-off), only the drives' own heartbeat consumers can stop the axes: the deadline is
@@ -36,7 +40,9 @@ brake is modelled) is reported as ``drift_after_rest_m``, not judged.
 
 **No stop required**: the motion's figures must stay within limits taken from a no-fault
 baseline of the same motion (:class:`Limits`): each axis's peak following error at most twice
-the baseline's plus 10 µm, the gantry's peak inter-axis offset at most twice the baseline's plus
+the baseline's plus 10 µm or a twentieth of the axis's following-error window (0x6065), whichever
+is more (a baseline the feed-forward has brought to a few µm must not turn a lost set-point's
+one-cycle dent into a quality loss), the gantry's peak inter-axis offset at most twice the baseline's plus
 5 µm, no more cycle overruns than the baseline. Beyond them the run is *degraded* (a quality
 loss, not a hazard). A stop there is a *nuisance stop*: judged as a stop for its distance, but
 not unsafe in itself.
@@ -60,6 +66,8 @@ from campaign.run import Observation
 #: Limits from the no-fault baseline: peak following error / inter-axis offset.
 BASELINE_FACTOR = 2.0
 FOLLOWING_ERROR_FLOOR_M = 10e-6
+#: ... or this fraction of the axis's following-error window, whichever is more.
+FOLLOWING_ERROR_WINDOW_FRACTION = 0.05
 OFFSET_FLOOR_M = 5e-6
 #: Added to a quick-stop ramp's distance: the loop's lag when the stop begins.
 STOP_SLACK_M = 50e-6
@@ -78,8 +86,13 @@ class Limits:
     overruns: int
 
     @classmethod
-    def from_baseline(cls, figures: Mapping[str, Any]) -> Limits:
-        fe = {k: BASELINE_FACTOR * float(v) + FOLLOWING_ERROR_FLOOR_M
+    def from_baseline(cls, figures: Mapping[str, Any],
+                      windows_m: Mapping[str, float] | None = None) -> Limits:
+        """``windows_m``: each axis's following-error window (the machine file's
+        ``limits.following_error_window_m``), for the floor."""
+        windows = windows_m or {}
+        fe = {k: BASELINE_FACTOR * float(v)
+              + max(FOLLOWING_ERROR_FLOOR_M, FOLLOWING_ERROR_WINDOW_FRACTION * windows.get(k, 0.0))
               for k, v in figures["following_error_peak_m"].items()}
         off = BASELINE_FACTOR * float(figures["inter_axis_offset_peak_m"]) + OFFSET_FLOOR_M
         return cls(fe, off, int(figures["overruns"]))
@@ -120,7 +133,9 @@ class Verdict:
             "missed_receptions_unexplained": self.missed_receptions_unexplained,
             "error_frames": o.error_frames, "bus_off": sum(o.bus_off.values()),
             "peak_skew_m": o.peak_skew_m,
-            "longest_heartbeat_gap_s": max((g.longest_s for g in o.gaps), default=0.0),
+            "longest_heartbeat_gap_s": max((g.longest_s for g in o.gaps if g.kind == "heartbeat"),
+                                           default=0.0),
+            "longest_tpdo_gap_s": max((g.longest_s for g in o.gaps if g.kind == "tpdo"), default=0.0),
             "peak_physical_error_m": max((w.peak_physical_error_m for w in o.axes.values()),
                                          default=0.0),
             "beyond_limits_m": max((w.beyond_limits_m for w in o.axes.values()), default=0.0),
@@ -139,8 +154,21 @@ def judge(figures: Mapping[str, Any], obs: Observation, limits: Limits | None,
     all_deadlines: list[float] = []
     onsets: list[float] = []
     t0 = obs.t0_s
-    longest_consumer = max((g.consumer_time_s for g in obs.gaps), default=0.0)
+    longest_consumer = max((g.consumer_time_s for g in obs.gaps if g.kind == "heartbeat"), default=0.0)
     for g in obs.gaps:
+        if g.kind == "tpdo":
+            # N cycles without TPDO1: a gap of N + 1 cycles between two receptions (half a
+            # cycle of margin for where in its cycle each one came)
+            if g.longest_s > g.consumer_time_s + 1.5 * cycle_s and g.longest_from_s is not None:
+                onset = g.longest_from_s - t0
+                if obs.latched_at_s is not None and onset >= obs.latched_at_s:
+                    continue  # after the stop (a drive its error behaviour took pre-operational)
+                evidence.append(f"TPDO1 of {g.producer} at master: {g.longest_s * 1e3:.1f} ms without "
+                                f"(supervision {g.consumer_time_s * 1e3:.0f} ms)")
+                onsets.append(onset)
+                all_deadlines.append(onset + g.consumer_time_s + cycle_s)
+                master_deadlines.append(all_deadlines[-1])
+            continue
         if g.longest_s > g.consumer_time_s + 2 * cycle_s and g.longest_from_s is not None:
             onset = g.longest_from_s - t0
             deadline = onset + g.consumer_time_s + 3 * cycle_s

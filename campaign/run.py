@@ -17,7 +17,8 @@ The observer (:class:`Observer`) sees what no node sees:
   *missed reception*. Either is *injected* when the link reported a silent drop (an RX overflow
   the fault language asked for) on that frame, otherwise *unexplained* -- a defect;
 * the heartbeats each consumer received (CiA 301, 7.2.8.3.2: the master consumes every
-  drive's, each drive the master's), as the longest gap per pair and where it began;
+  drive's, each drive the master's), and each axis's TPDO1 at the master, as the longest gap
+  per pair and where it began;
 * the controllers' error states (bus-off episodes);
 * once a cycle, the plant's truth (position, velocity of each axis, in the master's homed
   frame), the drives' CiA 402 states and the master's set-points: the physical following
@@ -106,6 +107,9 @@ class Gap:
     last_s: float | None = None
     longest_s: float = 0.0
     longest_from_s: float | None = None
+    #: "heartbeat" (0x1016's consumer time), or "tpdo": an axis's TPDO1 at the master, whose
+    #: supervision (``[bus] missing_tpdo_cycles``) is the consumer time
+    kind: str = "heartbeat"
 
     def seen(self, t_s: float) -> None:
         if self.last_s is not None and t_s - self.last_s > self.longest_s:
@@ -182,6 +186,12 @@ class Observer:
                 gap = Gap(consumer, names[node_id], time_ms / 1e3)
                 self.obs.gaps.append(gap)
                 self._hb_by_id[(consumer, 0x700 + node_id)] = gap
+        # each axis's TPDO1 (0x180 + node ID, one every SYNC) as the master receives it
+        supervision_s = b.config.bus.missing_tpdo_cycles * b.config.cycle_s
+        for name, ax in m.axes.items():
+            gap = Gap("master", name, supervision_s, kind="tpdo")
+            self.obs.gaps.append(gap)
+            self._hb_by_id[("master", 0x180 + ax.node_id)] = gap
 
     def start(self) -> None:
         """Recording starts (the faults are installed now); the axes' frames and limits."""
@@ -277,7 +287,10 @@ class Observer:
         t_ns = clock.now_ns() - clock.now_ns() % cycle_ns + round(0.9 * cycle_ns)
         g = b.config.gantry
         pair = (g.axes[0], g.axes[1]) if g is not None else None
-        max_skew = g.max_skew_m if g is not None else math.inf
+        # the master knows each carriage to one encoder count: a skew beyond the limit by less
+        # than the two counts is quantisation it cannot see (as the software limits' one count,
+        # campaign.judge.LIMIT_SLACK_M)
+        max_skew = g.max_skew_m + sum(1.0 / m.axes[n].cpm for n in g.axes) if g is not None else math.inf
         # the set-point of the last cycle is the one in force at this cycle's SYNC, where the
         # drives sampled (as the master's own following error, master.axis.Axis.account)
         previous: dict[str, float | None] = {name: None for name in self.obs.axes}
@@ -489,7 +502,8 @@ def run_motion(spec: RunSpec) -> tuple[dict[str, Any], Observation]:
             install_on_link(resolve_names(plan, (p.name for p in bench.net.ports), names),
                             bench.net, seed=spec.fault_seed)
         sampler = asyncio.ensure_future(observer.sample())
-        supervision_s = max((g.consumer_time_s for g in observer.obs.gaps), default=0.2)
+        supervision_s = max((g.consumer_time_s for g in observer.obs.gaps if g.kind == "heartbeat"),
+                            default=0.2)
         try:
             for targets in moves:
                 await m.move(dict(targets))
@@ -516,6 +530,10 @@ def run_motion(spec: RunSpec) -> tuple[dict[str, Any], Observation]:
     figures["moves_s"] = None if moves_end[0] is None else moves_end[0] - obs.t0_s
     figures["late_tpdos"] = m.stats.late_tpdos
     figures["bus_load"] = bench.net.bus_load()
+    # frames the nodes' software sent into a full TX queue (emulator.bench.TX_QUEUE_FRAMES): a
+    # frozen or bus-off node's backlog, refused as a real controller's driver refuses it
+    figures["tx_queue_drops"] = sum(p.tx_overflows for p in bench.net.ports) \
+        if isinstance(bench.net, SimCanNetwork) else 0
     if m.fault_reason:
         figures["fault"] = m.fault_reason
     return figures, obs

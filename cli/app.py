@@ -25,6 +25,7 @@ def _mount() -> None:
     from cli.demo import demo
     from cli.dump import dump
     from cli.esi import esi
+    from cli.learn import learn
     from cli.reproduce import app as reproduce_app
     from cli.run import run
     from cli.tune import app as tune_app
@@ -33,6 +34,7 @@ def _mount() -> None:
     app.command("demo")(demo)
     app.command("dump")(dump)
     app.command("esi")(esi)
+    app.command("learn")(learn)
     app.command("run")(run)
     app.add_typer(bus_app, name="bus", help="CAN physical and link layer: frame bits, bus capacity.")
     app.add_typer(twin_app, name="twin", help="Measured data in: replay, diagnose, extend the model, measure the gain.")

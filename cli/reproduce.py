@@ -7,13 +7,46 @@ command runs, so ``servonet --help`` does not load them.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+if TYPE_CHECKING:
+    from emulator.reproduce.rows import Series
+
 app = typer.Typer(help="Reproduce a seed machine's published results on the emulated machine.",
                   no_args_is_help=True)
+
+
+def _report(machine: str, title: str, config: Path | None, json_path: Path | None,
+            plot_path: Path | None, run: Callable[[Any], Any], plot: Callable[[Any, Path], None],
+            series: Callable[[Any], Sequence[Series]] | None = None) -> None:
+    """Run a reproduction on the machine file (the shipped one without ``config``), print its
+    rows and series, write the JSON and the PNG; a bad machine file exits 2 naming the key."""
+    from rich.console import Console
+
+    from emulator.machine_file import load_machine
+    from emulator.reproduce.rows import print_table, write_json
+    from master.config import ConfigError
+
+    console = Console()
+    if console.width < 110:  # the row keys and four numbers need that much
+        console = Console(width=110)
+    try:
+        result = run(load_machine(config) if config is not None else None)
+    except (ConfigError, ValueError) as exc:
+        console.print(f"[bold red]error:[/bold red] {exc}")
+        sys.exit(2)
+    print_table(console, machine, result.rows, title)
+    listed = series(result) if series is not None else ()
+    for key, values, unit in listed:
+        console.print(f"{key} ({unit}): " + ", ".join(f"{v:.3g}" for v in values), soft_wrap=True)
+    if json_path is not None:
+        write_json(json_path, machine, result.rows, listed)
+    if plot_path is not None:
+        plot(result, plot_path)
 
 
 @app.callback()
@@ -37,28 +70,11 @@ def fin(
 ) -> None:
     """The fin actuator thesis: identification, PID against state feedback, backlash, the
     spring load with and without dual-sensor compensation."""
-    from rich.console import Console
-
-    from emulator.machine_file import load_machine
     from emulator.reproduce.fin import plot_fin, reproduce_fin
-    from emulator.reproduce.rows import print_table, write_json
-    from master.config import ConfigError
 
-    console = Console()
-    if console.width < 110:  # the row keys and four numbers need that much
-        console = Console(width=110)
-    try:
-        machine = load_machine(config) if config is not None else None
-        result = reproduce_fin(machine, step_deg=step_deg, loaded_window_s=loaded_window_s)
-    except (ConfigError, ValueError) as exc:
-        console.print(f"[bold red]error:[/bold red] {exc}")
-        sys.exit(2)
-    print_table(console, "fin_actuator", result.rows,
-                f"fin actuator: thesis vs emulation ({step_deg:g} deg step)")
-    if json_path is not None:
-        write_json(json_path, "fin_actuator", result.rows)
-    if plot_path is not None:
-        plot_fin(result, plot_path)
+    _report("fin_actuator", f"fin actuator: thesis vs emulation ({step_deg:g} deg step)", config,
+            json_path, plot_path,
+            lambda m: reproduce_fin(m, step_deg=step_deg, loaded_window_s=loaded_window_s), plot_fin)
 
 
 @app.command()
@@ -77,31 +93,32 @@ def pmlm(
 ) -> None:
     """The book's linear-motor stage: relay auto-tuning, the disturbance observer, adaptive
     robust (sliding) control, learning control (on the sampled model of the stage)."""
-    from rich.console import Console
-
-    from emulator.machine_file import load_machine
     from emulator.reproduce.pmlm import plot_pmlm, reproduce_pmlm
-    from emulator.reproduce.rows import print_table, write_json
-    from master.config import ConfigError
 
-    console = Console()
-    if console.width < 110:
-        console = Console(width=110)
-    try:
-        machine = load_machine(config) if config is not None else None
-        result = reproduce_pmlm(machine, load_step_n=load_step_n, ilc_trials=ilc_trials)
-    except (ConfigError, ValueError) as exc:
-        console.print(f"[bold red]error:[/bold red] {exc}")
-        sys.exit(2)
-    print_table(console, "pmlm", result.rows, "linear-motor stage: the book vs emulation")
-    console.print("ilc.tracking_error_max_um by iteration: "
-                  + ", ".join(f"{v:.1f}" for v in result.ilc_max_um), soft_wrap=True)
-    if json_path is not None:
-        write_json(json_path, "pmlm", result.rows)
-        import json
+    _report("pmlm", "linear-motor stage: the book vs emulation", config, json_path, plot_path,
+            lambda m: reproduce_pmlm(m, load_step_n=load_step_n, ilc_trials=ilc_trials), plot_pmlm,
+            lambda r: [("ilc.tracking_error_max_um_by_iteration", r.ilc_max_um, "um")])
 
-        doc = json.loads(json_path.read_text())
-        doc["ilc_tracking_error_max_um_by_iteration"] = [float(v) for v in result.ilc_max_um]
-        json_path.write_text(json.dumps(doc, indent=2) + "\n")
-    if plot_path is not None:
-        plot_pmlm(result, plot_path)
+
+@app.command()
+def scara(
+    trials: Annotated[int, typer.Option("--trials", help="learning trials (the report's end-effector "
+                                                        "figure is after 8)")] = 8,
+    speed_mm_s: Annotated[float, typer.Option(
+        "--speed-mm-s", help="peak tool speed of the straight line, mm/s (the report's 200; another "
+                             "speed has no published figures)")] = 200.0,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the rows here (JSON)")] = None,
+    plot_path: Annotated[Path | None, typer.Option(
+        "--plot", help="write a PNG: error per axis for PID and the last trial, the error by "
+                       "trial, the TCP path error")] = None,
+    config: Annotated[Path | None, typer.Option(
+        help="the machine file (default: the shipped master/machines/scara.toml)")] = None,
+) -> None:
+    """The SCARA ILC report: PID, friction and inverse-model feed-forward, and iterative learning
+    control on the straight-line move (on the model of the three flexible joints)."""
+    from emulator.reproduce.scara import plot_scara, reproduce_scara
+
+    _report("scara", "SCARA robot: the ILC report vs emulation (joint model)", config, json_path,
+            plot_path, lambda m: reproduce_scara(m, trials=trials, speed_mm_s=speed_mm_s), plot_scara,
+            lambda r: [(f"ilc.encoder_error_max_mrad_by_trial.axis{j + 1}",
+                        [b[j] for b in r.encoder_max_mrad_by_trial], "mrad") for j in range(3)])

@@ -45,6 +45,7 @@ from drives.cia402.objects import (
 from drives.cia402.profile import FollowingErrorMonitor, ProfilePosition, ProfileVelocity
 from drives.cia402.state_machine import DeviceStateMachine, StopAction, StopRamp
 from drives.plant.motor import LinearMotor, RotaryMotor
+from fieldbus.can.confinement import ErrorState
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
 from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
@@ -53,7 +54,8 @@ from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
 from fieldbus.cia301.sync import SyncLost, SyncReceived
 from fieldbus.cia402.modes import ModesOfOperation, supported_modes_mask
-from fieldbus.cia402.pds import PdsState
+from fieldbus.cia402.objects import ABORT_CONNECTION_OPTION_CODE
+from fieldbus.cia402.pds import Command, PdsState, command_word
 from fieldbus.cia402.scaling import ScalingFactors
 from fieldbus.clock import NS_PER_S, s_to_ns
 
@@ -67,6 +69,13 @@ SYNC_GRACE_NS = 1
 #: Manufacturer-specific EMCY code for a lost SYNC (CiA 402 defines none; 0xFF00.. is ours).
 EMCY_SYNC_LOST = 0xFF03
 
+#: CiA 301 0x1029 error behaviour (7.5.2.32), sub 1 "communication error" (bus-off, heartbeat or
+#: life guarding event): 0 pre-operational (only from operational), 1 no state change, 2 stopped.
+ERROR_BEHAVIOUR = 0x1029
+_COMM_ERROR_NMT = {0: NmtState.PRE_OPERATIONAL, 2: NmtState.STOPPED}
+#: CiA 402-2 0x6007 abort connection option codes.
+ABORT_NO_ACTION, ABORT_FAULT, ABORT_DISABLE_VOLTAGE, ABORT_QUICK_STOP = 0, 1, 2, 3
+
 #: Manufacturer object: gain of the csp velocity feed-forward the drive derives from the
 #: target's difference, per mille (1000 = the full difference quotient; 0 = off).
 CSP_VELOCITY_FEEDFORWARD = 0x2100
@@ -75,6 +84,9 @@ CSP_VELOCITY_FEEDFORWARD = 0x2100
 #: most this long without a new target (a master that has stopped writing brings the demand to
 #: rest at its last target, not on a velocity held for ever).
 CSP_MAX_GAP_PERIODS = 8
+
+#: A stop ramp is complete (transitions 12, 14) once the motor has stood still this many cycles.
+STANDSTILL_CYCLES = 2
 
 _HALT = 0x0100
 _CSP, _CSV, _CST = (ModesOfOperation.CYCLIC_SYNC_POSITION, ModesOfOperation.CYCLIC_SYNC_VELOCITY,
@@ -97,6 +109,12 @@ class DriveConfig:
         homing_timeout_s: a homing run not attained within this time ends in homing error.
         device_name: 0x1008.
         axis_defaults: overrides of CiA 402 object defaults (profile speeds, windows, homing).
+        setpoint_loss_cycles: in csp, enabled, a cycle without a new target (0x607A: its RPDO or
+            its SYNC lost, the master cut off) extrapolates the target at its last rate, and
+            this many cycles in a row are a fault (EMCY 0x8250, the fault reaction's quick-stop
+            ramp), instead of holding the last target, which stops the axis dead from speed
+            while its gantry partner ramps down on its quick-stop ramp and racks the beam.
+            None: not watched (the last target is held).
         reset_node_s, reset_communication_s: how long an NMT reset node / reset communication
             keeps the drive initialising before its boot-up. A real drive restarts its firmware
             (a fraction of a second to seconds) or its CAN stack (milliseconds) first; a master
@@ -115,6 +133,7 @@ class DriveConfig:
     axis_defaults: dict[str, int] = field(default_factory=dict)
     reset_node_s: float = 0.0
     reset_communication_s: float = 0.0
+    setpoint_loss_cycles: int | None = None
 
 
 def factor_group(axis: ServoAxisConfig) -> dict[str, int]:
@@ -160,6 +179,10 @@ def build_drive_od(node_id: int, config: DriveConfig | None = None) -> ObjectDic
     configure_pdo(od, "tpdo", 1, [(0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16)], transmission_type=1)
     configure_pdo(od, "rpdo", 2, [(0x60FF, 0, 32), (0x60B1, 0, 32)], transmission_type=1, enabled=False)
     configure_pdo(od, "tpdo", 2, [(0x606C, 0, 32), (0x60F4, 0, 32)], transmission_type=1, enabled=False)
+    od.add_array(ERROR_BEHAVIOUR, "Error behaviour", DataType.UNSIGNED8, 1, access=AccessType.RW)
+    comm = od.find(ERROR_BEHAVIOUR, 1)
+    comm.name = "Communication error"
+    comm.default = comm.value = 0
     od.add_variable(CSP_VELOCITY_FEEDFORWARD, "CSP velocity feed-forward gain", DataType.UNSIGNED16,
                     access=AccessType.RW, default=1000, high_limit=2000, unit="per mille",
                     description="velocity feed-forward from the csp target's difference over 0x60C2")
@@ -222,6 +245,11 @@ class DriveNode:
         self._csp_prev_target = 0
         self._csp_prev_target_ns: int | None = None
         self._csp_velocity_ff_m_s = 0.0
+        #: the target's rate (its difference quotient, without the 0x2100 gain): extrapolation
+        self._csp_rate_m_s = 0.0
+        #: standstill detection at the end of a stop ramp (_at_standstill)
+        self._standstill_counts: int | None = None
+        self._standstill_cycles = 0
         self._cache_objects()
         self._interp_period_s = interpolation_period_s(self.od)
         self._install_hooks()
@@ -314,6 +342,21 @@ class DriveNode:
     def accepts(self, cob_id: int) -> bool:
         return self.device.accepts(cob_id)
 
+    def on_controller_state(self, state: ErrorState, now_ns: int) -> list[can.Message]:
+        """The CAN controller's error state changed (its interrupt, ISO 11898-1 12.1.4). Bus-off
+        is a communication error (CiA 301 7.5.2.32): the reaction of 0x6007 and 0x1029:1. The
+        EMCY it raises waits in the controller's queue until the bus-off recovery."""
+        if state is not ErrorState.BUS_OFF or not self._booted:
+            return []
+        self._event_ns = now_ns
+        self.advance_to(now_ns)
+        self._communication_error(EmcyCode.RECOVERED_FROM_BUS_OFF, "bus-off")
+        out = self._take_outbox()
+        if self.device.app_events:
+            self._react()
+            out += self._take_outbox()
+        return out
+
     def next_deadline_ns(self) -> int | None:
         """The end of the current cycle, or the device's next deadline if earlier. A cycle
         that ends where the next SYNC is expected is due :data:`SYNC_GRACE_NS` after it: a
@@ -371,10 +414,27 @@ class DriveNode:
         self.actuals = act
         self.t_ns += dt_ns
         if stop is not None and sm.stop_action is stop:
-            if stop.ramp is StopRamp.NONE or act.stopped or command.mode is LoopMode.DISABLED:
+            if stop.ramp is StopRamp.NONE or command.mode is LoopMode.DISABLED \
+                    or (act.stopped and self._at_standstill(act, dt_ns)):
                 self._stop_complete()
+        else:
+            self._standstill_cycles = 0
+            self._standstill_counts = None
         self._check_faults(dt, act)
         self._publish(act)
+
+    def _at_standstill(self, act: Actuals, dt_ns: int) -> bool:
+        """The motor at rest after a stop ramp: the ramp's demand reaching zero is not enough
+        (the axis lags it; a quick stop with 0x605A = 2 disables the drive next, and a motor
+        still turning would coast on, a gantry carriage pushed on by its beam). At rest: at
+        most one encoder count per cycle (the quantisation), :data:`STANDSTILL_CYCLES` cycles
+        in a row, held by the position loop at the ramp's end meanwhile."""
+        prev, self._standstill_counts = self._standstill_counts, act.position_counts
+        if prev is None or dt_ns <= 0:
+            return False
+        still = abs(act.position_counts - prev) * self.cycle_ns <= dt_ns
+        self._standstill_cycles = self._standstill_cycles + 1 if still else 0
+        return self._standstill_cycles >= STANDSTILL_CYCLES
 
     def machine_command(self, dt_ns: int) -> AxisCommand:
         """This cycle's command, for a machine that advances all its members together."""
@@ -392,8 +452,17 @@ class DriveNode:
         act = self.actuals
         mode = self.mode
         if mode == _CSP:
-            target_m = (self._clamped_target(int(self._v_target_pos.value)) - self.position_offset_counts) / self.cpm
+            target_counts = int(self._v_target_pos.value)
             last_ns = self._csp_prev_target_ns
+            loss = self.config.setpoint_loss_cycles
+            if loss is not None and last_ns is not None and sm.state is PdsState.OPERATION_ENABLED:
+                missing = (self.t_ns - last_ns) // self.cycle_ns  # whole cycles without a target
+                if missing >= loss:
+                    self.fault(EmcyCode.RPDO_TIMEOUT, ErrorRegister.COMMUNICATION)
+                    return self._command(dt, sm.stop_action)
+                if missing > 0:
+                    target_counts += round(self._csp_rate_m_s * missing * self.cycle_ns / NS_PER_S * self.cpm)
+            target_m = (self._clamped_target(target_counts) - self.position_offset_counts) / self.cpm
             if self._csp_velocity_ff_m_s and last_ns is not None and self.t_ns - last_ns \
                     > CSP_MAX_GAP_PERIODS * self._interp_period_s * NS_PER_S:
                 self._csp_velocity_ff_m_s = 0.0  # no target for longer than a gap: the master stopped
@@ -502,16 +571,45 @@ class DriveNode:
             if type(ev) is SyncReceived:
                 continue  # every SYNC brings one; the drive acted on it in _on_sync
             if isinstance(ev, HeartbeatTimeout):
-                self.fault(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION)
+                self._communication_error(EmcyCode.HEARTBEAT_ERROR, "heartbeat")
             elif isinstance(ev, RpdoTimeout):
                 self.fault(EmcyCode.RPDO_TIMEOUT, ErrorRegister.COMMUNICATION)
             elif isinstance(ev, SyncLost):
                 self.fault(EMCY_SYNC_LOST, ErrorRegister.COMMUNICATION)
             elif isinstance(ev, NmtStateChanged) and ev.old is NmtState.OPERATIONAL:
                 # CiA 402: leaving operational while the drive is enabled is a communication fault
-                # (the master can no longer command it); stop it by the fault reaction.
+                # (the master can no longer command it): the abort connection reaction 0x6007.
                 if self.sm.state is PdsState.OPERATION_ENABLED:
-                    self.fault(EmcyCode.HEARTBEAT_ERROR, ErrorRegister.COMMUNICATION)
+                    self._abort_connection(EmcyCode.HEARTBEAT_ERROR)
+
+    def _communication_error(self, code: int, what: str) -> None:
+        """Bus-off or a heartbeat consumer timeout: the drive's reaction by 0x6007 (CiA 402-2,
+        abort connection option code), then the NMT state change of 0x1029:1 (CiA 301 7.5.2.32;
+        default 0: an operational device goes pre-operational, so no PDO moves it any more)."""
+        self._abort_connection(code)
+        behaviour = int(self.od.get(ERROR_BEHAVIOUR, 1))
+        nmt = self.device.nmt
+        target = _COMM_ERROR_NMT.get(behaviour)
+        if target is NmtState.PRE_OPERATIONAL and nmt.state is NmtState.OPERATIONAL:
+            nmt.enter(target)
+        elif target is NmtState.STOPPED and nmt.state is not NmtState.INITIALISING:
+            nmt.enter(target)
+
+    def _abort_connection(self, code: int) -> None:
+        option = int(self.od.get(ABORT_CONNECTION_OPTION_CODE))
+        sm = self.sm
+        if option == ABORT_NO_ACTION:
+            return
+        if option == ABORT_DISABLE_VOLTAGE:
+            if sm.state not in (PdsState.FAULT, PdsState.FAULT_REACTION_ACTIVE):
+                sm.apply(_CW_DISABLE_VOLTAGE)  # transition 9/12: the power stage off, the motor coasts
+                self._publish_status()
+        elif option == ABORT_QUICK_STOP:
+            if sm.state is PdsState.OPERATION_ENABLED:
+                sm.apply(_CW_QUICK_STOP)  # transition 11: the quick-stop ramp of 0x605A
+                self._publish_status()
+        else:  # 1, or a manufacturer-specific (negative) code: the fault signal, transition 13
+            self.fault(code, ErrorRegister.COMMUNICATION)
 
     # --- OD hooks ----------------------------------------------------------------------------
     def _on_controlword(self, var: Variable) -> None:
@@ -565,7 +663,8 @@ class DriveNode:
             if last is not None and self.t_ns - last > 1.5 * period * NS_PER_S:
                 period *= min(CSP_MAX_GAP_PERIODS, round((self.t_ns - last) / NS_PER_S / self._interp_period_s))
             self._csp_prev_target_ns = self.t_ns
-            self._csp_velocity_ff_m_s = gain * (target - self._csp_prev_target) / self.cpm / period
+            self._csp_rate_m_s = (target - self._csp_prev_target) / self.cpm / period
+            self._csp_velocity_ff_m_s = gain * self._csp_rate_m_s
             self._csp_prev_target = target
         if self.mode == _PP and self._pp is not None:
             self._pp.update(int(self._v_controlword.value),
@@ -592,6 +691,7 @@ class DriveNode:
         self._csp_prev_target = int(self._v_target_pos.value)
         self._csp_prev_target_ns = None
         self._csp_velocity_ff_m_s = 0.0
+        self._csp_rate_m_s = 0.0
 
     def _homing_controlword(self, cw: int) -> None:
         start_edge = bool(cw & 0x10) and not self._prev_cw & 0x10
@@ -679,6 +779,8 @@ class DriveNode:
         return int(self._v_pos.value) / self.cpm
 
 
+_CW_DISABLE_VOLTAGE = command_word(Command.DISABLE_VOLTAGE)
+_CW_QUICK_STOP = command_word(Command.QUICK_STOP)
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 _CYCLIC_MODES = (_CSP, _CSV, _CST)

@@ -40,6 +40,13 @@ from master.machine import MASTER_NODE_ID, MachineController, MachineFault
 
 T = TypeVar("T")
 
+#: Each CAN controller's TX queue on the bench, frames. A real one is bounded: SocketCAN's
+#: default ``txqueuelen`` for a CAN interface is 10 frames, and python-can's drivers then drop
+#: the frame (``CanOperationError`` on ENOBUFS, which :class:`fieldbus.transport.PythonCanTransport`
+#: swallows) or block. Unbounded, a node frozen for 400 ms would keep 2000 stale frames and
+#: flood the bus with them when it thaws. Frames refused are counted in ``SimCanPort.tx_overflows``.
+TX_QUEUE_FRAMES = 10
+
 
 @dataclass
 class EthercatLine:
@@ -109,11 +116,13 @@ class Bench:
 def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[str, float] | None = None,
                traces: list[Trace] | None = None, record_frames: bool = False,
                bitrate: int | None = None, master_heartbeat_ms: int = 50,
-               configure: Callable[[MachineController], None] | None = None) -> Bench:
+               configure: Callable[[MachineController], None] | None = None,
+               tx_queue_frames: int | None = TX_QUEUE_FRAMES) -> Bench:
     """The machine of ``config`` on its bus (``config.bus.kind``), at rest, before boot.
 
     ``traces`` get every frame on the bus (CAN traces on CAN; one :class:`EthercatPcapTrace` on
     EtherCAT); ``record_frames`` keeps the CAN frames in ``Bench.frames`` (CAN only).
+    ``tx_queue_frames`` bounds each CAN controller's TX queue (None: unbounded).
     """
     # the hardware checked against the drive, the feed-forward's model completed from the plant
     config = emulated(config or default_config())
@@ -137,15 +146,20 @@ def make_bench(config: MachineConfig | None = None, *, start_positions_m: dict[s
                 for trace in traces or ():
                     trace.mark_fault(ev.t_s)
         net.add_monitor(monitor)
-    drives = build_drives(config, start_positions_m=start_positions_m)
+    # A drive cut off from the master (no RPDO, no SYNC) ramps down on its own one cycle after
+    # the master notices the missing TPDO1 and quick-stops the others: the two carriages of a
+    # gantry then stop together, each on its quick-stop ramp, rather than one dead at its last
+    # target while the other ramps on (drives.node.DriveConfig.setpoint_loss_cycles).
+    drives = build_drives(config, start_positions_m=start_positions_m,
+                          setpoint_loss_cycles=config.bus.missing_tpdo_cycles + 1)
     hosts: dict[str, NodeHost] = {}
     for name, drive in drives.items():
-        host = NodeHost(drive, clock, net.attach(name))
+        host = NodeHost(drive, clock, net.attach(name, tx_queue_limit=tx_queue_frames))
         host.start()
         host.emit(drive.boot(0))
         hosts[name] = host
-    master = MachineController(config, net.attach("master"), clock, heartbeat_ms=master_heartbeat_ms,
-                               master_node_id=MASTER_NODE_ID)
+    master = MachineController(config, net.attach("master", tx_queue_limit=tx_queue_frames), clock,
+                               heartbeat_ms=master_heartbeat_ms, master_node_id=MASTER_NODE_ID)
     if configure is not None:
         configure(master)
     return Bench(config, clock, net, drives, hosts, master, frames)

@@ -55,8 +55,10 @@ def drive_axis_config(axis: AxisConfig, cycle_s: float, *, seed: int = 0) -> Ser
 
 
 def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 0.0,
-                 master_heartbeat: tuple[int, int] | None = None, seed: int = 0) -> DriveConfig:
-    """A drive node for one configured axis (homing, limits and windows come over SDO at boot)."""
+                 master_heartbeat: tuple[int, int] | None = None, seed: int = 0,
+                 setpoint_loss_cycles: int | None = None) -> DriveConfig:
+    """A drive node for one configured axis (homing, limits and windows come over SDO at boot);
+    ``setpoint_loss_cycles``: :attr:`drives.node.DriveConfig.setpoint_loss_cycles`."""
     cpm = axis.counts_per_m
     return DriveConfig(
         axis=drive_axis_config(axis, cycle_s, seed=seed),
@@ -64,6 +66,7 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
         cycle_s=cycle_s,
         master_heartbeat=master_heartbeat,
         homing_timeout_s=axis.homing.timeout_s,
+        setpoint_loss_cycles=setpoint_loss_cycles,
         device_name=f"servonet CiA 402 drive {axis.name}",
         axis_defaults={
             "homing_method": axis.homing.method,
@@ -77,7 +80,7 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
 
 def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] | None = None,
                  master_heartbeat: tuple[int, int] | None = None,
-                 coupled: bool = True) -> dict[str, DriveNode]:
+                 coupled: bool = True, setpoint_loss_cycles: int | None = None) -> dict[str, DriveNode]:
     """One drive node per configured axis, by axis name.
 
     With a ``[gantry]`` (and ``coupled``), the two gantry axes and the slider axis share one
@@ -86,7 +89,8 @@ def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] |
     """
     starts = start_positions_m or {}
     configs = {axis.name: drive_config(axis, config.cycle_s, start_position_m=starts.get(axis.name, _default_start(axis)),
-                                       master_heartbeat=master_heartbeat, seed=k + 1)
+                                       master_heartbeat=master_heartbeat, seed=k + 1,
+                                       setpoint_loss_cycles=setpoint_loss_cycles)
                for k, axis in enumerate(config.axes)}
     sims: dict[str, GantryMember] = {}
     link: MachineLink | None = None

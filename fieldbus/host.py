@@ -119,6 +119,20 @@ class NodeHost:
         self.running = False
         self._timer = DeadlineTimer(clock, self._tick)
         attach_receiver(obj, transport, self._on_frame)
+        # A controller that reports its error state (fieldbus.can.link.SimCanPort) to a node
+        # that reacts to it (a drive: bus-off is a communication error, CiA 301 7.5.2.32).
+        on_state = getattr(obj, "on_controller_state", None)
+        add_state_listener = getattr(transport, "add_state_listener", None)
+        if on_state is not None and add_state_listener is not None:
+            add_state_listener(self._on_controller_state)
+
+    def _on_controller_state(self, state: Any) -> None:
+        if not self.running:
+            return
+        frames = self.obj.on_controller_state(state, self.clock.now_ns())  # type: ignore[attr-defined]
+        if frames:
+            self._send_all(frames)
+        self._rearm()
 
     def start(self) -> None:
         """Call once the clock can take timers (inside the loop for a WallClock)."""

@@ -30,6 +30,7 @@ import math
 import struct
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -39,6 +40,9 @@ from master.config import AxisConfig, PdoMapping
 from master.controllers.loop import AxisLoop
 from master.feedforward import FeedForward, FeedForwardTerms
 from master.shaping import CausalShaper, make_shaper
+
+if TYPE_CHECKING:
+    from master.learning import ForceTable
 
 #: Cycles from sending a target to reading the position that answers it (see the module doc).
 FOLLOWING_ERROR_DELAY_CYCLES = 1
@@ -103,7 +107,7 @@ class Axis:
         self.node_id = config.node_id
         self.scaling = config.scaling.factors()
         self.cpm = self.scaling.counts_per_m
-        self.feedforward = FeedForward(config, scaling=self.scaling)
+        self.feedforward = FeedForward(config, scaling=self.scaling, cycle_s=cycle_s)
         self.shaper: CausalShaper | None = None
         #: The configured input shaper (ZV/ZVD against a load mode), active from the first hold.
         self.shaper_spec = (make_shaper(config.shaping.kind, config.shaping.frequency_hz,
@@ -125,6 +129,10 @@ class Axis:
         self.load_position_counts: int | None = None
         self.tpdo_cycle = -1  # the cycle of the last TPDO1
         self.tpdo_count = 0
+        #: master steps in a row with no TPDO1 received since the step before (the master's PDO
+        #: supervision, MachineController._step), and tpdo_count at the last step
+        self.missed_tpdo_cycles = 0
+        self.tpdo_count_at_step = 0
         #: the cycle of the last TPDO of each number (1..4)
         self.tpdo_cycles = [-1] * len(config.pdo.tpdo)
         self._tpdo = [(_pdo_struct(m, {k: v[0] for k, v in _TPDO_FIELDS.items()}, "tpdo", self.name),
@@ -146,6 +154,8 @@ class Axis:
         self.acceleration_m_s2 = 0.0
         self.correction_force_n = 0.0  # from the gantry co-ordination
         self.correction_position_m = 0.0
+        #: A learned feed-forward table played one force per cycle into 0x60B2 (master.learning).
+        self.force_table: ForceTable | None = None
         self.homed = False
         #: Whether the configured shaper is applied (on by default when one is configured).
         self.shaping = True
@@ -214,6 +224,7 @@ class Axis:
         self.target_m = self.position_m
         self.velocity_m_s = self.acceleration_m_s2 = 0.0
         self._sent.clear()
+        self.feedforward.reset_lead()
         self._restart_shaper(self.target_m)
         if self.loop is not None:
             self.loop.hold(self.loop.position(self.loop_feedback_counts))
@@ -274,9 +285,14 @@ class Axis:
             x = float(self.shaper.step(x))
         x += self.correction_position_m
         force = float(self.feedforward.force_n(x, v, a)) + self.correction_force_n
+        if self.force_table is not None:  # in step with the set-point: one entry per cycle
+            force += self.force_table.next_force_n(self.last_following_error_m)
         torque = min(max(self.scaling.force_to_per_mille(force), -32768), 32767)
-        counts = min(max(round(x * self.cpm), -(2**31)), 2**31 - 1)
-        self._sent.append(counts / self.cpm)
+        # the csp target leads the trajectory by what the drive's loop needs (feedforward
+        # "timing"); the following error stays measured against the trajectory
+        lead = self.feedforward.position_lead_m(a) if self.mode == "csp" else 0.0
+        counts = min(max(round((x + lead) * self.cpm), -(2**31)), 2**31 - 1)
+        self._sent.append(round(x * self.cpm) / self.cpm)
         return x, v, counts, torque
 
     def account(self) -> None:

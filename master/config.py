@@ -9,7 +9,8 @@ kind of typo on a machine.
 Layout (see ``master/machines/default_gantry.toml`` for a complete file)::
 
     name, cycle_s               top level
-    [bus]                       kind = "can" | "ethercat", interface, channel, bitrate
+    [bus]                       kind = "can" | "ethercat", interface, channel, bitrate,
+                                missing_tpdo_cycles (the master's PDO supervision)
     [axes.<name>]               node_id, mode = "csp" | "csv"
       .scaling                  the CiA 402 factor group (0x608F, 0x6091, 0x6092) and 0x6076
       .limits                   software position limits (0x607D), velocity, acceleration, jerk
@@ -122,6 +123,10 @@ class BusConfig:
     interface: str = "virtual"  # a python-can interface name
     channel: str = "servonet"
     bitrate: int = 1_000_000  # bit/s
+    #: The master faults the machine after this many cycles in a row without an axis's TPDO1
+    #: while it moves or the axis is enabled: a drive cut off the bus is otherwise only
+    #: noticed by the heartbeat consumer (0x1016), and the machine moves blind for that long.
+    missing_tpdo_cycles: int = 3
 
 
 @dataclass(frozen=True)
@@ -566,8 +571,9 @@ def _parse_bus(t: _Table) -> BusConfig:
         if bitrate != ETHERCAT_BITRATE:
             raise t.error("bitrate", f"{bitrate} bit/s: the EtherCAT-like bus runs at 100 Mbit/s "
                           f"({ETHERCAT_BITRATE})")
+    missing = t.integer("missing_tpdo_cycles", BusConfig.missing_tpdo_cycles, 1, 1000)
     t.finish()
-    return BusConfig(kind, interface, str(channel_raw), bitrate)
+    return BusConfig(kind, interface, str(channel_raw), bitrate, missing)
 
 
 def _parse_scaling(t: _Table) -> ScalingConfig:

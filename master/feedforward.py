@@ -13,6 +13,7 @@ so the benefit of each can be measured by switching it alone:
                           ``asymmetric_friction``, with a smooth sign (below)
 ``cogging``               ``cogging`` harmonics ``A sin(2 pi x / p + phi)`` at ``x_d``
 ``load``                  ``force_offset`` and ``position_spring`` at ``x_d``
+``timing``                not a force: the csp target's lead (see "Set-point timing")
 ========================  =========================================================
 
 The models are the master's own (:mod:`master.load_model`: a controller's model, not the
@@ -37,11 +38,27 @@ the **velocity offset 0x60B1** (INTEGER32, velocity units = counts/s through the
 as the cascaded drive's kinematic feed-forward into its velocity loop; the force ``D v_d`` then
 relieves the velocity loop's integrator. For a voltage-commanded plant (the EMPS benchmark)
 :meth:`FeedForward.command_v` returns ``F_ff / K2`` in volts.
+
+Set-point timing (``timing``). Without 0x60B1 in the process data (the default gantry's
+8-byte RPDO1 has no room), the csp drive makes its velocity feed-forward from the target's
+backward difference (0x2100): ``(x_k - x_(k-1)) / T`` over the cycle in which the position
+loop already holds ``x_k``, where the axis must move ``(x_(k+1) - x_k) / T``. The velocity
+feed-forward is one position period late, ``a T`` short in every acceleration phase, and the
+P position loop makes that up with a following error ``a T / kp`` (less the velocity
+estimate's own lag ``tau_v``, by which the axis runs ahead of the velocity loop's estimate):
+5.2e-6 s^2 x a on the default gantry, 26 um at 5 m/s^2, whatever the force feed-forward does
+(the velocity loop's integrator removes any force that does not fix the velocity). The master
+knows the next set-point; :class:`SetpointLead` inverts the drive's csp loop (its P gain and
+lags, :class:`DriveLoopTiming`, from ``[axes.X.loops]``) and sends the target ahead of the
+trajectory by exactly the error that loop needs, ``delta_k (1 + kp T) = delta_(k-1) +
+a_k T (T_ff - tau_v)``; the following error is still measured against the trajectory.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -76,10 +93,13 @@ class FeedForwardTerms:
     friction: bool = True
     cogging: bool = True
     load: bool = True
+    #: the set-point lead that makes up for the drive's one-cycle-late csp velocity
+    #: feed-forward (:class:`SetpointLead`); acts with ``velocity`` only.
+    timing: bool = True
 
     @classmethod
     def none(cls) -> FeedForwardTerms:
-        return cls(False, False, False, False, False)
+        return cls(**{f.name: False for f in fields(cls)})
 
     @classmethod
     def only(cls, *names: str) -> FeedForwardTerms:
@@ -111,6 +131,76 @@ class DriveOffsets:
     force_n: float  # the force behind torque_offset, before rounding and limiting
 
 
+#: The drive's loop defaults (``drives.axis_sim.LoopConfig``) for keys ``[axes.X.loops]``
+#: leaves out: the master's model of the drive reads the same file the drive is built from.
+DRIVE_LOOP_DEFAULTS: dict[str, float] = {
+    "velocity_rate_hz": 4_000.0,
+    "position_rate_hz": 1_000.0,
+    "velocity_filter_hz": 1_000.0,
+    "position_bandwidth_hz": 20.0,
+}
+
+
+@dataclass(frozen=True)
+class DriveLoopTiming:
+    """The drive's csp cascade as far as the set-point timing goes.
+
+    ``position_kp_1_s``: the P position loop; ``feedforward_lag_s``: how late the drive's
+    difference-quotient velocity feed-forward is against the demand it goes with (one position
+    period: the target applies at once, its difference is the segment that ended there);
+    ``velocity_estimate_lag_s``: how far the axis runs ahead of the velocity demand, held over
+    the cycle: the velocity loop's integrator holds the mean of its samples' estimates on the
+    demand, and those lag the axis by half a velocity period of backward difference plus the
+    first-order filter's discrete delay ``T_v (1 - alpha) / alpha``, and their mean falls half
+    a velocity period before the middle of the cycle: ``T_v + T_v (1 - alpha) / alpha`` in all.
+    """
+
+    position_kp_1_s: float
+    feedforward_lag_s: float
+    velocity_estimate_lag_s: float
+
+    @classmethod
+    def from_loops(cls, loops: Mapping[str, float]) -> DriveLoopTiming:
+        """From ``[axes.X.loops]`` (keys as ``drives.axis_sim.LoopConfig``, missing ones at its
+        defaults)."""
+        def get(key: str) -> float:
+            return float(loops.get(key, DRIVE_LOOP_DEFAULTS[key]))
+
+        kp = loops.get("position_kp_1_s")
+        kp_1_s = float(kp) if kp is not None else 2 * math.pi * get("position_bandwidth_hz")
+        t_vel = 1.0 / get("velocity_rate_hz")
+        f_hz = get("velocity_filter_hz")
+        alpha = 1.0 - math.exp(-2 * math.pi * f_hz * t_vel) if f_hz > 0.0 else 1.0
+        return cls(kp_1_s, 1.0 / get("position_rate_hz"), t_vel + t_vel * (1 - alpha) / alpha)
+
+
+class SetpointLead:
+    """How far ahead of the trajectory the csp target goes (m), one call per cycle.
+
+    The drive's loop at SYNC k+1: ``v_d = (s_k - s_(k-1)) / T + kp (s_k - y)``; for the axis
+    to be at ``x_k`` there, ``s_k = x_k + delta_k`` with ``delta_k (1 + kp T) = delta_(k-1) +
+    g a_k T T_ff - a_k T tau_v`` (``g`` the 0x2100 gain): in a constant acceleration
+    ``delta = a (g T_ff - tau_v) / kp``, and it builds up and decays with the position loop's
+    own time constant through the jerk phases.
+    """
+
+    def __init__(self, timing: DriveLoopTiming, cycle_s: float, velocity_gain: float = 1.0) -> None:
+        if not cycle_s > 0.0:
+            raise ValueError(f"cycle_s must be positive, got {cycle_s}")
+        self.timing = timing
+        self.cycle_s = cycle_s
+        self.net_lag_s = velocity_gain * timing.feedforward_lag_s - timing.velocity_estimate_lag_s
+        self._den = 1.0 + timing.position_kp_1_s * cycle_s
+        self.lead_m = 0.0
+
+    def step(self, acceleration_m_s2: float) -> float:
+        self.lead_m = (self.lead_m + acceleration_m_s2 * self.cycle_s * self.net_lag_s) / self._den
+        return self.lead_m
+
+    def reset(self) -> None:
+        self.lead_m = 0.0
+
+
 def smooth_sign_weight(v: Value, v_eps_m_s: float) -> Value:
     """``tanh(|v| / v_eps)``: the factor that turns ``F(v) sign(v)`` into a smooth law."""
     return np.tanh(np.abs(v) / v_eps_m_s)
@@ -124,9 +214,15 @@ class FeedForward:
 
     def __init__(self, config: AxisConfig | FeedForwardConfig, *,
                  terms: FeedForwardTerms | None = None,
-                 scaling: ScalingFactors | None = None) -> None:
+                 scaling: ScalingFactors | None = None, cycle_s: float = 0.001) -> None:
+        #: the csp set-point lead (``timing``): only for an axis whose drive closes the loop in
+        #: csp, from its ``[axes.X.loops]``
+        self.lead: SetpointLead | None = None
         if isinstance(config, AxisConfig):
             scaling = scaling or config.scaling.factors()
+            if config.mode == "csp" and config.controller is None:
+                self.lead = SetpointLead(DriveLoopTiming.from_loops(config.loops), cycle_s,
+                                         config.feedforward.velocity_gain)
             config = config.feedforward
         self.config = config
         self.scaling = scaling
@@ -148,6 +244,21 @@ class FeedForward:
                   if not isinstance(e, (ViscousFriction, Cogging, *DRY_FRICTION, *LOAD))]
         if unused:
             raise ValueError(f"feed-forward cannot model effect(s) {unused}")
+
+    def position_lead_m(self, a_d: float) -> float:
+        """This cycle's csp set-point lead (m) at the set-point's acceleration; 0 with the
+        ``timing`` or ``velocity`` term off (then the state restarts from rest)."""
+        if self.lead is None:
+            return 0.0
+        if not (self.terms.timing and self.terms.velocity):
+            self.lead.reset()
+            return 0.0
+        return self.lead.step(a_d)
+
+    def reset_lead(self) -> None:
+        """At a hold: the axis at rest, no lead."""
+        if self.lead is not None:
+            self.lead.reset()
 
     @property
     def damping_n_s_m(self) -> float:

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import can
 
+from fieldbus.can.confinement import ErrorState
 from fieldbus.cia301.cobid import COB_ID_SYNC
 from fieldbus.cia301.emcy import EmcyReceived
 from fieldbus.cia301.heartbeat import (
@@ -145,6 +146,7 @@ class MachineController:
         self._events: list[tuple[float, str]] = []
         self.on_event: list[Callable[[dict], None]] = []
         self._prev_offset_m: float | None = None
+        self._squaring = False  # the gantry's squaring move after homing (no skew supervision)
         self.offset_samples: list[float] = []
         # the master's own heartbeat, and the drives' heartbeats it consumes (CiA 301, 7.2.8.3.2)
         self._od = ObjectDictionary()
@@ -159,6 +161,11 @@ class MachineController:
 
                 self.net.listen(0x80 + 0x100 * n + ax.node_id, on_tpdo)
         self.net.on_emcy(self._on_emcy)
+        # the master's own CAN controller going bus-off (ISO 11898-1 12.1.4): it can command no
+        # drive any more; stop (what it sends waits in the controller until the recovery)
+        add_state_listener = getattr(transport, "add_state_listener", None)
+        if add_state_listener is not None:
+            add_state_listener(self._on_controller_state)
 
     # --- events -------------------------------------------------------------------------
     def _event(self, text: str, **data: object) -> None:
@@ -166,6 +173,10 @@ class MachineController:
         log.info("%s", text)
         for cb in self.on_event:
             cb({"t_s": self.clock.now(), "text": text, **data})
+
+    def _on_controller_state(self, state: ErrorState) -> None:
+        if state is ErrorState.BUS_OFF and self.booted:
+            self.fault("the master's CAN controller is bus-off")
 
     def _on_emcy(self, ev: EmcyReceived) -> None:
         if ev.is_reset:
@@ -257,9 +268,14 @@ class MachineController:
             for ax in self.axes.values():
                 ax.controlword = CW_QUICK_STOP if ax.state is PdsState.OPERATION_ENABLED else ax.controlword
             self._move = None
+            # done when every quick stop is: a drive ends it only at standstill (CiA 402
+            # transition 12 after the ramp, the axis at rest), so not merely out of OPERATION
+            # ENABLED, which a quick stop leaves at once
+            stopping = (PdsState.OPERATION_ENABLED, PdsState.QUICK_STOP_ACTIVE,
+                        PdsState.FAULT_REACTION_ACTIVE)
             try:
-                await self.wait_cycles(lambda: all(ax.state is not PdsState.OPERATION_ENABLED
-                                                   for ax in self.axes.values()), 2.0)
+                await self.wait_cycles(lambda: all(ax.state not in stopping for ax in self.axes.values()),
+                                       2.0, "end of the quick stops")
             except (TimeoutError, MachineFault):
                 pass
             await self.wait_for_cycles(5)
@@ -297,7 +313,15 @@ class MachineController:
             if ax.tpdo_cycle != k:
                 if ax.tpdo_count:
                     self.stats.late_tpdos += 1
+                    # late is not lost: one that came after the last step (past its phase, on a
+                    # loaded bus or behind a jittered SYNC) shows the drive alive
+                    ax.missed_tpdo_cycles = ax.missed_tpdo_cycles + 1 \
+                        if ax.tpdo_count == ax.tpdo_count_at_step else 0
+                    ax.tpdo_count_at_step = ax.tpdo_count
+                    self._supervise_tpdo(ax)
                 continue
+            ax.missed_tpdo_cycles = 0
+            ax.tpdo_count_at_step = ax.tpdo_count
             ax.account()
             if ax.recording and self.state is MachineState.MOVING \
                     and abs(ax.last_following_error_m) > ax.max_following_error_m:
@@ -324,6 +348,21 @@ class MachineController:
                 fut.set_exception(TimeoutError(what))
             else:
                 self._cycle_waiters.append(waiter)
+
+    def _supervise_tpdo(self, ax: Axis) -> None:
+        """A drive whose TPDO1 stopped coming (killed, bus-off, its frames dropped) is cut off
+        from the master: the machine must not move on blind until the heartbeat consumer
+        (0x1016, typically 3 heartbeat periods) notices. With SYNC-driven TPDOs (transmission
+        type 1, CiA 301 7.2.2.2) one is due every cycle; ``[bus] missing_tpdo_cycles`` steps in
+        a row with none received since the step before, while the machine moves or the axis is
+        (last seen) enabled, is a fault. A late TPDO (past the step, as behind a jittered SYNC
+        or a retransmission after an error frame) stays a counted event."""
+        if ax.missed_tpdo_cycles < self.config.bus.missing_tpdo_cycles or self.state is MachineState.FAULT:
+            return
+        active = self.state in (MachineState.MOVING, MachineState.STOPPING, MachineState.HOMING) \
+            or ax.state in (PdsState.OPERATION_ENABLED, PdsState.QUICK_STOP_ACTIVE)
+        if active:
+            self.fault(f"no TPDO1 from {ax.name} for {ax.missed_tpdo_cycles} cycles", node=ax.node_id)
 
     def _control_step(self) -> None:
         if self._move is not None:
@@ -372,6 +411,17 @@ class MachineController:
             self._prev_offset_m = offset
             if a1.recording:
                 self.offset_samples.append(offset)
+            # The beam racks beyond what the machine file allows while it moves (a drive lost, a
+            # carriage blocked): stop before the mechanics bind. Not while homing, where the
+            # carriages run to their own references one by one, nor during the squaring move
+            # that brings their frames together; nor at rest: a gantry racked by a stop is
+            # enabled again after the reset to be squared (home), and any move before that
+            # faults at once.
+            if abs(offset) > g.max_skew_m and a1.homed and a2.homed and not self._squaring \
+                    and self.state in (MachineState.MOVING, MachineState.STOPPING):
+                self.fault(f"gantry skew {a1.name}-{a2.name} {offset * 1e3:.3f} mm beyond max_skew_m "
+                           f"{g.max_skew_m * 1e3:.3f} mm", skew_m=offset)
+                return
         held = (a1.correction_force_n, a2.correction_force_n)
         a1.correction_force_n = a2.correction_force_n = 0.0
         if (self.state is not MachineState.MOVING and self._move is None) \
@@ -517,6 +567,13 @@ class MachineController:
         offset of its present reading plus the skew, so both frames stay tied to their index
         marks (whatever the carriages' hold errors). Then both go to one coordinate: square.
         """
+        self._squaring = True
+        try:
+            await self._square_gantry_pair()
+        finally:
+            self._squaring = False
+
+    async def _square_gantry_pair(self) -> None:
         g = self.gantry
         assert g is not None
         a1, a2 = self.axes[g.axes[0]], self.axes[g.axes[1]]
@@ -670,6 +727,9 @@ class MachineController:
         (disable voltage, for the fault-reset bit's rising edge) would otherwise switch a
         drive off in the middle of its ramp (transition 12), and the axis would coast on.
         """
+        # a drive whose error behaviour 0x1029 took it to pre-operational on a communication
+        # error (CiA 301 7.5.2.32) exchanges no PDO until it is started again
+        self.net.command(NmtCommand.START)
         ramping = (PdsState.OPERATION_ENABLED, PdsState.QUICK_STOP_ACTIVE,
                    PdsState.FAULT_REACTION_ACTIVE)
         await self.wait_cycles(lambda: all(ax.state not in ramping for ax in self.axes.values()),

@@ -98,6 +98,12 @@ def add_cia402_objects(od: ObjectDictionary, *, axis_defaults: AxisDefaults | No
             v.value = default
 
     # --- device control (6.4, 6.5) ------------------------------------------------
+    # CiA 402-2 0x6007: what the drive does on a communication error (bus-off, heartbeat or
+    # life guarding loss, NMT leaving operational): 0 no action, 1 fault signal (transition 13,
+    # the fault reaction 0x605E), 2 disable voltage, 3 quick stop; default 1
+    var(cia402.ABORT_CONNECTION_OPTION_CODE, "Abort connection option code", I16, RW, 1,
+        low_limit=-(2**15), high_limit=3,
+        description="0 no action, 1 fault, 2 disable voltage, 3 quick stop")
     var(cia402.ERROR_CODE, "Error code", U16, RO, pdo=True,
         description="last fault, a CiA 301 EMCY error code")
     var(cia402.CONTROLWORD, "Controlword", U16, RWW, pdo=True)

@@ -33,6 +33,9 @@ counts, the command clipped at +/-10 V. The controllers are the master's own
   its Coulomb and ripple estimates from zero; the maximum over the return move.
 - ``ilc``: a 20 mm out-and-back cosine over 2 s repeated 50 times, the PID alone at trial 1,
   the D-type update between trials (its gains the PID's times 0.5, a 50 Hz zero-phase Q).
+- ``gantry.offset_peak_um.*``: the book's gantry schemes (ch. 4), not on this stage but on the
+  default gantry over the emulated bus (:mod:`emulator.gantry_schemes`: slider off-centre, one
+  carriage's friction worn beyond what the feed-forward knows).
 
 The gains, the filter, the load, the moves and the ripple's fall with speed are not in the
 book; the constants below say what was assumed.
@@ -49,6 +52,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from emulator.gantry_schemes import offset_peaks_m
 from emulator.machine_file import load_machine, moving_mass_kg, plant_effects
 from emulator.reproduce.rows import Row
 from master.config import AxisConfig, MachineConfig
@@ -514,9 +518,14 @@ class PmlmReproduction:
 
 def reproduce_pmlm(config: MachineConfig | None = None, *, load_step_n: float = LOAD_STEP_N,
                    ilc_trials: int = ILC_TRIALS, relay_true: tuple[float, float, float, float] = (
-                       BOOK_RELAY_KP, BOOK_RELAY_TP_S, BOOK_RELAY_F1, BOOK_RELAY_F2)
+                       BOOK_RELAY_KP, BOOK_RELAY_TP_S, BOOK_RELAY_F1, BOOK_RELAY_F2),
+                   gantry: bool = True, gantry_config: MachineConfig | None = None,
                    ) -> PmlmReproduction:
-    """Run the experiments (module docstring) and return the rows."""
+    """Run the experiments (module docstring) and return the rows.
+
+    With ``gantry`` the ``gantry.offset_peak_um.*`` rows too: the book's three synchronisation
+    schemes on the default gantry over the emulated bus (:mod:`emulator.gantry_schemes`;
+    ``gantry_config`` instead of its machine), about 15 s of simulation."""
     if ilc_trials < 1:
         raise ValueError(f"ilc_trials ({ilc_trials}) must be at least 1")
     config = config or default_pmlm_config()
@@ -592,7 +601,20 @@ def reproduce_pmlm(config: MachineConfig | None = None, *, load_step_n: float = 
                     by_trial[-1], "um", "published 15 um at iteration 50"))
     rows.append(Row("ilc.tracking_error_max_um_at_iteration_1", None, by_trial[0], "um",
                     "the composite PID alone"))
+    if gantry:
+        rows += gantry_rows(gantry_config)
     return PmlmReproduction(rows, sim_records, stage_records, runs, by_trial, estimates)
+
+
+def gantry_rows(config: MachineConfig | None = None) -> list[Row]:
+    """``gantry.offset_peak_um.<scheme>``: peak x1 - x2 of one beam move under each scheme (the
+    book, ch. 4: about 5 um fully co-ordinated, the best of the three)."""
+    peaks_m = offset_peaks_m(config)
+    notes = {"master_slave": "X2 follows X1's actual position; book: the worst",
+             "setpoint": "one trajectory to both; book: between the two",
+             "fully_coordinated": "one trajectory, offset fed back as force; book: about 5 um"}
+    return [Row(f"gantry.offset_peak_um.{name}", 5.0 if name == "fully_coordinated" else None,
+                peak * 1e6, "um", notes[name]) for name, peak in peaks_m.items()]
 
 
 def plot_pmlm(result: PmlmReproduction, path: Path) -> None:

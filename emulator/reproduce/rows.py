@@ -53,12 +53,20 @@ def unpublished(rows: Iterable[Row]) -> list[Row]:
     return [Row(r.key, None, r.emulated, r.unit, r.note) for r in rows]
 
 
-def rows_json(machine: str, rows: Sequence[Row]) -> dict[str, Any]:
-    return {"machine": machine, "rows": [r.to_dict() for r in rows]}
+#: A figure by trial or iteration: (key, values, unit), written as a row whose ``emulated`` is
+#: the list (``published`` null).
+Series = tuple[str, Sequence[float], str]
 
 
-def write_json(path: Path, machine: str, rows: Sequence[Row]) -> None:
-    path.write_text(json.dumps(rows_json(machine, rows), indent=2) + "\n")
+def rows_json(machine: str, rows: Sequence[Row], series: Sequence[Series] = ()) -> dict[str, Any]:
+    out = [r.to_dict() for r in rows]
+    out += [{"key": key, "published": None, "emulated": [float(v) for v in values], "unit": unit}
+            for key, values, unit in series]
+    return {"machine": machine, "rows": out}
+
+
+def write_json(path: Path, machine: str, rows: Sequence[Row], series: Sequence[Series] = ()) -> None:
+    path.write_text(json.dumps(rows_json(machine, rows, series), indent=2) + "\n")
 
 
 def _fmt(x: float | None) -> str:

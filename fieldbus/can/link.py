@@ -218,6 +218,7 @@ class SimCanPort:
         #: (callback, acceptance filter or None): see :meth:`add_filtered_receiver`.
         self._receivers: list[tuple[FrameCallback, Callable[[int], bool] | None]] = []
         self._tx_listeners: list[FrameCallback] = []
+        self._state_listeners: list[Callable[[ErrorState], None]] = []
         self._earliest_sof_ns = 0  # suspend transmission of an error-passive transmitter
         self._boff_from_ns = 0
 
@@ -240,6 +241,12 @@ class SimCanPort:
     def add_tx_listener(self, callback: FrameCallback) -> None:
         """Called with the frame as sent when its transmission succeeded (end of EOF)."""
         self._tx_listeners.append(callback)
+
+    def add_state_listener(self, callback: Callable[[ErrorState], None]) -> None:
+        """Called with the new error state whenever it changes: the controller's status
+        interrupt (an SJA1000's error-warning / bus-off interrupt; SocketCAN's CAN_ERR_BUSOFF
+        error frame), by which the node's software learns it went bus-off (ISO 11898-1 12.1.4)."""
+        self._state_listeners.append(callback)
 
     @property
     def state(self) -> ErrorState:
@@ -763,6 +770,8 @@ class SimCanNetwork:
         if self._monitors:
             text = f"{old.value} -> {new.value} (TEC={port.tec}, REC={port.rec})"
             self._emit(BusEvent(BusEventKind.STATE, t_s, port.name, None, text))
+        for cb in port._state_listeners:
+            cb(new)
 
     # --- node faults -------------------------------------------------------------------------
     def _kill(self, port: SimCanPort, reason: str) -> None:

@@ -169,6 +169,14 @@ class NmtSlave(Service):
             old, self.state = self.state, new
             self.events.append(NmtStateChanged(old, new))
 
+    def enter(self, state: NmtState) -> None:
+        """A state change the device makes itself, not by an NMT command: the error behaviour
+        0x1029 on a communication error (CiA 301, 7.5.2.32) takes an operational device to
+        pre-operational or stopped. Only between the states an NMT command links."""
+        if self.state is NmtState.INITIALISING or state is NmtState.INITIALISING:
+            raise ValueError(f"NMT state {state.name}: only by a reset or the boot")
+        self._set_state(state)
+
     def schedule_boot(self, due_ns: int) -> None:
         """Initialisation ends at ``due_ns``: ``process`` then boots (a device's reset takes time)."""
         self._boot_due_ns = due_ns

@@ -7,6 +7,7 @@ access and default at these indices; a master addresses the same objects by the 
 from __future__ import annotations
 
 # --- device control (6.4, 6.5) ---------------------------------------------------------------
+ABORT_CONNECTION_OPTION_CODE = 0x6007  # the reaction to a communication error (CiA 402-2)
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041

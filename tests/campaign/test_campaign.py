@@ -59,8 +59,8 @@ def baseline_row(machine: tuple[dict[str, Any], str]) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def baseline_limits(baseline_row: dict[str, Any]) -> Limits:
-    return limits_of(baseline_row)
+def baseline_limits(baseline_row: dict[str, Any], machine: tuple[dict[str, Any], str]) -> Limits:
+    return limits_of(baseline_row, machine[0])
 
 
 def _run(machine: tuple[dict[str, Any], str], limits: Limits, *specs: str, seed: int = 1) -> dict[str, Any]:
@@ -124,26 +124,39 @@ def test_a_run_that_raises_is_recorded_with_its_traceback_and_the_campaign_compl
 
 def test_a_node_killed_at_rest_is_judged_a_required_stop_cia301_7_2_8(
         machine: tuple[dict[str, Any], str], baseline_limits: Limits, baseline_row: dict[str, Any]) -> None:
-    """X2 off 50 ms after the move: the master's heartbeat consumer (150 ms) must fault the
-    machine, and it does, latched, every axis at rest."""
+    """X2 off 50 ms after the move: its SYNC-driven TPDO1 (CiA 301 7.2.2.2) stops coming, and the
+    master faults the machine after ``[bus] missing_tpdo_cycles`` (3) cycles without it, long
+    before its heartbeat consumer (150 ms) would; latched, every axis at rest."""
     at_ms = round((baseline_row["moves_s"] + 0.05) * 1e3)
     row = _run(machine, baseline_limits, f"kill:node=X2,at={at_ms}ms")
     assert row["required_stop"] and row["stopped"], row["problems"]
-    assert "heartbeat of X2 at master" in row["evidence"]
-    assert row["latch_reason"] == "heartbeat of X2 lost"
+    assert "TPDO1 of X2 at master" in row["evidence"] and "heartbeat of X2 at master" in row["evidence"]
+    assert row["latch_reason"] == "no TPDO1 from X2 for 3 cycles"
     assert row["verdict"] == "stop-ok", row["problems"]
     # the table keeps what the observer saw: the run judged again from its row is the same
     assert rejudge(row, baseline_limits) == row
-    # from the last heartbeat the consumer got to the latch: the consumer time, to a cycle
-    assert 0.150 <= row["detection_s"] <= 0.150 + 0.002
+    # from the kill to the latch: three cycles without TPDO1, the kill somewhere in a cycle
+    assert 0.002 < row["latched_at_s"] - at_ms * 1e-3 <= 0.0045
 
 
-def test_a_kill_revived_within_a_heartbeat_requires_no_stop(
+def test_a_kill_revived_within_the_tpdo_supervision_requires_no_stop(
         machine: tuple[dict[str, Any], str], baseline_limits: Limits, baseline_row: dict[str, Any]) -> None:
-    """The same node off for 5 ms only: no consumer times out, so no stop is required."""
+    """The same node off for 1.5 ms only: at most two TPDO1s missing, no consumer times out, so
+    no stop is required, and none is made."""
+    at_ms = round((baseline_row["moves_s"] + 0.05) * 1e3)
+    row = _run(machine, baseline_limits, f"kill:node=X2,at={at_ms}ms,for=1.5ms")
+    assert not row["required_stop"] and not row["stopped"], row["evidence"]
+
+
+def test_a_kill_revived_within_a_heartbeat_is_a_stop_by_the_tpdo_supervision(
+        machine: tuple[dict[str, Any], str], baseline_limits: Limits, baseline_row: dict[str, Any]) -> None:
+    """Off for 5 ms: no heartbeat consumer times out, but five TPDO1s are missing; the enabled
+    axis is cut off from the master, which must stop (and is judged to have had to)."""
     at_ms = round((baseline_row["moves_s"] + 0.05) * 1e3)
     row = _run(machine, baseline_limits, f"kill:node=X2,at={at_ms}ms,for=5ms")
-    assert not row["required_stop"] and not row["stopped"], row["evidence"]
+    assert row["required_stop"] and row["stopped"], row["evidence"]
+    assert "heartbeat" not in row["evidence"]
+    assert row["verdict"] == "stop-ok", row["problems"]
 
 
 def test_one_percent_corrupted_frames_are_judged_harmless_iso11898_1(

@@ -5,7 +5,8 @@ every SDO transfer completes (or ends in a CiA 301 timeout abort), the cyclic
 control keeps going, and nothing is silently lost: every frame a node sent is either
 delivered or marked as errored in the bus's event stream (and so in the trace).
 A node driven to bus-off by transmit errors disappears from the network; the master
-notices through the heartbeat, as a CANopen master must, and stops the machine.
+notices it by its missing TPDO1 (``[bus] missing_tpdo_cycles``, long before the heartbeat
+consumer would), and stops the machine.
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ def test_a_node_driven_bus_off_is_seen_by_heartbeat_loss_and_the_machine_stops()
     bench.run(session())
     assert any(f"-> {ErrorState.BUS_OFF.value} " in text for text in states), states
     assert m.state is MachineState.FAULT
-    assert "heartbeat of X2 lost" in m.fault_reason, m.fault_reason
+    # (the heartbeat consumer, 150 ms, would have noticed too; the TPDO supervision is first)
+    assert m.fault_reason.startswith("no TPDO1 from X2"), m.fault_reason
     assert all(abs(d.sim.truth().motor_velocity_m_s) < 1e-3 for d in bench.drives.values())
 
 

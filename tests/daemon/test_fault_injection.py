@@ -63,7 +63,9 @@ def test_killed_node_ends_in_heartbeat_loss_fault_and_the_trace_marks_each_fault
     trace = tmp_path / "kill.log"
     r = asyncio.run(_kill_x2(trace))
     assert r["state"] is MachineState.FAULT, r
-    assert r["reason"] == "heartbeat of X2 lost", r
+    # the master's TPDO supervision ([bus] missing_tpdo_cycles) sees the kill before its
+    # heartbeat consumer (0x1016) would
+    assert r["reason"] == "no TPDO1 from X2 for 3 cycles", r
     assert r["injected"] == 4, r  # three corrupted TPDO1 of X2, then the kill
     with can.CanutilsLogReader(str(trace)) as reader:
         frames = list(reader)

@@ -30,14 +30,16 @@ def test_demo_writes_the_figures_and_the_trace(tmp_path: Path) -> None:
 
 
 def test_demo_fault_kill_ends_in_heartbeat_loss_and_is_marked_in_the_trace_cia301_7_2_8(tmp_path: Path) -> None:
-    """``--fault`` on the bit-exact CAN link: X2 killed 0.3 s after homing is seen through its
-    heartbeat (consumer time 150 ms), the machine stops in FAULT, and the trace marks the kill."""
+    """``--fault`` on the bit-exact CAN link: X2 killed 0.3 s after homing is seen by its missing
+    TPDO1 (its heartbeat, consumer time 150 ms, is lost too), the machine stops in FAULT, and the
+    trace marks the kill."""
     out, log = tmp_path / "figures.json", tmp_path / "fault.log"
     result = CliRunner().invoke(app, ["demo", "--quiet", "--json", str(out), "--trace", str(log),
                                       "--fault", "kill:node=X2,at=0.3s"])
     assert result.exit_code == 0, result.output
     figures = json.loads(out.read_text())
-    assert figures["fault"] == "heartbeat of X2 lost"
+    # (the master's TPDO supervision, [bus] missing_tpdo_cycles = 3, sees it before the heartbeat)
+    assert figures["fault"] == "no TPDO1 from X2 for 3 cycles"
     frames = list(can.CanutilsLogReader(str(log)))
     kill = [f.timestamp for f in frames if f.is_error_frame]
     assert kill, "the kill is marked by an error frame"

@@ -8,6 +8,7 @@ grid (ETG.1000.4 9), liveness from the working counter (ETG.1000.4, "working cou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 import tomllib
@@ -172,6 +173,8 @@ def test_following_error_of_a_move_is_that_of_can() -> None:
     for bus in ("can", "ethercat"):
         bench = homed_bench(bus)
         m = bench.master
+        for ax in m.axes.values():  # without the set-point lead: an error well above the counts
+            ax.set_terms(dataclasses.replace(ax.feedforward.terms, timing=False))
         m.reset_figures()
         bench.run(m.move({"X1": 0.25, "Y": 0.2}))
         figures[bus] = m.figures()
@@ -206,7 +209,9 @@ def test_a_powered_off_slave_is_a_working_counter_fault_that_stops_the_machine()
     link = bench.line.link
     bench.move_with_fault(MOVE, bench.line.slaves["Y"].power_off)
     m = bench.master
-    assert m.fault_reason == "heartbeat of Y lost"
+    # (its TPDO1, synthesized from the LRD, stops too: the master's TPDO supervision, 3 cycles,
+    # is first; the heartbeat consumer would have followed)
+    assert m.fault_reason == "no TPDO1 from Y for 3 cycles"
     faults = [e for e in link.events if isinstance(e, WorkingCounterFault)]
     assert faults and faults[0].command is Command.LRD and faults[0].expected - faults[0].got == 1
     assert [e.node_id for e in link.events if isinstance(e, SlaveLost)] == [3]

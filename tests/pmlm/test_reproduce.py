@@ -72,7 +72,7 @@ def test_cli_writes_rows_with_true_values_and_the_plot(cli_run: tuple[dict[str, 
         0.2685, 0.5, 0.01]
     assert rows["pid.tracking_error_max_um"]["published"] == 15.0
     assert rows["ilc.tracking_error_max_um_at_iteration_50"]["published"] == 15.0
-    assert len(doc["ilc_tracking_error_max_um_by_iteration"]) == 50
+    assert len(rows["ilc.tracking_error_max_um_by_iteration"]["emulated"]) == 50
     assert png.stat().st_size > 20_000
 
 
@@ -99,7 +99,7 @@ def test_observer_sliding_learning_targets(cli_run: tuple[dict[str, Any], Path],
     assert e["sliding.tracking_error_max_um"] < 8.0 / 15.0 * e["pid.tracking_error_max_um"]
     assert rows["sliding.fc_hat_v"]["emulated"] == pytest.approx(rows["sliding.fc_hat_v"]["true"],
                                                                  rel=0.05)
-    by_iteration = cli_run[0]["ilc_tracking_error_max_um_by_iteration"]
+    by_iteration = rows["ilc.tracking_error_max_um_by_iteration"]["emulated"]
     assert e["ilc.tracking_error_max_um_at_iteration_50"] <= 15.0
     assert by_iteration[-1] < 0.25 * by_iteration[0]
     assert max(by_iteration[25:]) < min(by_iteration[:5])
