@@ -391,6 +391,16 @@ class DriveNode:
             self._cycle((now_ns - self.t_ns) // self.step_ns * self.step_ns)
 
     def _on_sync(self, counter: int | None, now_ns: int) -> None:
+        due, last = self._sync_due_ns, self._last_sync_ns
+        if last is not None and self.t_ns == due and 0 <= now_ns - due < self.step_ns:
+            # A SYNC late by less than a plant step (a frame was on the wire when it was due):
+            # the cycle already ran to the expected instant, and the drive's synchronisation (a
+            # PLL, not a re-trigger) keeps its grid. Re-locking to this SYNC would drop the
+            # part-step between, plant time the mechanics never lose (one step of motion
+            # missing at every such SYNC: a following-error spike of v x step).
+            self._sync_due_ns = 2 * due - last
+            self._last_sync_ns = due
+            return
         if now_ns - self.t_ns >= self.step_ns:  # (on_frame ran the cycle, if it was due)
             self.advance_to(now_ns, partial=True)
         # Lock the cycle grid to the SYNC (what is left below one plant step is dropped), and

@@ -179,6 +179,7 @@ class FeedForwardConfig:
     friction: bool = True
     cogging: bool = True
     load: bool = True  # position-dependent and constant load forces (spring, offset)
+    timing: bool = True  # the csp set-point lead (master.feedforward.SetpointLead)
     velocity_gain: float = 1.0
     acceleration_gain: float = 1.0
     friction_gain: float = 1.0
@@ -677,7 +678,8 @@ def _parse_model_effects(t: _Table) -> tuple[LoadForceModel, ...]:
 def _parse_feedforward(t: _Table) -> FeedForwardConfig:
     d = FeedForwardConfig()
     switches: dict[str, Any] = {name: t.boolean(name, getattr(d, name))
-                                for name in ("velocity", "acceleration", "friction", "cogging", "load")}
+                                for name in ("velocity", "acceleration", "friction", "cogging", "load",
+                                             "timing")}
     gains: dict[str, Any] = {name: t.number(name, getattr(d, name), 0.0, 2.0)
                              for name in ("velocity_gain", "acceleration_gain", "friction_gain", "cogging_gain",
                           "load_gain")}

@@ -227,7 +227,8 @@ class FeedForward:
         self.config = config
         self.scaling = scaling
         self.terms = terms or FeedForwardTerms(config.velocity, config.acceleration,
-                                               config.friction, config.cogging, config.load)
+                                               config.friction, config.cogging, config.load,
+                                               config.timing)
         if config.mass_kg is None or config.effects is None:
             missing = "mass_kg" if config.mass_kg is None else "effects"
             raise ValueError(f"feed-forward model incomplete: {missing} not set (a machine file "
