@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from emulator.gantry_schemes import ROW_NAMES, SCHEMES
+from emulator.gantry_schemes import ROW_NAMES, SCHEMES, gantry_config, run_scheme
 from emulator.reproduce.pmlm import gantry_rows
 from emulator.reproduce.rows import Row
 
@@ -26,8 +26,14 @@ def test_rows_are_named_and_published_as_the_issue_asks(rows: dict[str, Row]) ->
 
 
 def test_schemes_in_the_books_order_fully_coordinated_at_5_um(rows: dict[str, Row]) -> None:
+    """The peaks are whole encoder counts (1 um): set-point and fully co-ordinated may tie on
+    them, and the order between those two is then taken from the offset's RMS."""
     peak = {k.rsplit(".", 1)[1]: r.emulated for k, r in rows.items()}
-    assert peak["master_slave"] > peak["setpoint"] > peak["fully_coordinated"], peak
+    assert peak["master_slave"] > peak["setpoint"] >= peak["fully_coordinated"], peak
+    if peak["setpoint"] - peak["fully_coordinated"] < 1.5:  # within a count
+        config = gantry_config()
+        rms = {s: run_scheme(s, config)["rms_m"] for s in ("setpoint", "coordinated")}
+        assert rms["setpoint"] > rms["coordinated"], rms
     assert peak["fully_coordinated"] <= 5.0, peak
     # master/slave follows X1's *actual* position, a cycle old: v T at the move's 0.5 m/s
     assert peak["master_slave"] > 100.0, peak
