@@ -11,41 +11,21 @@ hands it to the drive (``DriveNode.on_controller_state``).
 
 from __future__ import annotations
 
-import struct
-
 import pytest
 
-from drives.node import DriveConfig, DriveNode
+from drives.node import DriveConfig
 from emulator.bench import make_bench
 from fieldbus.can.confinement import ErrorKind, ErrorState
-from fieldbus.cia301.nmt import NmtCommand, NmtMaster, NmtState
+from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.service import frame
 from fieldbus.cia402.pds import PdsState
 from fieldbus.faults.link import FaultInjector
+from tests.drives.drive_harness import CYCLE_NS
+from tests.drives.drive_harness import Harness as DriveHarness
 
-CYCLE_NS = 1_000_000
 
-
-class Harness:
-    """One drive fed frames and time by hand (as tests/drives/test_fault_reactions.py)."""
-
-    def __init__(self, config: DriveConfig | None = None, node_id: int = 4) -> None:
-        self.drive = DriveNode(node_id, config)
-        self.t_ns = 0
-        self.sent: list = []
-        self.sent += self.drive.boot(0)
-        self.feed(NmtMaster().command(NmtCommand.START, node_id))
-
-    def feed(self, msg) -> None:  # type: ignore[no-untyped-def]
-        self.sent += self.drive.on_frame(msg, self.t_ns)
-
-    def run(self, seconds: float, each=None) -> None:  # type: ignore[no-untyped-def]
-        for _ in range(round(seconds * 1000)):
-            self.t_ns += CYCLE_NS
-            if each is not None:
-                each(self)
-            self.feed(frame(0x080))
-            self.sent += self.drive.process(self.t_ns)
+class Harness(DriveHarness):
+    """The shared drive harness, moving in csv, and its controller's bus-off."""
 
     def enable_moving(self, velocity_m_s: float = 0.2) -> None:
         od = self.drive.od
@@ -59,13 +39,6 @@ class Harness:
 
     def bus_off(self) -> None:
         self.sent += self.drive.on_controller_state(ErrorState.BUS_OFF, self.t_ns)
-
-    def emcy_codes(self) -> list[int]:
-        nid = self.drive.node_id
-        return [struct.unpack_from("<H", bytes(m.data))[0] for m in self.sent if m.arbitration_id == 0x80 + nid]
-
-    def velocity(self) -> float:
-        return self.drive.sim.truth().motor_velocity_m_s
 
 
 def test_bus_off_with_the_defaults_faults_the_drive_and_takes_it_pre_operational() -> None:

@@ -12,55 +12,11 @@ from __future__ import annotations
 import struct
 
 from drives.axis_sim import ServoAxisConfig
-from drives.node import DriveConfig, DriveNode
+from drives.node import DriveConfig
 from drives.plant.effects import CoulombFriction, ViscousFriction
-from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.service import frame
 from fieldbus.cia402.pds import PdsState
-
-CYCLE_S = 0.001
-CYCLE_NS = 1_000_000
-
-
-class Harness:
-    """One drive fed frames and time by hand, as its firmware main loop would be."""
-
-    def __init__(self, config: DriveConfig | None = None, node_id: int = 4) -> None:
-        self.drive = DriveNode(node_id, config)
-        self.t_ns = 0
-        self.sent: list = []
-        self.sent += self.drive.boot(0)
-        self.feed(NmtMaster().command(NmtCommand.START, node_id))
-
-    def feed(self, msg) -> None:  # type: ignore[no-untyped-def]
-        self.sent += self.drive.on_frame(msg, self.t_ns)
-
-    def run(self, seconds: float, *, sync: bool = True, each=None) -> None:  # type: ignore[no-untyped-def]
-        for _ in range(round(seconds / CYCLE_S)):
-            self.t_ns += CYCLE_NS
-            if each is not None:
-                each(self)
-            if sync:
-                self.feed(frame(0x080))
-            self.sent += self.drive.process(self.t_ns)
-
-    def enable(self, mode: int) -> None:
-        od = self.drive.od
-        od.find(0x6060).set(mode)
-        for cw in (0x06, 0x07, 0x0F):
-            od.find(0x6040).set(cw)
-        self.run(0.01)
-        assert self.drive.state is PdsState.OPERATION_ENABLED
-
-    def emcy_codes(self) -> list[int]:
-        nid = self.drive.node_id
-        return [struct.unpack_from("<H", bytes(m.data))[0] for m in self.sent if m.arbitration_id == 0x80 + nid]
-
-    def velocity(self) -> float:
-        return self.drive.sim.truth().motor_velocity_m_s
-
-    def position(self) -> float:
-        return self.drive.sim.truth().motor_position_m
+from tests.drives.drive_harness import CYCLE_NS, Harness
 
 
 def _qs_decel(h: Harness) -> float:

@@ -18,48 +18,11 @@ import asyncio
 import dataclasses
 import struct
 
-from drives.node import DriveConfig, DriveNode
+from drives.node import DriveConfig
 from emulator.bench import make_bench
-from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.service import frame
 from fieldbus.cia402.pds import PdsState
-
-CYCLE_NS = 1_000_000
-
-
-class Harness:
-    def __init__(self, config: DriveConfig | None = None, node_id: int = 4) -> None:
-        self.drive = DriveNode(node_id, config)
-        self.t_ns = 0
-        self.sent: list = []
-        self.sent += self.drive.boot(0)
-        self.sent += self.drive.on_frame(NmtMaster().command(NmtCommand.START, node_id), 0)
-
-    def cycle(self, rpdo=None) -> None:  # type: ignore[no-untyped-def]
-        self.t_ns += CYCLE_NS
-        if rpdo is not None:
-            self.sent += self.drive.on_frame(rpdo, self.t_ns - CYCLE_NS // 2)
-        self.sent += self.drive.on_frame(frame(0x080), self.t_ns)
-        self.sent += self.drive.process(self.t_ns)
-
-    def enable(self, mode: int) -> None:
-        od = self.drive.od
-        od.find(0x6060).set(mode)
-        for cw in (0x06, 0x07, 0x0F):
-            od.find(0x6040).set(cw)
-        for _ in range(10):
-            self.cycle()
-        assert self.drive.state is PdsState.OPERATION_ENABLED
-
-    def velocity(self) -> float:
-        return self.drive.sim.truth().motor_velocity_m_s
-
-    def position(self) -> float:
-        return self.drive.sim.truth().motor_position_m
-
-    def emcy_codes(self) -> list[int]:
-        nid = self.drive.node_id
-        return [struct.unpack_from("<H", bytes(m.data))[0] for m in self.sent if m.arbitration_id == 0x80 + nid]
+from tests.drives.drive_harness import Harness
 
 
 def test_quick_stop_disables_the_drive_only_once_the_motor_stands_still() -> None:
