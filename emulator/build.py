@@ -56,9 +56,11 @@ def drive_axis_config(axis: AxisConfig, cycle_s: float, *, seed: int = 0) -> Ser
 
 def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 0.0,
                  master_heartbeat: tuple[int, int] | None = None, seed: int = 0,
-                 setpoint_loss_cycles: int | None = None) -> DriveConfig:
+                 setpoint_loss_cycles: int | None = None,
+                 reset_times_s: tuple[float, float] = (0.0, 0.0)) -> DriveConfig:
     """A drive node for one configured axis (homing, limits and windows come over SDO at boot);
-    ``setpoint_loss_cycles``: :attr:`drives.node.DriveConfig.setpoint_loss_cycles`."""
+    ``setpoint_loss_cycles``: :attr:`drives.node.DriveConfig.setpoint_loss_cycles`;
+    ``reset_times_s``: its ``reset_node_s`` and ``reset_communication_s``."""
     cpm = axis.counts_per_m
     return DriveConfig(
         axis=drive_axis_config(axis, cycle_s, seed=seed),
@@ -67,6 +69,8 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
         master_heartbeat=master_heartbeat,
         homing_timeout_s=axis.homing.timeout_s,
         setpoint_loss_cycles=setpoint_loss_cycles,
+        reset_node_s=reset_times_s[0],
+        reset_communication_s=reset_times_s[1],
         device_name=f"servonet CiA 402 drive {axis.name}",
         axis_defaults={
             "homing_method": axis.homing.method,
@@ -80,7 +84,8 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
 
 def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] | None = None,
                  master_heartbeat: tuple[int, int] | None = None,
-                 coupled: bool = True, setpoint_loss_cycles: int | None = None) -> dict[str, DriveNode]:
+                 coupled: bool = True, setpoint_loss_cycles: int | None = None,
+                 reset_times_s: tuple[float, float] = (0.0, 0.0)) -> dict[str, DriveNode]:
     """One drive node per configured axis, by axis name.
 
     With a ``[gantry]`` (and ``coupled``), the two gantry axes and the slider axis share one
@@ -90,7 +95,8 @@ def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] |
     starts = start_positions_m or {}
     configs = {axis.name: drive_config(axis, config.cycle_s, start_position_m=starts.get(axis.name, _default_start(axis)),
                                        master_heartbeat=master_heartbeat, seed=k + 1,
-                                       setpoint_loss_cycles=setpoint_loss_cycles)
+                                       setpoint_loss_cycles=setpoint_loss_cycles,
+                                       reset_times_s=reset_times_s)
                for k, axis in enumerate(config.axes)}
     sims: dict[str, GantryMember] = {}
     link: MachineLink | None = None

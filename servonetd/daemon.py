@@ -279,13 +279,11 @@ class Daemon:
             bus = can.Bus(interface=b.interface, channel=b.channel, bitrate=b.bitrate)
             self.uplink = PythonCanUplink(self.bus, bus, loop)
             log.info("bus bridged to python-can %s channel %s", b.interface, b.channel)
-        self.drives = build_drives(config)
-        if opts.drives_only:
-            # An external master meets the drives as it would meet real ones: an NMT reset takes
-            # them a while (a master that sends it, then starts waiting for the boot-up, relies
-            # on that); the master in the process waits for the boot-ups it asked for.
-            for drive in self.drives.values():
-                drive.device.set_reset_times(DRIVES_ONLY_RESET_NODE_S, DRIVES_ONLY_RESET_COMMUNICATION_S)
+        # An external master (--drives-only) meets the drives as it would meet real ones: an NMT
+        # reset takes them a while (a master that sends it, then starts waiting for the boot-up,
+        # relies on that); the master in the process waits for the boot-ups it asked for.
+        self.drives = build_drives(config, reset_times_s=(
+            (DRIVES_ONLY_RESET_NODE_S, DRIVES_ONLY_RESET_COMMUNICATION_S) if opts.drives_only else (0.0, 0.0)))
         # One host for all drives, on the frames' time: coupled drives (a gantry) run in step.
         # The in-process master runs on the same clock, so a host stall stops the whole emulated
         # machine at once instead of reaching it as overruns, SYNC loss and lost heartbeats.
