@@ -4,14 +4,21 @@
 master on simulated time), checks the convergence norm ``max_w |Q (1 - lambda L PS)|`` of every
 axis (:mod:`master.learning`: L the ZPETC inverse of the axis's process sensitivity from the
 machine file, Q a zero-phase Butterworth low-pass), then runs the motion N times, learning a
-feed-forward force table per axis between trials; each table goes to the drive in the torque
-offset 0x60B2 of the RPDO, one entry per cycle, in step with the set-point.
+feed-forward force table per axis between trials, one entry per cycle, in step with the
+set-point: on an axis the drive closes (csp, csv) in the torque offset 0x60B2 of the RPDO; on
+an axis whose loop the master closes itself (cst, ``[axes.X.controller]``) added to the current
+of the master's loop in the cycle, before its current limit, and sent in the target torque
+0x6071 (its L then from the master's loop: the controller's law and gains on the identified
+model of its table, with the bus's delay, :meth:`master.learning.ProcessSensitivity.from_loop`),
+the loop following the master's set-point. Before the first trial the drive's factor group is
+read back by SDO and a file that disagrees with it is refused (a table would act scaled), and
+the motion is run once unrecorded (every trial then starts from the motion's own end).
 
 The machine files name no motion, so the command uses the master's default motion
 (:func:`master.learning.default_motion`: every independently moved axis out by 40 % of its
-travel and back, at half the lowest velocity limit) and says so. An axis whose RPDO does not map
+travel and back, at half the lowest velocity limit, slower where a cst loop lags) and says so. An axis whose RPDO does not map
 the torque offset gets it appended to RPDO1 when the PDO has room (8 bytes), and the command
-says so; an axis whose loop the master closes itself (cst) is refused.
+says so (a cst axis needs none).
 
 Only the options live here; the emulator, the master and scipy are imported when it runs.
 """
@@ -31,18 +38,16 @@ _RPDO_BYTES = {"controlword": 2, "target_position": 4, "torque_offset": 2, "targ
 
 
 def prepared_data(data: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
-    """The machine file's data with the torque offset mapped on every axis (the notes say
-    where it was added); ValueError naming the key where it cannot be."""
+    """The machine file's data with the torque offset mapped on every drive-closed axis (the
+    notes say where it was added; a cst axis plays its table in its target torque); ValueError
+    naming the key where it cannot be."""
     import copy
 
     out = copy.deepcopy(data)
     notes = []
     for name, a in out.get("axes", {}).items():
-        mode = a.get("mode", "csp")
-        if mode == "cst":
-            raise ValueError(f"axes.{name}.mode = 'cst': the master closes this axis's loop itself; "
-                             "learning plays its table through the drive's torque offset 0x60B2 "
-                             "on a drive-closed axis (csp, csv)")
+        if a.get("mode", "csp") == "cst":
+            continue
         pdo = a.setdefault("pdo", {})
         rpdo = pdo.get("rpdo", [["controlword", "target_position", "torque_offset"]])
         if any("torque_offset" in m for m in rpdo):
@@ -65,11 +70,14 @@ def learn(
                                                    "the norms here (JSON).")] = None,
     plot_path: Annotated[Path | None, typer.Option("--plot", help="Write a PNG: the error of the "
                                                    "first and last trial per axis, the peak by trial.")] = None,
-    q_hz: Annotated[float, typer.Option("--q-hz", help="Cut-off of the zero-phase Butterworth Q, Hz "
-                                        "(default: see LearningSettings).")] = 400.0,
-    q_order: Annotated[int, typer.Option("--q-order", help="Order of the Butterworth Q.")] = 2,
-    learning_factor: Annotated[float, typer.Option("--learning-factor", help="The learning factor "
-                                                   "lambda of F + lambda L E.")] = 1.0,
+    q_hz: Annotated[float | None, typer.Option("--q-hz", help="Cut-off of the zero-phase Butterworth "
+                                               "Q, Hz, every axis (default: the file's "
+                                               "[axes.X.learning], else 400).")] = None,
+    q_order: Annotated[int | None, typer.Option("--q-order", help="Order of the Butterworth Q "
+                                                "(default: the file's, else 2).")] = None,
+    learning_factor: Annotated[float | None, typer.Option("--learning-factor", help="The learning "
+                                                          "factor lambda of F + lambda L E "
+                                                          "(default: the file's, else 1).")] = None,
     save_table: Annotated[Path | None, typer.Option("--save-table", help="Save the learned tables "
                                                     "(JSON) for a later run.")] = None,
     load_table: Annotated[Path | None, typer.Option("--load-table", help="Start from tables a "
@@ -101,7 +109,8 @@ def learn(
                     trials=trials)
 
 
-def run_learning(config: Path | None, trials: int, q_hz: float, q_order: int, learning_factor: float,
+def run_learning(config: Path | None, trials: int, q_hz: float | None, q_order: int | None,
+                 learning_factor: float | None,
                  load_table: Path | None = None) -> tuple[Any, str, list[str]]:
     """Home the machine of ``config`` on the bench and learn; (LearningResult, machine, notes)."""
     import tomllib  # Python >= 3.11 (pyproject's requires-python)
@@ -109,7 +118,14 @@ def run_learning(config: Path | None, trials: int, q_hz: float, q_order: int, le
     from emulator.bench import make_bench
     from emulator.machine_file import parse_machine
     from master.config import ConfigError, default_config_path
-    from master.learning import LearningSettings, default_motion, learn, learners_for, load_tables
+    from master.learning import (
+        check_table_scaling,
+        default_motion,
+        learn,
+        learners_for,
+        load_tables,
+        settings_for,
+    )
 
     if trials < 1:
         raise ValueError(f"--trials ({trials}) must be at least 1")
@@ -122,7 +138,8 @@ def run_learning(config: Path | None, trials: int, q_hz: float, q_order: int, le
         raise ConfigError("", f"not valid TOML: {exc}", str(path)) from None
     data, notes = prepared_data(data)
     machine_config = parse_machine(data, str(path))
-    settings = LearningSettings(q_hz, q_order, learning_factor)
+    # an option given applies to every axis; else each axis's [axes.X.learning], else defaults
+    settings = {a.name: settings_for(a, q_hz, q_order, learning_factor) for a in machine_config.axes}
     bench = make_bench(machine_config)
     m = bench.master
     learners = learners_for(m, settings)
@@ -131,12 +148,20 @@ def run_learning(config: Path | None, trials: int, q_hz: float, q_order: int, le
     tables = (load_tables(load_table, machine=machine_config.name, cycle_s=machine_config.cycle_s)
               if load_table is not None else None)
 
+    for ax in m.axes.values():
+        if ax.loop is not None:  # cst: the master's loop plays the motion's set-points
+            ax.loop_follows_setpoint = True
+            notes.append(f"axes.{ax.name}: the master closes the loop ({ax.loop.config.law}); "
+                         "its table joins the loop's current (sent in 0x6071), L from that loop")
+
     async def session() -> Any:
         await m.boot()
+        await check_table_scaling(m)
         await m.enable()
         await m.home()
         motion = default_motion(m)
         notes.append(f"the machine file names no motion; learning on the default one: {motion.description}")
+        notes.append("the motion ran once before trial 1, unrecorded: every trial starts from its end")
         return await learn(m, motion, trials, learners, initial_tables=tables)
 
     result = bench.run(session())

@@ -22,12 +22,14 @@ that drive's default gains (give the X axes their share of beam and slider, as
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from drives.axis_sim import Actuals, AxisCommand, ServoAxisConfig, ServoAxisSim
+from drives.plant import arm as ARM
 from drives.plant import kernel as K
 from drives.plant import machine as MK
 from drives.plant.effects import (
@@ -40,6 +42,7 @@ from drives.plant.effects import (
     Resonance,
     model_to_flat,
 )
+from drives.plant.motor import RotaryMotor
 
 MEMBER_NAMES = ("X1", "X2", "Y")
 
@@ -156,12 +159,12 @@ class GantryMember(ServoAxisSim):
     views into the machine's, so its settings and ``truth()`` work as on a single drive.
     It is advanced only by the machine."""
 
-    def __init__(self, config: ServoAxisConfig, machine: GantrySim, index: int, *,
+    def __init__(self, config: ServoAxisConfig, machine: GantrySim | ArmSim, index: int, *,
                  position_m: float = 0.0) -> None:
         super().__init__(config, position_m=position_m)
         self.machine = machine
         self.index = index
-        self.name = MEMBER_NAMES[index]
+        self.name = getattr(machine, "member_names", MEMBER_NAMES)[index]
         i = index
         for attr, flat, n in (("_x", machine._x, K.N_STATE), ("_pp", machine._pp, N_FLAT),
                               ("_pd", machine._pd, K.N_DRIVE), ("_cmd", machine._cmd, K.N_CMD),
@@ -179,16 +182,16 @@ class GantryMember(ServoAxisSim):
             self.machine._place_member(self.index, position_m, velocity_m_s)
 
     def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
-        raise RuntimeError(f"gantry member {self.name} is advanced by its machine: "
-                           "GantrySim.advance(cycle_s, [X1, X2, Y commands])")
+        raise RuntimeError(f"member {self.name} is advanced by its machine: "
+                           f"{type(self.machine).__name__}.advance(cycle_s, commands)")
 
     def advance_traced(self, cycle_s: float, command: AxisCommand) -> tuple[Actuals, np.ndarray]:
-        raise RuntimeError(f"gantry member {self.name} is advanced by its machine: "
-                           "GantrySim.advance_traced(cycle_s, commands)")
+        raise RuntimeError(f"member {self.name} is advanced by its machine: "
+                           f"{type(self.machine).__name__}.advance_traced(cycle_s, commands)")
 
     def set_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> None:
         """Replace this axis's load effects (in the machine's arrays); the state is kept."""
-        _check_member_effects(self.name, effects)
+        self.machine._check_effects(self.name, effects)
         self._pp[:] = model_to_flat(self.config.moving_mass_kg, list(effects))
 
 
@@ -233,6 +236,10 @@ class GantrySim:
         MK.advance_gantry(1, self._x.copy(), self._rng.copy(), self._pp.copy(), self._pd.copy(),
                           self._cmd.copy(), self._out.copy(), self._xm.copy(), self._pm.copy(),
                           self._no_trace)
+
+    @staticmethod
+    def _check_effects(name: str, effects: Sequence[Effect]) -> None:
+        _check_member_effects(name, effects)
 
     def _gantry_flat(self) -> np.ndarray:
         g = self.gantry
@@ -333,4 +340,270 @@ class GantrySim:
             m._load_command(c)
 
 
-__all__ = ["MEMBER_NAMES", "GantryMember", "GantryParams", "GantrySim", "GantryTruth"]
+# ----------------------------------------------------------------------------------------------
+# The SCARA: a planar arm of elastic joints on a compliant column (drives.plant.arm)
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ArmLink:
+    """One link of a planar arm, turned by its member drive's joint (machine file:
+    ``[axes.X.plant.effects] arm_link``).
+
+    Attributes:
+        length_m: from its joint to the next joint (or the tool point), m.
+        mass_kg: the link with what it carries (the next joint's motor; the last link the
+            end-effector and its load), kg.
+        centre_of_mass_m: distance of its centre of mass from its joint, along the link, m.
+        inertia_kg_m2: about its centre of mass, kg m^2.
+    """
+
+    length_m: float
+    mass_kg: float
+    centre_of_mass_m: float
+    inertia_kg_m2: float
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "mass_kg", "centre_of_mass_m", "inertia_kg_m2"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"ArmLink.{name} must not be negative, got {getattr(self, name)}")
+        if self.mass_kg == 0.0 and self.inertia_kg_m2 == 0.0:
+            raise ValueError("ArmLink needs mass_kg or inertia_kg_m2 (a link without inertia "
+                             "leaves its joint's load side undefined)")
+
+
+@dataclass(frozen=True)
+class GearError:
+    """A transmission error periodic in the motor angle (``gear_error``): the load sits at the
+    motor-derived position less ``amplitude_m sin(2 pi cycles_per_motor_turn * turns + phase_rad)``
+    (amplitude in the axis's position unit: the link angle in rad on a joint)."""
+
+    amplitude_m: float
+    cycles_per_motor_turn: float = 2.0
+    phase_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class ColumnParams:
+    """The column the arm stands on (``column``), swaying in the plane under the arm's reaction.
+
+    Attributes:
+        frequency_hz: its sway with every joint held (the arm riding along), Hz.
+        mass_kg: the column top's own moving mass (the first joint's housing), kg.
+        damping_ratio: of that mode, 1.
+    """
+
+    frequency_hz: float
+    mass_kg: float
+    damping_ratio: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (self.frequency_hz > 0.0 and self.mass_kg > 0.0):
+            raise ValueError("ColumnParams.frequency_hz and mass_kg must be positive")
+        if self.damping_ratio < 0.0:
+            raise ValueError("ColumnParams.damping_ratio must not be negative")
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """The arm of an :class:`ArmSim`: one link per member (chain order), each joint's gear
+    error (None: none) and the column (None: a rigid base)."""
+
+    links: tuple[ArmLink, ...]
+    gear_errors: tuple[GearError | None, ...] = ()
+    column: ColumnParams | None = None
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.links) <= ARM.MAX_LINKS:
+            raise ValueError(f"ArmParams.links: 1 to {ARM.MAX_LINKS} links, got {len(self.links)}")
+        if self.gear_errors and len(self.gear_errors) != len(self.links):
+            raise ValueError("ArmParams.gear_errors: one entry (or None) per link")
+
+    @property
+    def mass_kg(self) -> float:
+        return sum(link.mass_kg for link in self.links)
+
+
+@dataclass(frozen=True, slots=True)
+class ArmTruth:
+    """The arm's physical state (not visible to the drives): joint (link-side) and motor
+    angles in the drives' unit (rad), the column's sway and the tool point, m."""
+
+    time_s: float
+    joints_rad: tuple[float, ...]
+    joint_rates_rad_s: tuple[float, ...]
+    motors_rad: tuple[float, ...]
+    column_m: tuple[float, float]
+    tcp_m: tuple[float, float]
+    gear_torques_n_m: tuple[float, ...]
+
+
+class ArmSim:
+    """Member drives on the arm mechanics of :mod:`drives.plant.arm` (one drive per joint).
+
+    Each member's two-mass transmission is its own axis's ``resonance`` effect, as on a single
+    drive (motor side ``(1 - r) M``, stiffness ``(2 pi f)^2 mu`` and damping ``2 zeta omega mu``
+    of the file's moving mass ``M`` and load share ``r``), so the joint is the drive's plant with
+    its load replaced by the arm: ``M_00 = Ia + 2 Ib cos(theta_1)`` for the first joint of a
+    two-link arm. The axis's friction and smooth load forces act on the motor side.
+    """
+
+    def __init__(self, configs: Sequence[ServoAxisConfig], arm: ArmParams, *,
+                 names: Sequence[str] | None = None,
+                 positions_m: Sequence[float] | None = None) -> None:
+        n = len(configs)
+        if n != len(arm.links):
+            raise ValueError(f"ArmSim: {n} drives for {len(arm.links)} links")
+        self.arm = arm
+        self.member_configs = tuple(configs)
+        self.member_names = tuple(names) if names is not None else tuple(f"J{i + 1}" for i in range(n))
+        for name, cfg in zip(self.member_names, configs, strict=True):
+            self._check_effects(name, cfg.effects)
+        self.n = n
+        self._x = np.zeros(n * K.N_STATE)
+        self._pp = np.zeros(n * N_FLAT)
+        self._pd = np.zeros(n * K.N_DRIVE)
+        self._cmd = np.zeros(n * K.N_CMD)
+        self._out = np.zeros(n * K.N_OUT)
+        self._rng = np.zeros(n, dtype=np.uint64)
+        self._xa = np.zeros(ARM.N_ASTATE)
+        self._pa = self._arm_flat()
+        self.members = tuple(GantryMember(cfg, self, i) for i, cfg in enumerate(configs))
+        steps = {m.name: m.plant_step_s for m in self.members}
+        if len(set(steps.values())) != 1:
+            raise ValueError("the arm's drives need one plant step (loop rates and "
+                             f"plant_steps_per_current alike), got {steps}")
+        self.plant_step_s = self.members[0].plant_step_s
+        self._no_trace = np.zeros((0, ARM.N_ATRACE))
+        self._cycle_s = -1.0
+        self._steps = 0
+        self.reset(tuple(positions_m) if positions_m is not None else (0.0,) * n)
+        # compile (or load) the coupled kernel now, not in the first control cycle
+        ARM.advance_arm(1, n, self._x.copy(), self._rng.copy(), self._pp.copy(), self._pd.copy(),
+                        self._cmd.copy(), self._out.copy(), self._xa.copy(), self._pa.copy(),
+                        self._no_trace)
+
+    @staticmethod
+    def _check_effects(name: str, effects: Sequence[Effect]) -> None:
+        if not any(isinstance(e, Resonance) for e in effects):
+            raise ValueError(f"arm member {name}: needs its transmission's compliance (the "
+                             "resonance effect)")
+        for e in effects:
+            if isinstance(e, (Backlash, LuGreFriction, Linkage)):
+                raise ValueError(f"arm member {name}: effect {e.name!r} is not available on an "
+                                 "arm joint")
+
+    def _arm_flat(self) -> np.ndarray:
+        pa = np.zeros(ARM.N_ARM)
+        pa[ARM.A_N] = self.n
+        col = self.arm.column
+        if col is not None:
+            w = 2.0 * math.pi * col.frequency_hz
+            carried = col.mass_kg + self.arm.mass_kg
+            pa[ARM.A_MC] = col.mass_kg
+            pa[ARM.A_KC] = w * w * carried
+            pa[ARM.A_CC] = 2.0 * col.damping_ratio * w * carried
+        for i, (cfg, link) in enumerate(zip(self.member_configs, self.arm.links, strict=True)):
+            o = ARM.A_LINKS + ARM.LINK_STRIDE * i
+            res = next(e for e in cfg.effects if isinstance(e, Resonance))
+            m = cfg.moving_mass_kg
+            r = min(max(res.load_mass_fraction, 0.02), 0.98)  # as the single drive's plant
+            jm, jl = m * (1.0 - r), m * r
+            mu = jm * jl / m
+            w = 2.0 * math.pi * res.frequency_hz
+            pa[o + ARM.L_LEN] = link.length_m
+            pa[o + ARM.L_MASS] = link.mass_kg
+            pa[o + ARM.L_COM] = link.centre_of_mass_m
+            pa[o + ARM.L_INERTIA] = link.inertia_kg_m2
+            pa[o + ARM.L_JM] = jm
+            pa[o + ARM.L_K] = w * w * mu
+            pa[o + ARM.L_C] = 2.0 * res.damping_ratio * w * mu
+            ge = self.arm.gear_errors[i] if self.arm.gear_errors else None
+            if ge is not None:
+                if not isinstance(cfg.motor, RotaryMotor):
+                    raise ValueError(f"arm member {self.member_names[i]}: a gear error is periodic "
+                                     "in the motor's turns: it needs a rotary motor")
+                pa[o + ARM.L_GE_AMP] = ge.amplitude_m
+                pa[o + ARM.L_GE_KAPPA] = ge.cycles_per_motor_turn * cfg.motor.rad_per_m
+                pa[o + ARM.L_GE_PHASE] = ge.phase_rad
+        return pa
+
+    @property
+    def params_flat(self) -> np.ndarray:
+        """The arm parameter vector (``drives.plant.arm.A_*``), for its closed forms."""
+        return self._pa.copy()
+
+    def linear_modes_hz(self, joints_rad: Sequence[float] | None = None, *,
+                        clamped_motors: tuple[int, ...] = ()) -> np.ndarray:
+        """:func:`drives.plant.arm.linear_modes_hz` at ``joints_rad`` (default: where it is)."""
+        q = np.asarray(self.truth().joints_rad if joints_rad is None else joints_rad, float)
+        return ARM.linear_modes_hz(self._pa, q, clamped_motors=clamped_motors)
+
+    # -- state ---------------------------------------------------------------------------------
+    def reset(self, positions_m: Sequence[float]) -> None:
+        """Every joint at rest at its position (motor angle), the gears and the column relaxed,
+        drives disabled, time 0."""
+        self._xa[:] = 0.0
+        for m, q in zip(self.members, positions_m, strict=True):
+            m.reset(float(q))
+
+    def _place_member(self, index: int, position_m: float, velocity_m_s: float) -> None:
+        # the link sits where the gear puts it: the motor angle less the transmission error
+        o = ARM.A_LINKS + ARM.LINK_STRIDE * index
+        amp, kappa = self._pa[o + ARM.L_GE_AMP], self._pa[o + ARM.L_GE_KAPPA]
+        arg = kappa * position_m + self._pa[o + ARM.L_GE_PHASE]
+        self._xa[ARM.S_Q + index] = position_m - amp * math.sin(arg)
+        self._xa[ARM.S_V + index] = velocity_m_s * (1.0 - amp * kappa * math.cos(arg))
+        x = self._x[index * K.N_STATE:(index + 1) * K.N_STATE]
+        x[K.X_QL] = self._xa[ARM.S_Q + index]
+        x[K.X_VL] = self._xa[ARM.S_V + index]
+
+    @property
+    def time_s(self) -> float:
+        return self.members[0].time_s
+
+    def truth(self) -> ArmTruth:
+        n = self.n
+        xa = self._xa
+        q = xa[ARM.S_Q:ARM.S_Q + ARM.MAX_DOF]
+        column = (float(q[n]), float(q[n + 1])) if self.arm.column is not None else (0.0, 0.0)
+        return ArmTruth(
+            self.time_s, tuple(float(v) for v in q[:n]),
+            tuple(float(v) for v in xa[ARM.S_V:ARM.S_V + n]),
+            tuple(float(self._x[i * K.N_STATE + K.X_QM]) for i in range(n)), column,
+            ARM.tcp(self._pa, q[:n + 2] if self.arm.column is not None else q[:n]),
+            tuple(float(v) for v in xa[ARM.S_TAU:ARM.S_TAU + n]))
+
+    def steps_per_cycle(self, cycle_s: float) -> int:
+        return self.members[0].steps_per_cycle(cycle_s)
+
+    # -- the hot path --------------------------------------------------------------------------
+    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]:
+        """Run every member drive and the arm for one bus cycle; actuals in member order."""
+        if cycle_s != self._cycle_s:
+            self._steps = self.steps_per_cycle(cycle_s)
+            self._cycle_s = cycle_s
+        self._load(commands)
+        ARM.advance_arm(self._steps, self.n, self._x, self._rng, self._pp, self._pd, self._cmd,
+                        self._out, self._xa, self._pa, self._no_trace)
+        return [m._actuals(cycle_s) for m in self.members]
+
+    def advance_traced(self, cycle_s: float,
+                       commands: Sequence[AxisCommand]) -> tuple[list[Actuals], np.ndarray]:
+        """:meth:`advance`, also returning the arm of every plant step (columns
+        ``drives.plant.arm.AT_*``)."""
+        n = self.steps_per_cycle(cycle_s)
+        trace = np.zeros((n, ARM.N_ATRACE))
+        self._load(commands)
+        ARM.advance_arm(n, self.n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
+                        self._xa, self._pa, trace)
+        return [m._actuals(cycle_s) for m in self.members], trace
+
+    def _load(self, commands: Sequence[AxisCommand]) -> None:
+        if len(commands) != self.n:
+            raise ValueError(f"ArmSim.advance needs {self.n} commands "
+                             f"({', '.join(self.member_names)}), got {len(commands)}")
+        for m, c in zip(self.members, commands, strict=True):
+            m._load_command(c)
+
+
+__all__ = ["MEMBER_NAMES", "ArmLink", "ArmParams", "ArmSim", "ArmTruth", "ColumnParams",
+           "GantryMember", "GantryParams", "GantrySim", "GantryTruth", "GearError"]

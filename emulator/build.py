@@ -12,10 +12,10 @@ from __future__ import annotations
 import math
 
 from drives.axis_sim import ServoAxisConfig
-from drives.machine_sim import GantryMember, GantryParams, GantrySim
+from drives.machine_sim import ArmSim, GantryMember, GantryParams, GantrySim
 from drives.node import DriveConfig, DriveNode, MachineLink
 from drives.plant.sensors import SensorConfig
-from emulator.machine_file import drive_loops, drive_motor, plant_effects
+from emulator.machine_file import drive_loops, drive_motor, machine_arm, plant_effects
 from master.config import AxisConfig, MachineConfig
 
 #: Where a switch the configuration does not place is put: far beyond any travel.
@@ -91,6 +91,9 @@ def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] |
     With a ``[gantry]`` (and ``coupled``), the two gantry axes and the slider axis share one
     mechanism (:class:`drives.machine_sim.GantrySim`): the beam couples the carriages and the
     slider's position sets the load split; each drive keeps its own motor, loops and sensors.
+    With axes that carry an ``arm_link`` (and ``coupled``), those axes are the joints of one
+    planar arm (:class:`drives.machine_sim.ArmSim`): the first joint's load inertia follows the
+    elbow, the column sways under the arm, each gear has its transmission error.
     """
     starts = start_positions_m or {}
     configs = {axis.name: drive_config(axis, config.cycle_s, start_position_m=starts.get(axis.name, _default_start(axis)),
@@ -108,13 +111,28 @@ def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] |
                            positions_m=(x1.start_position_m, x2.start_position_m, y.start_position_m))
         sims = dict(zip(names, gantry.members, strict=True))
         link = MachineLink(gantry)
+    links: list[tuple[MachineLink, tuple[str, ...]]] = []
+    if link is not None and g is not None:
+        links.append((link, (g.axes[0], g.axes[1], g.slider_axis)))
+    arm = machine_arm(config) if coupled else None
+    if arm is not None:
+        arm_names, arm_params = arm
+        shared = set(arm_names) & set(sims)
+        if shared:
+            raise ValueError(f"axes {sorted(shared)}: an axis is in the gantry or in the arm, "
+                             "not in both")
+        arm_sim = ArmSim([configs[n].axis for n in arm_names], arm_params, names=arm_names,
+                         positions_m=[configs[n].start_position_m for n in arm_names])
+        sims.update(zip(arm_names, arm_sim.members, strict=True))
+        links.append((MachineLink(arm_sim), arm_names))
+    member_link = {n: lk for lk, linked in links for n in linked}
     drives: dict[str, DriveNode] = {}
     for axis in config.axes:
         member = sims.get(axis.name)
         drives[axis.name] = DriveNode(axis.node_id, configs[axis.name], sim=member,
-                                      machine=link if member is not None else None)
-    if link is not None and g is not None:
-        link.members = [drives[n] for n in (g.axes[0], g.axes[1], g.slider_axis)]
+                                      machine=member_link.get(axis.name))
+    for lk, linked in links:
+        lk.members = [drives[n] for n in linked]
     return drives
 
 

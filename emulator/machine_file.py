@@ -11,8 +11,9 @@ are built from them (:func:`drive_loops`, :func:`drive_motor`, :func:`plant_effe
 Where the file leaves the feed-forward's model out (``[axes.X.feedforward]`` without
 ``mass_kg`` or ``effects``), the emulated machine gives the master the plant's values: the
 moving mass (load and motor) and the plant's load forces in the master's model terms
-(:mod:`master.load_model`), i.e. the perfectly identified case. A master facing a real machine
-has no plant to ask, so only the emulator can do this.
+(:mod:`master.load_model`), i.e. the perfectly identified case (but for a force ripple's fall
+with speed, ``cogging.half_amplitude_speed_m_s``, which the master's model does not have). A
+master facing a real machine has no plant to ask, so only the emulator can do this.
 
 :func:`load_machine` is what the CLI, the demo and the daemon call; :func:`emulated` does the
 same to a configuration parsed already (the benches call it, so a test's ``parse_config``
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from drives.axis_sim import LoopConfig
+from drives.machine_sim import ArmLink, ArmParams, ColumnParams, GearError
 from drives.plant.effects import EFFECTS, Effect, effect_from_dict
 from drives.plant.motor import LinearMotor, Motor, RotaryMotor
 from master.config import (
@@ -38,11 +40,12 @@ from master.config import (
     load_config,
     parse_config,
 )
-from master.load_model import load_force_model
+from master.load_model import LoadForceModel, load_force_model, parameter_names
 
 #: Parameters with a physical sign: must not be negative / must be positive.
 _NONNEGATIVE = {"fc_n", "fv_n_s_m", "dfs_n", "gap_m", "counts_per_m", "delay_samples", "umax_v",
-                "sigma0_n_m", "sigma1_n_s_m", "width_s", "period_s", "count", "damping_ratio"}
+                "sigma0_n_m", "sigma1_n_s_m", "width_s", "period_s", "count", "damping_ratio",
+                "half_amplitude_speed_m_s"}
 _POSITIVE = {"period_m", "vs_m_s", "frequency_hz", "contact_frequency_hz", "delta", "arm_m",
              "pivot_distance_m"}
 #: The loop keys a machine file may set: the drive's loop rates, bandwidths and gains.
@@ -52,6 +55,12 @@ LOOP_KEYS = ("current_rate_hz", "velocity_rate_hz", "position_rate_hz", "current
              "velocity_ki_n_m", "position_kp_1_s")
 _MOTORS: dict[str, type[RotaryMotor] | type[LinearMotor]] = {"rotary": RotaryMotor,
                                                               "linear": LinearMotor}
+#: Entries of ``[axes.X.plant.effects]`` that are not the drive's own load effects but parts of
+#: a mechanism spanning several drives (:class:`drives.machine_sim.ArmSim`): the axes with an
+#: ``arm_link`` form a planar arm in the file's order; ``column`` (on the arm's first axis) is
+#: the compliant column it stands on, ``gear_error`` a joint's transmission error.
+ARM_EFFECTS: dict[str, type[ArmLink] | type[ColumnParams] | type[GearError]] = {
+    "arm_link": ArmLink, "column": ColumnParams, "gear_error": GearError}
 
 
 def load_machine(path: str | Path) -> MachineConfig:
@@ -83,12 +92,20 @@ def emulated(config: MachineConfig) -> MachineConfig:
             model = ff.effects
             if model is None:
                 # the plant's load forces, every parameter as the plant has it (its defaults too)
-                model = tuple(load_force_model(e.name, e.params()) for e in effects
-                              if e.name in FEEDFORWARD_EFFECTS)
+                model = tuple(_load_force_model(e) for e in effects if e.name in FEEDFORWARD_EFFECTS)
             ff = dataclasses.replace(ff, mass_kg=mass, effects=model)
             axis = dataclasses.replace(axis, feedforward=ff)
         axes.append(axis)
+    machine_arm(config)  # checked; the assembly builds it again
     return dataclasses.replace(config, axes=tuple(axes))
+
+
+def _load_force_model(effect: Effect) -> LoadForceModel:
+    """The master's model term of a plant effect, in the parameters the model has: a force
+    ripple's fall with speed (``cogging.half_amplitude_speed_m_s``) is the plant's alone, so
+    the feed-forward of an emulated machine compensates the ripple's amplitude at rest."""
+    known = parameter_names(effect.name)
+    return load_force_model(effect.name, {k: v for k, v in effect.params().items() if k in known})
 
 
 def moving_mass_kg(axis: AxisConfig, source: str = "") -> float:
@@ -182,8 +199,10 @@ def plant_effects(axis: AxisConfig, source: str = "") -> tuple[Effect, ...]:
     for e in axis.plant.effects:
         counts[e.name] = counts.get(e.name, 0) + 1
     for e in axis.plant.effects:
+        if e.name in ARM_EFFECTS:
+            continue  # the machine's mechanism, not the drive's plant: machine_arm
         if e.name not in EFFECTS:
-            hint = difflib.get_close_matches(e.name, sorted(EFFECTS), n=1)
+            hint = difflib.get_close_matches(e.name, sorted([*EFFECTS, *ARM_EFFECTS]), n=1)
             did = f" (did you mean {hint[0]}?)" if hint else ""
             raise ConfigError(f"{key}.{e.name}", f"unknown effect{did}; effects are named as in "
                               "drives/plant/effects.py", source)
@@ -219,3 +238,74 @@ def plant_effects(axis: AxisConfig, source: str = "") -> tuple[Effect, ...]:
         raise ConfigError(f"{key}.linkage", "needs the transmission's compliance: add resonance "
                           "(or backlash) to the effects", source)
     return tuple(out)
+
+
+def machine_arm(config: MachineConfig) -> tuple[tuple[str, ...], ArmParams] | None:
+    """The planar arm of a machine file: the axes with an ``arm_link`` (in the file's order,
+    the first standing on the column) and their :class:`ArmParams`; None without any.
+    ``ConfigError`` names a bad key."""
+    source = config.source
+    names: list[str] = []
+    links: list[ArmLink] = []
+    gears: list[GearError | None] = []
+    column: ColumnParams | None = None
+    for axis in config.axes:
+        key = f"axes.{axis.name}.plant.effects"
+        parts: dict[str, Any] = {}
+        for e in axis.plant.effects:
+            if e.name not in ARM_EFFECTS:
+                continue
+            item = f"{key}.{e.name}"
+            if e.index is not None or e.name in parts:
+                raise ConfigError(item, "one table per axis", source)
+            cls = ARM_EFFECTS[e.name]
+            known = [f.name for f in dataclasses.fields(cls)]
+            for name in e.params:
+                if name not in known:
+                    raise _unknown(item, name, known, source)
+            required = [f.name for f in dataclasses.fields(cls)
+                        if f.default is dataclasses.MISSING]
+            for name in required:
+                if name not in e.params:
+                    raise ConfigError(f"{item}.{name}", "missing (required)", source)
+            for name, value in e.params.items():
+                if name in ("phase_rad", "amplitude_m"):
+                    continue
+                if name in ("frequency_hz", "mass_kg") and e.name == "column" and not value > 0.0:
+                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
+                if name == "cycles_per_motor_turn" and not value > 0.0:
+                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
+                if value < 0.0:
+                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must not be negative", source)
+            try:
+                parts[e.name] = cls(**{k: float(v) for k, v in e.params.items()})
+            except ValueError as exc:
+                raise ConfigError(item, str(exc), source) from None
+        if "arm_link" not in parts:
+            for name in ("column", "gear_error"):
+                if name in parts:
+                    raise ConfigError(f"{key}.{name}", "only on an arm joint (an axis with "
+                                      "arm_link)", source)
+            continue
+        if axis.motor.kind != "rotary":
+            raise ConfigError(f"{key}.arm_link", "an arm joint needs a rotary motor", source)
+        if axis.plant.effect("resonance") is None:
+            raise ConfigError(f"{key}.arm_link", "needs the joint's compliance: add resonance "
+                              "(the gear's two-mass mode) to the effects", source)
+        for bad in ("backlash", "lugre_friction", "linkage"):
+            if axis.plant.effect(bad) is not None:
+                raise ConfigError(f"{key}.{bad}", "not available on an arm joint", source)
+        if "column" in parts:
+            if names:
+                raise ConfigError(f"{key}.column", f"the column carries the arm's first joint "
+                                  f"(axes.{names[0]}), not a later one", source)
+            column = parts["column"]
+        names.append(axis.name)
+        links.append(parts["arm_link"])
+        gears.append(parts.get("gear_error"))
+    if not names:
+        return None
+    if len(names) > 4:
+        raise ConfigError(f"axes.{names[4]}.plant.effects.arm_link", "an arm has at most 4 "
+                          "links", source)
+    return tuple(names), ArmParams(tuple(links), tuple(gears), column)

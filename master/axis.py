@@ -61,9 +61,9 @@ _TPDO_FIELDS: dict[str, tuple[str, str]] = {
     "additional_position_actual_value": ("i", "load_position_counts"),
 }
 #: Sent objects: mapped name -> struct code (the values come from Axis._rpdo_values).
-_RPDO_CODES = {"controlword": "H", "target_position": "i", "torque_offset": "h",
-               "target_torque": "h", "target_velocity": "i", "velocity_offset": "i",
-               "modes_of_operation": "b"}
+RPDO_CODES = {"controlword": "H", "target_position": "i", "torque_offset": "h",
+              "target_torque": "h", "target_velocity": "i", "velocity_offset": "i",
+              "modes_of_operation": "b"}
 _DEFAULT_RPDO1 = ("controlword", "target_position", "torque_offset")
 _DEFAULT_TPDO1 = ("statusword", "position_counts", "torque_per_mille")  # as Axis attributes
 _MODE_CODES = {"csp": 8, "csv": 9, "cst": 10}  # 0x6060 (CiA 402-2, 6.5.1)
@@ -71,7 +71,8 @@ _INT_RANGE = {"h": (-(2**15), 2**15 - 1), "i": (-(2**31), 2**31 - 1), "b": (-128
               "H": (0, 2**16 - 1), "I": (0, 2**32 - 1)}
 
 
-def _pdo_struct(mapping: PdoMapping, codes: dict[str, str], kind: str, axis: str) -> struct.Struct:
+def pdo_struct(mapping: PdoMapping, codes: dict[str, str], kind: str, axis: str) -> struct.Struct:
+    """The little-endian layout of one mapped PDO (also what a trace reader unpacks with)."""
     fmt = ""
     for name in mapping.objects:
         if name not in codes:
@@ -135,9 +136,9 @@ class Axis:
         self.tpdo_count_at_step = 0
         #: the cycle of the last TPDO of each number (1..4)
         self.tpdo_cycles = [-1] * len(config.pdo.tpdo)
-        self._tpdo = [(_pdo_struct(m, {k: v[0] for k, v in _TPDO_FIELDS.items()}, "tpdo", self.name),
+        self._tpdo = [(pdo_struct(m, {k: v[0] for k, v in _TPDO_FIELDS.items()}, "tpdo", self.name),
                        tuple(_TPDO_FIELDS[o][1] for o in m.objects)) for m in config.pdo.tpdo]
-        self._rpdo = [(_pdo_struct(m, _RPDO_CODES, "rpdo", self.name), m.objects)
+        self._rpdo = [(pdo_struct(m, RPDO_CODES, "rpdo", self.name), m.objects)
                       for m in config.pdo.rpdo]
         # 0x6078 is per mille of the rated current 0x6075, the motor's continuous current
         self._maps_current = any("current_actual_value" in m.objects for m in config.pdo.tpdo)
@@ -154,8 +155,15 @@ class Axis:
         self.acceleration_m_s2 = 0.0
         self.correction_force_n = 0.0  # from the gantry co-ordination
         self.correction_position_m = 0.0
-        #: A learned feed-forward table played one force per cycle into 0x60B2 (master.learning).
+        #: A learned feed-forward table played one force per cycle (master.learning): into
+        #: 0x60B2 on an axis the drive closes; on a cst axis added to the current of the
+        #: master's own loop in the same cycle (:meth:`loop_step`).
         self.force_table: ForceTable | None = None
+        self._table_taken = False  # this cycle's entry went into the loop's current (cst)
+        #: cst: the master's set-point (``target_m``, what :meth:`MachineController.move` plays)
+        #: is the loop's reference every cycle. Off by default: the fin's experiments set the
+        #: loop's reference themselves (:meth:`AxisLoop.set_reference`); learning turns it on.
+        self.loop_follows_setpoint = False
         self.homed = False
         #: Whether the configured shaper is applied (on by default when one is configured).
         self.shaping = True
@@ -238,6 +246,17 @@ class Axis:
             return self.load_position_counts
         return self.position_counts
 
+    @property
+    def newton_per_a(self) -> float:
+        """cst: the force at the axis one ampere of the loop's current makes, as the master
+        sends it (0x6071 per mille of 0x6076: a linear motor's force constant, or the torque
+        constant through the screw)."""
+        c = self.config.controller
+        assert c is not None
+        if c.linear_motor:
+            return c.motor_constant
+        return c.motor_constant / (self.scaling.rated_torque_mnm * 1e-6) * self.scaling.newton_per_mille
+
     def loop_step(self, t_s: float, run: bool) -> None:
         """One cycle of the master's loop (cst): the current of this cycle's positions as target
         torque; with ``run`` false (not enabled, stopping) no torque and the loop holds."""
@@ -247,8 +266,22 @@ class Axis:
             self.hold()
             return
         c = loop.config
+        if self.loop_follows_setpoint and self.target_m is not None and not loop.exciting:
+            loop.set_reference((self.target_m + self.correction_position_m) * self.cpm
+                               * loop.units_per_count)
         measured = self.current_per_mille * 1e-3 * c.rated_current_a if self._maps_current else None
-        current = loop.step(t_s, self.position_counts, self.load_position_counts, measured)
+        table = self.force_table
+        entry_a = 0.0
+        if table is not None:
+            # The table's entry joins the law's current before the limit, not after it: the
+            # sum is what the motor gets. An I-PD (the fin's) keeps its P and D on the measured
+            # position, so following the set-point closer means a table that carries k1 times
+            # the travel while the law's own share goes as far the other way; clamped apart,
+            # the law's share would saturate and the table's act as nothing.
+            self._table_taken = True
+            entry_a = table.next_force_n(self.last_following_error_m) / self.newton_per_a
+        current = loop.step(t_s, self.position_counts, self.load_position_counts, measured,
+                            feedforward_a=entry_a)
         if c.linear_motor:
             per_mille = self.scaling.force_to_per_mille(current * c.motor_constant)
         else:
@@ -286,7 +319,11 @@ class Axis:
         x += self.correction_position_m
         force = float(self.feedforward.force_n(x, v, a)) + self.correction_force_n
         if self.force_table is not None:  # in step with the set-point: one entry per cycle
-            force += self.force_table.next_force_n(self.last_following_error_m)
+            if self.loop is None:
+                force += self.force_table.next_force_n(self.last_following_error_m)
+            elif not self._table_taken:  # cst, the loop held this cycle: the entry passes with it
+                self.force_table.next_force_n(self.last_following_error_m)
+        self._table_taken = False
         torque = min(max(self.scaling.force_to_per_mille(force), -32768), 32767)
         # the csp target leads the trajectory by what the drive's loop needs (feedforward
         # "timing"); the following error stays measured against the trajectory

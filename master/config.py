@@ -22,6 +22,7 @@ Layout (see ``master/machines/default_gantry.toml`` for a complete file)::
       .pdo                      the cyclic PDO mappings, by CiA 402 object name
       .shaping                  an optional ZV/ZVD input shaper
       .controller               the master's own loop in cst (master/controllers/config.py)
+      .learning                 servonet learn's Q, learning factor, other load masses (master/learning.py)
     [gantry]                    the axis pair, beam, masses, yaw stiffness, sync scheme
     [mqtt]                      telemetry broker, mosquitto's option names for TLS
     [trace]                     candump/pcap recording
@@ -309,6 +310,21 @@ class ShapingConfig:
 
 
 @dataclass(frozen=True)
+class LearningConfig:
+    """``[axes.X.learning]``: the axis's settings for ``servonet learn`` (master.learning). A
+    key left out takes the command's option, else the learning's default; an option given on
+    the command line wins over the file."""
+
+    q_cutoff_hz: float | None = None
+    q_order: int | None = None
+    learning_factor: float | None = None
+    #: Other load masses the motion meets (a joint: its load inertia at other poses, in the
+    #: axis's units), besides the file's ``plant.mass_kg``: the convergence norm must hold on
+    #: each, since the learning's L is built on the file's one.
+    check_load_mass_kg: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
 class AxisConfig:
     name: str
     node_id: int
@@ -324,6 +340,7 @@ class AxisConfig:
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
     motor: MotorConfig = field(default_factory=MotorConfig)
     controller: ControllerConfig | None = None
+    learning: LearningConfig = field(default_factory=LearningConfig)
 
     @property
     def counts_per_m(self) -> float:
@@ -810,6 +827,25 @@ def _parse_shaping(t: _Table, cycle_s: float) -> ShapingConfig:
     return ShapingConfig(kind, freq, zeta)
 
 
+def _parse_learning(t: _Table, cycle_s: float) -> LearningConfig:
+    q_hz = t.optional_number("q_cutoff_hz")
+    if q_hz is not None and not 0.0 < q_hz < 0.5 / cycle_s:
+        raise t.error("q_cutoff_hz", f"{_fmt(q_hz)} Hz must lie between 0 and the Nyquist "
+                      f"frequency {_fmt(0.5 / cycle_s)} Hz")
+    order = t.integer("q_order", None, 1, 12) if t.has("q_order") else None
+    factor = t.optional_number("learning_factor")
+    if factor is not None and not factor > 0.0:
+        raise t.error("learning_factor", f"{_fmt(factor)} must be positive")
+    masses = t.raw("check_load_mass_kg", [])
+    if not isinstance(masses, list):
+        raise t.error("check_load_mass_kg", f"expected a list of masses, got {_type_name(masses)}")
+    for i, m in enumerate(masses):
+        if isinstance(m, bool) or not isinstance(m, int | float) or not m > 0.0:
+            raise t.error(f"check_load_mass_kg[{i}]", f"{m!r} is not a positive mass")
+    t.finish()
+    return LearningConfig(q_hz, order, factor, tuple(float(m) for m in masses))
+
+
 def _parse_axis(name: str, t: _Table, cycle_s: float) -> AxisConfig:
     node_id = t.integer("node_id", None, NODE_ID_MIN, NODE_ID_MAX)
     mode = t.string("mode", "csp", CONTROL_MODES)
@@ -822,10 +858,11 @@ def _parse_axis(name: str, t: _Table, cycle_s: float) -> AxisConfig:
     homing = _parse_homing(t.table("homing"), limits)
     pdo = _parse_pdo(t.table("pdo"), mode)
     shaping = _parse_shaping(t.table("shaping"), cycle_s)
-    controller = parse_controller(t, mode, pdo)
+    controller = parse_controller(t, mode, pdo, cycle_s)
+    learning = _parse_learning(t.table("learning"), cycle_s)
     t.finish()
     return AxisConfig(name, node_id, mode, scaling, limits, loops, feedforward, plant, homing,
-                      pdo, shaping, motor, controller)
+                      pdo, shaping, motor, controller, learning)
 
 
 def _parse_gantry(t: _Table, axes: dict[str, AxisConfig]) -> GantryConfig:

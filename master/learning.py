@@ -30,20 +30,29 @@ against the folded pose.
 The model of an axis (:meth:`ProcessSensitivity.from_axis`) comes from the machine file: the
 moving mass the feed-forward uses, the drive's cascade as its ``[axes.X.loops]`` describe it
 (velocity PI and position P designed from the bandwidths as the drive profile designs them),
-sampled with a zero-order hold at the bus cycle. A machine with another model (a two-mass
-joint, an identified one) passes its own (:meth:`ProcessSensitivity.from_continuous`).
+sampled with a zero-order hold at the bus cycle. An axis whose loop the master closes itself
+(cst, ``[axes.X.controller]``) has its model from that loop (:meth:`ProcessSensitivity.
+from_loop`: the law and gains as configured, on the identified plant of the controller table,
+with the bus's one cycle of delay). A machine with another model (a two-mass joint, an
+identified one) passes its own (:meth:`ProcessSensitivity.from_continuous`).
 
 The table is played over the bus, in step with the set-point: :class:`ForceTable` hands the
 axis one force per cycle, added to the model feed-forward in the torque offset 0x60B2 of the
-RPDO (:meth:`master.axis.Axis._setpoint`), and keeps the following error of each cycle. Tables
-are saved to and loaded from a JSON file (:func:`save_tables`, :func:`load_tables`).
+RPDO (:meth:`master.axis.Axis._setpoint`), or on a cst axis to the current of the master's loop
+in the same cycle, before the loop's current limit (:meth:`master.axis.Axis.loop_step`; sent
+in the target torque 0x6071), and keeps the following error of each cycle. Tables are saved to
+and loaded from a JSON file (:func:`save_tables`, :func:`load_tables`).
 
-Two facts of the bus shape the repetitions (:func:`learn`). A trial is a repetition only if the
-bus's acyclic traffic meets it at the same cycles: every trial starts at the same phase of the
-heartbeat period (:func:`wait_repetition_phase`). And the law assumes the table acts as the
-model says: from trial 2 on, the measured error change is compared with the model's prediction
-(:func:`response_gain`); an axis on which the table does not act (a saturated drive, an
-offset the drive ignores) is not learned on further, its last good table kept.
+Three facts shape the repetitions (:func:`learn`). A trial is a repetition only if the bus's
+acyclic traffic meets it at the same cycles: every trial starts at the same phase of the
+heartbeat period (:func:`wait_repetition_phase`). It is one only if it starts from the state
+the others start from: the motion is run once before trial 1, since homing leaves the
+friction and the drive's integrators otherwise than the motion's own end does. And the law
+assumes the table acts as the model says: before the first trial the drive's factor group is
+read back and compared with the file's (:func:`check_table_scaling`), and from trial 2 on the
+measured error change is compared with the model's prediction (:func:`response_gain`); an axis
+on which the table does not act (a saturated drive, an offset the drive ignores) is not learned
+on further, its last good table kept.
 """
 
 from __future__ import annotations
@@ -59,6 +68,8 @@ import numpy as np
 from scipy import signal
 
 if TYPE_CHECKING:
+    from fieldbus.cia402.scaling import ScalingFactors
+    from master.axis import Axis
     from master.config import AxisConfig
     from master.machine import MachineController
 
@@ -70,6 +81,17 @@ DRIVE_LOOP_DEFAULTS = {"current_bandwidth_hz": 800.0, "velocity_bandwidth_hz": 1
 #: An axis whose error answers a table change with less than this fraction of what its model
 #: predicts is not learned on further (the table does not act: saturation, an unmapped offset).
 MIN_RESPONSE_GAIN = 0.25
+#: The drive's and the master's force per mille of rated torque may differ by this fraction
+#: (0x6076 is whole mN m: 9549 for 9549.3) before :func:`check_table_scaling` refuses.
+SCALING_TOLERANCE = 0.01
+#: The default motion keeps a cst loop's ramp lag (:func:`loop_lag_s`) within this fraction of
+#: the axis's following-error window (trial 1 is unlearned: an I-PD lags by k1/ki x velocity).
+LAG_WINDOW_FRACTION = 0.25
+#: A table change whose predicted effect is below this many encoder counts (rms over the
+#: record) is not judged by :func:`response_gain`: late in learning the change is at the
+#: count, and the ratio is the quantisation's (pmlm, learning factor 0.5: 0.11, a good table
+#: given up).
+MIN_RESOLVED_COUNTS = 1.0
 #: Points of the frequency grid the convergence norm is taken on (0 to Nyquist).
 NORM_GRID_POINTS = 4096
 #: Zeros of PS at or beyond this radius (unstable, or on the unit circle), or on the left half of
@@ -171,6 +193,32 @@ class ProcessSensitivity:
         den = p_den * gc_den * cv_den * fb_den + p_num * gc_num * cv_num * fb_num
         return cls.from_continuous(num.coeffs, den.coeffs, cycle_s)
 
+    @classmethod
+    def from_loop(cls, axis: Axis) -> ProcessSensitivity:
+        """The model of an axis whose loop the master closes (cst, ``[axes.X.controller]``):
+        the identified plant of the controller table, ``q/i = K / (s (T s + 1))`` in the
+        controller's unit, sampled with a zero-order hold; the law's feedback from the
+        position to the current as the loop runs it (:class:`master.controllers.loop.AxisLoop`:
+        its design's gains, the I-PD's forward-Euler integral and backward-difference velocity,
+        the PID's Tustin form with its derivative filter); and the bus's transport delay in
+        the loop, ``BUS_DELAY_CYCLES`` (the position of SYNC k comes back in cycle k, the
+        current computed from it acts from SYNC k + 1)::
+
+            PS = P / (1 + C z^-d P)        (table current -> the position the record sees)
+
+        The table entry of cycle i goes out with that cycle's current, as the law's own does,
+        so from the table the loop's delay is the feedback's alone: the record (whose sample
+        i is the position one cycle after set-point i) sees it through P, as a csp axis's sees
+        its 0x60B2. Scaled from N at the axis (the table, through the master's own torque
+        conversion: 0x6071 per mille of 0x6076) to m (the following error)."""
+        lp = _loop_polynomials(axis)
+        # PS = Np Df z^d / (z^d Dp Df + Nf Np)
+        shift = np.r_[1.0, np.zeros(lp.delay)]
+        num = np.polymul(np.polymul(lp.np_z, lp.df), shift)
+        den = np.polyadd(np.polymul(np.polymul(lp.dp_z, lp.df), shift), np.polymul(lp.nf, lp.np_z))
+        b = np.r_[np.zeros(len(den) - len(num)), num] / (axis.newton_per_a * lp.units_per_m)
+        return cls(b / den[0], den / den[0], lp.period_s)
+
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
         w = 2 * math.pi * np.asarray(f_hz, float) * self.period_s
         _, h = signal.freqz(self.num, self.den, worN=w)
@@ -179,6 +227,77 @@ class ProcessSensitivity:
     def response(self, force_n: np.ndarray) -> np.ndarray:
         """The position change of each error sample, m (the error changes by minus this)."""
         return np.asarray(signal.lfilter(self.num, self.den, np.asarray(force_n, float)))
+
+
+@dataclass(frozen=True)
+class _LoopPolynomials:
+    """The master's cst loop as polynomials in z (highest power first): the sampled plant
+    Np/Dp (controller unit per A), the law's feedback Nf/Df (A per unit, on the position) and
+    reference path Nr/Dr (A per unit), the bus's delay in cycles."""
+
+    np_z: np.ndarray
+    dp_z: np.ndarray
+    nf: np.ndarray
+    df: np.ndarray
+    nr: np.ndarray
+    dr: np.ndarray
+    delay: int
+    period_s: float
+    units_per_m: float
+
+
+def _loop_polynomials(axis: Axis) -> _LoopPolynomials:
+    from master.controllers.config import BUS_DELAY_CYCLES
+    from master.controllers.pid import tustin_pid
+
+    loop = axis.loop
+    c = axis.config.controller
+    if loop is None or c is None:
+        raise ValueError(f"axes.{axis.name}.controller: the axis has no loop of the master's "
+                         "(mode cst) to take the model from")
+    law = c.law
+    observer = getattr(c, "observer", None)
+    if law not in ("state_feedback", "pid", "composite") or observer is not None:
+        what = f"law {law!r}" + (" with a disturbance observer" if observer is not None else "")
+        raise ValueError(f"axes.{axis.name}.controller.law: learning takes the model of a cst "
+                         "loop from a linear feedback (state_feedback, pid, composite without "
+                         f"observer), not {what}; pass a ProcessSensitivity")
+    d = loop.design
+    h = loop.period_s
+    np_z, dp_z = c.model.zoh_transfer(h, 0)
+    if law == "state_feedback":
+        g = d.state_feedback
+        # i = ki T/(z - 1) (r - q) - k1 q - k2 (z - 1)/(T z) q: the feedback over T z (z - 1)
+        nf = np.polyadd(np.polyadd(g.ki * h * h * np.array([1.0, 0.0]),
+                                   g.k1 * h * np.array([1.0, -1.0, 0.0])),
+                        g.k2 * np.array([1.0, -2.0, 1.0]))
+        df = h * np.array([1.0, -1.0, 0.0])
+        nr, dr = np.array([g.ki * h]), np.array([1.0, -1.0])
+    else:  # the PID on the error (the composite law's feedback; its feed-forward is open loop)
+        nf, df = tustin_pid(d.pid, d.derivative_filter_s, h)
+        nr, dr = nf, df
+    delay = int(getattr(d, "delay_cycles", BUS_DELAY_CYCLES))
+    return _LoopPolynomials(np.asarray(np_z, float), np.asarray(dp_z, float), np.asarray(nf, float),
+                            np.asarray(df, float), np.asarray(nr, float), np.asarray(dr, float),
+                            delay, h, loop.units_per_count * axis.cpm)
+
+
+def loop_lag_s(axis: Axis, samples: int = 4000) -> float:
+    """The following error per unit of set-point velocity (s) the master's cst loop settles
+    to on a ramp, on its model: ``T = P Fr / (1 + z^-d P Fb)`` from the set-point to the
+    position (Fr the law's reference path, Fb its feedback), in the record's terms (sample i
+    the position one cycle after set-point i). An I-PD lags by k1/ki less that cycle (its
+    reference enters through the integral alone); a PID on the error, around the plant's
+    integrator, by minus the cycle."""
+    lp = _loop_polynomials(axis)
+    shift = np.r_[1.0, np.zeros(lp.delay)]
+    num = np.polymul(np.polymul(np.polymul(lp.np_z, lp.nr), lp.df), shift)
+    den = np.polymul(lp.dr, np.polyadd(np.polymul(np.polymul(lp.dp_z, lp.df), shift),
+                                       np.polymul(lp.nf, lp.np_z)))
+    b = np.r_[np.zeros(len(den) - len(num)), num]
+    ramp = np.arange(samples) * lp.period_s  # 1 unit/s; the record's sample i is y_(i+1)
+    e = ramp - signal.lfilter(b, den, ramp)
+    return float(e[-1])
 
 
 def _unacceptable(z: complex, radius: float) -> bool:
@@ -365,6 +484,47 @@ class ForceTable:
         return float(self.forces_n[i]) if i < len(self.forces_n) else 0.0
 
 
+async def drive_scaling(machine: MachineController, axis: str) -> ScalingFactors:
+    """The drive's own factor group and rated torque, read by SDO (CiA 402-2: 0x608F position
+    encoder resolution, 0x6091 gear ratio, 0x6092 feed constant, 0x6076 motor rated torque)."""
+    from fieldbus.cia402.scaling import ScalingFactors
+
+    node = machine.axes[axis].node_id
+    read = machine.net.read_u32
+    return ScalingFactors(
+        encoder_increments=await read(node, 0x608F, 1), motor_revolutions=await read(node, 0x608F, 2),
+        gear_motor_revolutions=await read(node, 0x6091, 1),
+        gear_shaft_revolutions=await read(node, 0x6091, 2),
+        feed_um=await read(node, 0x6092, 1), feed_shaft_revolutions=await read(node, 0x6092, 2),
+        rated_torque_mnm=await read(node, 0x6076, 0))
+
+
+async def check_table_scaling(machine: MachineController) -> None:
+    """Refuse (ValueError naming ``axes.X.scaling``) an axis on which the master's table would
+    not act as its model says: the master turns a table's force into per mille of rated torque
+    (0x60B2, or 0x6071 on a cst axis) and its positions into counts by the machine file's
+    ``[axes.X.scaling]``, the drive by its own factor group. Where the two differ, every entry
+    acts scaled by their ratio (the pmlm file once said 0x6076 = 60 000 mN m over a 1 mm "feed",
+    377 N per mille against the drive's 0.06 N: a table 6283 times too weak, which the learning
+    measured as no response at all)."""
+    for name, ax in machine.axes.items():
+        drive = await drive_scaling(machine, name)
+        master = ax.scaling
+        c = ax.config.controller
+        checks: list[tuple[str, float, float]]
+        if c is not None and not c.linear_motor:  # 0x6071 from a motor torque: 0x6076 alone
+            checks = [("rated torque 0x6076, mN m", master.rated_torque_mnm, drive.rated_torque_mnm)]
+        else:
+            checks = [("force per mille of 0x6076, N", master.newton_per_mille, drive.newton_per_mille)]
+        checks.append(("counts per m", master.counts_per_m, drive.counts_per_m))
+        for what, mine, theirs in checks:
+            if not abs(mine / theirs - 1.0) <= SCALING_TOLERANCE:
+                raise ValueError(f"axes.{name}.scaling: the machine file's {what} is {mine:.6g}, the "
+                                 f"drive's (node {ax.node_id}, by SDO) {theirs:.6g}: a table would act "
+                                 f"{theirs / mine:.4g} "
+                                 "times as its model says; make the file's factor group the drive's")
+
+
 # ---------------------------------------------------------------------------------------------
 # tables on file
 # ---------------------------------------------------------------------------------------------
@@ -421,11 +581,14 @@ class Motion:
 def default_motion(machine: MachineController) -> Motion:
     """The motion of a machine file that names none: every independently moved axis out by 40 %
     of its travel from where it stands (towards the far end) and back, together, at half its
-    velocity limit (the gantry's second carriage follows its first by the scheme)."""
+    velocity limit (the gantry's second carriage follows its first by the scheme); no faster
+    than keeps a cst loop's ramp lag within ``LAG_WINDOW_FRACTION`` of its following-error
+    window (the fin's I-PD lags 11 ms x velocity: 0.045 m/s of its 0.25)."""
     g = machine.gantry
     out: dict[str, float] = {}
     back: dict[str, float] = {}
     v = math.inf
+    lagging = False
     for name, ax in machine.axes.items():
         if g is not None and name == g.axes[1]:
             continue
@@ -437,8 +600,15 @@ def default_motion(machine: MachineController) -> Motion:
         out[name] = here + 0.4 * travel if hi - here >= here - lo else here - 0.4 * travel
         back[name] = here
         v = min(v, 0.5 * lim.velocity_m_s)
-    desc = ("out and back by 40 % of each axis's travel at half the lowest velocity limit "
-            f"({v:g} m/s): " + ", ".join(f"{n} {back[n]:.4g} -> {out[n]:.4g} m" for n in out))
+        if ax.loop is not None:
+            lag = loop_lag_s(ax)
+            if lag > 0.0 and LAG_WINDOW_FRACTION * lim.following_error_window_m / lag < v:
+                v = LAG_WINDOW_FRACTION * lim.following_error_window_m / lag
+                lagging = True
+    speed = (f"{v:.4g} m/s, where the master's loop lags by {LAG_WINDOW_FRACTION:g} of its "
+             "following-error window" if lagging else f"half the lowest velocity limit ({v:g} m/s)")
+    desc = (f"out and back by 40 % of each axis's travel at {speed}: "
+            + ", ".join(f"{n} {back[n]:.4g} -> {out[n]:.4g} m" for n in out))
     return Motion((Move(out, v), Move(back, v)), 0.2, desc)
 
 
@@ -526,24 +696,80 @@ class LearningResult:
         return {a: [t.rms_m()[a] for t in self.trials] for a in names}
 
 
+def settings_for(axis: AxisConfig, q_cutoff_hz: float | None = None, q_order: int | None = None,
+                 learning_factor: float | None = None) -> LearningSettings:
+    """The axis's learning settings: what the command gives, else the machine file's
+    ``[axes.X.learning]``, else the defaults of :class:`LearningSettings`."""
+    d, f = LearningSettings(), axis.learning
+
+    def pick(given: Any, filed: Any, default: Any) -> Any:
+        return given if given is not None else (filed if filed is not None else default)
+
+    return LearningSettings(pick(q_cutoff_hz, f.q_cutoff_hz, d.q_cutoff_hz),
+                            pick(q_order, f.q_order, d.q_order),
+                            pick(learning_factor, f.learning_factor, d.learning_factor))
+
+
+def with_load_mass(axis: AxisConfig, load_mass_kg: float) -> AxisConfig:
+    """The axis with another load mass on the same motor and transmission: a joint at another
+    pose (its load inertia), a carriage with another payload. With a ``resonance`` the gear's
+    stiffness and the motor side stay, so the mode moves as sqrt(k / mu) does; the feed-forward's
+    moving mass follows."""
+    import dataclasses
+
+    ff, plant = axis.feedforward, axis.plant
+    if ff.mass_kg is None:
+        raise ValueError(f"axes.{axis.name}.feedforward.mass_kg: needed for the other load masses")
+    moving = float(ff.mass_kg)
+    effects = list(plant.effects)
+    res = plant.effect("resonance")
+    if res is None:
+        new_moving = moving - plant.mass_kg + load_mass_kg
+    else:
+        share = float(res.params.get("load_mass_fraction", 0.5))
+        jl, jm = share * moving, (1.0 - share) * moving
+        k = (2 * math.pi * float(res.params.get("frequency_hz", 50.0))) ** 2 * jm * jl / moving
+        new_moving = jm + load_mass_kg
+        mu = jm * load_mass_kg / new_moving
+        params = {**res.params, "load_mass_fraction": load_mass_kg / new_moving,
+                  "frequency_hz": math.sqrt(k / mu) / (2 * math.pi)}
+        effects = [dataclasses.replace(e, params=params) if e is res else e for e in effects]
+    return dataclasses.replace(
+        axis, feedforward=dataclasses.replace(ff, mass_kg=new_moving),
+        plant=dataclasses.replace(plant, mass_kg=load_mass_kg, effects=tuple(effects)))
+
+
 def learners_for(machine: MachineController, settings: LearningSettings | Mapping[str, LearningSettings]
                  | None = None, models: Mapping[str, ProcessSensitivity] | None = None) -> dict[str, AxisLearning]:
-    """An :class:`AxisLearning` per axis: the model given, else the machine file's."""
+    """An :class:`AxisLearning` per axis: the model given, else the machine file's; its norm is
+    also checked at every other load mass of ``[axes.X.learning] check_load_mass_kg``."""
     out = {}
     for name, ax in machine.axes.items():
-        s = settings.get(name, LearningSettings()) if isinstance(settings, Mapping) \
-            else (settings or LearningSettings())
-        model = (models or {}).get(name) or ProcessSensitivity.from_axis(ax.config, machine.cycle_s)
-        out[name] = AxisLearning(name, model, s)
+        s = settings.get(name, settings_for(ax.config)) if isinstance(settings, Mapping) \
+            else (settings or settings_for(ax.config))
+        given = (models or {}).get(name)
+        model = given or (ProcessSensitivity.from_loop(ax) if ax.loop is not None
+                          else ProcessSensitivity.from_axis(ax.config, machine.cycle_s))
+        checks: tuple[ProcessSensitivity, ...] = ()
+        if given is None and ax.loop is None and ax.config.learning.check_load_mass_kg:
+            checks = (model, *(ProcessSensitivity.from_axis(with_load_mass(ax.config, m), machine.cycle_s)
+                               for m in ax.config.learning.check_load_mass_kg))
+        out[name] = AxisLearning(name, model, s, check_models=checks)
     return out
 
 
 async def learn(machine: MachineController, motion: Motion, trials: int,
                 learners: Mapping[str, AxisLearning], *,
                 initial_tables: Mapping[str, np.ndarray] | None = None,
-                pause_s: float = 0.3) -> LearningResult:
+                pause_s: float = 0.3, warmup: bool = True) -> LearningResult:
     """``trials`` repetitions of ``motion`` on a homed machine, learning between them (none after
-    the last). The convergence norm of every axis is checked first (:class:`ConvergenceError`)."""
+    the last). The convergence norm of every axis is checked first (:class:`ConvergenceError`).
+
+    ``warmup``: the motion is run once, unrecorded, before the first trial. A trial starts in
+    the state the previous one's end left: the friction stuck where the return stopped, the
+    drive's velocity integrator holding what it held then. After homing that state is another
+    one (on the pmlm stage, its 33 N of Coulomb friction, a 100 um error at the start of every
+    trial but the first), and what trial 1 taught would be wrong for trial 2 on."""
     if trials < 1:
         raise ValueError(f"trials ({trials}) must be at least 1")
     norms: dict[str, float] = {}
@@ -556,6 +782,12 @@ async def learn(machine: MachineController, motion: Motion, trials: int,
     done: list[Trial] = []
     gains: dict[str, list[float]] = {a: [] for a in learners}
     frozen: dict[str, str] = {}
+    pause = max(1, round(pause_s / machine.cycle_s))
+    if warmup:
+        await wait_repetition_phase(machine)
+        first = await run_trial(machine, motion, tables, length)
+        length = len(next(iter(first.errors_m.values())))
+        await machine.wait_for_cycles(pause)
     for k in range(trials):
         await wait_repetition_phase(machine)
         trial = await run_trial(machine, motion, tables, length)
@@ -563,7 +795,7 @@ async def learn(machine: MachineController, motion: Motion, trials: int,
         reverted: dict[str, np.ndarray] = {}
         if done:
             for a, lr in learners.items():
-                g = response_gain(lr.model, done[-1], trial, a)
+                g = response_gain(lr.model, done[-1], trial, a, 1.0 / machine.axes[a].cpm)
                 gains[a].append(g)
                 if a not in frozen and math.isfinite(g) and g < MIN_RESPONSE_GAIN:
                     frozen[a] = (f"axis {a}: the error answered the table change with {g:.2f} of the "
@@ -577,21 +809,24 @@ async def learn(machine: MachineController, motion: Motion, trials: int,
                           else lr.update(trial.forces_n[a], trial.errors_m[a]))
                       for a, lr in learners.items()}
         # the axes at rest again before the next repetition (the same start for every trial)
-        await machine.wait_for_cycles(max(1, round(pause_s / machine.cycle_s)))
+        await machine.wait_for_cycles(pause)
     last = {a: done[-1].forces_n[a] for a in learners}
     final = {a: (tables.get(a, last[a]) if a in frozen else lr.update(last[a], done[-1].errors_m[a]))
              for a, lr in learners.items()}
     return LearningResult(done, norms, at_hz, final, motion, machine.cycle_s, gains, list(frozen.values()))
 
 
-def response_gain(model: ProcessSensitivity, before: Trial, after: Trial, axis: str) -> float:
+def response_gain(model: ProcessSensitivity, before: Trial, after: Trial, axis: str,
+                  resolution_m: float = 0.0) -> float:
     """How much of the model's predicted error change the axis showed between two trials:
     ``<dE, -PS dF> / |PS dF|^2`` (1: as the model says; 0: the table did nothing; NaN: the
-    table did not change)."""
+    table did not change, or its predicted effect is below ``MIN_RESOLVED_COUNTS`` of the
+    encoder's ``resolution_m`` in rms, where the record's quantisation, not the table, sets
+    the ratio)."""
     df = after.forces_n[axis] - before.forces_n[axis]
     predicted = -model.response(df)
     de = after.errors_m[axis] - before.errors_m[axis]
     power = float(np.dot(predicted, predicted))
-    if not power > 0.0:
+    if not power > 0.0 or power < len(predicted) * (MIN_RESOLVED_COUNTS * resolution_m) ** 2:
         return math.nan
     return float(np.dot(de, predicted) / power)

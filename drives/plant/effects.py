@@ -100,7 +100,8 @@ P_LUGRE_VS = 33  # LuGre Stribeck velocity, m/s
 P_LINK_ARM = 34  # linkage: arm radius r at the joint, m (0: no linkage, the load meets the motor 1:1)
 P_LINK_PIVOT = 35  # linkage: distance a from the screw's trunnion to the joint axis, m
 P_FV_MOTOR = 36  # viscous friction on the motor side of a two-mass transmission, N s/m
-N_FLAT = 37
+P_COG_HALF_SPEED = 37  # speed at which the cogging amplitude has halved, m/s (0: no fall)
+N_FLAT = 38
 
 DEFAULT_UMAX_V = 10.0
 
@@ -126,10 +127,23 @@ def stribeck_force(v: float, fc: float, fs: float, vs: float, delta: float, fv: 
 
 
 @njit(cache=True)
-def cogging_force(q: float, amp: float, period: float, phase: float) -> float:
+def ripple_amplitude_scale(v: float, half_speed: float) -> float:
+    """``1 / (1 + |v| / v_half)``: the force ripple's amplitude relative to its amplitude at
+    rest, falling with speed (the book, 2.130: a linear motor's ripple is periodic in position
+    and its amplitude falls with speed; the law is not given, this one halves it at
+    ``half_speed``). ``half_speed <= 0``: 1 at every speed (no fall)."""
+    if half_speed <= 0.0:
+        return 1.0
+    return 1.0 / (1.0 + abs(v) / half_speed)
+
+
+@njit(cache=True)
+def cogging_force(q: float, v: float, amp: float, period: float, phase: float,
+                  half_speed: float) -> float:
+    """``A(v) sin(2 pi q / period + phase)``, ``A(v) = amp`` x :func:`ripple_amplitude_scale`."""
     if period <= 0.0:
         return 0.0
-    return amp * math.sin(2.0 * math.pi * q / period + phase)
+    return amp * ripple_amplitude_scale(v, half_speed) * math.sin(2.0 * math.pi * q / period + phase)
 
 
 @njit(cache=True)
@@ -206,7 +220,7 @@ def lugre_step(z: float, v: float, h: float, s0: float, fc: float, fs: float, vs
 def smooth_load_force(q: float, v: float, t: float, p: np.ndarray) -> float:
     """Load force of the effects that do not depend on the sign of v (N)."""
     f = p[P_OFFSET]
-    f += cogging_force(q, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE])
+    f += cogging_force(q, v, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE], p[P_COG_HALF_SPEED])
     f += spring_force(q, p[P_SPRING_K], p[P_SPRING_Q0])
     if p[P_EXT_AT_DRIVE] < 0.5 and p[P_EXT_AMP] != 0.0:
         f -= p[P_EXT_AMP] * pulse_train(
@@ -339,12 +353,13 @@ def plant_substep(state: np.ndarray, f_drive: float, t: float, h: float, p: np.n
         fk += c * dx
     q1 = state[0]
     v1 = (state[1] + h / m1 * (
-        f_drive - fk - cogging_force(q1, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE])
+        f_drive - fk - cogging_force(q1, state[1], p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE],
+                                     p[P_COG_HALF_SPEED])
     )) / (1.0 + h * p[P_FV_MOTOR] / m1)
     q2 = state[2]
     v2 = state[3]
     fa2 = rho * fk - (smooth_load_force(q2, v2, t, p) - cogging_force(
-        q2, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE]))
+        q2, v2, p[P_COG_AMP], p[P_COG_PERIOD], p[P_COG_PHASE], p[P_COG_HALF_SPEED]))
     v2n, dx2 = friction_body_step(v2, fa2, m2, h, p)
     state[1] = v1
     state[0] = q1 + h * v1
@@ -504,19 +519,44 @@ class AsymmetricFriction(Effect):
 
 @dataclass
 class Cogging(Effect):
+    """Cogging, or a linear motor's force ripple: ``A(v) sin(2 pi q / period_m + phase_rad)``,
+    periodic in position. ``A(v) = amplitude_n / (1 + |v| / half_amplitude_speed_m_s)``: the
+    amplitude at rest, falling with speed to half at ``half_amplitude_speed_m_s`` (the book's
+    linear-motor ripple, 2.130; seed-machines.md 1.1: "amplitude falls with speed", no law
+    given). ``half_amplitude_speed_m_s = 0`` (the default): a fixed amplitude."""
+
     amplitude_n: float = 0.0
     period_m: float = 0.01
     phase_rad: float = 0.0
+    half_amplitude_speed_m_s: float = 0.0
     name: ClassVar[str] = "cogging"
     linear_params: ClassVar[tuple[str, ...]] = ("a_sin_n", "a_cos_n")
 
+    def params(self) -> dict[str, float]:
+        # without a fall the parameters are today's cogging's (reports, the twin's fits and the
+        # master's model, which has no fall, compare them key for key)
+        out = super().params()
+        if out["half_amplitude_speed_m_s"] == 0.0:
+            del out["half_amplitude_speed_m_s"]
+        return out
+
+    def amplitude_scale(self, dq: Array) -> Array:
+        """``A(v) / amplitude_n`` (1 without a fall)."""
+        dq = np.asarray(dq, float)
+        if self.half_amplitude_speed_m_s <= 0.0:
+            return np.ones_like(dq)
+        return 1.0 / (1.0 + np.abs(dq) / self.half_amplitude_speed_m_s)
+
     def force(self, q: Array, dq: Array, t: Array) -> Array:
-        return self.amplitude_n * np.sin(2 * np.pi * np.asarray(q, float) / self.period_m + self.phase_rad)
+        return self.amplitude_n * self.amplitude_scale(dq) * np.sin(
+            2 * np.pi * np.asarray(q, float) / self.period_m + self.phase_rad)
 
     def regressors(self, q: Array, dq: Array, ddq: Array, t: Array) -> dict[str, Array]:
-        # amplitude/phase enter linearly as A sin + B cos; see set_linear
+        # amplitude/phase enter linearly as A sin + B cos (the fall, fixed, scales both); see
+        # set_linear
         x = 2 * np.pi * np.asarray(q, float) / self.period_m
-        return {"a_sin_n": np.sin(x), "a_cos_n": np.cos(x)}
+        scale = self.amplitude_scale(np.broadcast_to(np.asarray(dq, float), np.shape(x)))
+        return {"a_sin_n": scale * np.sin(x), "a_cos_n": scale * np.cos(x)}
 
     def set_linear(self, a_sin_n: float, a_cos_n: float) -> None:
         self.amplitude_n = float(np.hypot(a_sin_n, a_cos_n))
@@ -526,6 +566,7 @@ class Cogging(Effect):
         p[P_COG_AMP] = self.amplitude_n
         p[P_COG_PERIOD] = self.period_m
         p[P_COG_PHASE] = self.phase_rad
+        p[P_COG_HALF_SPEED] = self.half_amplitude_speed_m_s
 
 
 @dataclass

@@ -38,7 +38,10 @@ counts, the command clipped at +/-10 V. The controllers are the master's own
   carriage's friction worn beyond what the feed-forward knows).
 
 The gains, the filter, the load, the moves and the ripple's fall with speed are not in the
-book; the constants below say what was assumed.
+book; the constants below say what was assumed (the fall is the machine file's
+``cogging.half_amplitude_speed_m_s``, the drive plant's law). Over the bus, in cyclic torque,
+the same composite, observer and sliding laws are ``[axes.X.controller]`` options
+(master/machines/pmlm_cst.toml, tests/pmlm/test_cst_laws.py).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from emulator.gantry_schemes import offset_peaks_m
 from emulator.machine_file import load_machine, moving_mass_kg, plant_effects
 from emulator.reproduce.rows import Row
 from master.config import AxisConfig, MachineConfig
+from master.controllers.composite import CompositeController
 from master.controllers.disturbance_observer import DisturbanceObserver, QFilter
 from master.controllers.ilc import DTypeIlc
 from master.controllers.model import InertiaModel
@@ -232,7 +236,6 @@ def relay_tune(model: StageModel, heights: tuple[RelayHeights, RelayHeights], kp
 # The stage of the machine file
 # ----------------------------------------------------------------------------------------------
 COMMAND_SPAN_V = 10.0  # the +/-10 V command spans the amplifier's +/-bus voltage
-RIPPLE_FALL_M_S = 0.05  # the ripple's amplitude halves at 50 mm/s (assumed; 2.130 gives no law)
 
 
 def default_pmlm_config() -> MachineConfig:
@@ -278,7 +281,7 @@ def stage_from_machine(config: MachineConfig | None = None, axis_name: str = "X"
     phys, electrical, viscous = stage_physics(axis)
     k2 = phys.k2_n_v
     fc = fs = 0.0
-    vs, ar1, ar2, pitch = 1.0, 0.0, 0.0, 1.0
+    vs, ar1, ar2, pitch, v_ripple = 1.0, 0.0, 0.0, 1.0, math.inf
     for e in plant_effects(axis):
         q = e.params()
         if e.name == "coulomb_friction":
@@ -291,9 +294,12 @@ def stage_from_machine(config: MachineConfig | None = None, axis_name: str = "X"
             ar1 = q["amplitude_n"] * math.sin(q["phase_rad"]) / k2
             ar2 = q["amplitude_n"] * math.cos(q["phase_rad"]) / k2
             pitch = q["period_m"] * UM
+            # the ripple's fall with speed, as the drive's plant has it (drives/plant/effects.py)
+            half = q.get("half_amplitude_speed_m_s", 0.0)
+            v_ripple = half * UM if half > 0.0 else math.inf
     return StageModel(b=phys.mass_kg / k2 / UM, a=electrical / k2 / UM, fc=fc, fs=fc + fs, vs=vs,
                       fv=viscous / k2 / UM, ar1=ar1, ar2=ar2, pitch=pitch,
-                      v_ripple=RIPPLE_FALL_M_S * UM, counts_per_unit=axis.scaling.counts_per_m / UM)
+                      v_ripple=v_ripple, counts_per_unit=axis.scaling.counts_per_m / UM)
 
 
 def minimum_jerk(t_s: np.ndarray, distance: float, start_s: float, duration_s: float
@@ -372,36 +378,26 @@ def run_composite(stage_model: StageModel, ref: Reference, ctl: Composite,
     h = float(ref.t_s[1] - ref.t_s[0])
     stage = Stage(stage_model, h, float(ref.x[0]))
     pid = PidController(ctl.gains, ctl.derivative_filter_s, h, stage_model.umax)
-    pid.reset(float(ref.x[0]))
     nominal = ctl.nominal
-    b_n = nominal.inertia / nominal.current_gain
-    a_n = nominal.damping / nominal.current_gain
     dob = None
     if ctl.observer is not None:
         dob = DisturbanceObserver(nominal.gain_per_s_a, nominal.time_constant_s, ctl.observer, h)
-        dob.reset(float(ref.x[0]))
+    # the master's composite law (no bus here: the observer pairs each position with the last
+    # command; it estimates what the friction feed-forward leaves)
+    law = CompositeController(pid, stage_model.umax, feedforward=nominal, coulomb=ctl.coulomb_v,
+                              observer=dob, observer_delay_cycles=0)
+    law.reset(float(ref.x[0]))
     n = len(ref.t_s)
     y = np.empty(n)
     u = np.empty(n)
     d = np.zeros(n)
     pos = stage.measured()
-    last = 0.0
     for k in range(n):
         y[k] = pos
-        friction_ff = ctl.coulomb_v * float(np.sign(ref.v[k]))
-        uff = b_n * ref.a[k] + a_n * ref.v[k] + friction_ff
-        if feedforward is not None:
-            uff += feedforward[k]
-        cmd = uff + pid.step(float(ref.x[k]), pos)
-        if dob is not None:
-            d[k] = dob.step(pos, last)
-            cmd -= d[k]
-        cmd = max(-stage_model.umax, min(stage_model.umax, cmd))
-        u[k] = cmd
-        # the observer's nominal model includes the friction the feed-forward compensates: it
-        # estimates what is left (else it would take the friction out twice)
-        last = cmd - friction_ff
-        pos = stage.step(cmd)
+        extra = 0.0 if feedforward is None else float(feedforward[k])
+        u[k] = law.step(float(ref.x[k]), pos, float(ref.v[k]), float(ref.a[k]), extra)
+        d[k] = law.estimate
+        pos = stage.step(u[k])
     return Tracking(ref.t_s, ref.x, y, u, d)
 
 

@@ -1,9 +1,11 @@
 """The SCARA ILC report, reproduced on the model of its three joints (seed-machines.md 3).
 
-Everything here runs on the sampled MODEL of the joints, not over the bus: the report's robot is
-a flexible, friction-laden, pose-dependent arm, and the bus emulation's drive has a rigid load
-of fixed inertia (``servonet learn --config master/machines/scara.toml`` runs the master's ILC
-over the bus on that simpler emulation). The model, from ``master/machines/scara.toml``:
+The PID / feed-forward / ILC rows run on the sampled MODEL of the joints, not over the bus. The
+``bus.*`` rows run the same line over the emulated bus on the coupled arm of the machine file
+(drives/plant/arm.py: joint 1's inertia by the pose, the column, the gear error), with the
+drives' own loops and the master's feed-forward (``servonet learn --config
+master/machines/scara.toml`` runs the master's ILC on that arm). The model, from
+``master/machines/scara.toml``:
 
 - each joint a two-mass system in link units (rad, N m): the motor side ``J_m = N^2 J_rotor``
   with the friction (static via Stribeck, Coulomb, viscous: lumped at the motor, as the report
@@ -372,7 +374,10 @@ def learners(joints: list[Joint], pids: list[Pid]) -> list[AxisLearning]:
 
 
 def reproduce_scara(config: MachineConfig | None = None, *, trials: int = TRIALS,
-                    speed_mm_s: float = SPEED_MM_S) -> ScaraReproduction:
+                    speed_mm_s: float = SPEED_MM_S, bus: bool = True) -> ScaraReproduction:
+    """The joint model's rows; with ``bus`` also the same line over the emulated bus on the
+    coupled arm (:func:`emulator.scara_bus.line_over_bus`, about 10 s of simulation): the
+    ``bus.*`` rows."""
     if trials < 1:
         raise ValueError(f"trials ({trials}) must be at least 1")
     cfg = config or default_scara_config()
@@ -416,8 +421,27 @@ def reproduce_scara(config: MachineConfig | None = None, *, trials: int = TRIALS
         row(f"tcp_error_max_mm.{key}", float(np.max(np.abs(run.tcp_error_m))) * 1e3, "mm")
     row("tcp_error_max_mm.gear_error_only", float(np.max(np.abs(gear_only.tcp_error_m))) * 1e3, "mm",
         "the joints on their references: the gear error alone")
+    if bus:
+        rows += bus_rows(cfg, speed_mm_s, joints)
     t, _ = straight_line(speed_mm_s)
     return ScaraReproduction(rows, joints, pid_run, ff_run, runs, norms, by_trial, t)
+
+
+def bus_rows(config: MachineConfig, speed_mm_s: float, joints: list[Joint]) -> list[Row]:
+    """The line over the bus on the coupled arm (pose-dependent joint 1, the column, the gear
+    error; drives/plant/arm.py): the drives' own cascades on the motor encoders with the
+    master's feed-forward (velocity, acceleration, friction of the file), no learning. Not the
+    report's controller (its PID and feed-forward ran in the dSPACE), so no published figure."""
+    from emulator.scara_bus import line_over_bus
+
+    rec = line_over_bus(config, speed_mm_s=speed_mm_s)
+    note = "over the bus, coupled arm; drive cascade + master feed-forward (the report: PID + FF 0.25 mm)"
+    out = [Row("bus.tcp_error_max_mm.drive_feedforward", None, rec.tcp_error_max_m * 1e3, "mm", note)]
+    for j, jt in enumerate(joints):
+        out.append(Row(f"bus.encoder_error_max_mrad.axis{j + 1}", None,
+                       float(np.max(np.abs(rec.following_error_rad[:, j]))) * jt.gear * 1e3, "mrad",
+                       "over the bus: the master's following error, at the motor"))
+    return out
 
 
 def plot_scara(result: ScaraReproduction, path: Path) -> None:

@@ -10,6 +10,16 @@ The law is :class:`master.controllers.state_feedback.IpdController` or
 or the load encoder (0x60E4:1), both scaled into the controller's unit. The output is the
 current in A, clamped at the table's ``current_limit_a``; the axis turns it into target torque.
 
+The book's laws (issue 17) run here too: ``law = "composite"`` and any law with an
+``[observer]`` is :class:`master.controllers.composite.CompositeController` around the PID (or
+the I-PD), the observer pairing each position with the current sent ``BUS_DELAY_CYCLES`` before
+the last (the bus's transport delay); ``law = "sliding"`` is
+:class:`master.controllers.sliding.SlidingController`. Both need the reference's velocity and
+acceleration: :meth:`AxisLoop.track` plays a trajectory (position, velocity, acceleration per
+cycle; the feed-forward read ``BUS_DELAY_CYCLES`` ahead, where the current it computes will
+act), and a plain :meth:`AxisLoop.set_reference` gives the rate limiter's velocity and no
+acceleration.
+
 An excitation (:meth:`AxisLoop.excite`) replaces the law for a while: the loop then sends the
 given current sequence open loop, one sample per cycle (identification), and holds the
 reference where the axis is.
@@ -24,9 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from master.controllers.config import ControllerConfig, Design, design
+from master.controllers.composite import CompositeController
+from master.controllers.config import ControllerConfig, Design, design, sliding_initial
+from master.controllers.disturbance_observer import DisturbanceObserver
 from master.controllers.pid import PidController
 from master.controllers.reference import BacklashCompensation, RateLimiter
+from master.controllers.sliding import SlidingController
 from master.controllers.state_feedback import IpdController
 
 
@@ -52,12 +65,30 @@ class AxisLoop:
         self.units_per_count = units_per_count
         self.design = designed or design(config, period_s)
         limit = config.current_limit_a
+        d = self.design
+        feedback: IpdController | PidController
         if config.law == "state_feedback":
-            self.law: IpdController | PidController = IpdController(self.design.state_feedback,
-                                                                     period_s, limit)
+            feedback = IpdController(d.state_feedback, period_s, limit)
         else:
-            self.law = PidController(self.design.pid, self.design.derivative_filter_s, period_s,
-                                     limit)
+            feedback = PidController(d.pid, d.derivative_filter_s, period_s, limit)
+        self.law: IpdController | PidController | CompositeController | SlidingController
+        self.law = feedback
+        if config.law == "sliding":
+            assert d.sliding is not None and config.sliding is not None
+            self.law = SlidingController(d.sliding, sliding_initial(config),
+                                         config.sliding.ripple_period, period_s, limit,
+                                         desired_compensation=config.sliding.desired_compensation)
+        elif config.law == "composite" or config.observer is not None:
+            observer = None
+            if config.observer is not None:
+                nominal = config.observer.model or config.model
+                observer = DisturbanceObserver(nominal.gain_per_s_a, nominal.time_constant_s,
+                                               config.observer.q_filter, period_s)
+            self.law = CompositeController(
+                feedback, limit,
+                feedforward=config.model if config.law == "composite" else None,
+                coulomb=config.coulomb_feedforward_a, observer=observer,
+                observer_delay_cycles=d.delay_cycles)
         self.limiter = RateLimiter(config.rate_limit_per_s, period_s)
         self.compensation = BacklashCompensation() if config.backlash_compensation else None
         self.target = 0.0
@@ -66,6 +97,10 @@ class AxisLoop:
         self.record: list[LoopSample] = []
         self._excitation: Sequence[float] | np.ndarray | None = None
         self._excitation_k = 0
+        self._trajectory: np.ndarray | None = None  # rows: position, velocity, acceleration
+        self._trajectory_k = 0
+        self._previous_reference: float | None = None
+        self._rates: tuple[float, float] | None = None  # given with set_reference
 
     def hold(self, position: float) -> None:
         """Take the axis where it is: reference, limiter and law at ``position``, no current."""
@@ -75,10 +110,58 @@ class AxisLoop:
         if self.compensation is not None:
             self.compensation.reset()
         self.current_a = 0.0
+        self._trajectory = None
+        self._previous_reference = None
+        self._rates = None
 
-    def set_reference(self, target: float) -> None:
-        """The reference the (rate-limited) loop moves to, in the controller's unit."""
+    def set_reference(self, target: float, velocity: float | None = None,
+                      acceleration: float | None = None) -> None:
+        """The reference the (rate-limited) loop moves to, in the controller's unit; a set-point
+        stream may give its velocity and acceleration for the feed-forward of the composite and
+        sliding laws (else: the rate limiter's velocity, no acceleration)."""
         self.target = target
+        self._rates = None if velocity is None else (velocity, acceleration or 0.0)
+
+    def track(self, positions: Sequence[float] | np.ndarray, velocities: Sequence[float] | np.ndarray,
+              accelerations: Sequence[float] | np.ndarray) -> None:
+        """Follow a trajectory, one sample per cycle from the next (the controller's unit, /s,
+        /s^2; the rate limiter bypassed: the trajectory is shaped already), then hold its last
+        position."""
+        rows = np.array([positions, velocities, accelerations], dtype=float)
+        if rows.ndim != 2 or rows.shape[1] == 0:
+            raise ValueError("track: three equally long, non-empty sequences are needed")
+        self._trajectory = rows
+        self._trajectory_k = 0
+
+    @property
+    def tracking(self) -> bool:
+        return self._trajectory is not None
+
+    def _next_reference(self) -> tuple[float, float, float]:
+        """This cycle's reference, and the velocity and acceleration the feed-forward takes."""
+        traj = self._trajectory
+        if traj is not None:
+            k = self._trajectory_k
+            n = traj.shape[1]
+            if k < n:
+                self._trajectory_k = k + 1
+                ahead = min(k + self.design.delay_cycles, n - 1)
+                reference = float(traj[0, k])
+                self._previous_reference = reference
+                return reference, float(traj[1, ahead]), float(traj[2, ahead])
+            self._trajectory = None
+            self.target = float(traj[0, -1])
+            self.limiter.reset(self.target)
+        target = self.target
+        reference = self.limiter.step(target)
+        previous = self._previous_reference
+        self._previous_reference = reference
+        if self._rates is not None:
+            return reference, self._rates[0], self._rates[1]
+        velocity = 0.0
+        if previous is not None and self.config.rate_limit_per_s > 0.0:
+            velocity = (reference - previous) / self.period_s
+        return reference, velocity, 0.0
 
     def excite(self, currents_a: Sequence[float] | np.ndarray) -> None:
         """Send ``currents_a`` open loop, one per cycle, then close the loop again where the axis
@@ -94,9 +177,11 @@ class AxisLoop:
         return counts * self.units_per_count
 
     def step(self, t_s: float, motor_counts: int, load_counts: int | None,
-             measured_current_a: float | None = None) -> float:
+             measured_current_a: float | None = None, feedforward_a: float = 0.0) -> float:
         """The current (A) for this cycle from the positions of this cycle's SYNC
-        (``measured_current_a`` only goes into the record)."""
+        (``measured_current_a`` only goes into the record). ``feedforward_a`` (a learned
+        table's entry, master.learning) joins the law's current before the limit: the PID's and
+        the I-PD's anti-windup judge the sum, what the motor gets."""
         motor = motor_counts * self.units_per_count
         load = None if load_counts is None else load_counts * self.units_per_count
         feedback = motor if self.config.feedback == "motor" or load is None else load
@@ -112,11 +197,29 @@ class AxisLoop:
                 self.hold(feedback)
                 reference = feedback
         else:
-            target = self.target
-            if self.compensation is not None and load is not None:
-                target = self.compensation.step(target, motor, load)
-            reference = self.limiter.step(target)
-            self.current_a = self.law.step(reference, feedback)
+            law = self.law
+            if isinstance(law, PidController | IpdController) and self._trajectory is None:
+                # the fin's laws, as they were
+                target = self.target
+                if self.compensation is not None and load is not None:
+                    target = self.compensation.step(target, motor, load)
+                reference = self.limiter.step(target)
+                self.current_a = law.step(reference, feedback, feedforward_a)
+            else:
+                reference, velocity, acceleration = self._next_reference()
+                if self.compensation is not None and load is not None:
+                    reference = self.compensation.step(reference, motor, load)
+                if isinstance(law, SlidingController):
+                    self.current_a = law.step(reference, velocity, acceleration, feedback)
+                elif isinstance(law, CompositeController):
+                    self.current_a = law.step(reference, feedback, velocity, acceleration)
+                elif isinstance(law, PidController | IpdController):  # on a trajectory
+                    self.current_a = law.step(reference, feedback, feedforward_a)
+                else:  # a law put in the loop's place (the relay of servonet tune relay)
+                    self.current_a = law.step(reference, feedback)
+                if feedforward_a and not isinstance(law, PidController | IpdController):
+                    limit = self.config.current_limit_a
+                    self.current_a = min(max(self.current_a + feedforward_a, -limit), limit)
         if self.recording:
             self.record.append(LoopSample(t_s, reference, motor, load, self.current_a,
                                           measured_current_a))

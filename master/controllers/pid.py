@@ -140,14 +140,16 @@ class PidController:
         self._derivative = 0.0
         self._previous_error = 0.0
 
-    def step(self, reference: float, position: float) -> float:
+    def step(self, reference: float, position: float, feedforward_a: float = 0.0) -> float:
+        """The current for this sample; ``feedforward_a`` joins the law's current before the
+        limit, and the anti-windup judges the sum."""
         g, t = self.gains, self.period_s
         e = reference - position
         de = e - self._previous_error
         self._derivative = self._d_pole * self._derivative + self._d_gain * de
         integral = self._integral + 0.5 * t * (e + self._previous_error)
         self._previous_error = e
-        u = g.kp * e + g.ki * integral + g.kd * self._derivative
+        u = g.kp * e + g.ki * integral + g.kd * self._derivative + feedforward_a
         clamped = min(max(u, -self.limit_a), self.limit_a)
         if clamped == u or (u > 0.0) != (e > 0.0):
             self._integral = integral

@@ -42,6 +42,7 @@ argument keeps the difference as a bounded term the feedback and the boundary la
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 
@@ -71,6 +72,26 @@ class SlidingGains:
 
 #: The estimates, in the book's order (2.131-2.137).
 ESTIMATES = ("a", "b", "fc", "fv", "ar1", "ar2")
+
+
+def sliding_poles(b: float, poles_1_s: Sequence[complex]) -> tuple[float, float, float]:
+    """(lambda1, lambda2, Kv) that give the law three closed-loop poles: ``s`` decays at
+    ``-Kv / b`` (b^ = b, the estimates exact: ``b s' = -Kv s``) and on the surface the error's
+    integral follows ``p^2 + lambda2 p + lambda1`` (s = 0 is ``e'' + lambda2 e' + lambda1 e =
+    0``). A complex pair sets the lambdas and the real pole Kv; three real poles: the first
+    sets Kv, the other two the lambdas."""
+    p = [complex(x) for x in poles_1_s]
+    if len(p) != 3 or not all(x.real < 0.0 for x in p):
+        raise ValueError(f"three poles in the open left half plane are needed, got {p}")
+    real = [x for x in p if x.imag == 0.0]
+    if not real:
+        raise ValueError(f"one pole must be real (the sliding variable's), got {p}")
+    first = real[0]
+    rest = list(p)
+    rest.remove(first)
+    lambda2 = float(-(rest[0] + rest[1]).real)
+    lambda1 = float((rest[0] * rest[1]).real)
+    return lambda1, lambda2, float(-first.real * b)
 
 
 class SlidingController:

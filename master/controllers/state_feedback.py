@@ -97,11 +97,14 @@ class IpdController:
         self._integral = position * self.gains.k1 / self.gains.ki  # k_i z = k1 q: i = 0
         self._previous = position
 
-    def step(self, reference: float, position: float) -> float:
+    def step(self, reference: float, position: float, feedforward_a: float = 0.0) -> float:
+        """The current for this sample; ``feedforward_a`` (a learned table's entry) joins the
+        law's current before the limit, and the anti-windup judges the sum: what the motor
+        gets."""
         g, t = self.gains, self.period_s
         velocity = (position - self._previous) / t
         self._previous = position
-        u = g.ki * self._integral - g.k1 * position - g.k2 * velocity
+        u = g.ki * self._integral - g.k1 * position - g.k2 * velocity + feedforward_a
         error = reference - position
         clamped = min(max(u, -self.limit_a), self.limit_a)
         if clamped == u or (u > 0.0) != (error > 0.0):

@@ -72,13 +72,12 @@ def test_a_later_run_loads_the_saved_tables(gantry_run: tuple[dict[str, Any], Pa
     assert first <= 2.0 * min(learned) + 2.0 and first < learned[0] / 3.0
 
 
-def test_settings_above_one_and_unlearnable_axes_are_refused() -> None:
+def test_bad_settings_are_refused() -> None:
+    """A setting whose norm is above 1 is refused with the number (6.11); the cst fin, once
+    refused here, learns (tests/learning/test_machines.py)."""
     runner = CliRunner()
     res = runner.invoke(app, ["learn", "--trials", "2", "--learning-factor", "2.5"])
     assert res.exit_code == 2
     assert "convergence norm" in res.output and "1.500" in res.output
-    fin = Path(__file__).resolve().parents[2] / "master" / "machines" / "fin_actuator.toml"
-    res = runner.invoke(app, ["learn", "--config", str(fin), "--trials", "2"])
-    assert res.exit_code == 2 and "axes.FIN.mode" in res.output
     res = runner.invoke(app, ["learn", "--trials", "0"])
     assert res.exit_code == 2 and "--trials" in res.output

@@ -82,6 +82,17 @@ def test_tcp_error_ordering_spec_and_the_gear_floor(rows: dict[str, Any]) -> Non
     assert ilc >= gear > 0.02  # motor-side learning cannot remove what the motor encoders miss
 
 
+def test_the_bus_rows_see_the_gear_error_the_encoders_miss(rows: dict[str, Any]) -> None:
+    """The same line over the bus on the coupled arm (drives/plant/arm.py): the drives' loops and
+    the master's feed-forward hold the motor encoders within a few mrad, yet the tool point
+    keeps at least the gear error (3.4: ~50 um the motor encoders cannot see)."""
+    bus = rows["bus.tcp_error_max_mm.drive_feedforward"]
+    assert bus >= rows["tcp_error_max_mm.gear_error_only"]
+    assert bus < rows["tcp_error_max_mm.pid"]  # the feed-forward does better than PID alone
+    for j in (1, 2, 3):
+        assert 0.0 < rows[f"bus.encoder_error_max_mrad.axis{j}"] < rows[f"pid.encoder_error_max_mrad.axis{j}"]
+
+
 def test_the_stretched_l_diverges_on_the_folded_pose_without_the_9_hz_q() -> None:
     """3.2: the stretched-pose L does not converge between about 9 and 35 Hz on the other poses;
     with a 15 Hz Q the norm over the poses is above 1 and learning is refused with it."""
@@ -113,13 +124,13 @@ def test_rows_follow_the_friction_and_the_gear_error(monkeypatch: pytest.MonkeyP
     """Joint 1's Coulomb friction doubled: its PID error grows; the gear error doubled: the floor
     doubles (it is the kinematics of an error the loops never see). Off the report's 200 mm/s,
     no published figures."""
-    base = reproduce_scara(trials=1)
-    heavy = reproduce_scara(_with_friction(2.0), trials=1)
+    base = reproduce_scara(trials=1, bus=False)
+    heavy = reproduce_scara(_with_friction(2.0), trials=1, bus=False)
     b = {r.key: r.emulated for r in base.rows}
     h = {r.key: r.emulated for r in heavy.rows}
     assert h["pid.encoder_error_max_mrad.axis1"] > 1.3 * b["pid.encoder_error_max_mrad.axis1"]
     monkeypatch.setattr(scara_mod, "GEAR_ERROR_RAD", tuple(2 * a for a in scara_mod.GEAR_ERROR_RAD))
-    doubled = reproduce_scara(trials=1, speed_mm_s=150.0)
+    doubled = reproduce_scara(trials=1, speed_mm_s=150.0, bus=False)
     d = {r.key: r for r in doubled.rows}
     assert d["tcp_error_max_mm.gear_error_only"].emulated == pytest.approx(
         2 * b["tcp_error_max_mm.gear_error_only"], rel=0.15)
