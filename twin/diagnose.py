@@ -81,6 +81,7 @@ from drives.plant.effects import (
 )
 from twin.datasets import Experiment
 from twin.defaults import MAX_STEPS
+from twin.drive_replay import DriveExperiment
 from twin.fit import (
     IdimData,
     IdimResult,
@@ -96,7 +97,7 @@ from twin.fit import (
     rigid_mask,
     sim_fit,
 )
-from twin.metrics import relerr
+from twin.metrics import lowpass, relerr
 from twin.replay import simulate_batch_u
 
 _EDGE = 30
@@ -283,13 +284,19 @@ def detect_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate 
 
 
 def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+    # Judged like the other linear effects, by what the column adds with every linear
+    # parameter free (_partial_r2): on the bare residual the Coulomb level the current fit
+    # took, raised by the excess it stands in for, cancels the excess at low speed and leaves
+    # the opposite sign at mid speed (on the tuning seeds the bare fit's best coefficient was
+    # negative in 5 of 7 missed cases). The Stribeck speed of a real guide reaches a few
+    # per cent of the top speed (generated 2-20 mm/s at 40-430 mm/s): scanned up to half of it.
     dq = _mov(r, r.d.dq)
     rr = _mov(r, r.r_id)
     vmax = float(np.max(np.abs(dq)))
     best = (0.0, 0.0, 0.0)
-    for vs in np.geomspace(max(rest_speed(dq) * 2, 1e-5), vmax * 0.1, 40):
-        col = np.exp(-((np.abs(dq) / vs) ** 2)) * np.sign(dq)
-        r2, c = _r2(rr, col[:, None])
+    for vs in np.geomspace(max(rest_speed(dq) * 2, 1e-5), vmax * 0.5, 40):
+        col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
+        r2, c = _partial_r2(model, r, col)
         if r2 > best[0] and c[0] > 0:
             best = (r2, float(c[0]), float(vs))
     r2, dfs, vs = best
@@ -1180,6 +1187,8 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
         for which, g in gains.items():
             if g != 1.0:
                 say(f"known disturbance of the {which} run measured at {g:.4g}x its record")
+    if isinstance(est, DriveExperiment):
+        return _identify_trace(est, val, umax_v, max_steps, say)
     model = baseline_model(est, umax_v, use_known)
     base = model.copy()
     err = errors(model, est, use_known=use_known)
@@ -1320,18 +1329,25 @@ def replay_lost(exp: Experiment, baseline_u: float, umax_v: float) -> bool:
 ZOH_SHIFT = 0.5
 
 
+def force_shift(exp: Experiment) -> float:
+    """Samples by which the recorded force lags the force acting on the mechanics: the zero-order
+    hold's half sample for a commanded voltage (EMPS), none for a drive's torque actual, which
+    is K_f times the current sampled at the same instant as the position (a fieldbus trace)."""
+    return 0.0 if isinstance(exp, DriveExperiment) else ZOH_SHIFT
+
+
 def _idim_refit(model: Model, exp: Experiment) -> tuple[Model, float]:
     """IDIM-LS of the model's structure from scratch: the fitted copy and its force error (%).
 
     The force record is shifted by the model's delay plus the zero-order hold's half sample
     (see :func:`detect_delay`), so that the delay is judged where it acts."""
     m = model.copy()
-    return m, idim_fit(m, exp, idim_data(exp, m.delay_samples + ZOH_SHIFT)).relerr
+    return m, idim_fit(m, exp, idim_data(exp, m.delay_samples + force_shift(exp))).relerr
 
 
 def _inverse_validation_error(model: Model, val: Experiment) -> float:
     """Force error (%) of the inverse dynamics on another run, the model's values held."""
-    d = idim_data(val, model.delay_samples + ZOH_SHIFT)
+    d = idim_data(val, model.delay_samples + force_shift(val))
     moving = (np.abs(d.dq) > rest_speed(d.dq)) & rigid_mask(model, d)
     moving[:_EDGE] = False
     moving[-_EDGE:] = False
@@ -1355,15 +1371,136 @@ def _refine_delay(model: Model, exp: Experiment) -> tuple[Model, float]:
     return best
 
 
+#: relative change of the mass that no measurement could see (3 g on the 32 kg axis): two
+#: replays that differ by it follow the same path to within the encoder's quantisation, whose
+#: chatter through the velocity loop then goes its own way (see :func:`replay_floor_u`)
+IMPERCEPTIBLE_MASS = 1e-4
+
+
+def replay_floor_u(model: Model, exp: Experiment) -> float:
+    """Relative u error (%) between two replays of one model whose masses differ by
+    :data:`IMPERCEPTIBLE_MASS`: what no model can get below on this record.
+
+    A drive's force chatters with its encoder's quantisation (1 count through the velocity
+    loop's difference quotient and gain: tens of newtons at 4 kHz); the pattern is
+    deterministic but depends on the sub-count path, so a model right to the gram reproduces
+    the level of the chatter, not its samples. This is the fieldbus counterpart of re-running
+    an emulation with another noise seed."""
+    other = model.copy()
+    other.mass_kg *= 1.0 + IMPERCEPTIBLE_MASS
+    return relerr(replay(model, exp).u, replay(other, exp).u)
+
+
+#: cut-off of the low pass on both forces when the replay judges the mass, Hz: the rigid
+#: body's forces (jerk-limited moves, tens of ms) pass, the quantisation chatter of
+#: :func:`replay_floor_u` (at the 4 kHz velocity loop, aliased over the 1 kHz record) does not
+MASS_LOWPASS_HZ = 30.0
+#: mass grid of :func:`replay_mass`: coarse, relative to the inverse dynamics' estimate, then
+#: fine around the best point
+MASS_COARSE = np.linspace(0.6, 1.8, 25)
+MASS_FINE = np.linspace(-0.06, 0.06, 13)
+
+
+def replay_mass(model: Model, exp: Experiment) -> Model:
+    """The moving mass whose replay matches the recorded force best (low-passed), the other
+    parameters held; a copy of ``model``.
+
+    The drive's torque actual is one sample per cycle of a current that ripples inside the
+    cycle with the loops (velocity PI at 4 kHz on the quantised position): under acceleration
+    the end-of-cycle sample is not the cycle's mean force, and the inverse dynamics, which take
+    the sample for the force, see 82 % of the mass (26.5 kg of the default X1's 32.4 kg; a
+    mass-only plant in the drive's own kernel gives the same ratio). The replay samples the
+    force as the drive does, so it has no such bias; the quasi-static forces (friction,
+    spring, offset) are not affected and keep their inverse-dynamic values. u^2 against the
+    mass is a parabola near its minimum (the model error adds to the chatter's floor), fitted
+    on the fine grid."""
+    lp = lambda x: lowpass(x, exp.ts, MASS_LOWPASS_HZ)  # noqa: E731
+    target = lp(exp.vir)
+
+    def scan(masses: np.ndarray) -> np.ndarray:
+        ps = []
+        for m_kg in masses:
+            m = model.copy()
+            m.mass_kg = float(m_kg)
+            ps.append(m.flat())
+        u = simulate_batch_u(exp, np.array(ps))
+        return np.array([relerr(target, lp(ui)) for ui in u])
+
+    coarse = model.mass_kg * MASS_COARSE
+    best = float(coarse[int(np.argmin(scan(coarse)))])
+    fine = best * (1.0 + MASS_FINE)
+    e = scan(fine)
+    a, b, _c = np.polyfit(fine, e**2, 2)
+    m_kg = -b / (2 * a) if a > 0 else float(fine[int(np.argmin(e))])
+    out = model.copy()
+    out.mass_kg = float(np.clip(m_kg, fine[0], fine[-1]))
+    return out
+
+
+def fold_offset_into_spring(model: Model) -> Model:
+    """A copy of ``model`` with a force offset beside a position spring taken into the spring's
+    rest position: ``k (q - q0) + c`` is ``k (q - q0')`` with ``q0' = q0 - c / k``, one force
+    law, so the data cannot tell a constant force from where the spring rests. The detector
+    centres the spring on the record's mean position and leaves the offset to carry ``k q0``;
+    on a machine whose spring rests at 0 that offset would read as a cause of its own."""
+    spring = model.effects.get("position_spring")
+    offset = model.effects.get("force_offset")
+    if not isinstance(spring, PositionSpring) or not isinstance(offset, ForceOffset) \
+            or spring.k_n_m == 0.0:
+        return model
+    out = model.without("force_offset")
+    s = out.effects["position_spring"]
+    assert isinstance(s, PositionSpring)
+    s.q0_m = spring.q0_m - offset.offset_n / spring.k_n_m
+    return out
+
+
+def _identify_trace(est: DriveExperiment, val: Experiment | None, umax_v: float, max_steps: int,
+                    say: Callable[[str], None]) -> Identification:
+    """A fieldbus experiment: the forward selection and backward check on the inverse dynamics
+    (:func:`_identify_inverse`), the replay for the errors only.
+
+    The drive's replay follows the record's motion to a count, but its force carries the
+    chatter of the encoder's quantisation through the velocity loop (:func:`replay_floor_u`,
+    about 10 % of u on the default gantry's X1), which a model can match in level only: a
+    finite-difference Jacobian of that replay is noise, so the replay cannot steer a fit.
+    The inverse dynamics take the measured position and torque actual, need no controller,
+    and are smooth in every linear parameter. Only the effects they can see are looked for,
+    and none of the drive-side ones (delay, voltage limit: the drive has its own)."""
+    ident = _identify_inverse(est, val, umax_v, False, max_steps, say, only=LINEAR)
+    # the rigid baseline as the final model is made: inverse dynamics, then the replay's mass
+    base = replay_mass(_idim_refit(Model.baseline(umax_v), est)[0], est)
+    ident.baseline = base
+    ident.baseline_relerr = errors(base, est, use_known=False)
+    ident.baseline_validation_relerr = errors(base, val, use_known=False) if val is not None else None
+    model = fold_offset_into_spring(ident.final)
+    if model.names != ident.final.names:
+        say("force_offset folded into the spring's rest position (one parameter: "
+            "k (q - q0) + c = k (q - (q0 - c / k)))")
+        ident.removed.append(("force_offset", "a constant force beside a position spring is the "
+                              "spring's rest position, folded into q0_m"))
+    model = replay_mass(model, est)
+    say(f"mass by the replay: {ident.final.mass_kg:.4g} kg (IDIM-LS) -> {model.mass_kg:.4g} kg")
+    ident.final = model
+    ident.final_relerr = errors(model, est, use_known=False)
+    if val is not None:
+        ident.final_validation_relerr = errors(model, val, use_known=False)
+    ident.noise_floor_u = replay_floor_u(ident.final, est)
+    say(f"final {ident.final.names}: u {ident.final_relerr['u']:.3g} % (replay floor "
+        f"{ident.noise_floor_u:.3g} %)")
+    return ident
+
+
 def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, use_known: bool,
-                      max_steps: int, say: Callable[[str], None]) -> Identification:
+                      max_steps: int, say: Callable[[str], None],
+                      only: set[str] | None = None) -> Identification:
     """The forward selection and backward check of :func:`identify`, judged on the IDIM-LS
     force error of the estimation run instead of the replay (see ``REPLAY_LOST_U``).
 
     Only the effects the inverse dynamics can see are looked for: the linear load forces and a
     drive delay. An injection at the drive is part of the recorded voltage, so it is no force
     the inverse dynamics miss; the two-mass structures need a replay."""
-    only = LINEAR | {"time_delay"}
+    only = only if only is not None else LINEAR | {"time_delay"}
     model, e = _idim_refit(Model.baseline(umax_v), est)
     say(f"inverse dynamics of {model.names}: force error {e:.3g} %")
     steps: list[Step] = []

@@ -53,6 +53,7 @@ from drives.plant.effects import (
     quantise,
 )
 from twin.datasets import Experiment
+from twin.drive_replay import DriveExperiment
 
 DEFAULT_NSUB = 5
 
@@ -159,6 +160,9 @@ def initial_velocity(exp: Experiment) -> float:
 def simulate_flat(
     exp: Experiment, p: np.ndarray, nsub: int = DEFAULT_NSUB, use_known: bool = True
 ) -> Simulation:
+    if isinstance(exp, DriveExperiment):  # a fieldbus trace: the drive's own cascade
+        q, f = exp.replay(p)
+        return Simulation(exp.t, q, f)
     known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
     q, u = replay_kernel(
         np.ascontiguousarray(exp.qg, dtype=np.float64),
@@ -179,6 +183,8 @@ def simulate_batch_u(
     exp: Experiment, ps: np.ndarray, nsub: int = DEFAULT_NSUB, use_known: bool = True
 ) -> np.ndarray:
     """Simulated voltages for each row of ps (parameter vectors), computed in parallel."""
+    if isinstance(exp, DriveExperiment):
+        return exp.replay_batch(ps)
     known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
     return replay_batch(
         np.ascontiguousarray(exp.qg, dtype=np.float64),

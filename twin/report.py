@@ -107,6 +107,7 @@ def print_summary(ident: Identification, console: Console | None = None) -> None
             table.add_column(f"val {k}", justify="right")
     rows = [("baseline", ident.baseline_relerr, ident.baseline_validation_relerr)]
     rows += [(f"+{s.effect}", s.relerr_after, s.validation_relerr_after) for s in ident.steps]
+    rows.append(("final", ident.final_relerr, ident.final_validation_relerr))
     for name, e, ve in rows:
         cells = [f"{e[k]:.3g}" for k in KEYS]
         if has_val and ve is not None:
