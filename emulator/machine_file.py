@@ -11,9 +11,8 @@ are built from them (:func:`drive_loops`, :func:`drive_motor`, :func:`plant_effe
 Where the file leaves the feed-forward's model out (``[axes.X.feedforward]`` without
 ``mass_kg`` or ``effects``), the emulated machine gives the master the plant's values: the
 moving mass (load and motor) and the plant's load forces in the master's model terms
-(:mod:`master.load_model`), i.e. the perfectly identified case (but for a force ripple's fall
-with speed, ``cogging.half_amplitude_speed_m_s``, which the master's model does not have). A
-master facing a real machine has no plant to ask, so only the emulator can do this.
+(:mod:`master.load_model`), i.e. the perfectly identified case. A master facing a real machine
+has no plant to ask, so only the emulator can do this.
 
 :func:`load_machine` is what the CLI, the demo and the daemon call; :func:`emulated` does the
 same to a configuration parsed already (the benches call it, so a test's ``parse_config``
@@ -40,7 +39,7 @@ from master.config import (
     load_config,
     parse_config,
 )
-from master.load_model import LoadForceModel, load_force_model, parameter_names
+from master.load_model import load_force_model
 
 #: Parameters with a physical sign: must not be negative / must be positive.
 _NONNEGATIVE = {"fc_n", "fv_n_s_m", "dfs_n", "gap_m", "counts_per_m", "delay_samples", "umax_v",
@@ -92,20 +91,13 @@ def emulated(config: MachineConfig) -> MachineConfig:
             model = ff.effects
             if model is None:
                 # the plant's load forces, every parameter as the plant has it (its defaults too)
-                model = tuple(_load_force_model(e) for e in effects if e.name in FEEDFORWARD_EFFECTS)
+                model = tuple(load_force_model(e.name, e.params()) for e in effects
+                              if e.name in FEEDFORWARD_EFFECTS)
             ff = dataclasses.replace(ff, mass_kg=mass, effects=model)
             axis = dataclasses.replace(axis, feedforward=ff)
         axes.append(axis)
     machine_arm(config)  # checked; the assembly builds it again
     return dataclasses.replace(config, axes=tuple(axes))
-
-
-def _load_force_model(effect: Effect) -> LoadForceModel:
-    """The master's model term of a plant effect, in the parameters the model has: a force
-    ripple's fall with speed (``cogging.half_amplitude_speed_m_s``) is the plant's alone, so
-    the feed-forward of an emulated machine compensates the ripple's amplitude at rest."""
-    known = parameter_names(effect.name)
-    return load_force_model(effect.name, {k: v for k, v in effect.params().items() if k in known})
 
 
 def moving_mass_kg(axis: AxisConfig, source: str = "") -> float:

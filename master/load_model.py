@@ -112,16 +112,31 @@ class AsymmetricFriction(LoadForceModel):
 
 @dataclass(frozen=True)
 class Cogging(LoadForceModel):
-    """One harmonic of the force ripple: ``A sin(2 pi q / p + phi)``."""
+    """One harmonic of the force ripple: ``A(v) sin(2 pi q / p + phi)``, ``A(v) = A /
+    (1 + |v| / v_half)`` when ``half_amplitude_speed_m_s`` is set (a linear motor's ripple
+    falls with speed), else ``A``."""
 
     amplitude_n: float = 0.0
     period_m: float = 0.01
     phase_rad: float = 0.0
+    half_amplitude_speed_m_s: float = 0.0
     name: ClassVar[str] = "cogging"
+    nonnegative: ClassVar[tuple[str, ...]] = ("half_amplitude_speed_m_s",)
     positive: ClassVar[tuple[str, ...]] = ("period_m",)
 
+    def params(self) -> dict[str, float]:
+        # as the plant's effect reports it: without a fall, the fixed ripple's three parameters
+        out = super().params()
+        if out["half_amplitude_speed_m_s"] == 0.0:
+            del out["half_amplitude_speed_m_s"]
+        return out
+
     def force(self, q: Any, dq: Any, t: Any) -> Any:
-        return self.amplitude_n * np.sin(2 * np.pi * np.asarray(q, float) / self.period_m + self.phase_rad)
+        dq = np.asarray(dq, float)
+        scale = (1.0 / (1.0 + np.abs(dq) / self.half_amplitude_speed_m_s)
+                 if self.half_amplitude_speed_m_s > 0.0 else np.ones_like(dq))
+        return self.amplitude_n * scale * np.sin(2 * np.pi * np.asarray(q, float) / self.period_m
+                                                 + self.phase_rad)
 
 
 @dataclass(frozen=True)
