@@ -1,6 +1,6 @@
 """``[axes.X.learning]``: per-axis learning settings in the machine file, and the convergence
-norm checked at the other load masses the motion meets (issue 16; the ILC report, 3.5: the L
-built on the stretched arm diverges on the folded one unless Q or the learning factor is cut).
+norm checked at the other load masses the motion meets (issue 16; seed-machines.md 3.2: the L
+built on the stretched arm diverges on the folded one between 9 and 35 Hz unless Q cuts at 9 Hz).
 """
 
 from __future__ import annotations
@@ -39,12 +39,12 @@ def _scara_data() -> dict[str, Any]:
 
 def test_the_scara_file_gives_joint_1_its_settings_and_the_folded_pose() -> None:
     j1 = load_machine(SCARA).axes[0]
-    assert j1.learning.learning_factor == 0.5
     assert j1.learning.check_load_mass_kg == (pytest.approx(FOLDED_KG_M2, abs=1e-3),)
-    s = settings_for(j1)
-    assert (s.q_cutoff_hz, s.q_order, s.learning_factor) == (400.0, 2, 0.5)  # defaults + file
-    s = settings_for(j1, learning_factor=0.8, q_order=3)  # the command's options win
-    assert (s.q_cutoff_hz, s.q_order, s.learning_factor) == (400.0, 3, 0.8)
+    assert j1.learning.learning_factor == 0.5
+    s = settings_for(j1)  # the file's factor, the learning's defaults for Q
+    assert (s.q_cutoff_hz, s.q_order, s.learning_factor) == (400.0, 2, 0.5)
+    s = settings_for(j1, q_cutoff_hz=9.0, q_order=7)  # the command's options win (the report's Q)
+    assert (s.q_cutoff_hz, s.q_order, s.learning_factor) == (9.0, 7, 0.5)
 
 
 def test_another_load_mass_keeps_the_gear_and_the_motor() -> None:
@@ -72,8 +72,9 @@ def test_another_load_mass_keeps_the_gear_and_the_motor() -> None:
 
 
 def test_the_norm_is_the_worst_over_the_poses_and_refuses_the_full_factor() -> None:
-    """With a learning factor of 1 the stretched-pose L is fine on the stretched arm and
-    diverges on the folded one, near joint 1's mode (report 3.5); 0.5 converges on both."""
+    """With a 400 Hz Q and a learning factor of 1 the stretched-pose L is fine on the stretched
+    arm and diverges on the folded one, near joint 1's mode (3.2); a factor of 0.5 converges
+    on both."""
     config = load_machine(SCARA)
     j1 = config.axes[0]
     stretched = ProcessSensitivity.from_axis(j1, config.cycle_s)
@@ -90,6 +91,8 @@ def test_the_norm_is_the_worst_over_the_poses_and_refuses_the_full_factor() -> N
 
 
 def test_the_command_refuses_the_full_factor_on_the_scara() -> None:
+    """The file's factor of 0.5 converges on both poses; a factor of 1 with the same wide Q
+    diverges on the folded arm and is refused before the machine moves, naming joint 1."""
     res = CliRunner().invoke(app, ["learn", "--config", str(SCARA), "--trials", "1",
                                    "--learning-factor", "1"])
     assert res.exit_code == 2
