@@ -159,12 +159,12 @@ class GantryMember(ServoAxisSim):
     views into the machine's, so its settings and ``truth()`` work as on a single drive.
     It is advanced only by the machine."""
 
-    def __init__(self, config: ServoAxisConfig, machine: GantrySim | ArmSim, index: int, *,
+    def __init__(self, config: ServoAxisConfig, machine: CoupledDrives, index: int, *,
                  position_m: float = 0.0) -> None:
         super().__init__(config, position_m=position_m)
         self.machine = machine
         self.index = index
-        self.name = getattr(machine, "member_names", MEMBER_NAMES)[index]
+        self.name = machine.member_names[index]
         i = index
         for attr, flat, n in (("_x", machine._x, K.N_STATE), ("_pp", machine._pp, N_FLAT),
                               ("_pd", machine._pd, K.N_DRIVE), ("_cmd", machine._cmd, K.N_CMD),
@@ -202,34 +202,96 @@ def _check_member_effects(name: str, effects: Sequence[Effect]) -> None:
                              "gantry axis (its mechanics are the machine's rigid axes)")
 
 
-class GantrySim:
-    """X1, X2 and Y drives on the gantry mechanics of :mod:`drives.plant.machine`."""
+class CoupledDrives:
+    """What the coupled machines share (:class:`GantrySim`, :class:`ArmSim`): member drives
+    whose kernel states lie side by side in flat arrays, so that one compiled call per bus cycle
+    (the machine's kernel, :meth:`_kernel`) runs every drive and the mechanics between them."""
 
-    def __init__(self, x1: ServoAxisConfig, x2: ServoAxisConfig, y: ServoAxisConfig, gantry: GantryParams,
-                 *, positions_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        self.gantry = gantry
-        self.member_configs: tuple[ServoAxisConfig, ServoAxisConfig, ServoAxisConfig] = (x1, x2, y)
-        for name, cfg in zip(MEMBER_NAMES, self.member_configs, strict=True):
-            _check_member_effects(name, cfg.effects)
-        n = MK.N_MEMBERS
+    #: the machine's word in messages ("gantry", "arm")
+    kind = ""
+    member_names: tuple[str, ...]
+    members: tuple[GantryMember, ...]
+    _no_trace: np.ndarray  # (0, the kernel's trace columns)
+
+    def _init_members(self, configs: Sequence[ServoAxisConfig]) -> None:
+        n = len(configs)
         self._x = np.zeros(n * K.N_STATE)
         self._pp = np.zeros(n * N_FLAT)
         self._pd = np.zeros(n * K.N_DRIVE)
         self._cmd = np.zeros(n * K.N_CMD)
         self._out = np.zeros(n * K.N_OUT)
         self._rng = np.zeros(n, dtype=np.uint64)
-        self.members = tuple(GantryMember(cfg, self, i)
-                             for i, cfg in enumerate(self.member_configs))
+        self.members = tuple(GantryMember(cfg, self, i) for i, cfg in enumerate(configs))
         steps = {m.name: m.plant_step_s for m in self.members}
         if len(set(steps.values())) != 1:
-            raise ValueError("the gantry's drives need one plant step (loop rates and "
+            raise ValueError(f"the {self.kind}'s drives need one plant step (loop rates and "
                              f"plant_steps_per_current alike), got {steps}")
         self.plant_step_s = self.members[0].plant_step_s
+        self._cycle_s = -1.0
+        self._steps = 0
+
+    def _kernel(self, steps: int, trace: np.ndarray) -> None:
+        """``steps`` plant steps of every member and the mechanics (one compiled call)."""
+        raise NotImplementedError
+
+    def _place_member(self, index: int, position_m: float, velocity_m_s: float) -> None:
+        raise NotImplementedError
+
+    @staticmethod
+    def _check_effects(name: str, effects: Sequence[Effect]) -> None:
+        raise NotImplementedError
+
+    def steps_per_cycle(self, cycle_s: float) -> int:
+        return self.members[0].steps_per_cycle(cycle_s)
+
+    @property
+    def time_s(self) -> float:
+        return self.members[0].time_s
+
+    # -- the hot path --------------------------------------------------------------------------
+    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]:
+        """Run every member drive and the mechanics for one bus cycle; actuals in member order."""
+        if cycle_s != self._cycle_s:
+            self._steps = self.steps_per_cycle(cycle_s)
+            self._cycle_s = cycle_s
+        self._load(commands)
+        self._kernel(self._steps, self._no_trace)
+        return [m._actuals(cycle_s) for m in self.members]
+
+    def advance_traced(self, cycle_s: float,
+                       commands: Sequence[AxisCommand]) -> tuple[list[Actuals], np.ndarray]:
+        """:meth:`advance`, also returning the mechanics of every plant step (the kernel's
+        trace columns: ``drives.plant.machine.MT_*``, ``drives.plant.arm.AT_*``)."""
+        n = self.steps_per_cycle(cycle_s)
+        trace = np.zeros((n, self._no_trace.shape[1]))
+        self._load(commands)
+        self._kernel(n, trace)
+        return [m._actuals(cycle_s) for m in self.members], trace
+
+    def _load(self, commands: Sequence[AxisCommand]) -> None:
+        if len(commands) != len(self.members):
+            raise ValueError(f"{type(self).__name__}.advance needs {len(self.members)} commands "
+                             f"({', '.join(self.member_names)}), got {len(commands)}")
+        for m, c in zip(self.members, commands, strict=True):
+            m._load_command(c)
+
+
+class GantrySim(CoupledDrives):
+    """X1, X2 and Y drives on the gantry mechanics of :mod:`drives.plant.machine`."""
+
+    kind = "gantry"
+
+    def __init__(self, x1: ServoAxisConfig, x2: ServoAxisConfig, y: ServoAxisConfig, gantry: GantryParams,
+                 *, positions_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        self.gantry = gantry
+        self.member_configs: tuple[ServoAxisConfig, ServoAxisConfig, ServoAxisConfig] = (x1, x2, y)
+        self.member_names = MEMBER_NAMES
+        for name, cfg in zip(MEMBER_NAMES, self.member_configs, strict=True):
+            _check_member_effects(name, cfg.effects)
+        self._init_members(self.member_configs)
         self._xm = np.zeros(MK.N_MSTATE)
         self._pm = self._gantry_flat()
         self._no_trace = np.zeros((0, MK.N_MTRACE))
-        self._cycle_s = -1.0
-        self._n = 0
         self.reset(positions_m)
         # Compile (or load) the coupled kernel now, not in the first control cycle (see
         # ServoAxisSim._warm_up): scratch copies, state untouched.
@@ -289,10 +351,6 @@ class GantrySim:
             xm[MK.M_TH] = (xm[MK.M_X1] - xm[MK.M_X2]) / self.gantry.beam_length_m
             xm[MK.M_W] = (xm[MK.M_V1] - xm[MK.M_V2]) / self.gantry.beam_length_m
 
-    @property
-    def time_s(self) -> float:
-        return self.members[0].time_s
-
     def truth(self) -> GantryTruth:
         xm = self._xm
         x1, x2, th = float(xm[MK.M_X1]), float(xm[MK.M_X2]), float(xm[MK.M_TH])
@@ -307,37 +365,9 @@ class GantrySim:
             tuple(float(self._x[i * K.N_STATE + K.X_I]) for i in range(MK.N_MEMBERS)),  # type: ignore[arg-type]
         )
 
-    def steps_per_cycle(self, cycle_s: float) -> int:
-        return self.members[0].steps_per_cycle(cycle_s)
-
-    # -- the hot path --------------------------------------------------------------------------
-    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]:
-        """Run all three drives and the gantry for one bus cycle; actuals in member order."""
-        if cycle_s != self._cycle_s:
-            self._n = self.steps_per_cycle(cycle_s)
-            self._cycle_s = cycle_s
-        self._load(commands)
-        MK.advance_gantry(self._n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
-                          self._xm, self._pm, self._no_trace)
-        return [m._actuals(cycle_s) for m in self.members]
-
-    def advance_traced(self, cycle_s: float,
-                       commands: Sequence[AxisCommand]) -> tuple[list[Actuals], np.ndarray]:
-        """:meth:`advance`, also returning the mechanics of every plant step (columns
-        ``drives.plant.machine.MT_*``)."""
-        n = self.steps_per_cycle(cycle_s)
-        trace = np.zeros((n, MK.N_MTRACE))
-        self._load(commands)
-        MK.advance_gantry(n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
+    def _kernel(self, steps: int, trace: np.ndarray) -> None:
+        MK.advance_gantry(steps, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
                           self._xm, self._pm, trace)
-        return [m._actuals(cycle_s) for m in self.members], trace
-
-    def _load(self, commands: Sequence[AxisCommand]) -> None:
-        if len(commands) != MK.N_MEMBERS:
-            raise ValueError(f"GantrySim.advance needs {MK.N_MEMBERS} commands (X1, X2, Y), "
-                             f"got {len(commands)}")
-        for m, c in zip(self.members, commands, strict=True):
-            m._load_command(c)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -436,7 +466,7 @@ class ArmTruth:
     gear_torques_n_m: tuple[float, ...]
 
 
-class ArmSim:
+class ArmSim(CoupledDrives):
     """Member drives on the arm mechanics of :mod:`drives.plant.arm` (one drive per joint).
 
     Each member's two-mass transmission is its own axis's ``resonance`` effect, as on a single
@@ -445,6 +475,8 @@ class ArmSim:
     its load replaced by the arm: ``M_00 = Ia + 2 Ib cos(theta_1)`` for the first joint of a
     two-link arm. The axis's friction and smooth load forces act on the motor side.
     """
+
+    kind = "arm"
 
     def __init__(self, configs: Sequence[ServoAxisConfig], arm: ArmParams, *,
                  names: Sequence[str] | None = None,
@@ -458,23 +490,10 @@ class ArmSim:
         for name, cfg in zip(self.member_names, configs, strict=True):
             self._check_effects(name, cfg.effects)
         self.n = n
-        self._x = np.zeros(n * K.N_STATE)
-        self._pp = np.zeros(n * N_FLAT)
-        self._pd = np.zeros(n * K.N_DRIVE)
-        self._cmd = np.zeros(n * K.N_CMD)
-        self._out = np.zeros(n * K.N_OUT)
-        self._rng = np.zeros(n, dtype=np.uint64)
         self._xa = np.zeros(ARM.N_ASTATE)
         self._pa = self._arm_flat()
-        self.members = tuple(GantryMember(cfg, self, i) for i, cfg in enumerate(configs))
-        steps = {m.name: m.plant_step_s for m in self.members}
-        if len(set(steps.values())) != 1:
-            raise ValueError("the arm's drives need one plant step (loop rates and "
-                             f"plant_steps_per_current alike), got {steps}")
-        self.plant_step_s = self.members[0].plant_step_s
+        self._init_members(configs)
         self._no_trace = np.zeros((0, ARM.N_ATRACE))
-        self._cycle_s = -1.0
-        self._steps = 0
         self.reset(tuple(positions_m) if positions_m is not None else (0.0,) * n)
         # compile (or load) the coupled kernel now, not in the first control cycle
         ARM.advance_arm(1, n, self._x.copy(), self._rng.copy(), self._pp.copy(), self._pd.copy(),
@@ -556,10 +575,6 @@ class ArmSim:
         x[K.X_QL] = self._xa[ARM.S_Q + index]
         x[K.X_VL] = self._xa[ARM.S_V + index]
 
-    @property
-    def time_s(self) -> float:
-        return self.members[0].time_s
-
     def truth(self) -> ArmTruth:
         n = self.n
         xa = self._xa
@@ -572,38 +587,10 @@ class ArmSim:
             ARM.tcp(self._pa, q[:n + 2] if self.arm.column is not None else q[:n]),
             tuple(float(v) for v in xa[ARM.S_TAU:ARM.S_TAU + n]))
 
-    def steps_per_cycle(self, cycle_s: float) -> int:
-        return self.members[0].steps_per_cycle(cycle_s)
-
-    # -- the hot path --------------------------------------------------------------------------
-    def advance(self, cycle_s: float, commands: Sequence[AxisCommand]) -> list[Actuals]:
-        """Run every member drive and the arm for one bus cycle; actuals in member order."""
-        if cycle_s != self._cycle_s:
-            self._steps = self.steps_per_cycle(cycle_s)
-            self._cycle_s = cycle_s
-        self._load(commands)
-        ARM.advance_arm(self._steps, self.n, self._x, self._rng, self._pp, self._pd, self._cmd,
-                        self._out, self._xa, self._pa, self._no_trace)
-        return [m._actuals(cycle_s) for m in self.members]
-
-    def advance_traced(self, cycle_s: float,
-                       commands: Sequence[AxisCommand]) -> tuple[list[Actuals], np.ndarray]:
-        """:meth:`advance`, also returning the arm of every plant step (columns
-        ``drives.plant.arm.AT_*``)."""
-        n = self.steps_per_cycle(cycle_s)
-        trace = np.zeros((n, ARM.N_ATRACE))
-        self._load(commands)
-        ARM.advance_arm(n, self.n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
-                        self._xa, self._pa, trace)
-        return [m._actuals(cycle_s) for m in self.members], trace
-
-    def _load(self, commands: Sequence[AxisCommand]) -> None:
-        if len(commands) != self.n:
-            raise ValueError(f"ArmSim.advance needs {self.n} commands "
-                             f"({', '.join(self.member_names)}), got {len(commands)}")
-        for m, c in zip(self.members, commands, strict=True):
-            m._load_command(c)
+    def _kernel(self, steps: int, trace: np.ndarray) -> None:
+        ARM.advance_arm(steps, self.n, self._x, self._rng, self._pp, self._pd, self._cmd,
+                        self._out, self._xa, self._pa, trace)
 
 
 __all__ = ["MEMBER_NAMES", "ArmLink", "ArmParams", "ArmSim", "ArmTruth", "ColumnParams",
-           "GantryMember", "GantryParams", "GantrySim", "GantryTruth", "GearError"]
+           "CoupledDrives", "GantryMember", "GantryParams", "GantrySim", "GantryTruth", "GearError"]
