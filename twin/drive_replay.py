@@ -23,9 +23,7 @@ plant, never the controller.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 from numba import njit, prange
@@ -35,6 +33,7 @@ from drives.axis_sim import LoopGains, ServoAxisConfig
 from drives.plant import effects as _effects_module
 from drives.plant import kernel as K
 from drives.plant import sensors as _sensors_module
+from drives.plant.kernel import stamp_cache_with_sources
 from twin.datasets import Experiment
 
 #: effects of the twin's vocabulary the drive's plant does not model: the drive has its own
@@ -180,18 +179,6 @@ class DriveExperiment(Experiment):
                                   self.hold_force_n)
 
 
-def _stamp_cache(*dispatchers: object) -> None:
-    """The on-disk numba cache of these kernels depends on the drive's sources they compile in
-    (kernel, effects, sensors, loops), not only on this file (numba issue #1833); see
-    ``drives.plant.kernel._stamp_cache_with_dependencies``. Private numba attributes; if they
-    move, caching falls back to numba's own rule."""
-    digest = hashlib.sha256()
-    for mod in (K, _effects_module, _sensors_module, _loops_module):
-        digest.update(Path(str(mod.__file__)).read_bytes())
-    for d in dispatchers:
-        cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
-        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
-            cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
-
-
-_stamp_cache(drive_replay_kernel, drive_replay_batch)
+# the drive's sources these kernels compile in (drives.plant.kernel.stamp_cache_with_sources)
+stamp_cache_with_sources((drive_replay_kernel, drive_replay_batch),
+                         (K, _effects_module, _sensors_module, _loops_module))

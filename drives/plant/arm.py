@@ -67,9 +67,7 @@ motor is not modelled; no backlash or LuGre on an arm member.
 
 from __future__ import annotations
 
-import hashlib
 import math
-from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -79,7 +77,16 @@ from drives.plant import effects as _effects_module
 from drives.plant import kernel as _kernel_module
 from drives.plant import sensors as _sensors_module
 from drives.plant.effects import N_FLAT, P_FV_MOTOR, friction_body_step, smooth_load_force
-from drives.plant.kernel import N_STATE, X_F_DRIVE, X_QL, X_QM, X_VL, X_VM, run_drives
+from drives.plant.kernel import (
+    N_STATE,
+    X_F_DRIVE,
+    X_QL,
+    X_QM,
+    X_VL,
+    X_VM,
+    run_drives,
+    stamp_cache_with_sources,
+)
 
 MAX_LINKS = 4
 MAX_DOF = MAX_LINKS + 2
@@ -359,17 +366,8 @@ def linear_modes_hz(pa: np.ndarray, joints_rad: np.ndarray | list[float], *,
     return np.sort(np.sqrt(np.clip(w2, 0.0, None))) / (2.0 * math.pi)
 
 
-def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
-    """As :func:`drives.plant.machine._stamp_cache_with_dependencies`: these kernels inline the
-    drive cycle of kernel.py and the laws of effects.py, sensors.py and loops.py."""
-    digest = hashlib.sha256()
-    for mod in (_kernel_module, _effects_module, _sensors_module, _loops_module):
-        digest.update(Path(str(mod.__file__)).read_bytes())
-    for dsp in dispatchers:
-        cache_file = getattr(getattr(dsp, "_cache", None), "_cache_file", None)
-        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
-            cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
-
-
-_stamp_cache_with_dependencies(advance_arm, arm_mechanics, mass_matrix_into, gear_error,
-                               _solve_spd, tcp_into)
+# these kernels inline the drive cycle of kernel.py and the laws of effects.py, sensors.py and
+# loops.py: a change there must be a cache miss here too
+stamp_cache_with_sources((advance_arm, arm_mechanics, mass_matrix_into, gear_error, _solve_spd,
+                          tcp_into),
+                         (_kernel_module, _effects_module, _sensors_module, _loops_module))

@@ -53,6 +53,7 @@ import hashlib
 import math
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -580,7 +581,7 @@ def run_plant(state: np.ndarray, f_drive: np.ndarray, t0: float, h: float, pp: n
         trace[j, 3] = state[3]
 
 
-def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
+def stamp_cache_with_sources(dispatchers: tuple[object, ...], sources: tuple[ModuleType, ...]) -> None:
     """Make the on-disk cache of these kernels depend on the sources they inline.
 
     numba's ``cache=True`` checks only the file that defines the cached function; a change in
@@ -588,10 +589,11 @@ def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
     machine code (numba issue #1833, listed in numba's caching notes). Folding a digest of
     those sources into the cache's source stamp makes such a change a cache miss. Uses
     numba's private cache attributes; if they move, caching simply falls back to numba's
-    own rule.
+    own rule. Every module with compiled kernels that inline the drive's calls this (the
+    gantry's, the arm's, the twin's drive replay).
     """
     digest = hashlib.sha256()
-    for mod in (_effects_module, _sensors_module, loops):
+    for mod in sources:
         digest.update(Path(str(mod.__file__)).read_bytes())
     for d in dispatchers:
         cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
@@ -599,5 +601,5 @@ def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
             cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
 
 
-_stamp_cache_with_dependencies(advance_cycle, run_drives, own_mechanics, run_plant, _sample_position,
-                               _enter_mode)
+stamp_cache_with_sources((advance_cycle, run_drives, own_mechanics, run_plant, _sample_position,
+                          _enter_mode), (_effects_module, _sensors_module, loops))

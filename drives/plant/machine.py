@@ -83,9 +83,7 @@ are not available on a gantry member; the slider is not stopped at the beam's en
 
 from __future__ import annotations
 
-import hashlib
 import math
-from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -109,6 +107,7 @@ from drives.plant.kernel import (
     X_VL,
     X_VM,
     run_drives,
+    stamp_cache_with_sources,
 )
 
 #: member order of the gantry's drives in every flat array
@@ -394,18 +393,8 @@ def yaw_mode_hz(pm: np.ndarray, y_m: float, *, carriages_held: bool = False) -> 
     return math.sqrt(float(np.max(w2))) / (2.0 * math.pi)
 
 
-def _stamp_cache_with_dependencies(*dispatchers: object) -> None:
-    """As :func:`drives.plant.kernel._stamp_cache_with_dependencies`: these kernels inline the
-    drive cycle of kernel.py and the laws of effects.py, sensors.py and loops.py, so a change
-    there must be a cache miss here too (numba checks only this file)."""
-    digest = hashlib.sha256()
-    for mod in (_kernel_module, _effects_module, _sensors_module, _loops_module):
-        digest.update(Path(str(mod.__file__)).read_bytes())
-    for dsp in dispatchers:
-        cache_file = getattr(getattr(dsp, "_cache", None), "_cache_file", None)
-        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
-            cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
-
-
-_stamp_cache_with_dependencies(advance_gantry, gantry_mechanics, mass_matrix_into, _solve_held,
-                               _can_stick, _moving_friction, _breakaway)
+# these kernels inline the drive cycle of kernel.py and the laws of effects.py, sensors.py and
+# loops.py: a change there must be a cache miss here too
+stamp_cache_with_sources((advance_gantry, gantry_mechanics, mass_matrix_into, _solve_held, _can_stick,
+                          _moving_friction, _breakaway),
+                         (_kernel_module, _effects_module, _sensors_module, _loops_module))
