@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from drives.plant import effects as _effects_module
 from drives.plant.effects import (
     DEFAULT_UMAX_V,
     P_BL_FREQ,
@@ -52,6 +53,7 @@ from drives.plant.effects import (
     plant_substep,
     quantise,
 )
+from drives.plant.kernel import stamp_cache_with_sources
 from twin.datasets import Experiment
 from twin.drive_replay import DriveExperiment
 
@@ -279,24 +281,6 @@ def synthesize(
     return exp
 
 
-def _stamp_cache_with_effects(*dispatchers: object) -> None:
-    """Make the on-disk numba cache of these kernels depend on drives/plant/effects.py too.
-
-    numba's ``cache=True`` only checks the source file of the cached function, so an edit of
-    the inlined effect laws would load stale machine code (numba issue #1833). Folding a digest
-    of effects.py into the cache's source stamp turns such an edit into a cache miss. This uses
-    numba's private cache attributes; if they move, caching falls back to numba's own rule.
-    """
-    import hashlib
-    from pathlib import Path
-
-    from drives.plant import effects as effects_module
-
-    digest = hashlib.sha256(Path(str(effects_module.__file__)).read_bytes()).hexdigest()
-    for d in dispatchers:
-        cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
-        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
-            cache_file._source_stamp = (cache_file._source_stamp, digest)
-
-
-_stamp_cache_with_effects(replay_kernel, replay_batch)
+# these kernels inline the effect laws of drives/plant/effects.py: an edit there must be a cache
+# miss here too (drives.plant.kernel.stamp_cache_with_sources)
+stamp_cache_with_sources((replay_kernel, replay_batch), (_effects_module,))
