@@ -667,6 +667,13 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     elif train is not None:
         onset0, period, width, last = train
         regular = True
+    if not regular and len(merged) >= 3:
+        # the vocabulary's force is one pulse or a regular train: three or more bursts at no
+        # common period would be modelled as one pulse on the first of them, which explains
+        # that burst alone. Such bursts are friction events at reversals or starts (23
+        # bursts of a PRBS run on a Stribeck plant took the step Stribeck friction earned:
+        # tuning seed)
+        return None
     if regular:
         # a train that runs to the end of the record is taken to go on (its timing carries
         # over to another recording of the same length or longer); one that stopped, stopped

@@ -25,6 +25,7 @@ from drives.plant.effects import (
     DEFAULT_UMAX_V,
     Cogging,
     Effect,
+    ExternalForce,
     ViscousFriction,
     model_to_flat,
 )
@@ -155,6 +156,13 @@ def regressor_matrix(model: Model, d: IdimData) -> tuple[list[tuple[str, str]], 
         for k, c in e.regressors(d.q, d.dq, d.ddq, d.t).items():
             labels.append((name, k))
             cols.append(c)
+        if isinstance(e, ExternalForce) and e.at_drive < 0.5:
+            # a pulse train on the load is linear in its amplitude once its timing is known:
+            # without this column its pulses stay in the force residual (72 N against a 4 N
+            # Coulomb level, tuning seed), hide every friction term from the detectors and
+            # bias the IDIM-LS restarts of the linear parameters
+            labels.append((name, "amplitude_n"))
+            cols.append(-e.template(d.t))
     return labels, np.column_stack(cols)
 
 
@@ -246,6 +254,8 @@ def idim_fit(model: Model, exp: Experiment, d: IdimData | None = None,
     keep = [j for j in keep if labels[j][0] == "mass"
             or f"{labels[j][0]}.{labels[j][1]}" not in model.fixed]
     for j, (name, key) in enumerate(labels):
+        if j not in keep and name == "external_force":
+            continue  # pulses that fall at rest: the replay fit, not IDIM-LS, places them
         if j not in keep and name != "mass":
             model.fixed.add(f"{name}.{key}")
             if not isinstance(model.effects[name], Cogging):
