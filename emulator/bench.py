@@ -88,6 +88,18 @@ class Bench:
 
         return self.clock.run(session())
 
+    def bring_up(self) -> None:
+        """Boot the network, enable the drives and home the machine, on simulated time (what a
+        session does before its first move)."""
+        master = self.master
+
+        async def session() -> None:
+            await master.boot()
+            await master.enable()
+            await master.home()
+
+        self.run(session())
+
     def move_with_fault(self, targets_m: dict[str, float], inject: Callable[[], object], *,
                         after_s: float = 0.15, settle_s: float = 1.0) -> MachineFault:
         """A move, ``inject()`` called ``after_s`` into it, and the :class:`MachineFault` the move

@@ -129,13 +129,7 @@ def _homed_bench() -> Bench:
     for a in ("X1", "X2", "Y"):
         data = replace_in(data, f"axes.{a}.homing.method", 37)
     bench = make_bench(parse_machine(data, "test"))
-
-    async def home() -> None:
-        await bench.master.boot()
-        await bench.master.enable()
-        await bench.master.home()
-
-    bench.run(home())
+    bench.bring_up()
     return bench
 
 

@@ -62,13 +62,7 @@ def _bench(machine: str) -> Bench:
     bench = make_bench(parse_machine(data, machine))
     for ax in bench.master.axes.values():
         ax.loop_follows_setpoint = True
-
-    async def home() -> None:
-        await bench.master.boot()
-        await bench.master.enable()
-        await bench.master.home()
-
-    bench.run(home())
+    bench.bring_up()
     return bench
 
 

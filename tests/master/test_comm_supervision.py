@@ -40,13 +40,7 @@ def machine_data(**changes: Any) -> dict[str, Any]:
 
 def homed_bench(**changes: Any):  # type: ignore[no-untyped-def]
     bench = make_bench(parse_machine(machine_data(**changes), "test"))
-
-    async def home() -> None:
-        await bench.master.boot()
-        await bench.master.enable()
-        await bench.master.home()
-
-    bench.run(home())
+    bench.bring_up()
     return bench
 
 

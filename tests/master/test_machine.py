@@ -138,12 +138,7 @@ def test_motion_is_refused_until_the_machine_is_homed() -> None:
 
 
 def _home(bench: Bench) -> None:
-    async def run() -> None:
-        await bench.master.boot()
-        await bench.master.enable()
-        await bench.master.home()
-
-    bench.run(run())
+    bench.bring_up()
 
 
 def test_homing_of_every_axis_and_gantry_squaring_is_repeatable_to_one_count() -> None:

@@ -59,15 +59,8 @@ def fast_homing(bus: str = "ethercat"):  # type: ignore[no-untyped-def]
 def homed_bench(bus: str = "ethercat", **kw: Any) -> Bench:
     """Homing method 37 (CiA 402: the current position is home) on every axis: homed at once."""
     bench = make_bench(config_with(bus, **{f"axes__{a}__homing__method": 37 for a in AXES}), **kw)
-    m = bench.master
-
-    async def run() -> None:
-        await m.boot()
-        await m.enable()
-        await m.home()
-
-    bench.run(run())
-    assert m.homed
+    bench.bring_up()
+    assert bench.master.homed
     return bench
 
 
