@@ -137,8 +137,11 @@ class AxisLoop:
     def tracking(self) -> bool:
         return self._trajectory is not None
 
-    def _next_reference(self) -> tuple[float, float, float]:
-        """This cycle's reference, and the velocity and acceleration the feed-forward takes."""
+    def _next_reference(self, motor: float, load: float | None) -> tuple[float, float, float]:
+        """This cycle's reference, and the velocity and acceleration the feed-forward takes.
+        The backlash compensation (motor-derived less load angle) joins a set target before
+        the rate limiter, a trajectory's sample after it (a trajectory is shaped already)."""
+        compensation = self.compensation if load is not None else None
         traj = self._trajectory
         if traj is not None:
             k = self._trajectory_k
@@ -148,11 +151,17 @@ class AxisLoop:
                 ahead = min(k + self.design.delay_cycles, n - 1)
                 reference = float(traj[0, k])
                 self._previous_reference = reference
+                if compensation is not None:
+                    assert load is not None
+                    reference = compensation.step(reference, motor, load)
                 return reference, float(traj[1, ahead]), float(traj[2, ahead])
             self._trajectory = None
             self.target = float(traj[0, -1])
             self.limiter.reset(self.target)
         target = self.target
+        if compensation is not None:
+            assert load is not None
+            target = compensation.step(target, motor, load)
         reference = self.limiter.step(target)
         previous = self._previous_reference
         self._previous_reference = reference
@@ -197,29 +206,20 @@ class AxisLoop:
                 self.hold(feedback)
                 reference = feedback
         else:
+            reference, velocity, acceleration = self._next_reference(motor, load)
             law = self.law
-            if isinstance(law, PidController | IpdController) and self._trajectory is None:
-                # the fin's laws, as they were
-                target = self.target
-                if self.compensation is not None and load is not None:
-                    target = self.compensation.step(target, motor, load)
-                reference = self.limiter.step(target)
+            if isinstance(law, PidController | IpdController):
                 self.current_a = law.step(reference, feedback, feedforward_a)
             else:
-                reference, velocity, acceleration = self._next_reference()
-                if self.compensation is not None and load is not None:
-                    reference = self.compensation.step(reference, motor, load)
                 if isinstance(law, SlidingController):
-                    self.current_a = law.step(reference, velocity, acceleration, feedback)
+                    current = law.step(reference, velocity, acceleration, feedback)
                 elif isinstance(law, CompositeController):
-                    self.current_a = law.step(reference, feedback, velocity, acceleration)
-                elif isinstance(law, PidController | IpdController):  # on a trajectory
-                    self.current_a = law.step(reference, feedback, feedforward_a)
+                    current = law.step(reference, feedback, velocity, acceleration)
                 else:  # a law put in the loop's place (the relay of servonet tune relay)
-                    self.current_a = law.step(reference, feedback)
-                if feedforward_a and not isinstance(law, PidController | IpdController):
-                    limit = self.config.current_limit_a
-                    self.current_a = min(max(self.current_a + feedforward_a, -limit), limit)
+                    current = law.step(reference, feedback)
+                limit = self.config.current_limit_a
+                self.current_a = min(max(current + feedforward_a, -limit), limit) \
+                    if feedforward_a else current
         if self.recording:
             self.record.append(LoopSample(t_s, reference, motor, load, self.current_a,
                                           measured_current_a))
