@@ -103,24 +103,6 @@ class JointResponse:
     #: the column's response (x_b, y_b), m per N m, on the same lines
     column: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), complex))
 
-    def notches_hz(self, lo_hz: float, hi_hz: float, *, depth: float = 2.0) -> list[float]:
-        """The anti-resonances in [lo, hi]: local minima of |PS| at least ``depth`` x below the
-        larger of their neighbouring maxima, refined by a parabola through log |PS|."""
-        mag = np.log(np.abs(self.ps))
-        f = self.f_hz
-        out = []
-        for i in range(1, len(f) - 1):
-            if not (lo_hz <= f[i] <= hi_hz and mag[i] < mag[i - 1] and mag[i] < mag[i + 1]):
-                continue
-            left = np.max(mag[max(0, i - 12):i])
-            right = np.max(mag[i + 1:i + 13])
-            if min(left, right) - mag[i] < math.log(depth):
-                continue
-            a, b, c = mag[i - 1], mag[i], mag[i + 1]
-            shift = 0.5 * (a - c) / (a - 2 * b + c)
-            out.append(float(f[i] + shift * (f[i + 1] - f[i])))
-        return out
-
     def anti_resonance_hz(self, lo_hz: float, hi_hz: float) -> float:
         """The deepest minimum of |PS| in [lo, hi] against the band's trend (a straight line
         through log |PS| over log f: the loops' own slope), refined by a parabola."""
