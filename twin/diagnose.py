@@ -216,21 +216,34 @@ def _mov(r: Residuals, x: np.ndarray) -> np.ndarray:
     return x[r.moving]
 
 
-def _partial_r2(model: Model, r: Residuals, cols: np.ndarray) -> tuple[float, np.ndarray]:
+class _PartialFit:
     """What new regressor columns explain of the force that the current structure does not.
 
     Both fits are IDIM-LS on the moving samples with every linear parameter free (so the
     current values, which a replay fit may have bent to stand in for the missing effect, do
-    not matter): ``1 - ||r_with||^2 / ||r_without||^2``, and the new columns' coefficients."""
-    _, x = regressor_matrix(model, r.d)
-    x, y = x[r.moving], r.d.tau[r.moving]
-    c = np.atleast_2d(cols.T).T[r.moving]
-    coef0, *_ = np.linalg.lstsq(x, y, rcond=None)
-    r0 = y - x @ coef0
-    xc = np.column_stack([x, c])
-    coef1, *_ = np.linalg.lstsq(xc, y, rcond=None)
-    r1 = y - xc @ coef1
-    return 1.0 - float(r1 @ r1) / max(float(r0 @ r0), 1e-300), coef1[x.shape[1]:]
+    not matter): ``1 - ||r_with||^2 / ||r_without||^2``, and the new columns' coefficients.
+    The fit without the new columns is made once, so a detector that scans a column's shape
+    (the Stribeck speed) pays for it once."""
+
+    def __init__(self, model: Model, r: Residuals) -> None:
+        _, x = regressor_matrix(model, r.d)
+        self.moving = r.moving
+        self.x, self.y = x[r.moving], r.d.tau[r.moving]
+        coef0, *_ = np.linalg.lstsq(self.x, self.y, rcond=None)
+        r0 = self.y - self.x @ coef0
+        self.r0_sq = float(r0 @ r0)
+
+    def r2(self, cols: np.ndarray) -> tuple[float, np.ndarray]:
+        c = np.atleast_2d(cols.T).T[self.moving]
+        xc = np.column_stack([self.x, c])
+        coef1, *_ = np.linalg.lstsq(xc, self.y, rcond=None)
+        r1 = self.y - xc @ coef1
+        return 1.0 - float(r1 @ r1) / max(self.r0_sq, 1e-300), coef1[self.x.shape[1]:]
+
+
+def _partial_r2(model: Model, r: Residuals, cols: np.ndarray) -> tuple[float, np.ndarray]:
+    """:class:`_PartialFit` for one set of columns."""
+    return _PartialFit(model, r).r2(cols)
 
 
 def detect_coulomb(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
@@ -294,9 +307,10 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     rr = _mov(r, r.r_id)
     vmax = float(np.max(np.abs(dq)))
     best = (0.0, 0.0, 0.0)
+    fit = _PartialFit(model, r)
     for vs in np.geomspace(max(rest_speed(dq) * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
-        r2, c = _partial_r2(model, r, col)
+        r2, c = fit.r2(col)
         if r2 > best[0] and c[0] > 0:
             best = (r2, float(c[0]), float(vs))
     r2, dfs, vs = best
