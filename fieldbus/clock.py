@@ -107,12 +107,18 @@ class SimClock(Clock):
     """Simulated time: a deterministic discrete-event scheduler."""
 
     simulated = True
+    #: In :meth:`run`, fire timers that wake nothing in asyncio within one pass of the loop
+    #: (:class:`_SimSelector`). False: one timer per pass, the reference the equivalence tests
+    #: hold it to (``tests/fieldbus/test_sim_loop_equivalence.py``).
+    batch_timers = True
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._now_ns = s_to_ns(start_s)
         self._heap: list[tuple[int, int, Timer]] = []
         self._seq = itertools.count()
         self._until_ns = self._now_ns  # where the advance in progress ends
+        #: passes of the asyncio loop that advanced time in the last :meth:`run`
+        self.loop_passes = 0
 
     def now_ns(self) -> int:
         return self._now_ns
@@ -213,25 +219,57 @@ class SimClock(Clock):
         try:
             return loop.run_until_complete(main)
         finally:
+            self.loop_passes = loop._selector.passes  # type: ignore[attr-defined]
             loop.close()
 
 
 class _SimSelector(selectors.DefaultSelector):
-    """A selector that advances simulated time instead of blocking."""
+    """A selector that advances simulated time instead of blocking.
+
+    Where the loop would block, time jumps to the next event: a timer of this clock or one of
+    asyncio's own (``timeout``). Timers of this clock whose callbacks wake nothing in asyncio
+    (a frame delivered, a node's cycle: most of them) are fired one after another within one
+    ``select``; it returns as soon as one has made asyncio work (a callback ready, a timer
+    added to or removed from the loop's schedule), so every coroutine still runs at the very
+    instant, and in the very order, it would if each timer had its own pass of the loop, and a
+    cycle of a simulated network costs one pass instead of one per frame. With real I/O
+    registered beside the loop's own wake-up pipe, one timer per pass (as asyncio would see it).
+    """
 
     def __init__(self, clock: SimClock) -> None:
         super().__init__()
         self._clock = clock
+        self.loop: asyncio.BaseEventLoop | None = None
+        #: passes of the loop that found nothing ready and advanced time (for the tests)
+        self.passes = 0
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         events = super().select(0)  # real I/O (the loop's self-pipe) is polled, never waited for
         if events or timeout == 0:
             return events
         clock = self._clock
-        nxt = clock.next_timer_ns()
+        self.passes += 1
         target = None if timeout is None else clock.now_ns() + s_to_ns(timeout)
-        if nxt is not None and (target is None or nxt < target):
-            target = nxt
+        loop = self.loop
+        if loop is not None and clock.batch_timers and len(self.get_map()) <= 1:
+            # asyncio's run queue and timer heap: private to BaseEventLoop but stable since 3.4;
+            # reading them is what lets the loop sleep through timers that concern it not.
+            ready = loop._ready  # type: ignore[attr-defined]
+            scheduled = loop._scheduled  # type: ignore[attr-defined]
+            n_scheduled = len(scheduled)
+            head = scheduled[0] if scheduled else None
+            while True:
+                nxt = clock.next_timer_ns()
+                if nxt is None or (target is not None and nxt >= target):
+                    break
+                clock.advance_to_ns(nxt)
+                if ready or len(scheduled) != n_scheduled or (scheduled and scheduled[0] is not head):
+                    return events
+        else:
+            nxt = clock.next_timer_ns()
+            if nxt is not None and (target is None or nxt < target):
+                clock.advance_to_ns(nxt)
+                return events
         if target is None:
             raise RuntimeError("simulated-time deadlock: nothing is scheduled and nothing can happen")
         clock.advance_to_ns(max(target, clock.now_ns()))
@@ -241,7 +279,9 @@ class _SimSelector(selectors.DefaultSelector):
 class _SimEventLoop(asyncio.SelectorEventLoop):
     def __init__(self, clock: SimClock) -> None:
         self._sim_clock = clock
-        super().__init__(_SimSelector(clock))
+        selector = _SimSelector(clock)
+        super().__init__(selector)
+        selector.loop = self
         # asyncio rounds timer deadlines to its clock resolution; ours is 1 ns.
         self._clock_resolution = 1e-9
 

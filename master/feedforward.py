@@ -268,6 +268,8 @@ class FeedForward:
 
     def forces(self, x_d: Value, v_d: Value, a_d: Value, t: Value = 0.0) -> FeedForwardForces:
         """Every term at the desired position (m), velocity (m/s), acceleration (m/s^2)."""
+        if type(x_d) is float and type(v_d) is float and type(a_d) is float:
+            return self._forces_at(x_d, v_d, a_d, t)
         c, on = self.config, self.terms
         x = np.asarray(x_d, dtype=float)
         v = np.asarray(v_d, dtype=float)
@@ -290,6 +292,33 @@ class FeedForward:
         if scalar:
             return FeedForwardForces(*(float(f) for f in out))
         return FeedForwardForces(*out)
+
+    def _forces_at(self, x: float, v: float, a: float, t: Value) -> FeedForwardForces:
+        """:meth:`forces` at one instant (floats), as every cycle of every axis asks: the same
+        terms in the same order, without the arrays (bit-identical: IEEE arithmetic either way,
+        the transcendental functions numpy's in both; ``tests/master/test_feedforward.py``)."""
+        c, on = self.config, self.terms
+        vel = c.velocity_gain * self.damping_n_s_m * v + 0.0 if on.velocity else 0.0
+        acc = c.acceleration_gain * self.mass_kg * a + 0.0 if on.acceleration else 0.0
+        fric: Value = 0.0
+        cog: Value = 0.0
+        load: Value = 0.0
+        if on.friction and self.dry:
+            raw: Value = 0.0
+            for dry in self.dry:
+                raw = raw + dry.force(x, v, t)
+            fric = c.friction_gain * raw * smooth_sign_weight(v, self.v_eps_m_s)
+        if on.cogging and self.cogs:
+            ripple: Value = 0.0
+            for cogging in self.cogs:
+                ripple = ripple + cogging.force(x, v, t)
+            cog = c.cogging_gain * ripple
+        if on.load and self.loads:
+            loads: Value = 0.0
+            for term in self.loads:
+                loads = loads + term.force(x, v, t)
+            load = c.load_gain * loads
+        return FeedForwardForces(float(vel), float(acc), float(fric), float(cog), float(load))
 
     def force_n(self, x_d: Value, v_d: Value, a_d: Value, t: Value = 0.0) -> Value:
         """The total feed-forward force (N)."""

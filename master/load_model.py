@@ -24,7 +24,16 @@ import numpy as np
 Array = np.ndarray
 
 
-def _sign(v: Any) -> Array:
+def _as_float(v: Any) -> Any:
+    """A float as it is, anything else as a float array. The feed-forward asks for one instant
+    every cycle of every axis: a float there costs no array (the values are numpy's, bit for
+    bit: the arithmetic is IEEE either way, and the transcendental functions stay numpy's)."""
+    return v if type(v) is float else np.asarray(v, dtype=float)
+
+
+def _sign(v: Any) -> Any:
+    if type(v) is float:  # np.sign's rule: +-1, 0.0 for either zero, NaN kept
+        return 1.0 if v > 0.0 else -1.0 if v < 0.0 else 0.0 if v == 0.0 else v
     return np.sign(np.asarray(v, dtype=float))
 
 
@@ -77,7 +86,7 @@ class ViscousFriction(LoadForceModel):
     nonnegative: ClassVar[tuple[str, ...]] = ("fv_n_s_m",)
 
     def force(self, q: Any, dq: Any, t: Any) -> Any:
-        return self.fv_n_s_m * np.asarray(dq, dtype=float)
+        return self.fv_n_s_m * _as_float(dq)
 
 
 @dataclass(frozen=True)
@@ -132,10 +141,11 @@ class Cogging(LoadForceModel):
         return out
 
     def force(self, q: Any, dq: Any, t: Any) -> Any:
-        dq = np.asarray(dq, float)
+        dq = _as_float(dq)
         scale = (1.0 / (1.0 + np.abs(dq) / self.half_amplitude_speed_m_s)
-                 if self.half_amplitude_speed_m_s > 0.0 else np.ones_like(dq))
-        return self.amplitude_n * scale * np.sin(2 * np.pi * np.asarray(q, float) / self.period_m
+                 if self.half_amplitude_speed_m_s > 0.0 else 1.0 if type(dq) is float
+                 else np.ones_like(dq))
+        return self.amplitude_n * scale * np.sin(2 * np.pi * _as_float(q) / self.period_m
                                                  + self.phase_rad)
 
 

@@ -38,7 +38,7 @@ import can
 from drives.node import DriveNode
 from emulator.build import build_drives
 from emulator.machine_file import emulated
-from fieldbus.can.bits import frame_bits
+from fieldbus.can.bits import INTERMISSION_BITS, TAIL_BITS, stuffed_bits
 from fieldbus.cia301.cobid import COB_ID_SYNC
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia402.pds import PdsState
@@ -164,9 +164,11 @@ class BusStats:
         self.frames += 1
         if msg.is_error_frame or msg.is_fd:
             return
-        self.bits += frame_bits(msg.arbitration_id, b"" if msg.is_remote_frame else bytes(msg.data),
-                                extended=msg.is_extended_id, remote=msg.is_remote_frame,
-                                dlc=msg.dlc).total_bits
+        # frame_bits().total_bits, from the one number the link layer uses (an int, not a
+        # FrameBits: this runs for every frame of every cycle)
+        self.bits += stuffed_bits(msg.arbitration_id, b"" if msg.is_remote_frame else bytes(msg.data),
+                                  msg.is_extended_id, msg.is_remote_frame, msg.dlc) \
+            + TAIL_BITS + INTERMISSION_BITS
         if msg.arbitration_id == COB_ID_SYNC and not msg.is_extended_id:
             self.syncs += 1
             if self._last_sync_s is not None:

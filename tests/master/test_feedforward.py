@@ -153,3 +153,26 @@ def test_smooth_sign_is_odd_bounded_and_zero_at_rest() -> None:
     w = smooth_sign_weight(v, V_EPS) * np.sign(v)
     np.testing.assert_allclose(w, -w[::-1])
     assert np.all(np.abs(w) <= 1.0) and w[50] == 0.0
+
+
+def test_one_instant_in_floats_is_bit_identical_to_the_array_path() -> None:
+    """The cycle asks for one instant in floats (``FeedForward._forces_at``, no arrays): every
+    term must equal the array path's bit for bit, signed zeros and the ripple's fall included,
+    or the RPDO's torque offset would differ by a count now and then."""
+    from master.load_model import AsymmetricFriction
+
+    effects = (CoulombFriction(FC), ViscousFriction(FV), *COGS, Cogging(0.7, 0.01, 0.2, 0.05),
+               StribeckFriction(4.0, 0.01), AsymmetricFriction(1.5, 2.0), ForceOffset(-3.0),
+               PositionSpring(50.0, 0.2))
+    ff = FeedForward(dataclasses.replace(_config(), effects=effects))
+    rng = np.random.default_rng(7)
+    values = [*rng.normal(0.0, 0.3, 600), 0.0, -0.0, 1e-12, -1e-12, 5.0]
+    compared = 0
+    for x, v, a in zip(values, values[::-1], values[3:] + values[:3], strict=True):
+        one = dataclasses.astuple(ff.forces(float(x), float(v), float(a)))
+        arrays = dataclasses.astuple(ff.forces(np.asarray(x), np.asarray(v), np.asarray(a)))
+        for f, g in zip(one, arrays, strict=True):
+            assert type(f) is float
+            assert f == g and math.copysign(1.0, f) == math.copysign(1.0, float(g)), (x, v, a)
+            compared += 1
+    assert compared == 5 * len(values)
