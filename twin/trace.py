@@ -1,4 +1,5 @@
-"""A fieldbus trace as an experiment: candump ``.log`` (or SocketCAN ``.pcap``) + machine file.
+"""A fieldbus trace as an experiment: candump ``.log``, SocketCAN ``.pcap`` or an EtherCAT line's
+Ethernet ``.pcap``, + machine file.
 
 What is read, per SYNC cycle, for the axis's node (CiA 301 pre-defined connection set):
 
@@ -8,7 +9,10 @@ What is read, per SYNC cycle, for the axis's node (CiA 301 pre-defined connectio
   gain (0x2100).
 
 The frames are read by the project's trace readers (:func:`fieldbus.trace.can_trace.read_trace`:
-python-can's candump reader, our pcap reader); the PDOs are unpacked by the machine file's
+python-can's candump reader, our pcap reader; for a machine on the EtherCAT-like bus,
+:class:`fieldbus.trace.ethercat_view.EthercatCanopenReader`, which reads the same CiA 301 frames
+back out of the line's process image and CoE mailboxes, each PDO's length by the file's
+mapping: the SYNC is the cycle's input frame, the cycle's timing that of the CAN case); the PDOs are unpacked by the machine file's
 mapping as the master itself packs and unpacks them (:mod:`master.axis`); SDO frames are
 decoded by :func:`fieldbus.trace.decode.decode`. Counts and per mille become metres and
 newtons through the file's factor group.
@@ -23,15 +27,18 @@ uses. Without a homing run in the trace the trace's frame is the plant's.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import numpy as np
 
 from fieldbus.cia402.modes import ModesOfOperation
 from fieldbus.cia402.pds import PdsState, state_from_statusword
 from fieldbus.trace.can_trace import read_trace
 from fieldbus.trace.decode import decode
+from fieldbus.trace.ethercat_view import EthercatCanopenReader
 from master.axis import RPDO_CODES, Axis, pdo_struct
 from master.config import AxisConfig, ConfigError, MachineConfig
 from twin.drive_replay import DriveExperiment, DriveLoop
@@ -72,8 +79,23 @@ def _signed(value: int, bits: int) -> int:
     return value - (1 << bits) if value >= 1 << (bits - 1) else value
 
 
-def read_cycles(path: Path, axis: AxisConfig, cycle_s: float) -> _Cycles:
-    """Per SYNC cycle the axis's PDO contents and the mode in effect."""
+def trace_frames(path: Path, config: MachineConfig) -> Iterable[can.Message]:
+    """The CiA 301 frames of a trace of ``config``'s bus, in bus order: a CAN trace's as they
+    are; an EtherCAT capture's as the link carried them (each PDO's length by the file)."""
+    if config.bus.kind == "ethercat":
+        lengths = {a.node_id: ([p.length_bytes for p in a.pdo.rpdo], [p.length_bytes for p in a.pdo.tpdo])
+                   for a in config.axes}
+        return EthercatCanopenReader(path, lengths)
+    if config.bus.kind != "can":
+        raise TraceError(f"{path}: the twin reads CAN traces (candump .log, SocketCAN .pcap) and "
+                         f"EtherCAT captures (.pcap); this machine's bus is {config.bus.kind!r}")
+    return read_trace(path)
+
+
+def read_cycles(path: Path, axis: AxisConfig, cycle_s: float,
+                frames: Iterable[can.Message] | None = None) -> _Cycles:
+    """Per SYNC cycle the axis's PDO contents and the mode in effect (``frames``: the trace's,
+    :func:`trace_frames`; by default read as a CAN trace)."""
     key = f"axes.{axis.name}.pdo"
     if "target_position" not in axis.pdo.rpdo[0].objects:
         raise ConfigError(f"{key}.rpdo", "RPDO1 must map target_position (0x607A): the set-point")
@@ -92,8 +114,7 @@ def read_cycles(path: Path, axis: AxisConfig, cycle_s: float) -> _Cycles:
     vff_gain: float | None = None
     nan = math.nan
     try:
-        frames = read_trace(path)
-        for msg in frames:
+        for msg in frames if frames is not None else read_trace(path):
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
             cob = msg.arbitration_id
@@ -163,15 +184,12 @@ def load_trace(path: str | Path, config: MachineConfig, axis_name: str) -> Drive
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"trace not found: {path}")
-    if config.bus.kind != "can":
-        raise TraceError(f"{path}: the twin reads CAN traces (candump .log, SocketCAN .pcap); "
-                         f"this machine's bus is {config.bus.kind!r}")
     axis = find_axis(config, axis_name)
     if axis.mode not in _MODE_CODES:
         raise ConfigError(f"axes.{axis.name}.mode", f"{axis.mode!r}: the twin replays the "
                           "drive's csp cascade (mode = \"csp\")", config.source)
     cycle_s = config.cycle_s
-    c = read_cycles(path, axis, cycle_s)
+    c = read_cycles(path, axis, cycle_s, trace_frames(path, config))
     states = [state_from_statusword(int(s)) if np.isfinite(s) else None for s in c.statusword]
     ok = (c.mode == _MODE_CODES[axis.mode]) & np.isfinite(c.target) & np.isfinite(c.position) \
         & np.array([s is PdsState.OPERATION_ENABLED for s in states])

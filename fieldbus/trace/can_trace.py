@@ -352,6 +352,40 @@ class PcapTrace(Trace):
             self._file.flush()
 
 
+def pcap_records(path: str | os.PathLike[str], linktype: int,
+                 linktype_name: str) -> Iterator[tuple[int, int, float, bytes]]:
+    """(seconds, fraction, seconds per fraction tick, packet) of each record of a classic pcap
+    file of ``linktype``, in file order: either byte order, either timestamp resolution
+    (microseconds, nanoseconds); pcapng is not read. A record cut short (a writer killed
+    mid-record) ends the file."""
+    path = Path(path)
+    with path.open("rb") as f:
+        header = f.read(24)
+        if len(header) < 24:
+            raise ValueError(f"{path}: not a pcap file (only {len(header)} bytes)")
+        magic_le = struct.unpack("<I", header[:4])[0]
+        magic_be = struct.unpack(">I", header[:4])[0]
+        magics = {PCAP_MAGIC_US: 1e-6, PCAP_MAGIC_NS: 1e-9}
+        if magic_le in magics:
+            endian, tick = "<", magics[magic_le]
+        elif magic_be in magics:
+            endian, tick = ">", magics[magic_be]
+        else:
+            raise ValueError(f"{path}: not a pcap file (magic 0x{magic_le:08X}; pcapng is not read)")
+        found = struct.unpack(endian + "I", header[20:24])[0] & 0x0FFFFFFF
+        if found != linktype:
+            raise ValueError(f"{path}: pcap link type {found}, not {linktype_name} ({linktype})")
+        while True:
+            record = f.read(16)
+            if len(record) < 16:
+                return
+            sec, frac, incl, _orig = struct.unpack(endian + "IIII", record)
+            packet = f.read(incl)
+            if len(packet) < incl:
+                return
+            yield sec, frac, tick, packet
+
+
 class PcapReader:
     """The frames of a SocketCAN pcap (link type 227), in file order, as ``can.Message``.
 
@@ -364,50 +398,28 @@ class PcapReader:
         self.path = Path(path)
 
     def __iter__(self) -> Iterator[can.Message]:
-        path = self.path
-        with path.open("rb") as f:
-            header = f.read(24)
-            if len(header) < 24:
-                raise ValueError(f"{path}: not a pcap file (only {len(header)} bytes)")
-            magic_le = struct.unpack("<I", header[:4])[0]
-            magic_be = struct.unpack(">I", header[:4])[0]
-            magics = {PCAP_MAGIC_US: 1e-6, PCAP_MAGIC_NS: 1e-9}
-            if magic_le in magics:
-                endian, tick = "<", magics[magic_le]
-            elif magic_be in magics:
-                endian, tick = ">", magics[magic_be]
-            else:
-                raise ValueError(f"{path}: not a pcap file (magic 0x{magic_le:08X}; pcapng is not read)")
-            linktype = struct.unpack(endian + "I", header[20:24])[0] & 0x0FFFFFFF
-            if linktype != LINKTYPE_CAN_SOCKETCAN:
-                raise ValueError(f"{path}: pcap link type {linktype}, not LINKTYPE_CAN_SOCKETCAN "
-                                 f"({LINKTYPE_CAN_SOCKETCAN})")
-            while True:
-                record = f.read(16)
-                if len(record) < 16:
-                    return
-                sec, frac, incl, _orig = struct.unpack(endian + "IIII", record)
-                packet = f.read(incl)
-                if len(packet) < incl or incl < 8:
-                    return
-                # The can_id word is big-endian in this link type whatever the file's byte order.
-                can_id, length, flags = struct.unpack(">IBB", packet[:6])
-                data = packet[8 : 8 + length]
-                is_fd = incl > CAN_MTU or bool(flags & CANFD_FDF)
-                error = bool(can_id & CAN_ERR_FLAG)
-                yield can.Message(
-                    timestamp=sec + frac * tick,
-                    arbitration_id=can_id & CAN_EFF_MASK,
-                    is_extended_id=bool(can_id & CAN_EFF_FLAG) or error,
-                    is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-                    is_error_frame=error,
-                    is_fd=is_fd,
-                    bitrate_switch=bool(flags & CANFD_BRS) and is_fd,
-                    error_state_indicator=bool(flags & CANFD_ESI) and is_fd,
-                    dlc=length,
-                    data=b"" if can_id & CAN_RTR_FLAG else data,
-                    check=False,
-                )
+        for sec, frac, tick, packet in pcap_records(self.path, LINKTYPE_CAN_SOCKETCAN,
+                                                    "LINKTYPE_CAN_SOCKETCAN"):
+            if len(packet) < 8:
+                return
+            # The can_id word is big-endian in this link type whatever the file's byte order.
+            can_id, length, flags = struct.unpack(">IBB", packet[:6])
+            data = packet[8 : 8 + length]
+            is_fd = len(packet) > CAN_MTU or bool(flags & CANFD_FDF)
+            error = bool(can_id & CAN_ERR_FLAG)
+            yield can.Message(
+                timestamp=sec + frac * tick,
+                arbitration_id=can_id & CAN_EFF_MASK,
+                is_extended_id=bool(can_id & CAN_EFF_FLAG) or error,
+                is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                is_error_frame=error,
+                is_fd=is_fd,
+                bitrate_switch=bool(flags & CANFD_BRS) and is_fd,
+                error_state_indicator=bool(flags & CANFD_ESI) and is_fd,
+                dlc=length,
+                data=b"" if can_id & CAN_RTR_FLAG else data,
+                check=False,
+            )
 
 
 def read_trace(path: str | os.PathLike[str]) -> Iterator[can.Message]:

@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import os
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 import can
 
-from fieldbus.trace.can_trace import PCAP_MAGIC_NS, Trace
+from fieldbus.trace.can_trace import PCAP_MAGIC_NS, Trace, pcap_records
 
 LINKTYPE_ETHERNET = 1
 SNAPLEN = 65535
@@ -63,6 +64,18 @@ class EthernetPcapWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class EthernetPcapReader:
+    """The records of an Ethernet pcap (link type 1) as ``(t_ns, frame bytes)``, in file order:
+    :class:`EthernetPcapWriter`'s pair (either timestamp resolution, either byte order)."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def __iter__(self) -> Iterator[tuple[int, bytes]]:
+        for sec, frac, tick, packet in pcap_records(self.path, LINKTYPE_ETHERNET, "LINKTYPE_ETHERNET"):
+            yield sec * 1_000_000_000 + (frac if tick == 1e-9 else frac * 1000), packet
 
 
 class EthercatPcapTrace(Trace):

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from emulator.bench import make_bench
 from emulator.machine_file import load_machine
-from fieldbus.trace.can_trace import CandumpTrace
+from fieldbus.trace.can_trace import CandumpTrace, Trace
+from fieldbus.trace.pcap import EthercatPcapTrace
 
 #: (target m in the homed frame, velocity limit m/s or None for the axis's 0.5 m/s)
 ESTIMATION_MOVES: tuple[tuple[float, float | None], ...] = (
@@ -35,10 +36,7 @@ name = "x1_alone"
 cycle_s = 0.001
 
 [bus]
-kind = "can"
-interface = "virtual"
-channel = "servonet"
-bitrate = 1_000_000
+{bus}
 
 [axes.X1]
 node_id = 1
@@ -101,25 +99,31 @@ tpdo = [[{tpdo}]]
 DEFAULT_TPDO1 = ("statusword", "position_actual_value", "torque_actual_value")
 
 
+_BUS = {"can": 'kind = "can"\ninterface = "virtual"\nchannel = "servonet"\nbitrate = 1_000_000',
+        "ethercat": 'kind = "ethercat"\nbitrate = 100_000_000'}
+
+
 def machine_text(effects: dict[str, dict[str, float]], mass_kg: float = 22.5,
-                 tpdo1: tuple[str, ...] = DEFAULT_TPDO1) -> str:
+                 tpdo1: tuple[str, ...] = DEFAULT_TPDO1, bus: str = "can") -> str:
     lines = "\n".join(f"{name} = {{ {', '.join(f'{k} = {v!r}' for k, v in p.items())} }}"
                       for name, p in effects.items())
     return _MACHINE.format(mass_kg=float(mass_kg), effects=lines,
-                           tpdo=", ".join(f'"{o}"' for o in tpdo1))
+                           tpdo=", ".join(f'"{o}"' for o in tpdo1), bus=_BUS[bus])
 
 
 def write_machine(path: Path, effects: dict[str, dict[str, float]], mass_kg: float = 22.5,
-                  tpdo1: tuple[str, ...] = DEFAULT_TPDO1) -> Path:
-    path.write_text(machine_text(effects, mass_kg, tpdo1))
+                  tpdo1: tuple[str, ...] = DEFAULT_TPDO1, bus: str = "can") -> Path:
+    path.write_text(machine_text(effects, mass_kg, tpdo1, bus))
     return path
 
 
 def record(machine: Path, trace: Path,
            moves: tuple[tuple[float, float | None], ...] = ESTIMATION_MOVES) -> Path:
-    """Boot, enable, home, the moves (each followed by a 150 ms dwell), shut down; traced."""
+    """Boot, enable, home, the moves (each followed by a 150 ms dwell), shut down; traced (a
+    candump on CAN, the line's Ethernet pcap on EtherCAT)."""
     config = load_machine(machine)
-    candump = CandumpTrace(trace, channel="can0")
+    candump: Trace = (EthercatPcapTrace(trace) if config.bus.kind == "ethercat"
+                      else CandumpTrace(trace, channel="can0"))
     bench = make_bench(config, traces=[candump])
     m = bench.master
 
