@@ -156,7 +156,7 @@ class EthercatBus:
             self.trace.record(raw, t0)
         if not timing.port0_ns:
             return t0  # the first link is down: nothing comes back
-        on_wire = EthercatFrame.decode(raw)
+        on_wire = frame.copy_on_wire()  # EthercatFrame.decode(raw), from the fields
         slaves = self.slaves[: len(timing.port0_ns)]
         for slave, a, r in zip(slaves, timing.port0_ns, timing.port1_ns, strict=True):
             self.clock.call_at_ns(t0 + a, self._pass, slave, on_wire, t0 + a, None if r is None else t0 + r)

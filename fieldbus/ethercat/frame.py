@@ -73,7 +73,7 @@ class Command(IntEnum):
 
     @property
     def is_logical(self) -> bool:
-        return self in (Command.LRD, Command.LWR, Command.LRW)
+        return self in _LOGICAL
 
     @property
     def reads(self) -> bool:
@@ -84,6 +84,7 @@ class Command(IntEnum):
         return self in _WRITES
 
 
+LOGICAL_COMMANDS = _LOGICAL = frozenset({Command.LRD, Command.LWR, Command.LRW})
 _READS = frozenset({Command.APRD, Command.APRW, Command.FPRD, Command.FPRW, Command.BRD, Command.BRW,
                     Command.LRD, Command.LRW, Command.ARMW, Command.FRMW})
 _WRITES = frozenset({Command.APWR, Command.APRW, Command.FPWR, Command.FPRW, Command.BWR, Command.BRW,
@@ -178,6 +179,14 @@ class EthercatFrame:
         raw = _ETH.pack(self.dst, self.src, ETHERTYPE_ETHERCAT) + struct.pack(
             "<H", n | ECAT_TYPE_DATAGRAMS << 12) + body
         return raw.ljust(ETH_MIN_FRAME_BYTES, b"\x00")
+
+    def copy_on_wire(self) -> EthercatFrame:
+        """What :meth:`decode` makes of :meth:`encode`'s bytes, made from the fields (the bus hands
+        every frame it sends to the slaves as such a copy): the same datagrams, with the header
+        fields cut to their widths on the wire."""
+        out = [Datagram(dg.cmd, dg.address, bytearray(dg.data), idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF,
+                        irq=dg.irq & 0xFFFF, circulating=dg.circulating) for dg in self.datagrams]
+        return EthercatFrame(out, bytes(self.dst), bytes(self.src))
 
     @classmethod
     def decode(cls, raw: bytes | bytearray) -> EthercatFrame:

@@ -63,10 +63,15 @@ from fieldbus.clock import Clock, Timer
 from fieldbus.ethercat.al import AlState, AlStateMachine, AlStatusCode
 from fieldbus.ethercat.coe import COE_SDO_MAILBOX_BYTES, CoeServer
 from fieldbus.ethercat.dc import DcClock, DcUnit, JitterModel, Sync0Event
-from fieldbus.ethercat.frame import Command, Datagram, EthercatFrame
+from fieldbus.ethercat.frame import _LOGICAL, _READS, _WRITES, Command, Datagram, EthercatFrame
 from fieldbus.ethercat.sii import EEP_CONFIG, EEP_END, EepromInterface, describe, encode_sii
 
 ESC_MEMORY_BYTES = 0x10000
+# the addressing classes of the commands (ETG.1000.4), as sets: every datagram passes them
+_AUTO_INCREMENT = frozenset({Command.APRD, Command.APWR, Command.APRW, Command.ARMW})
+_CONFIGURED = frozenset({Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW})
+_READ_MULTIPLE_WRITE = frozenset({Command.ARMW, Command.FRMW})
+_BROADCAST_READS = frozenset({Command.BRD, Command.BRW})
 PROCESS_RAM_START = 0x1000
 
 
@@ -485,18 +490,18 @@ class EthercatSlave:
         cmd = dg.cmd
         if cmd is Command.NOP:
             return
-        if cmd.is_logical:
+        if cmd in _LOGICAL:
             self._logical(dg)
             return
-        if cmd in (Command.APRD, Command.APWR, Command.APRW, Command.ARMW):
+        if cmd in _AUTO_INCREMENT:
             addressed = dg.adp == 0
             dg.adp = dg.adp + 1
-        elif cmd in (Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW):
+        elif cmd in _CONFIGURED:
             addressed = dg.adp == self.station_address
         else:  # broadcast
             addressed = True
             dg.adp = dg.adp + 1
-        if cmd in (Command.ARMW, Command.FRMW):
+        if cmd in _READ_MULTIPLE_WRITE:
             if addressed:
                 self._physical(dg, read=True, write=False)
             else:
@@ -504,7 +509,7 @@ class EthercatSlave:
             return
         if not addressed:
             return
-        self._physical(dg, read=cmd.reads, write=cmd.writes, broadcast=cmd in (Command.BRD, Command.BRW))
+        self._physical(dg, read=cmd in _READS, write=cmd in _WRITES, broadcast=cmd in _BROADCAST_READS)
 
     def _physical(self, dg: Datagram, *, read: bool, write: bool, broadcast: bool = False) -> None:
         addr, n = dg.ado, len(dg.data)
