@@ -122,3 +122,23 @@ def scara(
             plot_path, lambda m: reproduce_scara(m, trials=trials, speed_mm_s=speed_mm_s), plot_scara,
             lambda r: [(f"ilc.encoder_error_max_mrad_by_trial.axis{j + 1}",
                         [b[j] for b in r.encoder_max_mrad_by_trial], "mrad") for j in range(3)])
+
+
+@app.command("up-axis")
+def up_axis(
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the rows here (JSON)")] = None,
+    plot_path: Annotated[Path | None, typer.Option(
+        "--plot", help="write a PNG: the 5000 mm/min profiles, qz of the productivity lines")] = None,
+    config: Annotated[Path | None, typer.Option(
+        help="the machine file (default: the shipped master/machines/up_axis.toml)")] = None,
+    bus: Annotated[bool, typer.Option(
+        "--bus/--no-bus", help="also run the 5000 mm/min, 50 m/s^3 line over the EtherCAT-like "
+                               "bus at 16 kHz (about 15 s of wall time)")] = True,
+) -> None:
+    """The ultra-precision axis chapter: the cutting tests' surface profiles with and without
+    input shaping and the guide's acceleration feed-forward, the line time (on the model of the
+    machine with the master's loop code at 16 kHz; one line over the bus)."""
+    from emulator.reproduce.up_axis import plot_up_axis, reproduce_up_axis
+
+    _report("up_axis", "ultra-precision axis: the chapter vs emulation", config, json_path,
+            plot_path, lambda m: reproduce_up_axis(m, bus=bus), plot_up_axis)

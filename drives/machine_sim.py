@@ -43,6 +43,7 @@ from drives.plant.effects import (
     model_to_flat,
 )
 from drives.plant.motor import RotaryMotor
+from drives.plant.up_axis import UpAxisMechanics, UpAxisParams
 
 MEMBER_NAMES = ("X1", "X2", "Y")
 
@@ -592,5 +593,101 @@ class ArmSim(CoupledDrives):
                         self._out, self._xa, self._pa, trace)
 
 
+class UpAxisSim(ServoAxisSim):
+    """The ultra-precision axis's Z drive on the mechanics around it (:mod:`drives.plant.up_axis`):
+    the drive's loops, motor and sensors as any drive's, its load the Z slide on the ringing base
+    with the X slide on its magnetic guide.
+
+    The drive's kernel runs each plant step as usual (the current loop, the electrics, the
+    encoder sampled at the step's start); the force it applied over the step then moves the
+    coupled mechanics exactly (inputs held over a step), and the Z slide's position and speed
+    against the base are written back as the drive's motor state, so the next step's encoder
+    reads the coupled truth. The guide's generalised-force set-points are ``guide_qz_n`` /
+    ``guide_qa_n_m`` (held until changed), or, with a :class:`UpAxisGuideSim` attached
+    (:meth:`attach_guide`), the force that drive applies: the mechanics then step once both
+    drives have run the step (whichever of the two runs its cycle first).
+    """
+
+    def __init__(self, config: ServoAxisConfig, params: UpAxisParams, *,
+                 position_m: float = 0.0) -> None:
+        super().__init__(config, position_m=position_m)
+        self.up_axis = UpAxisMechanics(params, self.plant_step_s)
+        self.up_axis.reset(position_m)
+        self.guide_qz_n = 0.0
+        self.guide_qa_n_m = 0.0
+        self.guide: UpAxisGuideSim | None = None
+        self._z_forces: list[float] = []
+        #: per plant step while not None: (time s, y m, y' m/s, base m, qz m, qa rad)
+        self.trace: list[tuple[float, float, float, float, float, float]] | None = None
+
+    def attach_guide(self, guide: UpAxisGuideSim) -> None:
+        self.guide = guide
+        guide.z = self
+
+    def reset(self, position_m: float = 0.0, velocity_m_s: float = 0.0) -> None:
+        super().reset(position_m, velocity_m_s)
+        mech = getattr(self, "up_axis", None)
+        if mech is not None:
+            mech.reset(position_m)
+
+    def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
+        # one plant step at a time: the mechanics take each step's force (a cycle is one step
+        # when the current loop runs at the bus rate; a late SYNC's catch-up may be several)
+        steps = self.steps_per_cycle(cycle_s)
+        h = self.plant_step_s
+        actuals: Actuals | None = None
+        for _ in range(steps):
+            actuals = super().advance(h, command)
+            self._z_forces.append(float(self._x[K.X_F_DRIVE]))
+            self._step_mechanics()
+        assert actuals is not None
+        return actuals
+
+    def _step_mechanics(self) -> None:
+        """Step the mechanics for every plant step both drives have run (Z alone: each)."""
+        mech = self.up_axis
+        guide = self.guide
+        while self._z_forces and (guide is None or guide.forces):
+            f = self._z_forces.pop(0)
+            qz_force = guide.forces.pop(0) if guide is not None else self.guide_qz_n
+            mech.step(f, qz_force, self.guide_qa_n_m)
+            x, m = self._x, mech.x
+            x[K.X_QM] = x[K.X_QL] = m[0]
+            x[K.X_VM] = x[K.X_VL] = m[4]
+            if guide is not None:
+                gx = guide._x
+                gx[K.X_QM] = gx[K.X_QL] = m[2]
+                gx[K.X_VM] = gx[K.X_VL] = m[6]
+            if self.trace is not None:
+                self.trace.append((self.time_s, float(m[0]), float(m[4]), float(m[1]),
+                                   float(m[2]), float(m[3])))
+
+
+class UpAxisGuideSim(ServoAxisSim):
+    """The magnetic guide's qz channel as a drive of its own: its current loop turns the
+    master's torque set-point (the guide's feed-forward ``Q_z``) into the force the X slide's
+    guide adds along qz; its encoder reads qz (the guide's gap sensors). The guide's own
+    stabilising controller is part of the mechanics (:mod:`drives.plant.up_axis`). Attach it to
+    the Z drive's :class:`UpAxisSim` (:meth:`UpAxisSim.attach_guide`)."""
+
+    def __init__(self, config: ServoAxisConfig, *, position_m: float = 0.0) -> None:
+        super().__init__(config, position_m=position_m)
+        self.z: UpAxisSim | None = None
+        self.forces: list[float] = []
+
+    def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
+        if self.z is None:
+            raise ValueError("UpAxisGuideSim: attach it to the Z drive's UpAxisSim first")
+        steps = self.steps_per_cycle(cycle_s)
+        actuals: Actuals | None = None
+        for _ in range(steps):
+            actuals = super().advance(self.plant_step_s, command)
+            self.forces.append(float(self._x[K.X_F_DRIVE]))
+            self.z._step_mechanics()
+        assert actuals is not None
+        return actuals
+
+
 __all__ = ["MEMBER_NAMES", "ArmLink", "ArmParams", "ArmSim", "ArmTruth", "ColumnParams",
-           "CoupledDrives", "GantryMember", "GantryParams", "GantrySim", "GantryTruth", "GearError"]
+           "CoupledDrives", "GantryMember", "GantryParams", "GantrySim", "GantryTruth", "GearError",
+           "UpAxisGuideSim", "UpAxisSim"]

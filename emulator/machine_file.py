@@ -30,6 +30,7 @@ from drives.axis_sim import LoopConfig
 from drives.machine_sim import ArmLink, ArmParams, ColumnParams, GearError
 from drives.plant.effects import EFFECTS, Effect, effect_from_dict
 from drives.plant.motor import LinearMotor, Motor, RotaryMotor
+from drives.plant.up_axis import MachineBase, MagneticGuide, UpAxisParams
 from master.config import (
     FEEDFORWARD_EFFECTS,
     AxisConfig,
@@ -60,6 +61,11 @@ _MOTORS: dict[str, type[RotaryMotor] | type[LinearMotor]] = {"rotary": RotaryMot
 #: the compliant column it stands on, ``gear_error`` a joint's transmission error.
 ARM_EFFECTS: dict[str, type[ArmLink] | type[ColumnParams] | type[GearError]] = {
     "arm_link": ArmLink, "column": ColumnParams, "gear_error": GearError}
+#: Entries of ``[axes.X.plant.effects]`` that describe the ultra-precision axis's mechanics
+#: around its drive (:mod:`drives.plant.up_axis`): the base on its isolation and the X slide on
+#: its magnetic guide; read by :func:`machine_up_axis`, not the drive's plant.
+UP_AXIS_EFFECTS: dict[str, type[MachineBase] | type[MagneticGuide]] = {
+    "machine_base": MachineBase, "magnetic_guide": MagneticGuide}
 
 
 def load_machine(path: str | Path) -> MachineConfig:
@@ -97,6 +103,7 @@ def emulated(config: MachineConfig) -> MachineConfig:
             axis = dataclasses.replace(axis, feedforward=ff)
         axes.append(axis)
     machine_arm(config)  # checked; the assembly builds it again
+    machine_up_axis(config)  # checked; the reproduction builds it again
     return dataclasses.replace(config, axes=tuple(axes))
 
 
@@ -191,10 +198,11 @@ def plant_effects(axis: AxisConfig, source: str = "") -> tuple[Effect, ...]:
     for e in axis.plant.effects:
         counts[e.name] = counts.get(e.name, 0) + 1
     for e in axis.plant.effects:
-        if e.name in ARM_EFFECTS:
-            continue  # the machine's mechanism, not the drive's plant: machine_arm
+        if e.name in ARM_EFFECTS or e.name in UP_AXIS_EFFECTS:
+            continue  # the machine's mechanism, not the drive's plant: machine_arm, machine_up_axis
         if e.name not in EFFECTS:
-            hint = difflib.get_close_matches(e.name, sorted([*EFFECTS, *ARM_EFFECTS]), n=1)
+            hint = difflib.get_close_matches(e.name, sorted([*EFFECTS, *ARM_EFFECTS,
+                                                             *UP_AXIS_EFFECTS]), n=1)
             did = f" (did you mean {hint[0]}?)" if hint else ""
             raise ConfigError(f"{key}.{e.name}", f"unknown effect{did}; effects are named as in "
                               "drives/plant/effects.py", source)
@@ -301,3 +309,54 @@ def machine_arm(config: MachineConfig) -> tuple[tuple[str, ...], ArmParams] | No
         raise ConfigError(f"axes.{names[4]}.plant.effects.arm_link", "an arm has at most 4 "
                           "links", source)
     return tuple(names), ArmParams(tuple(links), tuple(gears), column)
+
+
+def machine_up_axis(config: MachineConfig) -> tuple[str, UpAxisParams] | None:
+    """The ultra-precision axis's mechanics: the axis with a ``machine_base`` and a
+    ``magnetic_guide`` and its :class:`UpAxisParams` (the Z slide's mass: the axis's moving mass
+    less the guided slide's); None without. ``ConfigError`` names a bad key."""
+    source = config.source
+    found: tuple[str, UpAxisParams] | None = None
+    for axis in config.axes:
+        key = f"axes.{axis.name}.plant.effects"
+        parts: dict[str, Any] = {}
+        for e in axis.plant.effects:
+            if e.name not in UP_AXIS_EFFECTS:
+                continue
+            item = f"{key}.{e.name}"
+            if e.index is not None or e.name in parts:
+                raise ConfigError(item, "one table per axis", source)
+            cls = UP_AXIS_EFFECTS[e.name]
+            fields = dataclasses.fields(cls)
+            known = [f.name for f in fields]
+            for name in e.params:
+                if name not in known:
+                    raise _unknown(item, name, known, source)
+            for f in fields:
+                if f.name not in e.params:
+                    raise ConfigError(f"{item}.{f.name}", "missing (required)", source)
+            try:
+                parts[e.name] = cls(**{k: float(v) for k, v in e.params.items()})
+            except ValueError as exc:
+                name = str(exc).split(" ")[0].split(".")[-1]
+                raise ConfigError(f"{item}.{name}" if name in known else item, str(exc),
+                                  source) from None
+        if not parts:
+            continue
+        for name in UP_AXIS_EFFECTS:
+            if name not in parts:
+                other = next(iter(parts))
+                raise ConfigError(f"{key}.{name}", f"missing: {other} needs it (the up-axis "
+                                  "mechanics are the base and the guided slide together)", source)
+        if found is not None:
+            raise ConfigError(f"{key}.machine_base", f"one up-axis mechanics per machine "
+                              f"(axes.{found[0]} has it already)", source)
+        guide: MagneticGuide = parts["magnetic_guide"]
+        z_mass = moving_mass_kg(axis, source) - guide.slide_mass_kg
+        if not z_mass > 0.0:
+            raise ConfigError(f"{key}.magnetic_guide.slide_mass_kg", f"{_fmt(guide.slide_mass_kg)} "
+                              f"kg is not less than the axis's moving mass", source)
+        viscous = axis.plant.effect("viscous_friction")
+        fv = float(viscous.params.get("fv_n_s_m", 0.0)) if viscous is not None else 0.0
+        found = (axis.name, UpAxisParams(z_mass, parts["machine_base"], guide, fv))
+    return found

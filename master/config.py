@@ -961,12 +961,15 @@ def parse_config(data: Mapping[str, Any], source: str = "") -> MachineConfig:
     if not name or any(c in name for c in "/#+") or name != name.strip():
         raise root.error("name", f"{name!r} must be a non-empty word without /, # or + (it is an "
                          "MQTT topic level)")
-    cycle_s = root.number("cycle_s", 0.001, 1e-4, 1.0)
-    # 0x1006 (communication cycle period) holds whole microseconds
-    if abs(cycle_s * 1e6 - round(cycle_s * 1e6)) > 1e-6:
-        raise root.error("cycle_s", f"{cycle_s!r} s is not a whole number of microseconds "
-                         "(0x1006 holds µs)")
     bus = _parse_bus(root.table("bus"))
+    # EtherCAT's distributed clocks take the cycle in ns (SYNC0 cycle time, 0x1C32:02) and run
+    # down to 62.5 us (16 kHz, seed-machines.md 4.1); CANopen's 0x1006 holds whole microseconds
+    ethercat = bus.kind == "ethercat"
+    cycle_s = root.number("cycle_s", 0.001, 62.5e-6 if ethercat else 1e-4, 1.0)
+    unit_s, unit = (1e-9, "nanoseconds (0x1C32:02 holds ns)") if ethercat else (
+        1e-6, "microseconds (0x1006 holds µs)")
+    if abs(cycle_s / unit_s - round(cycle_s / unit_s)) > 1e-6:
+        raise root.error("cycle_s", f"{cycle_s!r} s is not a whole number of {unit}")
     if not root.has("axes"):
         raise root.error("axes", "missing (a machine needs at least one axis)")
     axes_t = root.table("axes")
