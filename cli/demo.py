@@ -20,8 +20,11 @@ def demo(
     basic: Annotated[bool, typer.Option(help="Run the short scripted CiA 301 session instead.")] = False,
     cycles: Annotated[int, typer.Option(min=1, help="SYNC cycles of the --basic session.")] = 5,
     quiet: Annotated[bool, typer.Option(help="Print less (no trace of the --basic session).")] = False,
-    config: Annotated[Path | None, typer.Option(help="The machine file (TOML) of the gantry session; "
-                                                "default: the shipped default_gantry.toml. With "
+    config: Annotated[Path | None, typer.Option(help="The machine file (TOML) of the session; "
+                                                "default: the shipped default_gantry.toml. A machine "
+                                                "without the gantry's X1 and Y makes its default "
+                                                "motion (each axis out by 40 % of its travel and "
+                                                "back). With "
                                                 '[bus] kind = "ethercat" the trace is an Ethernet '
                                                 ".pcap of the line.")] = None,
     fault: Annotated[list[str] | None, typer.Option(
@@ -30,7 +33,7 @@ def demo(
              "(keys: fieldbus/faults/spec.py). Repeatable.")] = None,
     fault_seed: Annotated[int, typer.Option(help="Seed of the probabilistic faults.")] = 0,
 ) -> None:
-    """Run the default gantry machine on simulated time: boot, home and square, move with feed-forward."""
+    """Run the default gantry machine (or --config's) on simulated time: boot, home and square, move with feed-forward."""
     if basic:
         _basic(trace, cycles, quiet)
         return

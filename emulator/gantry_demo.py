@@ -5,6 +5,11 @@ axis by its CiA 402 method and square the gantry, then a time-synchronised,
 jerk-limited XY move with feed-forward, and back. Printed: the following error
 of every axis and the gantry's inter-axis offset (RMS and peak), the cycle
 count and overruns.
+
+Another machine file (``--config``) whose axes are not the gantry's X1 and Y runs the same
+session with that machine's default motion (:func:`master.learning.default_motion`: every
+independently moved axis out by 40 % of its travel and back, as ``servonet learn`` moves it),
+the master's loop following the motion's set-points on cst axes.
 """
 
 from __future__ import annotations
@@ -23,9 +28,21 @@ from fieldbus.faults.rules import FaultPlan
 from fieldbus.faults.spec import resolve_names
 from fieldbus.trace.can_trace import Trace
 from master.config import MachineConfig, default_config
-from master.machine import MachineFault
+from master.learning import default_motion
+from master.machine import MachineController, MachineFault
 
 DEMO_MOVES: tuple[dict[str, float], ...] = ({"X1": 0.40, "Y": 0.30}, {"X1": 0.05, "Y": 0.02})
+
+
+def demo_moves(m: MachineController) -> list[tuple[dict[str, float], float | None]]:
+    """The session's moves (targets, velocity limit): the gantry's XY moves on a machine with its
+    X1 and Y, else the machine's default motion (from where the homed machine stands)."""
+    if all(name in m.axes for move in DEMO_MOVES for name in move):
+        return [(dict(move), None) for move in DEMO_MOVES]
+    for ax in m.axes.values():
+        if ax.loop is not None:  # cst: the master's loop plays the motion's set-points
+            ax.loop_follows_setpoint = True
+    return [(dict(move.targets_m), move.v_max) for move in default_motion(m).moves]
 
 
 def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | None = None,
@@ -56,10 +73,10 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
             say(f"[dim]{bench.clock.now():8.3f} s[/dim]  fault injection on: {len(plan.rules)} rule(s), "
                 f"{len(plan.node_faults)} node fault(s)")
         try:
-            for targets in DEMO_MOVES:
+            for targets, v_max in demo_moves(m):
                 say(f"[dim]{bench.clock.now():8.3f} s[/dim]  move to "
-                    + ", ".join(f"{k}={v} m" for k, v in targets.items()))
-                await m.move(targets)
+                    + ", ".join(f"{k}={v:.6g} m" for k, v in targets.items()))
+                await m.move(targets, v_max=v_max)
         except MachineFault:
             return  # the machine stopped itself; its reason is in the figures
         await m.shutdown()
@@ -70,6 +87,8 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
         for trace in traces or ():
             trace.close()
     figures = m.figures()
+    figures["machine"] = config.name
+    figures["gantry"] = config.gantry is not None
     figures["simulated_s"] = bench.clock.now()
     figures["late_tpdos"] = m.stats.late_tpdos
     figures["bus_load"] = bench.net.bus_load()
@@ -79,14 +98,18 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
 
 
 def print_figures(figures: dict[str, Any], console: Console) -> None:
-    table = Table(title="default gantry: feed-forward on, fully co-ordinated gantry")
+    gantry = bool(figures.get("gantry", True))
+    title = ("default gantry: feed-forward on, fully co-ordinated gantry" if gantry
+             else f"{figures.get('machine', 'machine')}: out and back by 40 % of each axis's travel")
+    table = Table(title=title)
     table.add_column("axis")
     table.add_column("following error RMS", justify="right")
     table.add_column("peak", justify="right")
     for name, rms in figures["following_error_rms_m"].items():
         table.add_row(name, f"{rms * 1e6:.1f} um", f"{figures['following_error_peak_m'][name] * 1e6:.1f} um")
-    table.add_row("X1 - X2", f"{figures['inter_axis_offset_rms_m'] * 1e6:.2f} um",
-                  f"{figures['inter_axis_offset_peak_m'] * 1e6:.2f} um")
+    if gantry:
+        table.add_row("X1 - X2", f"{figures['inter_axis_offset_rms_m'] * 1e6:.2f} um",
+                      f"{figures['inter_axis_offset_peak_m'] * 1e6:.2f} um")
     console.print(table)
     console.print(f"homed: {figures['homed']}   cycles: {figures['cycles']}   overruns: {figures['overruns']}"
                   f"   simulated: {figures['simulated_s']:.2f} s   bus load: {100 * figures['bus_load']:.1f} %")

@@ -170,6 +170,7 @@ class Axis:
         self.recording = False
         self.figures = Figures()
         self._sent: deque[float] = deque(maxlen=FOLLOWING_ERROR_DELAY_CYCLES)
+        self._shaped_this_cycle: float | None = None
         self.last_following_error_m = 0.0
         self.max_following_error_m = config.limits.following_error_window_m
 
@@ -225,6 +226,7 @@ class Axis:
         """A fresh shaper at rest at ``at_m`` (its history must not carry an old position)."""
         spec = self.shaper_spec
         self.shaper = CausalShaper(spec, self.cycle_s, at_m) if self.shaping and spec is not None else None
+        self._shaped_this_cycle = None
 
     # --- set-points ------------------------------------------------------------------
     def hold(self) -> None:
@@ -267,7 +269,10 @@ class Axis:
             return
         c = loop.config
         if self.loop_follows_setpoint and self.target_m is not None and not loop.exciting:
-            loop.set_reference((self.target_m + self.correction_position_m) * self.cpm
+            # the set-point through the shaper, as a csp drive gets it (and as the following
+            # error is measured): the loop must follow what the master sends, not the move's raw
+            # sample, which the shaper delays by up to half the mode's period
+            loop.set_reference((self._shaped_target_m() + self.correction_position_m) * self.cpm
                                * loop.units_per_count)
         measured = self.current_per_mille * 1e-3 * c.rated_current_a if self._maps_current else None
         table = self.force_table
@@ -309,13 +314,22 @@ class Axis:
         """RPDO1 (by default controlword, target position (counts), torque offset (per mille))."""
         return self.rpdos()[0]
 
+    def _shaped_target_m(self) -> float:
+        """This cycle's set-point through the shaper, stepped once per cycle whoever asks first
+        (the master's loop on a cst axis, then :meth:`_setpoint`, which ends the cycle's)."""
+        x = self._shaped_this_cycle
+        if x is None:
+            x = self.target_m if self.target_m is not None else self.position_m
+            if self.shaper is not None:
+                x = float(self.shaper.step(x))
+            self._shaped_this_cycle = x
+        return x
+
     def _setpoint(self) -> tuple[float, float, int, int]:
         """This cycle's set-point (shaped, corrected), its velocity, counts and feed-forward
         torque (per mille, clamped); the target is remembered for the following error."""
-        target_m = self.target_m if self.target_m is not None else self.position_m
-        x, v, a = target_m, self.velocity_m_s, self.acceleration_m_s2
-        if self.shaper is not None:
-            x = float(self.shaper.step(x))
+        x, v, a = self._shaped_target_m(), self.velocity_m_s, self.acceleration_m_s2
+        self._shaped_this_cycle = None
         x += self.correction_position_m
         force = float(self.feedforward.force_n(x, v, a)) + self.correction_force_n
         if self.force_table is not None:  # in step with the set-point: one entry per cycle

@@ -601,7 +601,12 @@ def default_motion(machine: MachineController) -> Motion:
         back[name] = here
         v = min(v, 0.5 * lim.velocity_m_s)
         if ax.loop is not None:
-            lag = loop_lag_s(ax)
+            try:
+                lag = loop_lag_s(ax)
+            except ValueError:
+                # a loop the linear model does not take (an observer's: learning refuses it
+                # itself, later): no lag estimate, the motion keeps half the velocity limit
+                lag = 0.0
             if lag > 0.0 and LAG_WINDOW_FRACTION * lim.following_error_window_m / lag < v:
                 v = LAG_WINDOW_FRACTION * lim.following_error_window_m / lag
                 lagging = True

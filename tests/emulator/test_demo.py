@@ -10,6 +10,8 @@ from typer.testing import CliRunner
 
 from cli.app import app
 
+MACHINES = Path(__file__).resolve().parents[2] / "master" / "machines"
+
 
 def test_demo_writes_the_figures_and_the_trace(tmp_path: Path) -> None:
     out, log = tmp_path / "figures.json", tmp_path / "demo.log"
@@ -67,3 +69,45 @@ def test_late_tpdos_on_a_faulty_bus_are_not_taken_for_this_cycles_positions_cia3
     figures = json.loads(out.read_text())
     assert "fault" not in figures and figures["late_tpdos"] > 0
     assert figures["inter_axis_offset_peak_m"] < 20e-6
+
+
+def test_demo_runs_another_machine_file_with_its_default_motion(tmp_path: Path) -> None:
+    """A machine without the gantry's X1 and Y (the book's linear-motor stage, one axis X in
+    csp) runs its default motion: homed, out by 40 % of its travel and back, no fault."""
+    out = tmp_path / "pmlm.json"
+    res = CliRunner().invoke(app, ["demo", "--config", str(MACHINES / "pmlm.toml"), "--quiet",
+                                   "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    figures = json.loads(out.read_text())
+    assert figures["machine"] == "pmlm" and figures["gantry"] is False
+    assert figures["homed"] is True and "fault" not in figures
+    assert set(figures["following_error_rms_m"]) == {"X"}
+    assert 0.0 < figures["following_error_peak_m"]["X"] < 1e-3
+    assert "X1 - X2" not in res.output
+
+
+def test_a_cst_loop_follows_the_shaped_setpoint_it_is_judged_against(tmp_path: Path) -> None:
+    """On a cst axis with an input shaper (the ultra-precision Z, ZV on 9.2 Hz) the master's
+    loop follows the set-point through the shaper, the one its following error is measured
+    against and a csp drive would get: a 2 mm move at 25 mm/s stays within a few um (it
+    followed the raw sample before, 27 ms ahead of what was judged: a 500 um fault)."""
+    from emulator.bench import make_bench
+    from emulator.machine_file import load_machine
+
+    bench = make_bench(load_machine(MACHINES / "up_axis.toml"))
+    m = bench.master
+    z = m.axes["Z"]
+    z.loop_follows_setpoint = True
+
+    async def session() -> None:
+        await m.boot()
+        await m.enable()
+        await m.home()
+        m.reset_figures()
+        await m.move({"Z": 0.002}, v_max=0.025)
+        await m.wait_for_cycles(2000)
+
+    bench.run(session())
+    assert not m.fault_reason
+    assert z.figures.peak_m < 5e-6
+    assert abs(z.position_m - 0.002) < 1e-6
