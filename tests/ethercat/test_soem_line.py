@@ -390,3 +390,33 @@ def test_the_line_as_wireshark_decodes_it(master, line: LineProcess, pcap: Path)
     lrw = [(r[0].split(",")[0], r[1]) for r in tshark_fields(pcap, "ecat.cmd == 0x0c", "ecat.cnt", "eth.src")]
     assert {c for c, _src in lrw} >= {"0", "9"}
     assert all(int(src.split(":")[0], 16) & 0x02 for c, src in lrw if c == "9")
+
+
+def test_the_canopen_view_of_soems_capture(line: LineProcess, pcap: Path) -> None:
+    """The line's capture of this session, read back as CiA 301 frames by
+    :class:`fieldbus.trace.ethercat_view.EthercatCanopenReader` (what ``servonet twin fit`` reads
+    an EtherCAT trace with), learns the configuration SOEM wrote, not ours: SOEM's station
+    addresses (APWR 0x0010: 0x1001..0x1003), the aliases of SII word 4 as node IDs, the FMMUs of
+    ``ecx_config_map`` (8 bytes out, 8 in per slave, one LRW for all); SOEM's CoE SDO requests and
+    our answers (the 0x6065 read of the csp test); and per LRW the slaves' inputs as TPDO1 and
+    SOEM's outputs as RPDO1: Y enabled in csp, its targets 10 mm apart end to end, and its
+    position actual ending on the last target (the test above)."""
+    from fieldbus.trace.ethercat_view import EthercatCanopenReader
+
+    assert line.stop() == 0  # the trace complete (the test above stopped the line already)
+    reader = EthercatCanopenReader(pcap, {n: ([8], [8]) for n in NODE_IDS})
+    frames = list(reader)
+    assert reader.capture.node_ids() == {0x1001: 1, 0x1002: 2, 0x1003: 3}
+    for s in reader.capture.slaves.values():
+        assert s.outputs is not None and s.outputs[1] == 8
+        assert s.inputs is not None and s.inputs[1] == 8
+    sdo = [bytes(m.data) for m in frames if m.arbitration_id == 0x603]
+    assert any(d[0] == 0x40 and d[1:3] == (0x6065).to_bytes(2, "little") for d in sdo)  # upload
+    assert any(m.arbitration_id == 0x583 for m in frames)
+    commands = [RXPDO.unpack(bytes(m.data)) for m in frames if m.arbitration_id == 0x203]
+    actual = [TXPDO.unpack(bytes(m.data)) for m in frames if m.arbitration_id == 0x183]
+    assert len(commands) > 1000 and len(actual) > 1000
+    assert any(status & 0x006F == 0x0027 for status, _, _ in actual)  # operation enabled
+    enabled = [target for cw, target, _ in commands if cw == 0x0F]  # the csp move's targets
+    assert abs(max(enabled) - min(enabled) - round(0.010 * COUNTS_PER_M)) <= 1
+    assert abs(actual[-1][1] - enabled[-1]) <= 10
