@@ -44,7 +44,7 @@ def _report(machine: str, title: str, config: Path | None, json_path: Path | Non
     for key, values, unit in listed:
         console.print(f"{key} ({unit}): " + ", ".join(f"{v:.3g}" for v in values), soft_wrap=True)
     if json_path is not None:
-        write_json(json_path, machine, result.rows, listed)
+        write_json(json_path, machine, result.rows, listed, getattr(result, "facts", None))
     if plot_path is not None:
         plot(result, plot_path)
 

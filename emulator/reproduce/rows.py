@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,15 +58,19 @@ def unpublished(rows: Iterable[Row]) -> list[Row]:
 Series = tuple[str, Sequence[float], str]
 
 
-def rows_json(machine: str, rows: Sequence[Row], series: Sequence[Series] = ()) -> dict[str, Any]:
+def rows_json(machine: str, rows: Sequence[Row], series: Sequence[Series] = (),
+              facts: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """``{"machine", **facts, "rows"}``: ``facts`` are what a row cannot hold (a row is a
+    number), such as the bus a reproduction ran on."""
     out = [r.to_dict() for r in rows]
     out += [{"key": key, "published": None, "emulated": [float(v) for v in values], "unit": unit}
             for key, values, unit in series]
-    return {"machine": machine, "rows": out}
+    return {"machine": machine, **(facts or {}), "rows": out}
 
 
-def write_json(path: Path, machine: str, rows: Sequence[Row], series: Sequence[Series] = ()) -> None:
-    path.write_text(json.dumps(rows_json(machine, rows, series), indent=2) + "\n")
+def write_json(path: Path, machine: str, rows: Sequence[Row], series: Sequence[Series] = (),
+               facts: Mapping[str, str] | None = None) -> None:
+    path.write_text(json.dumps(rows_json(machine, rows, series, facts), indent=2) + "\n")
 
 
 def _fmt(x: float | None) -> str:

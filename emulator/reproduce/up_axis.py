@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -437,6 +437,8 @@ class UpAxisReproduction:
     lines: dict[str, Line]
     profiles: dict[str, Profile]
     productivity: dict[str, LineTime]
+    #: top-level keys of the JSON beside the rows (rows hold numbers): ``bus``, the file's kind
+    facts: dict[str, str] = field(default_factory=dict)
 
 
 def cell_key(v_mm_min: float, jerk: float, comp: str) -> str:
@@ -505,7 +507,7 @@ def reproduce_up_axis(config: MachineConfig | None = None, *,
         if key.startswith("p2p_nm.") and published is None:
             pnote = _p2p_bound(key)
         rows.append(Row(key, published, float(value), unit, "; ".join(x for x in (pnote, note) if x)))
-    return UpAxisReproduction(rows, lines, profiles, productivity)
+    return UpAxisReproduction(rows, lines, profiles, productivity, {"bus": kind})
 
 
 def _p2p_bound(key: str) -> str:

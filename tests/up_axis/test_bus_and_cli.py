@@ -65,3 +65,16 @@ def test_cli_bad_machine_file_names_the_key(tmp_path: Path) -> None:
     assert res.exit_code == 2
     assert "machine_base.frequency_hz" in res.output
     assert not out.exists()
+
+
+def test_the_json_says_the_bus_as_a_string() -> None:
+    """The rows hold numbers; the bus the machine file runs on is a top-level key of the JSON
+    ("ethercat", from its [bus] kind)."""
+    from emulator.reproduce.rows import rows_json
+    from emulator.reproduce.up_axis import reproduce_up_axis
+
+    result = reproduce_up_axis(speeds_mm_min=(5000.0,), jerks_m_s3=(50.0,), bus=False)
+    doc = rows_json("up_axis", result.rows, (), result.facts)
+    assert doc["bus"] == "ethercat"
+    assert {r["key"] for r in doc["rows"]} >= {"mode_hz", "cycle_hz", "shaper.delay_ms",
+                                               "p2p_nm.5000.50.none", "p2p_nm.5000.50.ff_is"}
