@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -240,6 +241,40 @@ def plant_effects(axis: AxisConfig, source: str = "") -> tuple[Effect, ...]:
     return tuple(out)
 
 
+def _mechanism_tables(axis: AxisConfig, vocabulary: Mapping[str, type], source: str,
+                      check: Callable[[str, str, str, float], None] | None = None) -> dict[str, Any]:
+    """The entries of ``[axes.X.plant.effects]`` that name ``vocabulary``'s tables (a machine's
+    mechanism around its drives, not the drive's plant), each built from its parameters: one
+    table per name, every key known, every field without a default given, ``check(item, table,
+    key, value)`` on each value; ``ConfigError`` names the key."""
+    key = f"axes.{axis.name}.plant.effects"
+    parts: dict[str, Any] = {}
+    for e in axis.plant.effects:
+        if e.name not in vocabulary:
+            continue
+        item = f"{key}.{e.name}"
+        if e.index is not None or e.name in parts:
+            raise ConfigError(item, "one table per axis", source)
+        cls = vocabulary[e.name]
+        fields = dataclasses.fields(cls)
+        known = [f.name for f in fields]
+        for name in e.params:
+            if name not in known:
+                raise _unknown(item, name, known, source)
+        for f in fields:
+            if f.default is dataclasses.MISSING and f.name not in e.params:
+                raise ConfigError(f"{item}.{f.name}", "missing (required)", source)
+        if check is not None:
+            for name, value in e.params.items():
+                check(item, e.name, name, value)
+        try:
+            parts[e.name] = cls(**{k: float(v) for k, v in e.params.items()})
+        except ValueError as exc:
+            name = str(exc).split(" ")[0].split(".")[-1]
+            raise ConfigError(f"{item}.{name}" if name in known else item, str(exc), source) from None
+    return parts
+
+
 def machine_arm(config: MachineConfig) -> tuple[tuple[str, ...], ArmParams] | None:
     """The planar arm of a machine file: the axes with an ``arm_link`` (in the file's order,
     the first standing on the column) and their :class:`ArmParams`; None without any.
@@ -249,38 +284,20 @@ def machine_arm(config: MachineConfig) -> tuple[tuple[str, ...], ArmParams] | No
     links: list[ArmLink] = []
     gears: list[GearError | None] = []
     column: ColumnParams | None = None
+
+    def check(item: str, table: str, name: str, value: float) -> None:
+        if name in ("phase_rad", "amplitude_m"):
+            return
+        if name in ("frequency_hz", "mass_kg") and table == "column" and not value > 0.0:
+            raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
+        if name == "cycles_per_motor_turn" and not value > 0.0:
+            raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
+        if value < 0.0:
+            raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must not be negative", source)
+
     for axis in config.axes:
         key = f"axes.{axis.name}.plant.effects"
-        parts: dict[str, Any] = {}
-        for e in axis.plant.effects:
-            if e.name not in ARM_EFFECTS:
-                continue
-            item = f"{key}.{e.name}"
-            if e.index is not None or e.name in parts:
-                raise ConfigError(item, "one table per axis", source)
-            cls = ARM_EFFECTS[e.name]
-            known = [f.name for f in dataclasses.fields(cls)]
-            for name in e.params:
-                if name not in known:
-                    raise _unknown(item, name, known, source)
-            required = [f.name for f in dataclasses.fields(cls)
-                        if f.default is dataclasses.MISSING]
-            for name in required:
-                if name not in e.params:
-                    raise ConfigError(f"{item}.{name}", "missing (required)", source)
-            for name, value in e.params.items():
-                if name in ("phase_rad", "amplitude_m"):
-                    continue
-                if name in ("frequency_hz", "mass_kg") and e.name == "column" and not value > 0.0:
-                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
-                if name == "cycles_per_motor_turn" and not value > 0.0:
-                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must be positive", source)
-                if value < 0.0:
-                    raise ConfigError(f"{item}.{name}", f"{_fmt(value)} must not be negative", source)
-            try:
-                parts[e.name] = cls(**{k: float(v) for k, v in e.params.items()})
-            except ValueError as exc:
-                raise ConfigError(item, str(exc), source) from None
+        parts = _mechanism_tables(axis, ARM_EFFECTS, source, check)
         if "arm_link" not in parts:
             for name in ("column", "gear_error"):
                 if name in parts:
@@ -319,28 +336,7 @@ def machine_up_axis(config: MachineConfig) -> tuple[str, UpAxisParams] | None:
     found: tuple[str, UpAxisParams] | None = None
     for axis in config.axes:
         key = f"axes.{axis.name}.plant.effects"
-        parts: dict[str, Any] = {}
-        for e in axis.plant.effects:
-            if e.name not in UP_AXIS_EFFECTS:
-                continue
-            item = f"{key}.{e.name}"
-            if e.index is not None or e.name in parts:
-                raise ConfigError(item, "one table per axis", source)
-            cls = UP_AXIS_EFFECTS[e.name]
-            fields = dataclasses.fields(cls)
-            known = [f.name for f in fields]
-            for name in e.params:
-                if name not in known:
-                    raise _unknown(item, name, known, source)
-            for f in fields:
-                if f.name not in e.params:
-                    raise ConfigError(f"{item}.{f.name}", "missing (required)", source)
-            try:
-                parts[e.name] = cls(**{k: float(v) for k, v in e.params.items()})
-            except ValueError as exc:
-                name = str(exc).split(" ")[0].split(".")[-1]
-                raise ConfigError(f"{item}.{name}" if name in known else item, str(exc),
-                                  source) from None
+        parts = _mechanism_tables(axis, UP_AXIS_EFFECTS, source)
         if not parts:
             continue
         for name in UP_AXIS_EFFECTS:
