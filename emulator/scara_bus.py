@@ -26,15 +26,13 @@ import math
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
 from drives.machine_sim import ArmSim, ArmTruth
 from emulator.bench import Bench, make_bench
 from emulator.machine_file import ARM_EFFECTS, load_machine, parse_machine
-from master.config import MachineConfig
+from master.config import MachineConfig, shipped_machine_path
 from master.learning import ForceTable
 
 MACHINE_FILE = "scara.toml"
@@ -46,7 +44,7 @@ FOLDED_RAD = (0.0, math.radians(162.0), 0.0)
 def scara_config(*, without: Sequence[str] = ()) -> MachineConfig:
     """The shipped SCARA, checked whole; ``without`` drops parts of its arm from every axis
     (``"column"``: a rigid base, ``"gear_error"``: perfect gears), to see what each does."""
-    path = Path(str(resources.files("master.machines").joinpath(MACHINE_FILE)))
+    path = shipped_machine_path(MACHINE_FILE)
     if not without:
         return load_machine(path)
     with path.open("rb") as fh:

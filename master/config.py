@@ -1005,8 +1005,13 @@ def load_config(path: str | Path) -> MachineConfig:
     return parse_config(data, str(p))
 
 
+def shipped_machine_path(file_name: str) -> Path:
+    """A machine file shipped in ``master/machines`` (``"fin_actuator.toml"``)."""
+    return Path(str(resources.files("master.machines").joinpath(file_name)))
+
+
 def default_config_path() -> Path:
-    return Path(str(resources.files("master.machines").joinpath(DEFAULT_MACHINE)))
+    return shipped_machine_path(DEFAULT_MACHINE)
 
 
 def default_config() -> MachineConfig:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +40,7 @@ from drives.plant.effects import Linkage, PositionSpring
 from emulator.bench import Bench, make_bench
 from emulator.machine_file import load_machine, plant_effects
 from emulator.reproduce.rows import Row
-from master.config import AxisConfig, MachineConfig
+from master.config import AxisConfig, MachineConfig, shipped_machine_path
 from master.controllers.config import Design, design
 from master.controllers.identification import IdentifiedModel, identify_inertia, prbs_current
 from master.controllers.loop import AxisLoop
@@ -87,7 +86,7 @@ STEP_INDEPENDENT = ("identification.", "state_feedback.k1", "state_feedback.k2",
 
 
 def default_fin_config() -> MachineConfig:
-    return load_machine(Path(str(resources.files("master.machines").joinpath(MACHINE_FILE))))
+    return load_machine(shipped_machine_path(MACHINE_FILE))
 
 
 def controlled_axis(config: MachineConfig) -> AxisConfig:

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +57,7 @@ from numba import njit
 from emulator.gantry_schemes import offset_peaks_m
 from emulator.machine_file import load_machine, moving_mass_kg, plant_effects
 from emulator.reproduce.rows import Row
-from master.config import AxisConfig, MachineConfig
+from master.config import AxisConfig, MachineConfig, shipped_machine_path
 from master.controllers.composite import CompositeController
 from master.controllers.disturbance_observer import DisturbanceObserver, QFilter
 from master.controllers.ilc import DTypeIlc
@@ -239,7 +238,7 @@ COMMAND_SPAN_V = 10.0  # the +/-10 V command spans the amplifier's +/-bus voltag
 
 
 def default_pmlm_config() -> MachineConfig:
-    return load_machine(Path(str(resources.files("master.machines").joinpath(MACHINE_FILE))))
+    return load_machine(shipped_machine_path(MACHINE_FILE))
 
 
 @dataclass(frozen=True)

@@ -43,14 +43,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from emulator.machine_file import load_machine
 from emulator.reproduce.rows import Row
-from master.config import AxisConfig, MachineConfig
+from master.config import AxisConfig, MachineConfig, shipped_machine_path
 from master.learning import AxisLearning, LearningSettings, ProcessSensitivity
 
 MACHINE_FILE = "scara.toml"
@@ -105,7 +104,7 @@ class Joint:
 
 
 def default_scara_config() -> MachineConfig:
-    return load_machine(Path(str(resources.files("master.machines").joinpath(MACHINE_FILE))))
+    return load_machine(shipped_machine_path(MACHINE_FILE))
 
 
 def _effect(axis: AxisConfig, name: str) -> dict[str, float]:

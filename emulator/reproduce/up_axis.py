@@ -42,7 +42,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +50,7 @@ from scipy import ndimage
 from drives.plant.up_axis import UpAxisMechanics, UpAxisParams
 from emulator.machine_file import load_machine, machine_up_axis
 from emulator.reproduce.rows import Row
-from master.config import AxisConfig, MachineConfig
+from master.config import AxisConfig, MachineConfig, shipped_machine_path
 from master.controllers.loop import AxisLoop
 from master.shaping import InputShaper, make_shaper
 from master.trajectory import MultiAxisMove
@@ -108,7 +107,7 @@ PUBLISHED: dict[str, tuple[float | None, str, str]] = {
 
 
 def default_up_axis_config() -> MachineConfig:
-    return load_machine(Path(str(resources.files("master.machines").joinpath(MACHINE_FILE))))
+    return load_machine(shipped_machine_path(MACHINE_FILE))
 
 
 @dataclass(frozen=True)
