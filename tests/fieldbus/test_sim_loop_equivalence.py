@@ -19,9 +19,20 @@ import pytest
 from emulator.bench import Bench, make_bench
 from fieldbus.clock import SimClock
 from fieldbus.trace.pcap import EthercatPcapTrace
-from master.config import BusConfig, default_config
+from master.config import BusConfig, MachineConfig, default_config_path, parse_config, replace_in
 
 MOVE = {"X1": 0.12, "Y": 0.06}
+
+
+def default_config() -> MachineConfig:
+    """The default gantry, homed where it stands (method 37): the boot, the SDO configuration
+    and the gantry's squaring as ever, a second of simulated time less per run."""
+    import tomllib
+
+    data = tomllib.loads(default_config_path().read_text())
+    for axis in ("X1", "X2", "Y"):
+        data = replace_in(data, f"axes.{axis}.homing.method", 37)
+    return parse_config(data, "default gantry, homing 37")
 
 
 def _interleaved() -> tuple[list[tuple[str, int]], int]:
