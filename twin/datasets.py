@@ -36,8 +36,16 @@ class Experiment:
 
     @property
     def ts(self) -> float:
-        """Sample period, s (median of the time steps)."""
-        return float(np.median(np.diff(self.t)))
+        """Sample period, s (median of the time steps).
+
+        Kept for the time array it was taken from: every replay and error asks for it (a
+        thousand times in one EMPS identification, 0.8 ms each to recompute)."""
+        cached = self.__dict__.get("_ts_of")
+        if cached is not None and cached[0] is self.t:
+            return float(cached[1])
+        ts = float(np.median(np.diff(self.t)))
+        self.__dict__["_ts_of"] = (self.t, ts)
+        return ts
 
     @property
     def n(self) -> int:

@@ -296,6 +296,11 @@ def detect_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate 
                      f"R2={r2:.3f}", r2, fixed=fixed)
 
 
+#: Stribeck speeds, as fractions of the record's top speed, of a friction deficit (Fs < Fc)
+#: the detector proposes (the EMPS screw's is at 12-20 %)
+DEFICIT_SPEEDS = (0.05, 0.25)
+
+
 def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     # Judged like the other linear effects, by what the column adds with every linear
     # parameter free (_partial_r2): on the bare residual the Coulomb level the current fit
@@ -311,15 +316,28 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     for vs in np.geomspace(max(rest_speed(dq) * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
         r2, c = fit.r2(col)
-        if r2 > best[0] and c[0] > 0:
+        # either sign: a dry friction that rises with speed, Fs < Fc,
+        # is the same law with a negative excess; the real EMPS screw has it (14.7 N at rest
+        # to 21.4 N above ~30 mm/s: estimation u 3.68 -> 2.81 %, validation 4.43 -> 3.82 %).
+        # Only in a band of speeds (DEFICIT_SPEEDS): a deficit reaching into the working
+        # speeds is a bend of the viscous line, which clipping alone produced on a generated
+        # record (at 0.15 m/s of 0.49); one at the lowest speeds is where the filtered
+        # velocity passes zero at the reversals, spreading the sign change of the friction
+        # (a generated record at 0.66 mm/s of 48). And only once the offset is in: before, a
+        # deficit took the trial slot of the offset, and so of the asymmetry that waits for it
+        # (the same record: its true asymmetric friction was never tried)
+        deficit_band = (DEFICIT_SPEEDS[0] * vmax <= vs <= DEFICIT_SPEEDS[1] * vmax
+                        and "force_offset" in model.effects)
+        if r2 > best[0] and (c[0] > 0 or (c[0] < 0 and deficit_band)):
             best = (r2, float(c[0]), float(vs))
     r2, dfs, vs = best
     if vs == 0.0:
         return None
     slow = np.abs(dq) < vs
     excess = float(np.mean(rr[slow] * np.sign(dq[slow]))) if slow.any() else 0.0
+    kind = "excess" if dfs > 0 else "deficit of"
     return Candidate(StribeckFriction(dfs, vs, 2.0),
-                     f"excess friction at low speed (|dq|<{vs:.2g} m/s: {excess:.3g} N): "
+                     f"{kind} friction at low speed (|dq|<{vs:.2g} m/s: {excess:.3g} N): "
                      f"Fs-Fc~{dfs:.3g} N, R2={r2:.3f}", r2)
 
 

@@ -9,13 +9,17 @@ zero-phase IIR) of the force and of every regressor column, and ordinary least s
 The simulation-error fit then minimises the replayed voltage error ``u_sim - vir`` with
 ``scipy.optimize.least_squares`` over the chosen parameters (scaled, bounded), starting from the
 IDIM estimate; it is the only way to reach parameters that enter non-linearly (delay, resonance,
-backlash gap, Stribeck velocity, cogging period, external-force amplitude).
+backlash gap, Stribeck velocity, cogging period, external-force amplitude). The Jacobian is by
+forward differences, its replays in one parallel batch; its base point is the residual just
+evaluated (kept by the replay cache), and none is computed after the step that ends the fit
+(:data:`SIM_FIT_FTOL`, or the evaluations spent).
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -34,6 +38,11 @@ from twin.metrics import kinematics, relative_errors
 from twin.replay import DEFAULT_NSUB, Simulation, simulate_batch_u, simulate_flat
 
 IDIM_DECIMATION = 5
+#: a replay fit ends at the accepted step that lowers the cost (half the squared relative
+#: voltage error) by less than this fraction: the u error then moves in its 7th digit. The
+#: fits of an EMPS identification took their last step at 1e-7 to 1e-10 (gradient tolerance
+#: reached one Jacobian later), or went on to the evaluation limit gaining 1e-6 and less
+SIM_FIT_FTOL = 1e-6
 
 INF = np.inf
 #: free parameters of the simulation-error fit: (field, scale, lower, upper); scale None means
@@ -45,7 +54,9 @@ FREE: dict[str, list[tuple[str, float | None, float, float]]] = {
     "coulomb_friction": [("fc_n", 2.0, 0.0, INF)],
     "force_offset": [("offset_n", 1.0, -INF, INF)],
     "asymmetric_friction": [("dfc_n", 1.0, -INF, INF), ("dfv_n_s_m", 5.0, -INF, INF)],
-    "stribeck_friction": [("dfs_n", 2.0, 0.0, INF), ("vs_m_s", None, 1e-5, 1.0)],
+    # Fs - Fc of either sign (SIGN_KEPT): a dry friction may fall with speed (Stribeck) or
+    # rise (the EMPS screw: 14.7 N at rest, 21.4 N above ~30 mm/s)
+    "stribeck_friction": [("dfs_n", 2.0, -INF, INF), ("vs_m_s", None, 1e-5, 1.0)],
     "cogging": [("amplitude_n", 1.0, -INF, INF), ("period_m", None, 1e-5, INF),
                 ("phase_rad", 0.3, -INF, INF)],
     "position_spring": [("k_n_m", 10.0, -INF, INF)],
@@ -59,6 +70,14 @@ FREE: dict[str, list[tuple[str, float | None, float, float]]] = {
     "lugre_friction": [],
     "quantisation": [],
 }
+
+
+#: parameters whose sign the replay fit keeps (bounds [0, inf) from zero or above, (-inf, 0]
+#: from below): the sign is the hypothesis the detector named. Free to cross, a Stribeck
+#: excess found at 5 mm/s turned into a deficit reaching 0.12 m/s, a bend of the viscous line
+#: standing in for a backlash fit's error (a generated backlash record: validation u 2.3 %
+#: against 1.0 % with the sign kept)
+SIGN_KEPT = {"stribeck_friction.dfs_n"}
 
 
 @dataclass
@@ -172,17 +191,21 @@ def _independent_columns(x: np.ndarray, tol: float = 1e-3) -> list[int]:
     E.g. the constant part of the asymmetric dry friction, |sign(dq)|, is the offset column
     whenever the axis never rests: the data cannot tell them apart, so it is held at 0.
     """
+    # the part of column j the kept columns do not explain, from the Gram matrix: the same
+    # test as a least-squares fit of j on the kept columns, without one solve over every sample
+    # per column
+    g = x.T @ x
     keep: list[int] = []
     for j in range(x.shape[1]):
-        c = x[:, j]
-        cn = float(c @ c)
+        cn = float(g[j, j])
         if cn == 0.0:
             continue
         if keep:
-            b = x[:, keep]
-            coef, *_ = np.linalg.lstsq(b, c, rcond=None)
-            rest = c - b @ coef
-            if float(rest @ rest) < tol * cn:
+            gk = g[np.ix_(keep, keep)]
+            b = g[keep, j]
+            coef = np.linalg.lstsq(gk, b, rcond=None)[0]
+            rest = cn - float(b @ coef)
+            if rest < tol * cn:
                 continue
         keep.append(j)
     return keep
@@ -306,6 +329,8 @@ def free_parameters(model: Model, names: list[str] | None = None) -> list[tuple[
                 continue
             cur = model.mass_kg if name == "mass" else getattr(model.effects[name], fld)
             s = scale if scale is not None else max(abs(cur) * 0.1, 1e-9)
+            if f"{name}.{fld}" in SIGN_KEPT:
+                lo, hi = (max(lo, 0.0), hi) if cur >= 0 else (lo, min(hi, 0.0))
             out.append((name, fld, s, lo, hi))
     return out
 
@@ -348,8 +373,14 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
             _set(work, n, f, xi * s)
         return work.flat()
 
+    # the last residual (where, its cost) and the last Jacobian (its cost)
+    track: dict[str, Any] = {"nfev": 0, "x": None, "cost": 0.0, "J": None, "J_cost": 0.0,
+                             "stop": False}
+
     def resid(x: np.ndarray) -> np.ndarray:
-        return (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
+        r = (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
+        track.update(nfev=track["nfev"] + 1, x=x.copy(), cost=0.5 * float(r @ r))
+        return r
 
     # forward differences, all perturbed replays in one parallel call. Impacts in a backlash
     # gap make the replay jump when a contact moves by a sub-step, so there the step is a
@@ -357,14 +388,29 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
     rel = 1e-2 if "backlash" in model.effects else 1e-3
 
     def jac(x: np.ndarray) -> np.ndarray:
+        # least_squares asks for a Jacobian after every accepted step, at the point whose
+        # residual it has just evaluated
+        at_last = track["x"] is not None and np.array_equal(track["x"], x)
+        J_old = track["J"]
+        if J_old is not None and at_last:
+            # also after the last step, where nothing uses it: when the evaluations are spent,
+            # or when this step is the one that ends the fit (it gained less than SIM_FIT_FTOL;
+            # the callback then stops the fit)
+            gain = (track["J_cost"] - track["cost"]) / max(track["J_cost"], 1e-300)
+            if track["nfev"] >= max_nfev or gain < SIM_FIT_FTOL:
+                track["stop"] = True
+                return J_old
         h = rel * np.maximum(1.0, np.abs(x))
         h = np.where(x + h <= hi, h, -h)  # step inwards at an upper bound
         xs = [x] + [x + h[i] * (np.arange(len(x)) == i) for i in range(len(x))]
         u = simulate_batch_u(exp, np.array([flat_of(xi) for xi in xs]), nsub, use_known)
-        return np.column_stack([(u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
+        J = np.column_stack([(u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
+        r0 = (u[0] - exp.vir) / norm
+        track.update(J=J, J_cost=0.5 * float(r0 @ r0))
+        return J
 
     res = least_squares(resid, x0, jac=jac, bounds=(lo, hi), max_nfev=max_nfev,
-                        x_scale=1.0, method="trf")
+                        x_scale=1.0, method="trf", callback=lambda intermediate_result: track["stop"])
     for (n, f, *_), xi, s in zip(spec, res.x, scale, strict=True):
         _set(model, n, f, xi * s)
     return model

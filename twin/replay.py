@@ -15,19 +15,28 @@ Per sample k (period Ts, 1 kHz for EMPS), in this order:
    rigid body under forces that hold over the sample (mass, viscous and Coulomb friction,
    asymmetry, offset, a drive-side pulse) is integrated exactly in one step, reversals
    included; with position- or speed-dependent forces (cogging, spring, Stribeck) the default
-   of 5 sub-steps matches 20 to about 0.05 % of the voltage. Time-dependent load forces
+   of 3 sub-steps matches 40 to 0.05 % of the voltage or better (EMPS estimation run: a
+   2.5 mm cogging of 1.5 N 0.050 %, a Stribeck term at 5 mm/s 0.026 %, a spring 0.0005 %;
+   at 5 sub-steps 0.029, 0.015 and 0.0003 %, for two thirds more work). Time-dependent load forces
    (a load-side pulse train) are taken at the middle of each sub-step, so a pulse edge is
    placed to within half a sub-step without bias. The two-mass structures (resonance,
    backlash) raise the sub-step count so that ``omega * h <= 0.1``.
 
+The replay starts in the state the record starts in (:func:`initial_state`: position,
+velocity and the two readings before the first sample, from the record's first samples), so
+a record that begins in motion replays without a start transient.
+
 Everything is fixed-step and deterministic; the whole record runs in one compiled call, and
 :func:`replay_batch` runs many parameter vectors in parallel (finite-difference Jacobians and
-scans of the fit).
+scans of the fit). Replays already made are kept in memory (:func:`simulate_flat`,
+:func:`simulate_batch_u`) keyed by the record's content and the parameter vector.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +66,7 @@ from drives.plant.kernel import stamp_cache_with_sources
 from twin.datasets import Experiment
 from twin.drive_replay import DriveExperiment
 
-DEFAULT_NSUB = 5
+DEFAULT_NSUB = 3
 
 
 @njit(cache=True)
@@ -72,6 +81,8 @@ def replay_kernel(
     nsub: int,
     q0: float,
     v0: float,
+    q_1: float,
+    q_2: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     n = qg.shape[0]
     qm_out = np.empty(n)
@@ -82,8 +93,9 @@ def replay_kernel(
     state[2] = q0
     state[3] = v0
     h = ts / nsub
-    qm1 = quantise(q0 - v0 * ts, p[P_QUANT])
-    qm2 = quantise(q0 - 2.0 * v0 * ts, p[P_QUANT])
+    # the encoder's readings one and two samples before the record (the velocity filter's taps)
+    qm1 = quantise(q_1, p[P_QUANT])
+    qm2 = quantise(q_2, p[P_QUANT])
     # the explicit spring coupling of the two-mass model wants omega*h <= 0.1
     w = 0.0
     if p[P_RES_FREQ] > 0.0:
@@ -134,12 +146,14 @@ def replay_batch(
     nsub: int,
     q0: float,
     v0: float,
+    q_1: float,
+    q_2: float,
 ) -> np.ndarray:
     """Replay one record under many parameter vectors (rows of ps) in parallel: voltages."""
     m = ps.shape[0]
     out = np.empty((m, qg.shape[0]))
     for i in prange(m):
-        _, u = replay_kernel(qg, known_v, ts, kp, kv, gtau, ps[i], nsub, q0, v0)
+        _, u = replay_kernel(qg, known_v, ts, kp, kv, gtau, ps[i], nsub, q0, v0, q_1, q_2)
         out[i] = u
     return out
 
@@ -151,12 +165,97 @@ class Simulation:
     u: np.ndarray  # simulated applied voltage (comparable with vir), V
 
 
-def initial_velocity(exp: Experiment) -> float:
-    """Velocity at the start of the record from a short line fit (m/s)."""
-    m = min(5, exp.n)
+#: samples at the start of a record from which its initial state is taken
+INITIAL_STATE_SAMPLES = 5
+
+
+def initial_state(exp: Experiment) -> tuple[float, float, float, float]:
+    """Position and velocity at the first sample, and the positions one and two samples before.
+
+    A record may start in motion, and accelerating (EMPS: 6.4 mm/s and 0.8 m/s^2 at t = 0). A
+    quadratic through the first :data:`INITIAL_STATE_SAMPLES` positions gives the velocity at
+    the first sample and the two readings before it, which the controller's velocity filter
+    uses at once. A straight line through the same samples gave the velocity at their middle,
+    8.0 mm/s instead of the 6.4 that the recorded voltage implies (the law inverted for
+    qm(-1) and qm(-2)): the replay then started with a 0.57 V error that rang for 40 ms
+    (EMPS estimation run: u 3.718 % with the line, 3.682 % with the quadratic). A record at
+    rest gives the rest state, as before.
+    """
+    q0 = float(exp.qm[0])
+    m = min(INITIAL_STATE_SAMPLES, exp.n)
     if m < 2:
-        return 0.0
-    return float(np.polyfit(exp.t[:m] - exp.t[0], exp.qm[:m], 1)[0])
+        return q0, 0.0, q0, q0
+    # in samples from the first one, so that the fit is well conditioned
+    c = np.polyfit(np.arange(m, dtype=float), exp.qm[:m] - q0, 2 if m >= 3 else 1)
+    at = np.polyval(c, [0.0, -1.0, -2.0])
+    v0 = float(np.polyval(np.polyder(c), 0.0)) / exp.ts
+    return q0, v0, q0 + float(at[1] - at[0]), q0 + float(at[2] - at[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Replays already made. A fit and a diagnosis ask for the same replay many times (the base
+# point of every finite-difference Jacobian is the residual least_squares has just evaluated;
+# the error of one model is asked for by several steps): 16 % of the replays of an EMPS
+# identification. They are kept, keyed by the record's content and the parameter vector, so a
+# repeat costs a hash instead of a replay. The arrays handed out are read-only: a caller that
+# wrote into one would change what the next caller gets.
+# ----------------------------------------------------------------------------------------------
+_CACHE_ENTRIES = 96
+_cache: OrderedDict[tuple[bytes, bytes], tuple[np.ndarray | None, np.ndarray]] = OrderedDict()
+
+
+def _record_key(exp: Experiment, known: np.ndarray, nsub: int,
+                state: tuple[float, float, float, float]) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(exp.qg, dtype=np.float64).data)
+    h.update(np.ascontiguousarray(known, dtype=np.float64).data)
+    h.update(np.array([exp.ts, exp.kp, exp.kv, exp.gtau, float(nsub), *state]).data)
+    return h.digest()
+
+
+def _cache_get(key: tuple[bytes, bytes], need_q: bool) -> tuple[np.ndarray | None, np.ndarray] | None:
+    hit = _cache.get(key)
+    if hit is None or (need_q and hit[0] is None):
+        return None
+    _cache.move_to_end(key)
+    return hit
+
+
+def _cache_put(key: tuple[bytes, bytes], q: np.ndarray | None, u: np.ndarray) -> None:
+    for a in (q, u):
+        if a is not None:
+            a.setflags(write=False)
+    _cache[key] = (q, u)
+    _cache.move_to_end(key)
+    while len(_cache) > _CACHE_ENTRIES:
+        _cache.popitem(last=False)
+
+
+def clear_replay_cache() -> None:
+    """Forget every replay kept (for timing a fit from cold)."""
+    _cache.clear()
+
+
+@dataclass
+class _Record:
+    """What a replay of ``exp`` takes besides the parameters, and its cache key."""
+
+    qg: np.ndarray
+    known: np.ndarray
+    ts: float
+    kp: float
+    kv: float
+    gtau: float
+    state: tuple[float, float, float, float]
+    key: bytes
+
+    @classmethod
+    def of(cls, exp: Experiment, use_known: bool, nsub: int) -> _Record:
+        known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
+        known = np.ascontiguousarray(known, dtype=np.float64)
+        state = initial_state(exp)
+        return cls(np.ascontiguousarray(exp.qg, dtype=np.float64), known, exp.ts, exp.kp,
+                   exp.kv, exp.gtau, state, _record_key(exp, known, nsub, state))
 
 
 def simulate_flat(
@@ -165,41 +264,49 @@ def simulate_flat(
     if isinstance(exp, DriveExperiment):  # a fieldbus trace: the drive's own cascade
         q, f = exp.replay(p)
         return Simulation(exp.t, q, f)
-    known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
-    q, u = replay_kernel(
-        np.ascontiguousarray(exp.qg, dtype=np.float64),
-        np.ascontiguousarray(known, dtype=np.float64),
-        exp.ts,
-        exp.kp,
-        exp.kv,
-        exp.gtau,
-        np.ascontiguousarray(p, dtype=np.float64),
-        int(nsub),
-        float(exp.qm[0]),
-        initial_velocity(exp),
-    )
+    rec = _Record.of(exp, use_known, nsub)
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    key = (rec.key, p.tobytes())
+    hit = _cache_get(key, need_q=True)
+    if hit is not None and hit[0] is not None:
+        return Simulation(exp.t, hit[0], hit[1])
+    q0, v0, q_1, q_2 = rec.state
+    q, u = replay_kernel(rec.qg, rec.known, rec.ts, rec.kp, rec.kv, rec.gtau, p, int(nsub),
+                         q0, v0, q_1, q_2)
+    _cache_put(key, q, u)
     return Simulation(exp.t, q, u)
 
 
 def simulate_batch_u(
     exp: Experiment, ps: np.ndarray, nsub: int = DEFAULT_NSUB, use_known: bool = True
 ) -> np.ndarray:
-    """Simulated voltages for each row of ps (parameter vectors), computed in parallel."""
+    """Simulated voltages for each row of ps (parameter vectors), computed in parallel; rows
+    already replayed come from memory, repeated rows are replayed once."""
     if isinstance(exp, DriveExperiment):
         return exp.replay_batch(ps)
-    known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
-    return replay_batch(
-        np.ascontiguousarray(exp.qg, dtype=np.float64),
-        np.ascontiguousarray(known, dtype=np.float64),
-        exp.ts,
-        exp.kp,
-        exp.kv,
-        exp.gtau,
-        np.ascontiguousarray(np.atleast_2d(ps), dtype=np.float64),
-        int(nsub),
-        float(exp.qm[0]),
-        initial_velocity(exp),
-    )
+    rec = _Record.of(exp, use_known, nsub)
+    ps = np.ascontiguousarray(np.atleast_2d(ps), dtype=np.float64)
+    out = np.empty((ps.shape[0], exp.n))
+    keys = [(rec.key, row.tobytes()) for row in ps]
+    todo: dict[tuple[bytes, bytes], int] = {}
+    for i, key in enumerate(keys):
+        hit = _cache_get(key, need_q=False)
+        if hit is not None:
+            out[i] = hit[1]
+        elif key not in todo:
+            todo[key] = i
+    if todo:
+        q0, v0, q_1, q_2 = rec.state
+        u = replay_batch(rec.qg, rec.known, rec.ts, rec.kp, rec.kv, rec.gtau,
+                         np.ascontiguousarray(ps[list(todo.values())]), int(nsub),
+                         q0, v0, q_1, q_2)
+        fresh = dict(zip(todo, u, strict=True))
+        for i, key in enumerate(keys):
+            if key in fresh:
+                out[i] = fresh[key]
+        for key, ui in fresh.items():
+            _cache_put(key, None, ui.copy())
+    return out
 
 
 def simulate(
@@ -274,7 +381,8 @@ def synthesize(
         p[P_QUANT] = counts_per_m
     exp = Experiment(t, qg, np.zeros_like(qg), np.zeros_like(qg), kp, kv, gtau, known_v, name)
     known = known_v if known_v is not None else np.zeros_like(qg)
-    q, u = replay_kernel(qg, known, float(t[1] - t[0]), kp, kv, gtau, p, nsub, 0.0, 0.0)
+    q, u = replay_kernel(qg, known, float(t[1] - t[0]), kp, kv, gtau, p, nsub, 0.0, 0.0, 0.0,
+                         0.0)
     rng = np.random.default_rng(seed)
     exp.qm = q
     exp.vir = u + rng.normal(0.0, voltage_noise_v, len(u))

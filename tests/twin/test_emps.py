@@ -8,10 +8,15 @@ position 0.0080 %, velocity 0.479 %, acceleration 19.8 %, force 8.94 %.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import numpy as np
 import pytest
 
 from twin.datasets import EMPS_DIR, Experiment, load
 from twin.diagnose import Identification, identify
+from twin.fit import replay
+from twin.replay import clear_replay_cache, initial_state, simulate_batch_u, simulate_flat
 
 DATA = EMPS_DIR
 PUBLISHED_VALIDATION = {"q": 0.0080, "v": 0.479, "a": 19.8, "u": 8.94}
@@ -65,11 +70,65 @@ def test_emps_estimation_finds_coulomb_and_offset_near_idim_ls(validated: Identi
 
 
 def test_emps_validation_beats_the_published_simulation(validated: Identification) -> None:
-    """Validated on DATA_EMPS_PULSES.mat with the pulses as a known input."""
+    """Validated on DATA_EMPS_PULSES.mat with the pulses as a known input; issue 14 item 3
+    asks for force (voltage) below 4.0 % and acceleration below 6 % there."""
     v = validated.final_validation_relerr
     assert v is not None
     for key, published in PUBLISHED_VALIDATION.items():
         assert v[key] < published, (key, v[key], published)
+    assert v["u"] < 4.0 and v["a"] < 6.0, v
+
+
+def test_emps_dry_friction_rises_with_speed(validated: Identification) -> None:
+    """The screw's dry friction is lower at low sliding speed than at speed: the Stribeck law
+    with a negative excess (Fs < Fc), earned on the estimation run alone. A free
+    piecewise-linear friction curve fitted by IDIM-LS on DATA_EMPS.mat shows the same: about
+    17 N at 2-5 mm/s, 20-22 N at 10 mm/s, before the viscous rise."""
+    step = next(s for s in validated.steps if s.effect == "stribeck_friction")
+    assert step.relerr_after["u"] < 0.95 * step.relerr_before["u"]
+    p = validated.final.params()
+    assert "stribeck_friction" in validated.final.names
+    assert p["stribeck_friction.dfs_n"] < 0
+    fs = p["coulomb_friction.fc_n"] + p["stribeck_friction.dfs_n"]
+    assert 0 < fs < p["coulomb_friction.fc_n"]
+    assert 1e-3 < p["stribeck_friction.vs_m_s"] < 0.1
+
+
+def test_emps_replay_starts_in_the_recorded_motion(validated: Identification,
+                                                   estimation: Experiment) -> None:
+    """DATA_EMPS.mat starts in motion, accelerating: the replay's initial state comes from the
+    record (a quadratic through its first samples), so its first voltage is the recorded
+    one. With the mean velocity of the first samples the replay began 0.57 V off and rang for
+    40 ms. Cross-check without the quadratic: the controller law (README: v = kp*kv*(qg - qm)
+    - kv*dq_f) inverted at k = 1 gives the reading before the record, hence the velocity."""
+    sim = replay(validated.final, estimation)
+    assert abs(estimation.vir[0] - sim.u[0]) < 0.05
+    e = estimation
+    b = e.kv / (2 * e.ts)
+    qm_before = e.qm[1] - (e.kp * e.kv * (e.qg[1] - e.qm[1]) - e.vir[1]) / b
+    v_law = (e.qm[1] - qm_before) / (2 * e.ts)
+    _, v0, _, _ = initial_state(e)
+    assert v0 == pytest.approx(v_law, rel=0.03)
+    assert v_law < 0.85 * (e.qm[4] - e.qm[0]) / (4 * e.ts)  # the mean speed is well above it
+
+
+def test_emps_replays_kept_are_the_replays(validated: Identification,
+                                           estimation: Experiment) -> None:
+    """A replay asked for again comes from memory: the same arrays, read-only, the batch's
+    rows the single replays; a record with another reference is another replay."""
+    p = validated.final.flat()
+    clear_replay_cache()
+    a = simulate_flat(estimation, p)
+    b = simulate_flat(estimation, p)
+    np.testing.assert_array_equal(a.u, b.u)
+    assert not b.u.flags.writeable
+    p2 = p.copy()
+    p2[0] *= 1.01
+    batch = simulate_batch_u(estimation, np.array([p2, p]))
+    np.testing.assert_array_equal(batch[1], a.u)
+    np.testing.assert_array_equal(batch[0], simulate_flat(estimation, p2).u)
+    moved = replace(estimation, qg=estimation.qg + 1e-4)
+    assert not np.allclose(simulate_flat(moved, p).u, a.u)
 
 
 def test_emps_asymmetric_friction_is_reported(validated: Identification) -> None:
