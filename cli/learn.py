@@ -148,11 +148,10 @@ def run_learning(config: Path | None, trials: int, q_hz: float | None, q_order: 
     tables = (load_tables(load_table, machine=machine_config.name, cycle_s=machine_config.cycle_s)
               if load_table is not None else None)
 
-    for ax in m.axes.values():
-        if ax.loop is not None:  # cst: the master's loop plays the motion's set-points
-            ax.loop_follows_setpoint = True
-            notes.append(f"axes.{ax.name}: the master closes the loop ({ax.loop.config.law}); "
-                         "its table joins the loop's current (sent in 0x6071), L from that loop")
+    for name in m.follow_setpoints():  # cst: the master's loop plays the motion's set-points
+        law = m.axes[name].loop.config.law  # type: ignore[union-attr]
+        notes.append(f"axes.{name}: the master closes the loop ({law}); "
+                     "its table joins the loop's current (sent in 0x6071), L from that loop")
 
     async def session() -> Any:
         await m.boot()

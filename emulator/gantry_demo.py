@@ -39,9 +39,6 @@ def demo_moves(m: MachineController) -> list[tuple[dict[str, float], float | Non
     X1 and Y, else the machine's default motion (from where the homed machine stands)."""
     if all(name in m.axes for move in DEMO_MOVES for name in move):
         return [(dict(move), None) for move in DEMO_MOVES]
-    for ax in m.axes.values():
-        if ax.loop is not None:  # cst: the master's loop plays the motion's set-points
-            ax.loop_follows_setpoint = True
     return [(dict(move.targets_m), move.v_max) for move in default_motion(m).moves]
 
 
@@ -73,6 +70,7 @@ def run_gantry_demo(config: MachineConfig | None = None, traces: list[Trace] | N
             say(f"[dim]{bench.clock.now():8.3f} s[/dim]  fault injection on: {len(plan.rules)} rule(s), "
                 f"{len(plan.node_faults)} node fault(s)")
         try:
+            m.follow_setpoints()  # cst axes: the master's loop plays the moves (csp: none)
             for targets, v_max in demo_moves(m):
                 say(f"[dim]{bench.clock.now():8.3f} s[/dim]  move to "
                     + ", ".join(f"{k}={v:.6g} m" for k, v in targets.items()))

@@ -746,6 +746,17 @@ class MachineController:
         self._event("fault reset")
         await self.enable(timeout_s)
 
+    def follow_setpoints(self) -> list[str]:
+        """Let the master's own loop on every cst axis follow the set-point a move plays
+        (:attr:`Axis.loop_follows_setpoint`): what a machine-wide motion (a demo, a learning
+        run) needs there; the names of those axes."""
+        names = []
+        for ax in self.axes.values():
+            if ax.loop is not None:
+                ax.loop_follows_setpoint = True
+                names.append(ax.name)
+        return names
+
     # --- views -------------------------------------------------------------------------------
     def figures(self) -> dict[str, object]:
         out: dict[str, object] = {
