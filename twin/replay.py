@@ -251,6 +251,21 @@ class _Record:
 
     @classmethod
     def of(cls, exp: Experiment, use_known: bool, nsub: int) -> _Record:
+        # Every replay of an identification asks, for the same record (1 ms each on EMPS: the
+        # content hash and the initial-state fit): kept on the record while it holds the same
+        # arrays and settings (as Experiment.ts keeps its period; a changed record is a new one)
+        arrays = (exp.qg, exp.qm, exp.t, exp.known_v)
+        settings = (exp.kp, exp.kv, exp.gtau, use_known, nsub)
+        kept = exp.__dict__.get("_replay_record")
+        if kept is not None and kept[1] == settings and all(a is b for a, b in zip(kept[0], arrays,
+                                                                                     strict=True)):
+            return kept[2]
+        rec = cls._made(exp, use_known, nsub)
+        exp.__dict__["_replay_record"] = (arrays, settings, rec)
+        return rec
+
+    @classmethod
+    def _made(cls, exp: Experiment, use_known: bool, nsub: int) -> _Record:
         known = exp.known_v if (use_known and exp.known_v is not None) else np.zeros(exp.n)
         known = np.ascontiguousarray(known, dtype=np.float64)
         state = initial_state(exp)

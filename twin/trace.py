@@ -86,10 +86,7 @@ def trace_frames(path: Path, config: MachineConfig) -> Iterable[can.Message]:
         lengths = {a.node_id: ([p.length_bytes for p in a.pdo.rpdo], [p.length_bytes for p in a.pdo.tpdo])
                    for a in config.axes}
         return EthercatCanopenReader(path, lengths)
-    if config.bus.kind != "can":
-        raise TraceError(f"{path}: the twin reads CAN traces (candump .log, SocketCAN .pcap) and "
-                         f"EtherCAT captures (.pcap); this machine's bus is {config.bus.kind!r}")
-    return read_trace(path)
+    return read_trace(path)  # [bus] kind = "can" (master.config.BUS_KINDS holds no other)
 
 
 def read_cycles(path: Path, axis: AxisConfig, cycle_s: float,

@@ -113,14 +113,20 @@ class EthercatCanopenReader:
         self.path = path
         self.pdo_lengths = dict(pdo_lengths or {})
         self.capture = LineCapture()
+        self._pieces: dict[tuple[int, int, tuple[int, int], int], list[tuple[int, int]]] = {}
 
     def _lengths(self, slave: _Slave, kind: int) -> list[tuple[int, int]]:
         rng = slave.outputs if kind == 0 else slave.inputs
         if rng is None:
             return []
-        given = self.pdo_lengths.get(slave.node_id)
-        return _pieces(None if given is None else given[kind], rng[1],
-                       "RxPDO" if kind == 0 else "TxPDO", slave.node_id)
+        # every cycle asks; the answer changes only with the slave's FMMU (a new set-up)
+        key = (slave.station, kind, rng, slave.node_id)
+        pieces = self._pieces.get(key)
+        if pieces is None:
+            given = self.pdo_lengths.get(slave.node_id)
+            pieces = self._pieces[key] = _pieces(None if given is None else given[kind], rng[1],
+                                                 "RxPDO" if kind == 0 else "TxPDO", slave.node_id)
+        return pieces
 
     def __iter__(self) -> Iterator[can.Message]:
         slaves = self.capture.slaves
