@@ -20,11 +20,12 @@ from emulator.bench import Bench, make_bench
 from fieldbus.clock import SimClock
 from fieldbus.trace.pcap import EthercatPcapTrace
 from master.config import BusConfig, MachineConfig, default_config_path, parse_config, replace_in
+from master.machine import MachineFault
 
 MOVE = {"X1": 0.12, "Y": 0.06}
 
 
-def default_config() -> MachineConfig:
+def _gantry_homed_in_place() -> MachineConfig:
     """The default gantry, homed where it stands (method 37): the boot, the SDO configuration
     and the gantry's squaring as ever, a second of simulated time less per run."""
     import tomllib
@@ -117,14 +118,14 @@ async def _fault(bench: Bench) -> str:
     bench.net.port("X2").kill("unplugged")  # type: ignore[union-attr]
     try:
         await move
-    except Exception as exc:  # the machine's fault reaction  # noqa: BLE001
+    except MachineFault as exc:  # the machine's fault reaction
         await bench.clock.sleep(0.5)
-        return f"{type(exc).__name__}: {exc}"
+        return str(exc)
     raise AssertionError("no fault")
 
 
 def _can_run(scenario: Callable[[Bench], Any]) -> tuple[list[tuple[float, int, bytes]], Any]:
-    bench = make_bench(default_config(), record_frames=True)
+    bench = make_bench(_gantry_homed_in_place(), record_frames=True)
     out = _session(bench, scenario)
     frames = [(t, msg.arbitration_id, bytes(msg.data)) for t, msg in bench.frames]
     return frames, out
@@ -132,7 +133,7 @@ def _can_run(scenario: Callable[[Bench], Any]) -> tuple[list[tuple[float, int, b
 
 @pytest.mark.parametrize("scenario", [_plain_move, _remap_while_moving, _fault],
                          ids=["move", "remap", "fault"])
-def test_can_bus_frames_and_figures_are_the_reference_s(scenario: Callable[[Bench], Any],
+def test_can_bus_frames_and_figures_are_the_references(scenario: Callable[[Bench], Any],
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(SimClock, "batch_timers", False)
     frames_ref, out_ref = _can_run(scenario)
@@ -142,12 +143,12 @@ def test_can_bus_frames_and_figures_are_the_reference_s(scenario: Callable[[Benc
     assert frames == frames_ref
     assert out == out_ref
     if scenario is _remap_while_moving:  # the remapped TPDO2 of X2 is on the bus, 4 bytes
-        node = next(a.node_id for a in default_config().axes if a.name == "X2")
+        node = next(a.node_id for a in _gantry_homed_in_place().axes if a.name == "X2")
         assert any(cid == 0x280 + node and len(data) == 4 for _, cid, data in frames)
 
 
 def _ethercat_run(path: Path) -> Any:
-    config = dataclasses.replace(default_config(), bus=BusConfig("ethercat", bitrate=100_000_000))
+    config = dataclasses.replace(_gantry_homed_in_place(), bus=BusConfig("ethercat", bitrate=100_000_000))
     trace = EthercatPcapTrace(path)
     bench = make_bench(config, traces=[trace])
     try:
@@ -156,7 +157,7 @@ def _ethercat_run(path: Path) -> Any:
         trace.close()
 
 
-def test_ethercat_line_is_the_reference_s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ethercat_line_is_the_references(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(SimClock, "batch_timers", False)
     out_ref = _ethercat_run(tmp_path / "ref.pcap")
     monkeypatch.setattr(SimClock, "batch_timers", True)
