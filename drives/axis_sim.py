@@ -522,7 +522,10 @@ class ServoAxisSim:
         cmd[K.C_DECEL] = c.deceleration_m_s2
 
     def _actuals(self, cycle_s: float) -> Actuals:
-        o = self._out.tolist()
+        return self.actuals_of(self._out.tolist(), cycle_s)
+
+    def actuals_of(self, o: list[float], cycle_s: float) -> Actuals:
+        """The record of a cycle of ``cycle_s`` from the kernel's outputs ``o`` (``_out.tolist()``)."""
         counts = int(o[K.O_QM_COUNTS])
         if self._cpm_load > 0.0:
             load_counts = int(o[K.O_QL_COUNTS])

@@ -44,6 +44,7 @@ from drives.cia402.objects import (
 )
 from drives.cia402.profile import FollowingErrorMonitor, ProfilePosition, ProfileVelocity
 from drives.cia402.state_machine import DeviceStateMachine, StopAction, StopRamp
+from drives.cyclic import CyclicPath, csp_cycle
 from drives.plant.motor import LinearMotor, RotaryMotor
 from fieldbus.can.confinement import ErrorState
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
@@ -197,6 +198,11 @@ def build_drive_od(node_id: int, config: DriveConfig | None = None) -> ObjectDic
 class DriveNode:
     """A CiA 402 servo drive on a CANopen network (the emulated embedded controller)."""
 
+    #: The cyclic fast path (:mod:`drives.cyclic`) for a SYNC, an RPDO and a csp cycle in the
+    #: steady regime. False: every frame and cycle through the full path (the reference the
+    #: fast path is tested against, bit for bit).
+    cyclic_fast_path = True
+
     def __init__(self, node_id: int, config: DriveConfig | None = None, *,
                  sim: ServoAxisSim | None = None, machine: MachineLink | None = None) -> None:
         self.config = config = config or DriveConfig()
@@ -229,7 +235,11 @@ class DriveNode:
         self._last_sync_ns: int | None = None
         self._sync_due_ns = -1
         self._outbox: list[can.Message] = []
-        self.actuals: Actuals | None = None
+        self._actuals: Actuals | None = None
+        #: The kernel's outputs of the last cycle and its length, not yet made an Actuals record
+        #: (the fast csp cycle publishes from the outputs; the record is built when asked for).
+        self._lazy_actuals: tuple[list[float], float] | None = None
+        self._cyclic: CyclicPath | None = None
         self.mode = 0
         #: Raw encoder counts + this = 0x6064 (set by homing; CiA 402 home offset convention).
         self.position_offset_counts = 0.0
@@ -305,7 +315,38 @@ class DriveNode:
         out = self.device.boot(now_ns)
         return out + self._take_outbox()
 
+    @property
+    def actuals(self) -> Actuals | None:
+        """The last cycle's actual values (None before the first cycle)."""
+        lazy = self._lazy_actuals
+        if lazy is not None:
+            self._actuals = self.sim.actuals_of(*lazy)
+            self._lazy_actuals = None
+        return self._actuals
+
+    @actuals.setter
+    def actuals(self, act: Actuals | None) -> None:
+        self._actuals = act
+        self._lazy_actuals = None
+
+    def set_lazy_actuals(self, outputs: list[float], cycle_s: float) -> None:
+        """The last cycle's actuals are these kernel outputs (``ServoAxisSim.actuals_of``)."""
+        self._lazy_actuals = (outputs, cycle_s)
+
     def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
+        if self.cyclic_fast_path:
+            path = self._cyclic
+            if path is None or not path.current():
+                path = self._cyclic = CyclicPath(self)
+            cob = msg.arbitration_id
+            if cob == path.sync_id:
+                fast = path.on_sync(msg, now_ns)
+                if fast is not None:
+                    return fast
+            elif cob in path.rpdos:
+                fast = path.on_rpdo(msg, now_ns)
+                if fast is not None:
+                    return fast
         # No plant step here: like firmware, the drive acts on new commands at its next cycle
         # (or at the SYNC, for synchronous RPDOs), and what it reports is the last cycle's.
         # A cycle that ended at or before this frame runs first, as if its deadline had come
@@ -413,9 +454,12 @@ class DriveNode:
 
     # --- the control cycle ---------------------------------------------------------------------
     def _cycle(self, dt_ns: int) -> None:
-        dt = dt_ns / NS_PER_S
         sm = self.sm
         stop = sm.stop_action
+        if (stop is None and self.mode == _CSP and self.machine is None and self.cyclic_fast_path
+                and sm.state is PdsState.OPERATION_ENABLED and csp_cycle(self, dt_ns)):
+            return
+        dt = dt_ns / NS_PER_S
         if self.machine is not None:
             command, act = self.machine.advance_member(self, self.t_ns, dt_ns)
         else:
@@ -459,7 +503,6 @@ class DriveNode:
         if sm.state is not PdsState.OPERATION_ENABLED:
             self._hold_position_m = None
             return AxisCommand.disabled()
-        act = self.actuals
         mode = self.mode
         if mode == _CSP:
             target_counts = int(self._v_target_pos.value)
@@ -488,6 +531,7 @@ class DriveNode:
                                self.scaling.per_mille_to_force(self._v_target_torque.value), 0.0,
                                self._v_torque_offset.value * self._n_per_mille)
         # (after the cyclic modes, which do not need it: they run every cycle)
+        act = self.actuals
         raw_counts = act.position_counts if act is not None else self.sim.truth().motor_position_m * self.cpm
         if mode == _PP and self._pp is not None:
             demand = self._pp.step(dt, raw_counts / self.cpm)

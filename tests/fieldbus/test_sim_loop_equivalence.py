@@ -9,31 +9,14 @@ woken at the very instant and in the very order they would be.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from emulator.bench import Bench, make_bench
 from fieldbus.clock import SimClock
-from fieldbus.trace.pcap import EthercatPcapTrace
-from master.config import BusConfig, MachineConfig, default_config_path, parse_config, replace_in
-from master.machine import MachineFault
-
-MOVE = {"X1": 0.12, "Y": 0.06}
-
-
-def _gantry_homed_in_place() -> MachineConfig:
-    """The default gantry, homed where it stands (method 37): the boot, the SDO configuration
-    and the gantry's squaring as ever, a second of simulated time less per run."""
-    import tomllib
-
-    data = tomllib.loads(default_config_path().read_text())
-    for axis in ("X1", "X2", "Y"):
-        data = replace_in(data, f"axes.{axis}.homing.method", 37)
-    return parse_config(data, "default gantry, homing 37")
+from tests.fieldbus import equivalence_scenarios as scenarios
 
 
 def _interleaved() -> tuple[list[tuple[str, int]], int]:
@@ -82,86 +65,26 @@ def test_coroutines_wake_at_the_same_instants_in_the_same_order(monkeypatch: pyt
     assert passes_batched < passes_reference - 30
 
 
-def _session(bench: Bench, scenario: Callable[[Bench], Any]) -> Any:
-    m = bench.master
-
-    async def session() -> Any:
-        await m.boot()
-        await m.enable()
-        await m.home()
-        return await scenario(bench)
-
-    return bench.run(session())
-
-
-async def _plain_move(bench: Bench) -> dict[str, Any]:
-    await bench.master.move(MOVE)
-    return bench.master.figures()
-
-
-async def _remap_while_moving(bench: Bench) -> dict[str, Any]:
-    """TPDO2 of X2 remapped (torque and current actual, SYNC-driven) while the machine moves."""
-    m = bench.master
-    node = m.axes["X2"].node_id
-    move = asyncio.ensure_future(m.move(MOVE))
-    await bench.clock.sleep(0.05)
-    await m.net.configure_pdo(node, "tpdo", 2, [(0x6077, 0, 16), (0x6078, 0, 16)], transmission_type=1)
-    await move
-    await m.move({"X1": 0.05, "Y": 0.02})
-    return m.figures()
-
-
-async def _fault(bench: Bench) -> str:
-    m = bench.master
-    move = asyncio.ensure_future(m.move(MOVE))
-    await bench.clock.sleep(0.1)
-    bench.net.port("X2").kill("unplugged")  # type: ignore[union-attr]
-    try:
-        await move
-    except MachineFault as exc:  # the machine's fault reaction
-        await bench.clock.sleep(0.5)
-        return str(exc)
-    raise AssertionError("no fault")
-
-
-def _can_run(scenario: Callable[[Bench], Any]) -> tuple[list[tuple[float, int, bytes]], Any]:
-    bench = make_bench(_gantry_homed_in_place(), record_frames=True)
-    out = _session(bench, scenario)
-    frames = [(t, msg.arbitration_id, bytes(msg.data)) for t, msg in bench.frames]
-    return frames, out
-
-
-@pytest.mark.parametrize("scenario", [_plain_move, _remap_while_moving, _fault],
-                         ids=["move", "remap", "fault"])
-def test_can_bus_frames_and_figures_are_the_references(scenario: Callable[[Bench], Any],
+@pytest.mark.parametrize("scenario", scenarios.CAN_SCENARIOS, ids=scenarios.CAN_SCENARIO_IDS)
+def test_can_bus_frames_and_figures_are_the_references(scenario: Callable[..., Any],
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(SimClock, "batch_timers", False)
-    frames_ref, out_ref = _can_run(scenario)
+    frames_ref, out_ref = scenarios.can_run(scenario)
     monkeypatch.setattr(SimClock, "batch_timers", True)
-    frames, out = _can_run(scenario)
+    frames, out = scenarios.can_run(scenario)
     assert len(frames_ref) > 1000
     assert frames == frames_ref
     assert out == out_ref
-    if scenario is _remap_while_moving:  # the remapped TPDO2 of X2 is on the bus, 4 bytes
-        node = next(a.node_id for a in _gantry_homed_in_place().axes if a.name == "X2")
+    if scenario is scenarios.remap_while_moving:  # the remapped TPDO2 of X2 is on the bus, 4 bytes
+        node = next(a.node_id for a in scenarios.gantry_homed_in_place().axes if a.name == "X2")
         assert any(cid == 0x280 + node and len(data) == 4 for _, cid, data in frames)
-
-
-def _ethercat_run(path: Path) -> Any:
-    config = dataclasses.replace(_gantry_homed_in_place(), bus=BusConfig("ethercat", bitrate=100_000_000))
-    trace = EthercatPcapTrace(path)
-    bench = make_bench(config, traces=[trace])
-    try:
-        return _session(bench, _plain_move)
-    finally:
-        trace.close()
 
 
 def test_ethercat_line_is_the_references(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(SimClock, "batch_timers", False)
-    out_ref = _ethercat_run(tmp_path / "ref.pcap")
+    out_ref = scenarios.ethercat_run(tmp_path / "ref.pcap")
     monkeypatch.setattr(SimClock, "batch_timers", True)
-    out = _ethercat_run(tmp_path / "new.pcap")
+    out = scenarios.ethercat_run(tmp_path / "new.pcap")
     assert out == out_ref
     ref, new = (tmp_path / "ref.pcap").read_bytes(), (tmp_path / "new.pcap").read_bytes()
     assert len(ref) > 100_000

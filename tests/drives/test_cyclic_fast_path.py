@@ -1,0 +1,178 @@
+"""The drive's cyclic fast path (``drives.cyclic``) is an optimisation, not a second model: with
+it, every frame on the bus (instant, CAN-ID, data), every drive's plant state and object
+dictionary, and the machine's figures are bit-identical to the full path's
+(``DriveNode.cyclic_fast_path = False``, the reference). Checked on three drives behind one 1 kHz
+SYNC on the in-process bus (CiA 301 7.2.5 SYNC, 7.2.2 PDO), with an RPDO remapped in mid-run
+(CiA 301 7.2.2.4; the master's frames then too long: EMCY 0x8220, 7.2.2.3) and a drive's
+set-points cut off (the set-point loss fault, EMCY 0x8250, and its quick-stop reaction, CiA
+402-2 6.3); and on the default gantry over the bit-exact CAN link and the EtherCAT-like line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drives.axis_sim import SensorConfig, ServoAxisConfig
+from drives.node import DriveConfig, DriveNode
+from fieldbus.cia301.nmt import NmtCommand, NmtMaster
+from fieldbus.cia301.pdo import configure_pdo
+from fieldbus.cia301.service import frame
+from fieldbus.cia301.sync import SyncProducer
+from fieldbus.clock import SimClock
+from fieldbus.host import LockstepHost, NodeHost
+from fieldbus.local_bus import LocalBus
+from tests.fieldbus import equivalence_scenarios as scenarios
+
+NODE_IDS = (1, 2, 3)
+CYCLE_S = 0.001
+_RPDO = struct.Struct("<HiH")
+
+
+class _Master:
+    """SYNC plus one csp set-point per drive per cycle; drive 3's set-points stop at ``cut_s``."""
+
+    def __init__(self, clock: SimClock, cpm: float, cut_s: float) -> None:
+        self.clock = clock
+        self.sync = SyncProducer(period_s=CYCLE_S)
+        self.cpm = cpm
+        self.cut_ns = round(cut_s * 1e9)
+        self.k = 0
+
+    def accepts(self, cob_id: int) -> bool:
+        return False
+
+    def on_frame(self, msg, now_ns):  # type: ignore[no-untyped-def]
+        return []
+
+    def process(self, now_ns: int):  # type: ignore[no-untyped-def]
+        out = self.sync.process(now_ns)
+        if out:
+            self.k += 1
+            out += [frame(0x200 + n, _RPDO.pack(0x000F, self._target(n), 40 * n))
+                    for n in NODE_IDS if n != 3 or now_ns < self.cut_ns]
+        return out
+
+    def _target(self, n: int) -> int:
+        x = 0.005 * n * (1.0 - math.cos(2.0 * math.pi * 1.5 * self.k * CYCLE_S))
+        return round(x * self.cpm)
+
+    def next_deadline_ns(self) -> int | None:
+        return self.sync.next_deadline_ns()
+
+
+def _network(cut_s: float, remap_at_s: float | None) -> dict[str, Any]:
+    clock = SimClock()
+    bus = LocalBus(clock)
+    frames: list[tuple[float, int, bytes]] = []
+    bus.add_monitor(lambda msg, t: frames.append((t, msg.arbitration_id, bytes(msg.data))))
+    # drive 2 reads a load encoder (0x60E4:01 published too), drive 3 watches its set-points
+    load_scale = SensorConfig(load_encoder_counts_per_m=2e6, position_noise_m=2e-7, seed=11)
+    configs = {1: DriveConfig(), 2: DriveConfig(axis=dataclasses.replace(ServoAxisConfig(), sensors=load_scale)),
+               3: DriveConfig(setpoint_loss_cycles=3)}
+    drives = [DriveNode(n, configs[n]) for n in NODE_IDS]
+    host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
+    host.start()
+    for d in drives:
+        host.emit(d, d.boot(0))
+    nmt = NmtMaster()
+    for d in drives:
+        d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0)
+        d.od.find(0x6060).set(8)
+        for cw in (0x06, 0x07, 0x0F):
+            d.od.find(0x6040).set(cw)
+    master = _Master(clock, drives[0].cpm, cut_s)
+    NodeHost(master, clock, bus.attach("master")).start()
+    if remap_at_s is not None:
+        clock.advance(remap_at_s)
+        # RPDO1 of drive 2 without the torque offset: the master's 8 bytes are then too many
+        configure_pdo(drives[1].od, "rpdo", 1, [(0x6040, 0, 16), (0x607A, 0, 32)], transmission_type=1)
+    clock.advance(0.4 - clock.now())
+    return {
+        "frames": frames,
+        "plant": [d.sim._x.copy() for d in drives],
+        "od": [{(v.index, v.subindex): v.value for v in d.od.variables()} for d in drives],
+        "states": [d.state.name for d in drives],
+        "actuals": [d.actuals for d in drives],
+    }
+
+
+def _compare(ref: dict[str, Any], new: dict[str, Any]) -> None:
+    assert new["frames"] == ref["frames"]
+    for a, b in zip(ref["plant"], new["plant"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert new["od"] == ref["od"]
+    assert new["states"] == ref["states"]
+    assert new["actuals"] == ref["actuals"]
+
+
+def _both(run: Callable[[], Any], monkeypatch: pytest.MonkeyPatch) -> tuple[Any, Any]:
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
+    ref = run()
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
+    return ref, run()
+
+
+def test_three_drives_steady_state_are_the_references(monkeypatch: pytest.MonkeyPatch) -> None:
+    ref, new = _both(lambda: _network(cut_s=10.0, remap_at_s=None), monkeypatch)
+    _compare(ref, new)
+    assert len(ref["frames"]) > 2700  # SYNC + 3 RPDO + 3 TPDO per cycle
+    assert ref["states"] == ["OPERATION_ENABLED"] * 3
+
+
+def test_remap_and_setpoint_loss_are_the_references(monkeypatch: pytest.MonkeyPatch) -> None:
+    ref, new = _both(lambda: _network(cut_s=0.25, remap_at_s=0.1), monkeypatch)
+    _compare(ref, new)
+    emcy = {(cid, data[:2]) for _, cid, data in ref["frames"] if 0x81 <= cid <= 0xFF}
+    assert (0x82, (0x8220).to_bytes(2, "little")) in emcy  # drive 2: RPDO length exceeded
+    assert (0x83, (0x8250).to_bytes(2, "little")) in emcy  # drive 3: its set-points lost
+    assert ref["states"][0] == "OPERATION_ENABLED"
+    assert ref["states"][2] != "OPERATION_ENABLED"
+
+
+def test_the_fast_path_runs_in_the_steady_regime(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Not a vacuous equivalence: the steady cycles do go through the fast path."""
+    import drives.cyclic as cyclic
+
+    calls = {"sync": 0, "cycle": 0}
+    on_sync, csp_cycle = cyclic.CyclicPath.on_sync, cyclic.csp_cycle
+
+    def counting_sync(self, msg, now_ns):  # type: ignore[no-untyped-def]
+        out = on_sync(self, msg, now_ns)
+        calls["sync"] += out is not None
+        return out
+
+    def counting_cycle(node, dt_ns):  # type: ignore[no-untyped-def]
+        done = csp_cycle(node, dt_ns)
+        calls["cycle"] += done
+        return done
+
+    monkeypatch.setattr(cyclic.CyclicPath, "on_sync", counting_sync)
+    monkeypatch.setattr("drives.node.csp_cycle", counting_cycle)
+    _network(cut_s=10.0, remap_at_s=None)
+    assert calls["sync"] > 0.95 * 3 * 400
+    assert calls["cycle"] > 0.95 * 3 * 400
+
+
+@pytest.mark.parametrize("scenario", scenarios.CAN_SCENARIOS, ids=scenarios.CAN_SCENARIO_IDS)
+def test_gantry_on_can_is_the_reference(scenario: Callable[..., Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    (frames_ref, out_ref), (frames, out) = _both(lambda: scenarios.can_run(scenario), monkeypatch)
+    assert len(frames_ref) > 1000
+    assert frames == frames_ref
+    assert out == out_ref
+
+
+def test_gantry_on_ethercat_is_the_reference(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    paths = iter((tmp_path / "ref.pcap", tmp_path / "new.pcap"))
+    out_ref, out = _both(lambda: scenarios.ethercat_run(next(paths)), monkeypatch)
+    assert out == out_ref
+    ref, new = (tmp_path / "ref.pcap").read_bytes(), (tmp_path / "new.pcap").read_bytes()
+    assert len(ref) > 100_000
+    assert new == ref
