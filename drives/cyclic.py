@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import can
 
 from drives.plant import kernel as K
+from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.device import _EMCY_FIRST, _EMCY_LAST, _HEARTBEAT_FIRST, _HEARTBEAT_LAST
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.sync import SyncReceived
@@ -64,6 +65,14 @@ class CyclicPath:
         objects = sync._objects
         objects.cob_id()  # (resolves the variables the consumer reads lazily)
         objects.overflow()
+        if device._acceptance is None:
+            # The routing's identity is what says the path is current; a transport that hands
+            # the device only its own frames (the EtherCAT node host) never asks the filter,
+            # so the set is built here, as the first accepts() would.
+            try:
+                device._build_acceptance()
+            except SdoAbortError:
+                pass  # no set: the path is never current, every frame takes the full path
         self.rpdo_ids = pdo.rpdo_ids
         self.acceptance = device._acceptance
         self.cob_var, self.overflow_var = objects._cob, objects._overflow

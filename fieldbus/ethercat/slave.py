@@ -73,6 +73,8 @@ _CONFIGURED = frozenset({Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW}
 _READ_MULTIPLE_WRITE = frozenset({Command.ARMW, Command.FRMW})
 _BROADCAST_READS = frozenset({Command.BRD, Command.BRW})
 PROCESS_RAM_START = 0x1000
+#: SYNC0 pulses a slave keeps at least (10 s at 1 kHz); it drops the older half beyond twice that
+SYNC0_EVENTS_KEPT = 10_000
 
 
 class Reg:
@@ -321,6 +323,7 @@ class EthercatSlave:
         self.alive = True
         self.cycle_hooks: list[CycleHook] = []
         self.pre_output_hooks: list[CycleHook] = []
+        #: the last SYNC0 pulses, at least :data:`SYNC0_EVENTS_KEPT` of them (a jitter record)
         self.sync0_events: list[Sync0Event] = []
         self.events: list[Event] = []
         self.rx_maps: list[PdoMap] = []
@@ -925,7 +928,11 @@ class EthercatSlave:
     def _on_sync0(self, number: int, due: int) -> None:
         assert self._clock is not None
         now = self._clock.now_ns()
-        self.sync0_events.append(Sync0Event(number, due, now))
+        events = self.sync0_events
+        events.append(Sync0Event(number, due, now))
+        if len(events) > 2 * SYNC0_EVENTS_KEPT:
+            # a daemon runs for days at up to 16 kHz: the record of the pulses is bounded
+            del events[:SYNC0_EVENTS_KEPT]
         self._sync0_number = number + 1
         self._schedule_sync0()
         self._now_ns = now

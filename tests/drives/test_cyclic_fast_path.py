@@ -176,3 +176,29 @@ def test_gantry_on_ethercat_is_the_reference(tmp_path: Path, monkeypatch: pytest
     ref, new = (tmp_path / "ref.pcap").read_bytes(), (tmp_path / "new.pcap").read_bytes()
     assert len(ref) > 100_000
     assert new == ref
+
+
+def test_the_fast_path_is_built_once_on_ethercat(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Behind an ESC the node host hands the drive its SYNC at SYNC0 and nothing asks the
+    device's acceptance filter: the path is still built once per routing, not once per SYNC,
+    and the steady cycles take it."""
+    import drives.cyclic as cyclic
+
+    calls = {"built": 0, "fast": 0, "full": 0}
+    init, on_sync = cyclic.CyclicPath.__init__, cyclic.CyclicPath.on_sync
+
+    def counting_init(self, node):  # type: ignore[no-untyped-def]
+        calls["built"] += 1
+        init(self, node)
+
+    def counting_sync(self, msg, now_ns):  # type: ignore[no-untyped-def]
+        out = on_sync(self, msg, now_ns)
+        calls["fast" if out is not None else "full"] += 1
+        return out
+
+    monkeypatch.setattr(cyclic.CyclicPath, "__init__", counting_init)
+    monkeypatch.setattr(cyclic.CyclicPath, "on_sync", counting_sync)
+    scenarios.ethercat_run(tmp_path / "line.pcap")
+    assert calls["fast"] > 1000
+    assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])
+    assert calls["built"] < 10
