@@ -521,11 +521,11 @@ class ServoAxisSim:
         cmd[K.C_FORCE_OFFSET] = c.force_offset_n
         cmd[K.C_DECEL] = c.deceleration_m_s2
 
-    def _actuals(self, cycle_s: float) -> Actuals:
-        return self.actuals_of(self._out.tolist(), cycle_s)
-
-    def actuals_of(self, o: list[float], cycle_s: float) -> Actuals:
-        """The record of a cycle of ``cycle_s`` from the kernel's outputs ``o`` (``_out.tolist()``)."""
+    def _actuals(self, cycle_s: float, o: list[float] | None = None) -> Actuals:
+        """The record of a cycle of ``cycle_s`` from the kernel's outputs ``o`` (``_out.tolist()``,
+        the last cycle's by default). One method, not a wrapper: it runs every cycle."""
+        if o is None:
+            o = self._out.tolist()
         counts = int(o[K.O_QM_COUNTS])
         if self._cpm_load > 0.0:
             load_counts = int(o[K.O_QL_COUNTS])

@@ -320,7 +320,7 @@ class DriveNode:
         """The last cycle's actual values (None before the first cycle)."""
         lazy = self._lazy_actuals
         if lazy is not None:
-            self._actuals = self.sim.actuals_of(*lazy)
+            self._actuals = self.sim._actuals(lazy[1], lazy[0])
             self._lazy_actuals = None
         return self._actuals
 
@@ -330,7 +330,7 @@ class DriveNode:
         self._lazy_actuals = None
 
     def set_lazy_actuals(self, outputs: list[float], cycle_s: float) -> None:
-        """The last cycle's actuals are these kernel outputs (``ServoAxisSim.actuals_of``)."""
+        """The last cycle's actuals are these kernel outputs (``ServoAxisSim._actuals``)."""
         self._lazy_actuals = (outputs, cycle_s)
 
     def on_frame(self, msg: can.Message, now_ns: int) -> list[can.Message]:
