@@ -62,12 +62,13 @@ def fit(
     console = Console(width=None if sys.stdout.isatty() else 120)
     traced = estimation.suffix.lower() in TRACE_SUFFIXES
     machine = axis_config = None
+    coupled: tuple[str, ...] = ()
     est: datasets.Experiment
     val: datasets.Experiment | None
     try:
         if traced:
             from emulator.machine_file import load_machine
-            from twin.trace import find_axis, load_trace
+            from twin.trace import coupled_axes, find_axis, load_trace
 
             if config is None:
                 raise ValueError(f"{estimation.name}: a fieldbus trace needs --config, the machine "
@@ -79,6 +80,7 @@ def fit(
                                      f"{', '.join(a.name for a in machine.axes)}; name the traced one")
                 axis = machine.axes[0].name
             axis_config = find_axis(machine, axis)
+            coupled = coupled_axes(machine, axis)
             est = load_trace(estimation, machine, axis)
             val = load_trace(validate, machine, axis) if validate is not None else None
         else:
@@ -107,6 +109,7 @@ def fit(
             "frame_offset_m": est.frame_offset_m,
             "motor_reflected_mass_kg": est.loop.motor_mass_kg,
             "load_mass_kg": ident.final.mass_kg - est.loop.motor_mass_kg,
+            "coupled_with": list(coupled),
         }
         if export is not None:
             from master.config import ConfigError
@@ -127,6 +130,11 @@ def fit(
         plot(ident, est, plot_path, val, use_known)
     if not quiet:
         print_summary(ident, console)
+        if coupled:
+            console.print(f"[yellow]note:[/yellow] {axis} shares its mechanics with "
+                          f"{', '.join(coupled)} in {config}: the single-axis model takes their "
+                          "share of the force as this axis's mass, friction and effects (the "
+                          "axis as its drive feels it, not its plant alone)")
         console.print(f"report written to {json_path}")
         if export is not None:
             console.print(f"machine file written to {export}")

@@ -174,6 +174,28 @@ def homing_offset_counts(c: _Cycles, axis: AxisConfig, cycle_s: float) -> float:
     return total
 
 
+def coupled_axes(config: MachineConfig, axis_name: str) -> tuple[str, ...]:
+    """The other axes whose mechanics the traced one shares in the machine file: the gantry's
+    pair and its slider, or the joints of a planar arm; empty for an axis of its own.
+
+    The twin fits one axis: a coupled one's force also moves the others' masses (the beam, the
+    slider's share, the links), which the fit takes as mass, friction and whatever else fits
+    the residual best. What it names is then the axis as its drive feels it, not its plant."""
+    from emulator.machine_file import machine_arm
+
+    groups: list[tuple[str, ...]] = []
+    g = config.gantry
+    if g is not None:
+        groups.append((g.axes[0], g.axes[1], g.slider_axis))
+    arm = machine_arm(config)
+    if arm is not None:
+        groups.append(arm[0])
+    for group in groups:
+        if axis_name in group:
+            return tuple(n for n in group if n != axis_name)
+    return ()
+
+
 def load_trace(path: str | Path, config: MachineConfig, axis_name: str) -> DriveExperiment:
     """The axis's csp run of the trace as an experiment for the twin (see the module doc)."""
     from emulator.build import drive_axis_config
