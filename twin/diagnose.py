@@ -355,7 +355,11 @@ def _period_scan(x: np.ndarray, r: np.ndarray, periods: np.ndarray) -> tuple[flo
     return best_r2, best_p, best_c
 
 
-def detect_cogging(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
+def detect_cogging(model: Model, r: Residuals, exp: Experiment,
+                   long_periods: bool | None = None) -> Candidate | None:
+    """A force periodic in position; with ``long_periods`` (default: once the model has a
+    force offset) also one whose period is a sizeable part of the travel
+    (:func:`_long_period_cogging`)."""
     dec = 4
     q = _core(r.d.q)[::dec]
     t = _core(r.d.t)[::dec]
@@ -380,8 +384,66 @@ def detect_cogging(model: Model, r: Residuals, exp: Experiment) -> Candidate | N
     eff = Cogging(period_m=pq)
     eff.set_linear(float(cq[0]), float(cq[1]))
     score = r2q if r2q > r2t else 0.0
+    # the long-period branch only once the offset is in the model or has been rejected: over
+    # a fraction of a period a sine of free phase is also a constant, and before the offset it
+    # took the offset's trial slot (the EMPS estimation run: a 381 mm sine on 246 mm of travel,
+    # trial score 0.43 against the offset's 0.38, after which neither the offset nor the
+    # friction asymmetry was tried: validation u 4.81 % against 3.82 %)
+    if long_periods is None:
+        long_periods = "force_offset" in model.effects
+    long = _long_period_cogging(model, r, stroke) if long_periods else None
+    if long is not None and long[0] > score:
+        r2l, eff, r2_line = long
+        return Candidate(eff, f"force depends on position and not as a line: a sine of period "
+                         f"{eff.period_m * 1e3:.4g} mm (over {stroke * 1e3:.3g} mm of travel) "
+                         f"explains {100 * r2l:.2g} % of the inverse-dynamic force error beyond "
+                         f"what a spring and a constant do ({100 * r2_line:.2g} %)", r2l)
     return Candidate(eff, f"residual periodic in position: period {pq * 1e3:.4g} mm, R2={r2q:.3f} "
                      f"(best in time {pt:.3g} s, R2={r2t:.3f})", score)
+
+
+#: longest cogging period looked for, as a multiple of the travel of the record: two thirds of a
+#: period seen, so that the force both rises and falls with position
+LONG_COGGING_TRAVELS = 1.5
+
+
+def _long_period_cogging(model: Model, r: Residuals,
+                         stroke: float) -> tuple[float, Cogging, float] | None:
+    """A cogging whose period is a sizeable part of the travel or longer (stroke/3 to
+    ``LONG_COGGING_TRAVELS`` strokes): (share of the force error it explains beyond a position
+    spring, the effect, the share the spring explains), or None.
+
+    Over less than three periods a position ripple is not seen to repeat, and over one period
+    or less a sine of free phase is a smooth force of position, part of which is a line: the
+    spring's. So the sine is judged by what it adds to a spring and a constant (the spring
+    detector's columns), every linear parameter free (:class:`_PartialFit`), and the trial fit
+    decides between them. The periodic-in-position scan above cannot see such a ripple (a
+    travel of 24 mm on a 30 mm ripple, tuning seed: R2 0.009 at its shortest periods), and the
+    spring took it, which then failed on another record. On the generated cogging, spring and
+    null cases (tuning and benchmark blocks) no spring and no null case was named cogging."""
+    if stroke <= 0 or int(r.moving.sum()) < 50:
+        return None
+    fit = _PartialFit(model, r)
+    q = r.d.q
+    # the spring detector's columns (a slope and a constant, which stands for an offset the
+    # model may not have yet): the sine is credited only with what it adds to them
+    lin = np.column_stack([q - float(np.mean(q[r.moving])), np.ones_like(q)])
+    r2_line, _ = fit.r2(lin)
+
+    def beyond(p: float) -> tuple[float, np.ndarray]:
+        w = 2 * np.pi * q / p
+        r2, c = fit.r2(np.column_stack([lin, np.sin(w), np.cos(w)]))
+        return r2 - r2_line, c[2:]
+
+    periods = np.geomspace(stroke / 3, LONG_COGGING_TRAVELS * stroke, 80)
+    gains = [beyond(float(p))[0] for p in periods]
+    p0 = float(periods[int(np.argmax(gains))])
+    fine = np.linspace(p0 * 0.97, p0 * 1.03, 31)
+    best = max(((*beyond(float(p)), float(p)) for p in fine), key=lambda x: x[0])
+    gain, coef, period = best
+    eff = Cogging(period_m=period)
+    eff.set_linear(float(coef[0]), float(coef[1]))
+    return float(gain), eff, float(r2_line)
 
 
 def _scan(model: Model, exp: Experiment, effects: list[Effect],
@@ -801,7 +863,12 @@ def diagnose(model: Model, exp: Experiment, use_known: bool = True,
         pre = PREREQUISITES.get(name)
         if pre and pre not in model.effects and not (exclude and pre in exclude):
             continue
-        c = detector(model, r, exp)
+        if name == "cogging":
+            # the long periods once the offset is settled (in the model, or rejected)
+            c = detect_cogging(model, r, exp, long_periods="force_offset" in model.effects
+                               or bool(exclude and "force_offset" in exclude))
+        else:
+            c = detector(model, r, exp)
         if c is None or c.strength < GATES.get(name, 0.0):
             continue
         out.append(c)

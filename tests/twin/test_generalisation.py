@@ -71,20 +71,17 @@ def _summary(runs: dict[str, tuple[Identification, float, set[str], set[str]]]) 
 
 def test_one_case_per_effect_is_named_near_the_oracle(
         one_per_effect: dict[str, tuple[Identification, float, set[str], set[str]]]) -> None:
-    """One case of each hidden effect (seed 0 of the tests block): named with validation u
-    within 2x of the oracle in 6 of the 8. This is the floor the twin holds on this sample,
-    not the issue's target (90 %): the cogging case (period 20.9 mm, on a PRBS run that travels
-    25 mm: 1.2 periods, where the detector scans up to a third of the travel) is taken for a
-    position spring, and a small Stribeck term is not seen in the estimation run (validation
-    u 1.67 against the oracle's 1.11 %)."""
+    """One case of each hidden effect (seed 0 of the tests block): every one named with
+    validation u within 2x of the oracle. The cogging case (period 20.9 mm, on a PRBS run that
+    travels 25 mm: 1.2 periods, out of reach of the periodic-in-position scan) is found by the
+    long-period branch of the cogging detector; without it a position spring took it
+    (validation u 17.8 % against the oracle's 1.3 %)."""
     good = sum(hidden <= set(ident.final.names) and ident.final_validation_relerr is not None
                and ident.final_validation_relerr["u"] <= 2.0 * oracle
                for ident, oracle, hidden, _ in one_per_effect.values())
-    assert good >= 6, _summary(one_per_effect)
+    assert good == len(one_per_effect), _summary(one_per_effect)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 14, open: the cogging case of this sample is named position_spring (false cause)"))
 def test_one_case_per_effect_has_no_false_cause(
         one_per_effect: dict[str, tuple[Identification, float, set[str], set[str]]]) -> None:
     assert not any(false for *_, false in one_per_effect.values()), _summary(one_per_effect)
