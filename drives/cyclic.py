@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import can
 
+from drives.axis_sim import ServoAxisSim
 from drives.plant import kernel as K
 from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.device import _EMCY_FIRST, _EMCY_LAST, _HEARTBEAT_FIRST, _HEARTBEAT_LAST
@@ -174,6 +175,10 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
     with the kernel called on the command array and the actuals published from its outputs.
     False (nothing done): not that case, the caller runs the full cycle."""
     sim = node.sim
+    if type(sim).advance is not _PLAIN_ADVANCE:
+        # a sim that adds to the kernel's step (the up-axis's coupled mechanics): its own
+        # advance, which the kernel call here would bypass
+        return False
     dt = dt_ns / _NS_PER_S
     if dt != sim._cycle_s:
         return False
@@ -266,3 +271,6 @@ def _emcy_constants() -> tuple[int, int, int]:
 
 
 _EMCY_FOLLOWING_ERROR, _REGISTER_DEVICE_PROFILE, _LIMIT_SWITCHES = _emcy_constants()
+
+#: the kernel's own cycle: csp_cycle stands in for this advance and no other
+_PLAIN_ADVANCE = ServoAxisSim.advance

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drives.axis_sim import SensorConfig, ServoAxisConfig
+from drives.axis_sim import LoopConfig, SensorConfig, ServoAxisConfig
 from drives.node import DriveConfig, DriveNode
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.pdo import configure_pdo
@@ -68,7 +68,7 @@ class _Master:
         return self.sync.next_deadline_ns()
 
 
-def _network(cut_s: float, remap_at_s: float | None) -> dict[str, Any]:
+def _network(cut_s: float, remap_at_s: float | None, *, up_axis_z: bool = False) -> dict[str, Any]:
     clock = SimClock()
     bus = LocalBus(clock)
     frames: list[tuple[float, int, bytes]] = []
@@ -77,7 +77,19 @@ def _network(cut_s: float, remap_at_s: float | None) -> dict[str, Any]:
     load_scale = SensorConfig(load_encoder_counts_per_m=2e6, position_noise_m=2e-7, seed=11)
     configs = {1: DriveConfig(), 2: DriveConfig(axis=dataclasses.replace(ServoAxisConfig(), sensors=load_scale)),
                3: DriveConfig(setpoint_loss_cycles=3)}
+    if up_axis_z:
+        # one plant step per cycle, as the up-axis's Z at 16 kHz: the kernel's cycle is then the
+        # same length as the cycle the fast path would run in its place
+        configs[1] = DriveConfig(axis=ServoAxisConfig(loops=LoopConfig(
+            current_rate_hz=1000.0, velocity_rate_hz=1000.0, position_rate_hz=1000.0,
+            current_bandwidth_hz=150.0, velocity_bandwidth_hz=30.0, position_bandwidth_hz=8.0)))
     drives = [DriveNode(n, configs[n]) for n in NODE_IDS]
+    if up_axis_z:
+        # drive 1 on the up-axis's coupled mechanics (base, guide), stepped in the sim's own advance
+        from drives.machine_sim import UpAxisSim
+        from emulator.reproduce.up_axis import up_axis
+
+        drives[0].sim = UpAxisSim(drives[0].sim.config, up_axis().params, position_m=0.0)
     host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
     host.start()
     for d in drives:
@@ -101,6 +113,7 @@ def _network(cut_s: float, remap_at_s: float | None) -> dict[str, Any]:
         "od": [{(v.index, v.subindex): v.value for v in d.od.variables()} for d in drives],
         "states": [d.state.name for d in drives],
         "actuals": [d.actuals for d in drives],
+        "mechanics": drives[0].sim.up_axis.x.copy() if up_axis_z else None,  # type: ignore[attr-defined]
     }
 
 
@@ -111,6 +124,7 @@ def _compare(ref: dict[str, Any], new: dict[str, Any]) -> None:
     assert new["od"] == ref["od"]
     assert new["states"] == ref["states"]
     assert new["actuals"] == ref["actuals"]
+    np.testing.assert_array_equal(new["mechanics"], ref["mechanics"])
 
 
 def _both(run: Callable[[], Any], monkeypatch: pytest.MonkeyPatch) -> tuple[Any, Any]:
@@ -202,3 +216,15 @@ def test_the_fast_path_is_built_once_on_ethercat(tmp_path: Path, monkeypatch: py
     assert calls["fast"] > 1000
     assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])
     assert calls["built"] < 10
+
+
+def test_a_sim_with_its_own_advance_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sim whose advance does more than the kernel's cycle (the up-axis's Z, whose coupled
+    base and guide step with every plant step: drives.machine_sim.UpAxisSim) in csp: the fast
+    cycle, which calls the kernel itself, must leave it to its own advance."""
+    ref, new = _both(lambda: _network(cut_s=10.0, remap_at_s=None, up_axis_z=True), monkeypatch)
+    _compare(ref, new)
+    assert abs(float(ref["mechanics"][1])) > 0.0  # the base moved: the mechanics did step
+    # (on mechanics it was not tuned for, drive 1 ends in its following-error reaction, both
+    # ways; the kernel's cycle in place of the sim's advance diverged long before: 2 mm apart)
+    assert ref["states"][0] == "FAULT_REACTION_ACTIVE"
