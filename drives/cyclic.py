@@ -29,11 +29,13 @@ from typing import TYPE_CHECKING
 import can
 
 from drives.axis_sim import ServoAxisSim
+from drives.machine_sim import CoupledDrives
 from drives.plant import kernel as K
 from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.device import _EMCY_FIRST, _EMCY_LAST, _HEARTBEAT_FIRST, _HEARTBEAT_LAST
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.sync import SyncReceived
+from fieldbus.cia402.modes import ModesOfOperation
 from fieldbus.cia402.pds import PdsState
 
 if TYPE_CHECKING:
@@ -180,39 +182,111 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
         # advance, which the kernel call here would bypass
         return False
     dt = dt_ns / _NS_PER_S
-    if dt != sim._cycle_s:
+    if dt != sim._cycle_s or _setpoint_lost(node):
         return False
+    _load_csp_command(node)
+    K.advance_cycle(sim._n, sim._x, sim._rng, sim._pp, sim._pd, sim._cmd, sim._out, sim._no_trace)
+    _finish_csp_cycle(node, sim._out.tolist(), dt_ns, dt)
+    return True
+
+
+def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
+    """One csp cycle of a drive whose plant is one member of a coupled mechanism
+    (:class:`drives.node.MachineLink`, the gantry's or the arm's), enabled, no stop ramp: what
+    ``MachineLink.advance_member`` and the rest of :meth:`DriveNode._cycle` do, with every
+    member's csp command written into its command array, the mechanism's kernel called once,
+    and each member's actual values published from its outputs (the ``Actuals`` records built
+    only when asked for: ``MachineLink`` builds them for a member that takes the full path).
+    When the cycle advances the mechanism, every member must be in that regime and have seen
+    the last advance (else an index or home-edge event would have to be carried: the full
+    path does it). False (nothing done): the caller runs the full cycle."""
+    link = node.machine
+    assert link is not None
+    mech = link.sim
+    if link.t_ns is None or not isinstance(mech, CoupledDrives) or type(mech).advance is not _COUPLED_ADVANCE:
+        return False
+    key = id(node)
+    step_ns = node.step_ns
+    steps = (node.t_ns + dt_ns - link.t_ns + step_ns // 2) // step_ns
+    if steps > 0:
+        members = link.members
+        if link._unseen:
+            return False
+        for m in members:
+            if not (m.cyclic_fast_path and m.sm.stop_action is None and m.mode == _CSP_MODE
+                    and m.sm.state is _ENABLED) or _setpoint_lost(m):
+                return False
+        span_ns = steps * step_ns
+        commands = link._fast_commands
+        commands.clear()
+        for m in members:  # machine_command for each, in member order
+            commands[id(m)] = _load_csp_command(m)
+        cycle_s = span_ns / _NS_PER_S
+        # CoupledDrives.advance, with the commands already in the members' arrays
+        if cycle_s != mech._cycle_s:
+            mech._steps = mech.steps_per_cycle(cycle_s)
+            mech._cycle_s = cycle_s
+        mech._kernel(mech._steps, mech._no_trace)
+        link.t_ns += span_ns
+        fast = link._fast
+        for m in members:
+            k = id(m)
+            fast[k] = (m.sim._out.tolist(), cycle_s)
+            link._unseen.add(k)
+    entry = link._fast.get(key)
+    if entry is None:
+        return False  # covered by an advance of the full path: its record is in _latest
+    link._unseen.discard(key)
+    _finish_csp_cycle(node, entry[0], dt_ns, entry[1])
+    return True
+
+
+def _setpoint_lost(node: DriveNode) -> bool:
+    """The csp set-point loss of DriveNode._command is due (the full path raises the fault)."""
+    loss = node.config.setpoint_loss_cycles
+    last_ns = node._csp_prev_target_ns
+    return loss is not None and last_ns is not None and (node.t_ns - last_ns) // node.cycle_ns >= loss
+
+
+def _load_csp_command(node: DriveNode) -> tuple[float, float, float, float]:
+    """DriveNode._command's csp branch (no set-point loss due), written into the sim's command
+    array as ServoAxisSim._load_command would: (position, velocity, velocity offset, force
+    offset), the AxisCommand's values."""
     t_ns = node.t_ns
-    # DriveNode._command, the csp branch
     target_counts = int(node._v_target_pos.value)
     last_ns = node._csp_prev_target_ns
-    loss = node.config.setpoint_loss_cycles
     cycle_ns = node.cycle_ns
-    if loss is not None and last_ns is not None:
+    if node.config.setpoint_loss_cycles is not None and last_ns is not None:
         missing = (t_ns - last_ns) // cycle_ns
-        if missing >= loss:
-            return False  # the set-point loss fault: the full path raises it
         if missing > 0:
             target_counts += round(node._csp_rate_m_s * missing * cycle_ns / _NS_PER_S * node.cpm)
     cpm = node.cpm
-    off = node.position_offset_counts
-    target_m = (node._clamped_target(target_counts) - off) / cpm
+    target_m = (node._clamped_target(target_counts) - node.position_offset_counts) / cpm
     if node._csp_velocity_ff_m_s and last_ns is not None \
             and t_ns - last_ns > 8 * node._interp_period_s * _NS_PER_S:  # CSP_MAX_GAP_PERIODS
         node._csp_velocity_ff_m_s = 0.0
-    # ServoAxisSim.advance with its _load_command
-    cmd = sim._cmd
+    velocity = node._csp_velocity_ff_m_s
+    vel_offset = node._v_vel_offset.value / cpm
+    force_offset = node._v_torque_offset.value * node._n_per_mille
+    cmd = node.sim._cmd
     cmd[K.C_MODE] = _POSITION_MODE
     cmd[K.C_POSITION] = target_m
-    cmd[K.C_VELOCITY] = node._csp_velocity_ff_m_s
+    cmd[K.C_VELOCITY] = velocity
     cmd[K.C_FORCE] = 0.0
-    cmd[K.C_VEL_OFFSET] = node._v_vel_offset.value / cpm
-    cmd[K.C_FORCE_OFFSET] = node._v_torque_offset.value * node._n_per_mille
+    cmd[K.C_VEL_OFFSET] = vel_offset
+    cmd[K.C_FORCE_OFFSET] = force_offset
     cmd[K.C_DECEL] = 0.0
-    K.advance_cycle(sim._n, sim._x, sim._rng, sim._pp, sim._pd, cmd, sim._out, sim._no_trace)
-    o = sim._out.tolist()
-    node.set_lazy_actuals(o, dt)
-    node.t_ns = t_ns + dt_ns
+    return target_m, velocity, vel_offset, force_offset
+
+
+def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle_s: float) -> None:
+    """The rest of DriveNode._cycle after the plant's cycle, enabled in csp with no stop ramp:
+    the kernel's outputs ``o`` (over ``actuals_cycle_s``) as the lazy actuals, the drive's time,
+    its fault checks and the published actual values."""
+    sim = node.sim
+    dt = dt_ns / _NS_PER_S
+    node.set_lazy_actuals(o, actuals_cycle_s)
+    node.t_ns += dt_ns
     node._standstill_cycles = 0
     node._standstill_counts = None
     switches = int(o[K.O_SWITCHES])
@@ -222,8 +296,10 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
         assert act is not None
         node._check_faults(dt, act)
         node._publish(act)
-        return True
+        return
     counts = int(o[K.O_QM_COUNTS])
+    cpm = node.cpm
+    off = node.position_offset_counts
     # DriveNode._check_faults, enabled, no limit switch, csp
     window = float(node._v_fe_window.get())
     if window != _FE_OFF:
@@ -259,7 +335,6 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
         target_reached=o[K.O_RAMP_DONE] > 0.0,
         internal_limit=o[K.O_LIMIT_ACTIVE] > 0.0 or node._limited,
         bit12=enabled, bit13=node._fe.following_error)
-    return True
 
 
 def _emcy_constants() -> tuple[int, int, int]:
@@ -274,3 +349,6 @@ _EMCY_FOLLOWING_ERROR, _REGISTER_DEVICE_PROFILE, _LIMIT_SWITCHES = _emcy_constan
 
 #: the kernel's own cycle: csp_cycle stands in for this advance and no other
 _PLAIN_ADVANCE = ServoAxisSim.advance
+#: the coupled mechanisms' own advance: member_csp_cycle stands in for this one and no other
+_COUPLED_ADVANCE = CoupledDrives.advance
+_CSP_MODE = int(ModesOfOperation.CYCLIC_SYNC_POSITION)

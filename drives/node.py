@@ -44,7 +44,7 @@ from drives.cia402.objects import (
 )
 from drives.cia402.profile import FollowingErrorMonitor, ProfilePosition, ProfileVelocity
 from drives.cia402.state_machine import DeviceStateMachine, StopAction, StopRamp
-from drives.cyclic import CyclicPath, csp_cycle
+from drives.cyclic import CyclicPath, csp_cycle, member_csp_cycle
 from drives.plant.motor import LinearMotor, RotaryMotor
 from fieldbus.can.confinement import ErrorState
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
@@ -456,8 +456,8 @@ class DriveNode:
     def _cycle(self, dt_ns: int) -> None:
         sm = self.sm
         stop = sm.stop_action
-        if (stop is None and self.mode == _CSP and self.machine is None and self.cyclic_fast_path
-                and sm.state is PdsState.OPERATION_ENABLED and csp_cycle(self, dt_ns)):
+        if stop is None and self.mode == _CSP and self.cyclic_fast_path and sm.state is PdsState.OPERATION_ENABLED \
+                and (csp_cycle(self, dt_ns) if self.machine is None else member_csp_cycle(self, dt_ns)):
             return
         dt = dt_ns / NS_PER_S
         if self.machine is not None:
@@ -865,8 +865,16 @@ class MachineLink:
         self.t_ns: int | None = None
         self._latest: dict[int, tuple[AxisCommand, Actuals]] = {}
         self._unseen: set[int] = set()
+        #: the last advance's record of each member when the cyclic fast path made it
+        #: (drives.cyclic.member_csp_cycle): the kernel's outputs and the advance's length, s;
+        #: turned into ``_latest`` records when a member takes the full path
+        self._fast: dict[int, tuple[list[float], float]] = {}
+        #: that advance's csp commands, by member (position, velocity, velocity and force offsets)
+        self._fast_commands: dict[int, tuple[float, float, float, float]] = {}
 
     def advance_member(self, member: DriveNode, t_ns: int, dt_ns: int) -> tuple[AxisCommand, Actuals]:
+        if self._fast:
+            self._records_of_fast_advance()
         step_ns = member.step_ns
         if self.t_ns is None:
             self.t_ns = t_ns
@@ -884,6 +892,20 @@ class MachineLink:
                 self._unseen.add(key)
         self._unseen.discard(id(member))
         return self._latest[id(member)]
+
+
+    def _records_of_fast_advance(self) -> None:
+        """The (command, actuals) records the full path keeps, of an advance the fast path made."""
+        for m in self.members:
+            key = id(m)
+            entry = self._fast.get(key)
+            if entry is None:
+                continue
+            position, velocity, vel_offset, force_offset = self._fast_commands[key]
+            command = AxisCommand(LoopMode.POSITION, position, velocity, 0.0, vel_offset, force_offset)
+            self._latest[key] = (command, m.sim._actuals(entry[1], entry[0]))
+        self._fast.clear()
+        self._fast_commands.clear()
 
 
 def _carry_events(old: Actuals, new: Actuals) -> Actuals:

@@ -5,7 +5,9 @@ dictionary, and the machine's figures are bit-identical to the full path's
 SYNC on the in-process bus (CiA 301 7.2.5 SYNC, 7.2.2 PDO), with an RPDO remapped in mid-run
 (CiA 301 7.2.2.4; the master's frames then too long: EMCY 0x8220, 7.2.2.3) and a drive's
 set-points cut off (the set-point loss fault, EMCY 0x8250, and its quick-stop reaction, CiA
-402-2 6.3); and on the default gantry over the bit-exact CAN link and the EtherCAT-like line.
+402-2 6.3); and on the default gantry over the bit-exact CAN link and the EtherCAT-like line,
+whose drives are the members of one coupled mechanism (``member_csp_cycle``: a plain move, a
+TPDO remapped while it moves, a drive cut off).
 """
 
 from __future__ import annotations
@@ -228,3 +230,23 @@ def test_a_sim_with_its_own_advance_is_the_reference(monkeypatch: pytest.MonkeyP
     # (on mechanics it was not tuned for, drive 1 ends in its following-error reaction, both
     # ways; the kernel's cycle in place of the sim's advance diverged long before: 2 mm apart)
     assert ref["states"][0] == "FAULT_REACTION_ACTIVE"
+
+
+def test_the_gantry_members_take_the_fast_cycle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Not a vacuous equivalence: on the coupled gantry (drives.node.MachineLink) the steady csp
+    cycles of X1, X2 and Y go through drives.cyclic.member_csp_cycle, one kernel call per
+    advance for the three."""
+    calls = {"fast": 0, "full": 0}
+    import drives.cyclic as cyclic
+
+    member_cycle = cyclic.member_csp_cycle
+
+    def counting(node, dt_ns):  # type: ignore[no-untyped-def]
+        done = member_cycle(node, dt_ns)
+        calls["fast" if done else "full"] += 1
+        return done
+
+    monkeypatch.setattr("drives.node.member_csp_cycle", counting)
+    scenarios.can_run(scenarios.plain_move)
+    assert calls["fast"] > 1000  # three drives through the move
+    assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])

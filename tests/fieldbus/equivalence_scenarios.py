@@ -31,6 +31,7 @@ def gantry_homed_in_place() -> MachineConfig:
 
 
 def session(bench: Bench, scenario: Callable[[Bench], Any]) -> Any:
+    """What the scenario returned, and the plant's state after it (:func:`plant_state`)."""
     m = bench.master
 
     async def run() -> Any:
@@ -39,7 +40,20 @@ def session(bench: Bench, scenario: Callable[[Bench], Any]) -> Any:
         await m.home()
         return await scenario(bench)
 
-    return bench.run(run())
+    out = bench.run(run())
+    return out, plant_state(bench)
+
+
+def plant_state(bench: Bench) -> dict[str, tuple[float, ...]]:
+    """Every drive's plant state (kernel state vector, as floats: compared exactly) and the
+    coupled mechanism's: the plant, not only the frames, must be the reference's."""
+    state = {name: tuple(d.sim._x.tolist()) for name, d in bench.drives.items()}
+    mechanism = {id(d.machine.sim): d.machine.sim for d in bench.drives.values() if d.machine is not None}
+    for k, sim in enumerate(mechanism.values()):
+        xm = getattr(sim, "_xm", None)  # the gantry's beam and slider
+        if xm is not None:
+            state[f"mechanism{k}"] = tuple(xm.tolist())
+    return state
 
 
 async def plain_move(bench: Bench) -> dict[str, Any]:
