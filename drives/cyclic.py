@@ -40,7 +40,6 @@ from fieldbus.cia402.pds import PdsState
 
 if TYPE_CHECKING:
     from drives.node import DriveNode
-    from fieldbus.cia301.device import CanopenDevice
 
 _OPERATIONAL = NmtState.OPERATIONAL
 _ENABLED = PdsState.OPERATION_ENABLED
@@ -113,13 +112,13 @@ class CyclicPath:
         sync = device.sync
         if (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or not node._booted
                 or not device._booted or nmt.state is not _OPERATIONAL or len(msg.data) != self.sync_length
-                or _events_pending(device) or device.app_events or node._outbox):
+                or device._events_pending() or device.app_events or node._outbox):
             return None
         node._event_ns = now_ns
         if now_ns - node.t_ns >= node.cycle_ns:
             node.advance_to(now_ns)
             out = node._take_outbox()
-            if _events_pending(device) or nmt.state is not _OPERATIONAL:
+            if device._events_pending() or nmt.state is not _OPERATIONAL:
                 # the cycle left work for the device: its own dispatch from here, as the full path
                 out += device.on_frame(msg, now_ns)
                 return _tail(node, out)
@@ -133,7 +132,7 @@ class CyclicPath:
             hook(counter, now_ns)
         # (PDOs are allowed in operational; a hook does not change the NMT state)
         out += device.pdo.on_sync(counter, now_ns)
-        if _events_pending(device):
+        if device._events_pending():
             out += device._handle_events(now_ns)
         # (the full path's SyncReceived would be in app_events here: _react passes it by)
         return _tail(node, out)
@@ -149,14 +148,8 @@ class CyclicPath:
             return None
         node._event_ns = now_ns
         rpdo.receive(msg.data, now_ns)
-        out = device._handle_events(now_ns) if _events_pending(device) else []
+        out = device._handle_events(now_ns) if device._events_pending() else []
         return _tail(node, out)
-
-
-def _events_pending(device: CanopenDevice) -> bool:
-    """CanopenDevice._events_pending, inline."""
-    return bool(device.nmt.events or device.sync.events or device.pdo.events
-                or device.heartbeat_consumer.events or device.emcy_consumer.events or device.sdo.events)
 
 
 def _tail(node: DriveNode, out: list[can.Message]) -> list[can.Message]:
