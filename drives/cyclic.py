@@ -43,8 +43,6 @@ if TYPE_CHECKING:
 
 _OPERATIONAL = NmtState.OPERATIONAL
 _ENABLED = PdsState.OPERATION_ENABLED
-_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
-_I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 #: 0x6065 following error window: this value switches the check off (CiA 402-2).
 _FE_OFF = 0xFFFFFFFF
 _NS_PER_S = 1_000_000_000
@@ -292,7 +290,6 @@ def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle
         return
     counts = int(o[K.O_QM_COUNTS])
     cpm = node.cpm
-    off = node.position_offset_counts
     # DriveNode._check_faults, enabled, no limit switch, csp
     window = float(node._v_fe_window.get())
     if window != _FE_OFF:
@@ -300,27 +297,10 @@ def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle
         fe.window, fe.timeout_s = window, float(node._v_fe_timeout.get()) * 1e-3
         if fe.step(dt, o[K.O_Q_DEMAND] * cpm, counts / sim._cpm * cpm):
             node.fault(_EMCY_FOLLOWING_ERROR, _REGISTER_DEVICE_PROFILE)
-    # DriveNode._publish
-    v = counts
-    node._v_pos_internal.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    v = round(counts + off)
-    node._v_pos.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    v = round(o[K.O_Q_DEMAND] * cpm + off)
-    node._v_pos_demand.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    v = round(o[K.O_V_EST] * cpm)
-    node._v_vel.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    v = round(o[K.O_V_DEMAND] * cpm)
-    node._v_vel_demand.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    v = round(o[K.O_FORCE] / node._n_per_mille)
-    node._v_torque.value = _I16_MIN if v < _I16_MIN else _I16_MAX if v > _I16_MAX else v
-    v = round(1000.0 * o[K.O_CURRENT] / node._rated_current_a)
-    node._v_current.value = _I16_MIN if v < _I16_MIN else _I16_MAX if v > _I16_MAX else v
-    v = round(o[K.O_FE] * cpm)
-    node._v_fe.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    if sim._cpm_load > 0.0:
-        v = round(int(o[K.O_QL_COUNTS]) / sim._cpm_load * cpm + off)
-        node._v_pos_additional.value = _I32_MIN if v < _I32_MIN else _I32_MAX if v > _I32_MAX else v
-    node._v_inputs.value = switches
+    node._publish_values(counts, o[K.O_Q_DEMAND], o[K.O_V_EST], o[K.O_V_DEMAND], o[K.O_FORCE],
+                         o[K.O_CURRENT], o[K.O_FE],
+                         int(o[K.O_QL_COUNTS]) / sim._cpm_load if sim._cpm_load > 0.0 else None,
+                         switches)
     # DriveNode._publish_status, csp (a fault above published its own, and this one after it)
     sm = node.sm
     enabled = sm.state is _ENABLED

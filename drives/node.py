@@ -772,32 +772,43 @@ class DriveNode:
 
     # --- outputs -----------------------------------------------------------------------------
     def _publish(self, act: Actuals) -> None:
+        self._publish_values(act.position_counts, act.position_demand_m, act.velocity_m_s,
+                             act.velocity_demand_m_s, act.force_n, act.current_a,
+                             act.following_error_m, act.load_position_m, act.digital_inputs)
+        self._publish_status()
+
+    def _publish_values(self, position_counts: int, position_demand_m: float, velocity_m_s: float,
+                        velocity_demand_m_s: float, force_n: float, current_a: float,
+                        following_error_m: float, load_position_m: float | None,
+                        digital_inputs: int) -> None:
+        """The cycle's actual values into the OD (0x6063, 0x6064, 0x6062, 0x606C, 0x606B,
+        0x6077, 0x6078, 0x60F4, 0x60E4:01, 0x60FD), from an Actuals record or, on the fast
+        path, straight from the kernel's outputs (drives.cyclic)."""
         # Saturation to INTEGER32/INTEGER16 written out, not called: nine values per cycle
         # (ten with a load encoder).
         cpm, off = self.cpm, self.position_offset_counts
         lo32, hi32, lo16, hi16 = _I32_MIN, _I32_MAX, _I16_MIN, _I16_MAX
-        v = int(act.position_counts)
+        v = int(position_counts)
         self._v_pos_internal.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        v = round(act.position_counts + off)
+        v = round(position_counts + off)
         self._v_pos.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        v = round(act.position_demand_m * cpm + off)
+        v = round(position_demand_m * cpm + off)
         self._v_pos_demand.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        v = round(act.velocity_m_s * cpm)
+        v = round(velocity_m_s * cpm)
         self._v_vel.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        v = round(act.velocity_demand_m_s * cpm)
+        v = round(velocity_demand_m_s * cpm)
         self._v_vel_demand.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        v = round(act.force_n / self._n_per_mille)
+        v = round(force_n / self._n_per_mille)
         self._v_torque.value = lo16 if v < lo16 else hi16 if v > hi16 else v
-        v = round(1000.0 * act.current_a / self._rated_current_a)
+        v = round(1000.0 * current_a / self._rated_current_a)
         self._v_current.value = lo16 if v < lo16 else hi16 if v > hi16 else v
-        v = round(act.following_error_m * cpm)
+        v = round(following_error_m * cpm)
         self._v_fe.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        if act.load_position_m is not None:
+        if load_position_m is not None:
             # the load encoder in the position unit of 0x6064, in the same (homed) frame
-            v = round(act.load_position_m * cpm + off)
+            v = round(load_position_m * cpm + off)
             self._v_pos_additional.value = lo32 if v < lo32 else hi32 if v > hi32 else v
-        self._v_inputs.value = act.digital_inputs
-        self._publish_status()
+        self._v_inputs.value = digital_inputs
 
     def _publish_status(self) -> None:
         sm, mode, act = self.sm, self.mode, self.actuals
