@@ -208,10 +208,7 @@ def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
                     and m.sm.state is _ENABLED) or _setpoint_lost(m):
                 return False
         span_ns = steps * step_ns
-        commands = link._fast_commands
-        commands.clear()
-        for m in members:  # machine_command for each, in member order
-            commands[id(m)] = _load_csp_command(m)
+        commands = [_load_csp_command(m) for m in members]  # machine_command, in member order
         cycle_s = span_ns / _NS_PER_S
         # CoupledDrives.advance, with the commands already in the members' arrays
         if cycle_s != mech._cycle_s:
@@ -220,9 +217,9 @@ def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
         mech._kernel(mech._steps, mech._no_trace)
         link.t_ns += span_ns
         fast = link._fast
-        for m in members:
+        for m, command in zip(members, commands, strict=True):
             k = id(m)
-            fast[k] = (m.sim._out.tolist(), cycle_s)
+            fast[k] = (m.sim._out.tolist(), cycle_s, command)
             link._unseen.add(k)
     entry = link._fast.get(key)
     if entry is None:

@@ -877,11 +877,10 @@ class MachineLink:
         self._latest: dict[int, tuple[AxisCommand, Actuals]] = {}
         self._unseen: set[int] = set()
         #: the last advance's record of each member when the cyclic fast path made it
-        #: (drives.cyclic.member_csp_cycle): the kernel's outputs and the advance's length, s;
-        #: turned into ``_latest`` records when a member takes the full path
-        self._fast: dict[int, tuple[list[float], float]] = {}
-        #: that advance's csp commands, by member (position, velocity, velocity and force offsets)
-        self._fast_commands: dict[int, tuple[float, float, float, float]] = {}
+        #: (drives.cyclic.member_csp_cycle): the kernel's outputs, the advance's length (s) and
+        #: the csp command (position, velocity, velocity and force offsets); turned into
+        #: ``_latest`` records when a member takes the full path
+        self._fast: dict[int, tuple[list[float], float, tuple[float, float, float, float]]] = {}
 
     def advance_member(self, member: DriveNode, t_ns: int, dt_ns: int) -> tuple[AxisCommand, Actuals]:
         if self._fast:
@@ -904,7 +903,6 @@ class MachineLink:
         self._unseen.discard(id(member))
         return self._latest[id(member)]
 
-
     def _records_of_fast_advance(self) -> None:
         """The (command, actuals) records the full path keeps, of an advance the fast path made."""
         for m in self.members:
@@ -912,11 +910,10 @@ class MachineLink:
             entry = self._fast.get(key)
             if entry is None:
                 continue
-            position, velocity, vel_offset, force_offset = self._fast_commands[key]
+            outputs, cycle_s, (position, velocity, vel_offset, force_offset) = entry
             command = AxisCommand(LoopMode.POSITION, position, velocity, 0.0, vel_offset, force_offset)
-            self._latest[key] = (command, m.sim._actuals(entry[1], entry[0]))
+            self._latest[key] = (command, m.sim._actuals(cycle_s, outputs))
         self._fast.clear()
-        self._fast_commands.clear()
 
 
 def _carry_events(old: Actuals, new: Actuals) -> Actuals:
