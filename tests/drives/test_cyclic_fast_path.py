@@ -250,3 +250,25 @@ def test_the_gantry_members_take_the_fast_cycle(monkeypatch: pytest.MonkeyPatch)
     scenarios.can_run(scenarios.plain_move)
     assert calls["fast"] > 1000  # three drives through the move
     assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])
+
+
+def test_the_arm_on_can_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another coupled mechanism than the gantry: the SCARA's three csp joints on one planar arm
+    (drives.machine_sim.ArmSim), out and back: frames, figures and plant state as the full
+    path's, and the joints' cycles do take member_csp_cycle."""
+    import drives.cyclic as cyclic
+
+    calls = {"fast": 0}
+    member_cycle = cyclic.member_csp_cycle
+
+    def counting(node, dt_ns):  # type: ignore[no-untyped-def]
+        done = member_cycle(node, dt_ns)
+        calls["fast"] += done
+        return done
+
+    monkeypatch.setattr("drives.node.member_csp_cycle", counting)
+    (frames_ref, out_ref), (frames, out) = _both(scenarios.arm_run, monkeypatch)
+    assert len(frames_ref) > 1000
+    assert frames == frames_ref
+    assert out == out_ref
+    assert calls["fast"] > 1000

@@ -2,7 +2,7 @@
 bit, against its reference (the simulated-time loop's timer batching, the drive's cyclic fast
 path): a plain move, a PDO remapped while moving (CiA 301 7.2.2.4), a drive cut off the bus
 (the machine's fault reaction), on the bit-exact CAN link; a move on the EtherCAT-like line with
-its pcap trace."""
+its pcap trace; and the SCARA's coupled joints out and back."""
 
 from __future__ import annotations
 
@@ -14,8 +14,16 @@ from pathlib import Path
 from typing import Any
 
 from emulator.bench import Bench, make_bench
+from emulator.machine_file import load_machine
 from fieldbus.trace.pcap import EthercatPcapTrace
-from master.config import BusConfig, MachineConfig, default_config_path, parse_config, replace_in
+from master.config import (
+    BusConfig,
+    MachineConfig,
+    default_config_path,
+    parse_config,
+    replace_in,
+    shipped_machine_path,
+)
 from master.machine import MachineFault
 
 MOVE = {"X1": 0.12, "Y": 0.06}
@@ -107,3 +115,23 @@ def ethercat_run(path: Path) -> Any:
         return session(bench, plain_move)
     finally:
         trace.close()
+
+
+#: the SCARA's joints out and back (rad), as servonet demo moves an arm
+ARM_MOVES = ({"J1": 0.4, "J2": -0.6, "J3": 0.3}, {"J1": 0.0, "J2": 0.0, "J3": 0.0})
+
+
+def arm_run() -> tuple[list[tuple[float, int, bytes]], Any]:
+    """The SCARA (master/machines/scara.toml: three csp joints of one planar arm on its column,
+    coupled in drives.machine_sim.ArmSim) out and back on CAN: every frame, the figures and the
+    plant state."""
+    bench = make_bench(load_machine(shipped_machine_path("scara.toml")), record_frames=True)
+
+    async def moves(b: Bench) -> dict[str, Any]:
+        for targets in ARM_MOVES:
+            await b.master.move(targets)
+        return b.master.figures()
+
+    out = session(bench, moves)
+    frames = [(t, msg.arbitration_id, bytes(msg.data)) for t, msg in bench.frames]
+    return frames, out
