@@ -356,9 +356,9 @@ def _period_scan(x: np.ndarray, r: np.ndarray, periods: np.ndarray) -> tuple[flo
 
 
 def detect_cogging(model: Model, r: Residuals, exp: Experiment,
-                   long_periods: bool | None = None) -> Candidate | None:
-    """A force periodic in position; with ``long_periods`` (default: once the model has a
-    force offset) also one whose period is a sizeable part of the travel
+                   long_periods: bool = False) -> Candidate | None:
+    """A force periodic in position; with ``long_periods`` (:func:`diagnose`: once the force
+    offset is settled) also one whose period is a sizeable part of the travel
     (:func:`_long_period_cogging`)."""
     dec = 4
     q = _core(r.d.q)[::dec]
@@ -389,8 +389,6 @@ def detect_cogging(model: Model, r: Residuals, exp: Experiment,
     # took the offset's trial slot (the EMPS estimation run: a 381 mm sine on 246 mm of travel,
     # trial score 0.43 against the offset's 0.38, after which neither the offset nor the
     # friction asymmetry was tried: validation u 4.81 % against 3.82 %)
-    if long_periods is None:
-        long_periods = "force_offset" in model.effects
     long = _long_period_cogging(model, r, stroke) if long_periods else None
     if long is not None and long[0] > score:
         r2l, eff, r2_line = long
@@ -852,21 +850,21 @@ def diagnose(model: Model, exp: Experiment, use_known: bool = True,
     """Run every detector (or those in ``only``) for the effects not yet in the model; return
     the candidates that pass their evidence gate."""
     r = r or residuals(model, exp, use_known)
+    # an effect is settled once it is in the model or has been rejected
+    settled = model.effects.keys() | (exclude or set())
     out = []
     for name, detector in DETECTORS.items():
-        if name in model.effects or (exclude and name in exclude):
+        if name in settled:
             continue
         if only is not None and name not in only:
             continue
         if name in STRUCTURAL and (model.effects.keys() & STRUCTURAL):
             continue  # one coupling between motor and load
         pre = PREREQUISITES.get(name)
-        if pre and pre not in model.effects and not (exclude and pre in exclude):
+        if pre and pre not in settled:
             continue
-        if name == "cogging":
-            # the long periods once the offset is settled (in the model, or rejected)
-            c = detect_cogging(model, r, exp, long_periods="force_offset" in model.effects
-                               or bool(exclude and "force_offset" in exclude))
+        if name == "cogging":  # its long periods once the offset is settled (detect_cogging)
+            c = detect_cogging(model, r, exp, long_periods="force_offset" in settled)
         else:
             c = detector(model, r, exp)
         if c is None or c.strength < GATES.get(name, 0.0):
