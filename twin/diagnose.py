@@ -844,29 +844,60 @@ LINEAR = {"coulomb_friction", "force_offset", "asymmetric_friction", "stribeck_f
           "cogging", "position_spring"}
 
 
-def diagnose(model: Model, exp: Experiment, use_known: bool = True,
-             exclude: set[str] | None = None, only: set[str] | None = None,
-             r: Residuals | None = None) -> tuple[list[Candidate], Residuals]:
-    """Run every detector (or those in ``only``) for the effects not yet in the model; return
-    the candidates that pass their evidence gate."""
-    r = r or residuals(model, exp, use_known)
-    # an effect is settled once it is in the model or has been rejected
+#: a detector that looks further once another effect is settled: cogging scans the long
+#: periods (:func:`_long_period_cogging`) only once the force offset is in or rejected
+WIDENED_BY = {"cogging": "force_offset"}
+
+
+def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None = None,
+            silent: set[str] | None = None) -> dict[str, bool]:
+    """The effects :func:`diagnose` looks for now: not settled (in the model, or rejected in
+    ``exclude``), not ``silent`` (looked for on this model, nothing proposed), in ``only`` if
+    given, at most one motor-load coupling, and each with its prerequisite settled
+    (``PREREQUISITES``). Each maps to whether it is looked for in its widest form
+    (``WIDENED_BY``)."""
     settled = model.effects.keys() | (exclude or set())
-    out = []
-    for name, detector in DETECTORS.items():
-        if name in settled:
-            continue
-        if only is not None and name not in only:
+    out = {}
+    for name in DETECTORS:
+        if name in settled or (only is not None and name not in only) or (silent and name in silent):
             continue
         if name in STRUCTURAL and (model.effects.keys() & STRUCTURAL):
             continue  # one coupling between motor and load
         pre = PREREQUISITES.get(name)
         if pre and pre not in settled:
             continue
-        if name == "cogging":  # its long periods once the offset is settled (detect_cogging)
-            c = detect_cogging(model, r, exp, long_periods="force_offset" in settled)
+        out[name] = WIDENED_BY.get(name, name) in settled or name not in WIDENED_BY
+    return out
+
+
+def _silence(asked: dict[str, bool], silent: set[str]) -> None:
+    """After a round without a step: an effect looked for in its widest form is not asked again
+    until the model changes (else a detector that proposes nothing is asked on the same model
+    for as long as the selection runs). Such an effect is not rejected: it unlocks nothing
+    (``PREREQUISITES`` wait for an effect in the model or tried and rejected)."""
+    silent.update(n for n, widest in asked.items() if widest)
+
+
+def _anything_new(asked: dict[str, bool], now: dict[str, bool]) -> bool:
+    """Is there a question the last round did not ask: an effect unlocked by a rejection
+    (``PREREQUISITES``), or one now looked for more widely (``WIDENED_BY``)?"""
+    return any(n not in asked or (widest and not asked[n]) for n, widest in now.items())
+
+
+def diagnose(model: Model, exp: Experiment, use_known: bool = True,
+             exclude: set[str] | None = None, only: set[str] | None = None,
+             r: Residuals | None = None,
+             silent: set[str] | None = None) -> tuple[list[Candidate], Residuals]:
+    """Run the detectors of the effects :func:`askable` names; return the candidates that pass
+    their evidence gate."""
+    r = r or residuals(model, exp, use_known)
+    settled = model.effects.keys() | (exclude or set())
+    out = []
+    for name in askable(model, exclude, only, silent):
+        if name == "cogging":  # its long periods once the offset is settled (WIDENED_BY)
+            c = detect_cogging(model, r, exp, long_periods=WIDENED_BY[name] in settled)
         else:
-            c = detector(model, r, exp)
+            c = DETECTORS[name](model, r, exp)
         if c is None or c.strength < GATES.get(name, 0.0):
             continue
         out.append(c)
@@ -1313,6 +1344,7 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
     steps: list[Step] = []
     rejected: list[tuple[str, float, str]] = []
     excluded: set[str] = set()
+    silent: set[str] = set()
     part = est.slice(0, min(est.n, TRIAL_SAMPLES))
     for _ in range(max_steps + len(DETECTORS)):
         if len(steps) >= max_steps or err["u"] < NOISE_STOP * floor:
@@ -1330,14 +1362,16 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
         scored: list[tuple[float, Candidate, Model]] = []
         # cheap hypotheses first; the replay scans of the two-mass structures only when none
         # of them earns a step (and the error is well above the floor)
-        stages: list[set[str] | None] = [set(DETECTORS) - STRUCTURAL]
+        stages: list[set[str]] = [set(DETECTORS) - STRUCTURAL]
         if err["u"] > SCAN_ABOVE_FLOOR * floor:
             stages.append(STRUCTURAL)
+        asked: dict[str, bool] = {}
         for only in stages:
-            cands, _r = diagnose(model, est, use_known, excluded, only, r)
+            asked.update(askable(model, excluded, only, silent))
+            cands, _r = diagnose(model, est, use_known, excluded, only, r, silent)
             comp = with_companions(model, est) if only is STRUCTURAL else None
             if comp is not None:
-                cands_c, _ = diagnose(comp[0], est, use_known, excluded, only)
+                cands_c, _ = diagnose(comp[0], est, use_known, excluded, only, silent=silent)
                 for c in cands_c:
                     c.base, c.companions = comp
                     c.evidence += f" (scanned with {' and '.join(comp[1])} from IDIM-LS)"
@@ -1378,6 +1412,7 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                     say(f"step +{c.effect.name}{with_}: u {err['u']:.3g} -> {new_err['u']:.3g} %")
                     model, err = new, new_err
                     excluded.clear()
+                    silent.clear()
                     accepted = True
                     break
                 rejected.append((c.effect.name, float(score), c.evidence))
@@ -1393,9 +1428,9 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                 if c.effect.name not in tried:
                     rejected.append((c.effect.name, float(_sc), c.evidence))
                 excluded.add(c.effect.name)
-        if not accepted and not any(PREREQUISITES.get(n) in excluded for n in DETECTORS
-                                    if n not in excluded and n not in model.effects):
-            break
+            _silence(asked, silent)
+            if not _anything_new(asked, askable(model, excluded, set().union(*stages), silent)):
+                break
     findings = validation_findings(model, val, use_known) if val is not None else []
     for f in findings:
         say(f"validation finding: {f.effect}: {f.evidence}")
@@ -1610,11 +1645,13 @@ def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, us
     steps: list[Step] = []
     rejected: list[tuple[str, float, str]] = []
     excluded: set[str] = set()
+    silent: set[str] = set()
     err = errors(model, est, use_known=use_known)
     verr = errors(model, val, use_known=use_known) if val is not None else None
     while len(steps) < max_steps:
         r = residuals(model, est, use_known)
-        cands, _ = diagnose(model, est, use_known, excluded, only, r)
+        asked = askable(model, excluded, only, silent)
+        cands, _ = diagnose(model, est, use_known, excluded, only, r, silent)
         trials = []
         for c in cands:
             m = model.with_effect(c.effect)
@@ -1635,12 +1672,13 @@ def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, us
             say(f"step +{c.effect.name}: force error {e:.3g} -> {e2:.3g} %")
             model, e, err, verr = new, e2, new_err, new_verr
             excluded.clear()
+            silent.clear()
             continue
         for ex, c, _ in trials:
             rejected.append((c.effect.name, 1.0 - ex / e, c.evidence))
             excluded.add(c.effect.name)
-        if not any(PREREQUISITES.get(n) in excluded for n in only
-                   if n not in excluded and n not in model.effects):
+        _silence(asked, silent)
+        if not _anything_new(asked, askable(model, excluded, only, silent)):
             break
     # the delay again, now against the whole structure (it was placed with the effects found
     # before it)
