@@ -1436,22 +1436,38 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
         say(f"validation finding: {f.effect}: {f.evidence}")
     removed: list[tuple[str, str]] = []
     if steps:
+        # the backward check weighs each effect against what the others leave: judged on the
+        # trials' fit, a pulse train whose timing was placed on the trial part leaves its
+        # edges in the residual, and they hid a 4.5 N Coulomb friction beside a 172 N train
+        # (tuning block, external_force#1000019: removed at 3.9 % of a 12 % error; the final
+        # fit then reached 3.9 %, validation u 2.7 % against the oracle's 0.45 %). The timing
+        # alone is placed on the whole record first (the reduced models keep it, as no replay
+        # fit moves it); a longer fit of the full model alone would favour it over the reduced
+        # ones the check refits briefly
+        timed = _refine_pulse_timing(model, est, use_known)
+        if errors(timed, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
+            model = timed
         model, removed = backward_check(model, est, val, findings, use_known, say)
         for name, reason in removed:
             rejected.append((name, 0.0, reason))
-        # a last, longer replay fit of everything together; a load-side pulse train's timing
-        # (which the gradient does not see) first, on the whole record rather than the part
-        # the trials used
-        polished = _refine_pulse_timing(model, est, use_known)
-        polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
-        if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
-            model = polished
+        model = _polish(model, est, use_known)
     err = errors(model, est, use_known=use_known)
     verr = errors(model, val, use_known=use_known) if val is not None else None
     idim = idim_fit(model.copy(), est)
     return Identification(base, base_err, base_verr, steps, model, err, verr, rejected, idim,
                           {"quantisation.counts_per_m": encoder_resolution(est)}, findings,
                           removed, floor, {k: g for k, g in gains.items() if g != 1.0})
+
+
+def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
+    """A longer replay fit of everything together, kept if it lowers the estimation error; a
+    load-side pulse train's timing (which the gradient does not see) first, on the whole record
+    rather than the part the trials used."""
+    polished = _refine_pulse_timing(model, est, use_known)
+    polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
+    if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
+        return polished
+    return model
 
 
 def saturated_share(exp: Experiment, umax_v: float) -> float:
