@@ -866,7 +866,8 @@ def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None
         pre = PREREQUISITES.get(name)
         if pre and pre not in settled:
             continue
-        out[name] = WIDENED_BY.get(name, name) in settled or name not in WIDENED_BY
+        wider = WIDENED_BY.get(name)
+        out[name] = wider is None or wider in settled
     return out
 
 
@@ -891,11 +892,10 @@ def diagnose(model: Model, exp: Experiment, use_known: bool = True,
     """Run the detectors of the effects :func:`askable` names; return the candidates that pass
     their evidence gate."""
     r = r or residuals(model, exp, use_known)
-    settled = model.effects.keys() | (exclude or set())
     out = []
-    for name in askable(model, exclude, only, silent):
+    for name, widest in askable(model, exclude, only, silent).items():
         if name == "cogging":  # its long periods once the offset is settled (WIDENED_BY)
-            c = detect_cogging(model, r, exp, long_periods=WIDENED_BY[name] in settled)
+            c = detect_cogging(model, r, exp, long_periods=widest)
         else:
             c = DETECTORS[name](model, r, exp)
         if c is None or c.strength < GATES.get(name, 0.0):
@@ -1461,8 +1461,9 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
 
 def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
     """A longer replay fit of everything together, kept if it lowers the estimation error; a
-    load-side pulse train's timing (which the gradient does not see) first, on the whole record
-    rather than the part the trials used."""
+    load-side pulse train's timing (which the gradient does not see) scanned first, on the whole
+    record (a second pass after the one before the backward check: each of its 1-D scans
+    starts from the others' values, and the check may have taken effects out)."""
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
     if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:

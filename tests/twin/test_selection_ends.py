@@ -10,6 +10,8 @@ selection, bounded by its step count, refitted the model once more for every idl
 
 Here the Stribeck detector is replaced by one that counts its calls and never proposes: it
 may be asked once per model the selection reaches (once per accepted step, plus the start).
+With Coulomb forced to a rejection, the old loops asked it without end (inverse dynamics) and
+16 times on a model with 2 steps (replay selection).
 """
 
 from __future__ import annotations
@@ -48,14 +50,19 @@ def test_inverse_selection_asks_a_silent_detector_once_per_model(counting_stribe
     assert 1 <= len(counting_stribeck) <= len(ident.steps) + 1
 
 
-def test_inverse_selection_ends_when_the_prerequisite_is_rejected(
-        counting_stribeck: list[int], monkeypatch: pytest.MonkeyPatch) -> None:
-    # Coulomb proposed and rejected (its candidate's fit explains nothing), Stribeck unlocked
-    # and silent: the loop that did not end before
-    est = _record(12, -3.0)
+def _forced_coulomb(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Coulomb proposed with its level held at zero: its trial explains nothing, it is rejected,
+    and Stribeck (which waits for it) is unlocked."""
     monkeypatch.setitem(D.DETECTORS, "coulomb_friction",
                         lambda m, r, e: D.Candidate(CoulombFriction(0.0), "forced", 1.0,
                                                     fixed={"coulomb_friction.fc_n"}))
+
+
+def test_inverse_selection_ends_when_the_prerequisite_is_rejected(
+        counting_stribeck: list[int], monkeypatch: pytest.MonkeyPatch) -> None:
+    # the loop that did not end before
+    est = _record(12, -3.0)
+    _forced_coulomb(monkeypatch)
     ident = D._identify_inverse(est, None, 10.0, True, 8, lambda s: None)
     assert "coulomb_friction" not in ident.final.effects
     assert any(name == "coulomb_friction" for name, *_ in ident.rejected)
@@ -66,4 +73,14 @@ def test_replay_selection_asks_a_silent_detector_once_per_model(counting_stribec
     est, val = _record(11, -3.0), _record(12, -3.0)
     ident = D.identify(est, val)
     assert "coulomb_friction" in ident.final.effects
+    assert 1 <= len(counting_stribeck) <= len(ident.steps) + 1
+
+
+def test_replay_selection_with_the_prerequisite_rejected_asks_once_per_model(
+        counting_stribeck: list[int], monkeypatch: pytest.MonkeyPatch) -> None:
+    # before: one more round (a refit of the model) per silent answer, up to the step bound
+    est, val = _record(11, -3.0), _record(12, -3.0)
+    _forced_coulomb(monkeypatch)
+    ident = D.identify(est, val)
+    assert "coulomb_friction" not in ident.final.effects
     assert 1 <= len(counting_stribeck) <= len(ident.steps) + 1
