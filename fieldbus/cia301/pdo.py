@@ -671,6 +671,10 @@ class PdoService(Service):
         self.tpdo_ids: frozenset[int] = frozenset()
         #: Called after the CAN-IDs in use may have changed (a device's acceptance filter follows them).
         self.dispatch_listeners: list[Callable[[], None]] = []
+        #: False: the synchronous TPDOs are not built at a SYNC. A device behind an EtherCAT ESC
+        #: (fieldbus.ethercat.node_host) has its process data carried in the ESC's image, which
+        #: packs the mapped objects itself; its PDO frames would only be dropped.
+        self.sync_tpdo_frames = True
         self.rpdos: dict[int, Rpdo] = {}
         self.tpdos: dict[int, Tpdo] = {}
         for number in range(1, PDO_COUNT_MAX + 1):
@@ -747,6 +751,8 @@ class PdoService(Service):
         """Apply the buffered synchronous RPDOs, then send the synchronous TPDOs due at this SYNC."""
         for rpdo in self._sync_rpdos:
             rpdo.on_sync(now_ns)
+        if not self.sync_tpdo_frames:
+            return []
         out: list[can.Message] = []
         for tpdo in self._sync_tpdos:
             tpdo.on_sync(counter, now_ns, out)

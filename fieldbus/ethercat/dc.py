@@ -30,6 +30,7 @@ import math
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 #: The ESC's DC runs on a 100 MHz clock: its SYNC outputs move in 10 ns steps.
 ESC_CLOCK_PERIOD_NS = 10
@@ -72,9 +73,11 @@ class JitterModel:
         return round(x / q) * q
 
 
-@dataclass(frozen=True)
-class Sync0Event:
-    """One SYNC0 pulse: its number, the system time it was due at, and when it happened (bus time, ns)."""
+class Sync0Event(NamedTuple):
+    """One SYNC0 pulse: its number, the system time it was due at, and when it happened (bus time, ns).
+
+    A named tuple rather than a frozen dataclass: every slave records one per cycle (16 000 a
+    second on the up-axis), and a tuple is made at a third of the cost."""
 
     number: int
     due_system_ns: int
@@ -180,9 +183,17 @@ class DcUnit:
 
     def true_ns_at_system(self, system_ns: int) -> int:
         """The bus time at which this slave's system time reads ``system_ns`` (two fixed-point steps)."""
-        t = self.clock.true_ns(system_ns - self.offset_ns - round(self._correction(0)))
+        clock = self.clock
+        offset, corr0, rate, corr_t0 = self.offset_ns, self._corr0, self._rate, self._corr_t0
+        t = clock.true_ns(system_ns - offset - round(corr0 + rate * (0 - corr_t0)))
+        if type(clock) is not DcClock:
+            for _ in range(2):
+                t += system_ns - self.system_ns(t)
+            return t
+        # system_ns(t) written out, term for term as there (every SYNC0 of every slave asks)
+        start, drift_ppm = clock.start_ns, clock.drift_ppm
         for _ in range(2):
-            t += system_ns - self.system_ns(t)
+            t += system_ns - (start + t + round(t * drift_ppm * 1e-6) + offset + round(corr0 + rate * (t - corr_t0)))
         return t
 
     def latch(self, port0_true_ns: int, port1_true_ns: int | None) -> None:

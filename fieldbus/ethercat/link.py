@@ -183,6 +183,8 @@ class EthercatLink:
         self._checking = False
         self._inputs_out = False  # the cyclic frames in flight (a frame still out a cycle later is lost)
         self._outputs_out = False
+        #: the cyclic LRD + FRMW + BRD frame and what it was built for (outputs, inputs, DC reference)
+        self._inputs_frame: tuple[tuple[int, int, int | None], EthercatFrame] | None = None
         self._heartbeat_timer: Timer | None = None
         self._recover_timer: Timer | None = None
 
@@ -558,15 +560,20 @@ class EthercatLink:
         if start is not None and (now - self.sync0_lead_ns - start) % self.cycle_ns:
             self._move_sync0(now)
         m = self.master
-        dgs: list[Datagram] = []
-        if m.inputs:
-            dgs.append(Datagram.logical(Command.LRD, LOGICAL_BASE + len(m.outputs), len(m.inputs)))
-        if m.dc_reference is not None:
-            ref = m.slaves[m.dc_reference]
-            dgs.append(Datagram.physical(Command.FRMW, ref.station, Reg.DC_SYSTEM_TIME, 8))
-        dgs.append(Datagram.physical(Command.BRD, 0, SM1_STATUS, 1))
+        ref_station = m.slaves[m.dc_reference].station if m.dc_reference is not None else None
+        key = (len(m.outputs), len(m.inputs), ref_station)
+        if self._inputs_frame is None or self._inputs_frame[0] != key:
+            # The same frame every cycle: built again only when the image or the DC reference
+            # changes (the bus sends a copy, and never changes the master's frame)
+            dgs: list[Datagram] = []
+            if m.inputs:
+                dgs.append(Datagram.logical(Command.LRD, LOGICAL_BASE + len(m.outputs), len(m.inputs)))
+            if ref_station is not None:
+                dgs.append(Datagram.physical(Command.FRMW, ref_station, Reg.DC_SYSTEM_TIME, 8))
+            dgs.append(Datagram.physical(Command.BRD, 0, SM1_STATUS, 1))
+            self._inputs_frame = (key, EthercatFrame(dgs))
         self._inputs_out = True
-        self.bus.send(EthercatFrame(dgs), self._inputs_back)
+        self.bus.send(self._inputs_frame[1], self._inputs_back)
 
     def _send_outputs(self) -> None:
         self._outputs_pending = False

@@ -99,6 +99,9 @@ class SlaveNodeHost:
         sii = encode_sii(slave_description(device.od, device.node_id, dc=dc, product_name=product_name))
         self.slave = EthercatSlave(device, name=name or f"node {device.node_id}", dc=dc, dc_clock=dc_clock,
                                    jitter=jitter, sii=sii)
+        # The ESC packs the inputs from the mapped objects each cycle; the TPDO frames the device
+        # would build at its SYNC have no meaning here (_ToSlave would drop them): not built.
+        device.pdo.sync_tpdo_frames = False
         self.host = NodeHost(node, clock, _ToSlave(self.slave))
         self._sync = frame(device.sync.can_id)
         self.slave.add_cycle_hook(self._on_cycle, before_outputs=True)

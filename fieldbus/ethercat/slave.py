@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import can
 
@@ -67,6 +67,9 @@ from fieldbus.ethercat.frame import _LOGICAL, _READS, _WRITES, Command, Datagram
 from fieldbus.ethercat.sii import EEP_CONFIG, EEP_END, EepromInterface, describe, encode_sii
 
 ESC_MEMORY_BYTES = 0x10000
+_U16 = struct.Struct("<H")
+#: the little-endian unsigned registers by size
+_UNSIGNED = {1: struct.Struct("<B"), 2: _U16, 4: struct.Struct("<I"), 8: struct.Struct("<Q")}
 # the addressing classes of the commands (ETG.1000.4), as sets: every datagram passes them
 _AUTO_INCREMENT = frozenset({Command.APRD, Command.APWR, Command.APRW, Command.ARMW})
 _CONFIGURED = frozenset({Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW})
@@ -245,14 +248,13 @@ class _Sm:
     enabled: bool
     deactivated: bool
     end: int  # start + length
+    # of the control byte, decoded once (every memory access of every frame asks both)
+    mailbox: bool = field(init=False)
+    ecat_writes: bool = field(init=False)
 
-    @property
-    def mailbox(self) -> bool:
-        return self.control & 0x03 == SM_MODE_MAILBOX
-
-    @property
-    def ecat_writes(self) -> bool:
-        return self.control & 0x0C == SM_DIR_WRITE
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mailbox", self.control & 0x03 == SM_MODE_MAILBOX)
+        object.__setattr__(self, "ecat_writes", self.control & 0x0C == SM_DIR_WRITE)
 
 
 @dataclass(frozen=True)
@@ -261,6 +263,13 @@ class _Fmmu:
     length: int
     physical_start: int
     type: int
+
+
+#: a logical datagram's accesses, per FMMU it meets: (physical address, first and end byte in the
+#: datagram's data, write, write accepted, outputs-written flag, read, read accepted, inputs-read flag)
+_LogicalPlan = tuple[tuple[int, int, int, bool, bool, bool, bool, bool, bool], ...]
+#: plans a slave keeps (a master's cyclic datagrams are a handful; others clear them)
+_PLANS_KEPT = 64
 
 
 class EthercatSlave:
@@ -337,6 +346,10 @@ class EthercatSlave:
         self._sms: list[_Sm] | None = None
         self._enabled_sms: list[_Sm] = []
         self._fmmus: list[_Fmmu] | None = None
+        # the logical datagrams' plans (_logical_plan), for these FMMU and SyncManager lists
+        self._plans: dict[tuple[Command, int, int], _LogicalPlan | None] = {}
+        self._plans_fmmus: list[_Fmmu] | None = None
+        self._plans_sms: list[_Sm] | None = None
         self._last_mailbox_in: bytes | None = None
         self._now_ns = 0
         self._reset_frame_flags()
@@ -361,7 +374,7 @@ class EthercatSlave:
 
     @property
     def station_address(self) -> int:
-        return int.from_bytes(self.mem[Reg.STATION_ADDRESS:Reg.STATION_ADDRESS + 2], "little")
+        return int(_U16.unpack_from(self.mem, Reg.STATION_ADDRESS)[0])
 
     @property
     def state(self) -> AlState:
@@ -404,6 +417,9 @@ class EthercatSlave:
         return int.from_bytes(self.mem[address:address + size], "little")
 
     def _u(self, address: int, size: int) -> int:
+        unsigned = _UNSIGNED.get(size)
+        if unsigned is not None:  # (no slice copied: the SYNC0 and watchdog registers, every cycle)
+            return int(unsigned.unpack_from(self.mem, address)[0])
         return int.from_bytes(self.mem[address:address + size], "little")
 
     def _sync_al_registers(self) -> None:
@@ -496,14 +512,15 @@ class EthercatSlave:
         if cmd in _LOGICAL:
             self._logical(dg)
             return
+        address = dg.address  # ADP in the low word (Datagram.adp, inline)
         if cmd in _AUTO_INCREMENT:
-            addressed = dg.adp == 0
-            dg.adp = dg.adp + 1
+            addressed = address & 0xFFFF == 0
+            dg.address = (address & 0xFFFF0000) | ((address + 1) & 0xFFFF)
         elif cmd in _CONFIGURED:
-            addressed = dg.adp == self.station_address
+            addressed = address & 0xFFFF == _U16.unpack_from(self.mem, Reg.STATION_ADDRESS)[0]
         else:  # broadcast
             addressed = True
-            dg.adp = dg.adp + 1
+            dg.address = (address & 0xFFFF0000) | ((address + 1) & 0xFFFF)
         if cmd in _READ_MULTIPLE_WRITE:
             if addressed:
                 self._physical(dg, read=True, write=False)
@@ -522,7 +539,7 @@ class EthercatSlave:
         wrote = self._write(addr, bytes(dg.data)) if write else False
         if old is not None:
             if broadcast:
-                dg.data[:] = bytes(a | b for a, b in zip(dg.data, old, strict=True))
+                dg.data[:] = (int.from_bytes(dg.data, "little") | int.from_bytes(old, "little")).to_bytes(n, "little")
             else:
                 dg.data[:] = old
             dg.wkc += 1
@@ -531,10 +548,100 @@ class EthercatSlave:
 
     def _logical(self, dg: Datagram) -> None:
         lo = dg.address
+        data = dg.data
+        hi = lo + len(data)
+        cmd = dg.cmd
+        fmmus = self._fmmu_list()
+        self._enabled_sm_list()
+        if fmmus is not self._plans_fmmus or self._sms is not self._plans_sms:
+            self._plans.clear()
+            self._plans_fmmus, self._plans_sms = fmmus, self._sms
+        key = (cmd, lo, hi)
+        plans = self._plans
+        if key in plans:
+            plan = plans[key]
+        else:
+            if len(plans) >= _PLANS_KEPT:
+                plans.clear()
+            plan = plans[key] = self._logical_plan(cmd, lo, hi, fmmus)
+        if plan is not None:
+            mem = self.mem
+            did_read = did_write = False
+            for phys, a, b, write, write_ok, write_flag, read, read_ok, read_flag in plan:
+                if write:
+                    if write_flag:
+                        self._outputs_written = True
+                    if write_ok:
+                        mem[phys:phys + b - a] = data[a:b]
+                        did_write = True
+                if read:
+                    if read_flag:
+                        self._inputs_read = True
+                    if read_ok:
+                        data[a:b] = mem[phys:phys + b - a]
+                        did_read = True
+            if did_read:
+                dg.wkc += 1
+            if did_write:
+                dg.wkc += 2 if cmd is Command.LRW else 1
+            return
+        self._logical_through_fmmus(dg, fmmus)
+
+    def _logical_plan(self, cmd: Command, lo: int, hi: int, fmmus: list[_Fmmu]) -> _LogicalPlan | None:
+        """What :meth:`_logical_through_fmmus` does with a datagram of ``cmd`` on ``lo..hi``, worked
+        out once for the FMMUs and SyncManagers as they are: the cyclic LRD/LWR/LRW pass every
+        slave every cycle (at 16 kHz, a few hundred thousand a second). Only where every access
+        lands in process RAM under process-data SyncManagers, whose answer depends on their set-up
+        alone; None (the datagram takes the general path) where a mailbox (its full flag) or a
+        register (its side effects) is touched."""
+        steps: list[tuple[int, int, int, bool, bool, bool, bool, bool, bool]] = []
+        writes = cmd is Command.LWR or cmd is Command.LRW
+        reads = cmd is Command.LRD or cmd is Command.LRW
+        for f in fmmus:
+            a = max(lo, f.logical_start)
+            b = min(hi, f.logical_start + f.length)
+            if a >= b:
+                continue
+            phys = f.physical_start + (a - f.logical_start)
+            end = phys + (b - a)
+            if end > ESC_MEMORY_BYTES:
+                continue
+            if phys < PROCESS_RAM_START:
+                return None
+            write = bool(f.type & FMMU_TYPE_WRITE) and writes
+            read = bool(f.type & FMMU_TYPE_READ) and reads
+            write_ok, write_flag, read_ok, read_flag = True, False, True, False
+            for sm in self._enabled_sms:
+                if sm.end <= phys or sm.start >= end:
+                    continue
+                if sm.mailbox:
+                    return None
+            # _write's and _read's walks over the SyncManagers, in their order (a refusal ends
+            # the walk; a flag set before it stays set)
+            for sm in self._enabled_sms:
+                if sm.end <= phys or sm.start >= end:
+                    continue
+                if not sm.ecat_writes or sm.deactivated:
+                    write_ok = False
+                    break
+                write_flag = True
+            for sm in self._enabled_sms:
+                if sm.end <= phys or sm.start >= end:
+                    continue
+                if sm.deactivated:
+                    read_ok = False
+                    break
+                if not sm.ecat_writes:
+                    read_flag = True
+            steps.append((phys, a - lo, b - lo, write, write_ok, write_flag, read, read_ok, read_flag))
+        return tuple(steps)
+
+    def _logical_through_fmmus(self, dg: Datagram, fmmus: list[_Fmmu]) -> None:
+        lo = dg.address
         hi = lo + len(dg.data)
         cmd = dg.cmd
         did_read = did_write = False
-        for f in self._fmmu_list():
+        for f in fmmus:
             a = max(lo, f.logical_start)
             b = min(hi, f.logical_start + f.length)
             if a >= b:
@@ -607,6 +714,13 @@ class EthercatSlave:
 
     def _write_registers(self, addr: int, data: bytes) -> None:
         end = addr + len(data)
+        if Reg.DC_SYSTEM_TIME <= addr and end <= Reg.DC_SYSTEM_TIME + 8:
+            # the DC drift datagram of every cycle (ARMW/FRMW to 0x0910): the system time is not
+            # stored but compensated, and no other register is touched (the general walk below
+            # comes to the same, byte by byte)
+            if self.dc is not None:
+                self._compensate(addr, data)
+            return
         for i, byte in enumerate(data):
             at = addr + i
             if at < PROCESS_RAM_START:
@@ -867,12 +981,24 @@ class EthercatSlave:
     def _apply_outputs(self) -> None:
         sm = self._sm_list()[SM_OUTPUTS]
         pos = sm.start
+        mem = self.mem
         for m in self.rx_maps:
-            values = m.unpack(self.mem[pos:pos + m.byte_length])
-            pos += m.byte_length
+            n = m.byte_length
+            values = m.unpack(mem[pos:pos + n])
+            pos += n
+            # A value the map's struct unpacked is in its data type's range by construction: of
+            # Variable.check_value only the object's own limits are left (Variable.set, inline:
+            # every output object of every slave, every cycle).
+            in_type_range = m.byte_aligned
             for var, value in zip(m.variables, values, strict=True):
                 try:
-                    var.set(value)
+                    if not in_type_range or var.high_limit is not None or var.low_limit is not None:
+                        var.check_value(value)
+                    for hook in var.write_hooks:
+                        hook(var, value)
+                    var.value = value
+                    for on_change in var.change_hooks:
+                        on_change(var)
                 except SdoAbortError:
                     pass  # as an RPDO: a refused value leaves the object unchanged
 

@@ -237,6 +237,19 @@ def test_rpdo_synchronous_takes_effect_at_next_sync_only(tt: int) -> None:
     assert calls == [(1, 1_000_000)]
 
 
+def test_sync_tpdo_frames_off_still_actuates_the_synchronous_rpdos() -> None:
+    """Behind an EtherCAT ESC (fieldbus.ethercat.node_host) the image carries the process data: a
+    SYNC builds no TPDO frame, and the synchronous RPDOs still take effect at it (7.2.2.2)."""
+    od = drive_od()
+    svc = PdoService(od)
+    svc.on_frame(rx(0x205, bytes([7, 0, 0, 0, 0, 0, 0, 0])), 400_000)
+    assert [m.arbitration_id for m in svc.on_sync(None, 1_000_000)] == [0x185]
+    svc.sync_tpdo_frames = False
+    svc.on_frame(rx(0x205, bytes([9, 0, 0, 0, 0, 0, 0, 0])), 1_400_000)
+    assert svc.on_sync(None, 2_000_000) == []
+    assert od.get(0x6040) == 9
+
+
 @pytest.mark.parametrize("tt", [254, 255])
 def test_rpdo_event_driven_takes_effect_on_receipt(tt: int) -> None:
     od = drive_od()
