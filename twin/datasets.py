@@ -33,6 +33,9 @@ class Experiment:
     gtau: float
     known_v: np.ndarray | None = None
     name: str = ""
+    #: per-sample weight of the voltage error in the fit and the selection (None: every sample
+    #: counts alike); see twin.diagnose.dwell_weights
+    weight: np.ndarray | None = None
 
     @property
     def ts(self) -> float:
@@ -56,6 +59,7 @@ class Experiment:
 
     def slice(self, start: int, stop: int) -> Experiment:
         kv = None if self.known_v is None else self.known_v[start:stop]
+        w = None if self.weight is None else self.weight[start:stop]
         return replace(
             self,
             t=self.t[start:stop] - self.t[start],
@@ -63,6 +67,7 @@ class Experiment:
             qm=self.qm[start:stop],
             vir=self.vir[start:stop],
             known_v=kv,
+            weight=w,
         )
 
 

@@ -97,7 +97,7 @@ from twin.fit import (
     rigid_mask,
     sim_fit,
 )
-from twin.metrics import lowpass, relerr
+from twin.metrics import kinematics, lowpass, relerr
 from twin.replay import simulate_batch_u
 
 _EDGE = 30
@@ -449,10 +449,10 @@ def _scan(model: Model, exp: Experiment, effects: list[Effect],
     """Replay each candidate structure on the scan part: the best ``keep`` (best first), and
     the relative u gain of the best."""
     part = exp.slice(0, min(exp.n, SCAN_SAMPLES))
-    e0 = relerr(part.vir, replay(model, part).u)
+    e0 = relerr(part.vir, replay(model, part).u, part.weight)
     ps = np.array([model.with_effect(e).flat() for e in effects])
     u = simulate_batch_u(part, ps)
-    errs = np.array([relerr(part.vir, ui) for ui in u])
+    errs = np.array([relerr(part.vir, ui, part.weight) for ui in u])
     order = np.argsort(errs)[:keep]
     return [effects[i] for i in order], 1.0 - float(errs[order[0]]) / e0
 
@@ -936,7 +936,7 @@ def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Mode
             setattr(m.effects["external_force"], fld, float(v))
             ps.append(m.flat())
         u = simulate_batch_u(exp, np.array(ps), use_known=use_known)
-        errs = [relerr(exp.vir, ui) for ui in u]
+        errs = [relerr(exp.vir, ui, exp.weight) for ui in u]
         best = float(vals[int(np.argmin(errs))])
         model = model.copy()
         setattr(model.effects["external_force"], fld, best)
@@ -985,7 +985,7 @@ def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True
                 m0.fixed |= cand.fixed
                 options.append(m0)
             u = simulate_batch_u(part, np.array([o.flat() for o in options]), use_known=use_known)
-            m = options[int(np.argmin([relerr(part.vir, ui) for ui in u]))]
+            m = options[int(np.argmin([relerr(part.vir, ui, part.weight) for ui in u]))]
         starts.append(m)
     best, best_err = starts[0], np.inf
     names = cand.trial_names or None
@@ -1294,6 +1294,34 @@ def baseline_model(est: Experiment, umax_v: float, use_known: bool = True) -> Mo
     return sim_fit(model, est, None, max_nfev=REFIT_NFEV, use_known=use_known)
 
 
+#: weight of the voltage error where the axis dwells (the reference stands still, and so does
+#: the axis, for at least DWELL_MIN_S): what a replay does there hangs on the friction law at
+#: rest (sticking, the creep of a smooth law, pre-sliding), which no effect here models; with
+#: full weight a few dwells outweigh every move (a generated record with a true Stribeck law:
+#: 92 % of the true model's error energy in its dwells, 34 % of the samples). Not 0: a dwell
+#: still says where the axis holds. 0.1 of 0.03, 0.1 and 0.3 on the tuning block (single-effect
+#: cases within 2x of the oracle 91.2, 91.9, 91.2 %; false causes 2.5, 1.5, 2.0 %)
+DWELL_WEIGHT = 0.1
+DWELL_MIN_S = 0.05
+
+
+def dwell_weights(exp: Experiment) -> np.ndarray | None:
+    """Per-sample weights of the voltage error: DWELL_WEIGHT in the dwells, 1 elsewhere; None
+    when the record has no dwell."""
+    _, dq, _ = kinematics(exp.qm, exp.ts)
+    dqg = np.gradient(exp.qg, exp.ts)
+    v_rest = rest_speed(dq)
+    still = (np.abs(dqg) <= v_rest) & (np.abs(dq) <= v_rest)
+    n_min = max(1, round(DWELL_MIN_S / exp.ts))
+    edges = np.diff(np.concatenate(([0], still.astype(np.int8), [0])))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    w = np.ones(exp.n)
+    for a, b in zip(starts, stops, strict=True):
+        if b - a >= n_min:
+            w[a:b] = DWELL_WEIGHT
+    return w if (w < 1.0).any() else None
+
+
 def identify(est: Experiment, val: Experiment | None = None, umax_v: float = 10.0,
              use_known: bool = True, max_steps: int = MAX_STEPS,
              log: Callable[[str], None] | None = None) -> Identification:
@@ -1324,6 +1352,12 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                 say(f"known disturbance of the {which} run measured at {g:.4g}x its record")
     if isinstance(est, DriveExperiment):
         return _identify_trace(est, val, umax_v, max_steps, say)
+    if DWELL_WEIGHT != 1.0:
+        w = dwell_weights(est)
+        if w is not None:
+            est = replace(est, weight=w)
+            say(f"{100 * float(np.mean(w < 1.0)):.2g} % of the estimation samples in dwells: "
+                f"their voltage error weighed {DWELL_WEIGHT:g}")
     model = baseline_model(est, umax_v, use_known)
     base = model.copy()
     err = errors(model, est, use_known=use_known)

@@ -359,7 +359,8 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
     x0 = np.array([_get(model, n, f) for n, f, *_ in spec]) / scale
     span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
     x0 = np.minimum(np.maximum(x0, lo + 1e-6 * span), hi - 1e-6 * span)
-    norm = float(np.linalg.norm(exp.vir))
+    w = exp.weight if exp.weight is not None else 1.0
+    norm = float(np.linalg.norm(exp.vir * w))
     base = model.flat()
     index = _flat_index(model, spec)
 
@@ -378,7 +379,7 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
                              "stop": False}
 
     def resid(x: np.ndarray) -> np.ndarray:
-        r = (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
+        r = w * (simulate_flat(exp, flat_of(x), nsub, use_known).u - exp.vir) / norm
         track.update(nfev=track["nfev"] + 1, x=x.copy(), cost=0.5 * float(r @ r))
         return r
 
@@ -404,8 +405,8 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
         h = np.where(x + h <= hi, h, -h)  # step inwards at an upper bound
         xs = [x] + [x + h[i] * (np.arange(len(x)) == i) for i in range(len(x))]
         u = simulate_batch_u(exp, np.array([flat_of(xi) for xi in xs]), nsub, use_known)
-        J = np.column_stack([(u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
-        r0 = (u[0] - exp.vir) / norm
+        J = np.column_stack([w * (u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
+        r0 = w * (u[0] - exp.vir) / norm
         track.update(J=J, J_cost=0.5 * float(r0 @ r0))
         return J
 
@@ -436,4 +437,4 @@ def replay(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
 def errors(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
            use_known: bool = True) -> dict[str, float]:
     sim = replay(model, exp, nsub, use_known)
-    return relative_errors(exp.qm, exp.vir, sim.q, sim.u, exp.ts)
+    return relative_errors(exp.qm, exp.vir, sim.q, sim.u, exp.ts, exp.weight)

@@ -16,8 +16,11 @@ FILTER_ORDER = 4
 FILTER_CUTOFF_HZ = 100.0
 
 
-def relerr(y: np.ndarray, yhat: np.ndarray) -> float:
-    """100 * ||y - yhat|| / ||y||, in percent."""
+def relerr(y: np.ndarray, yhat: np.ndarray, weight: np.ndarray | None = None) -> float:
+    """100 * ||w (y - yhat)|| / ||w y||, in percent (w = 1 without ``weight``)."""
+    if weight is not None:
+        y = np.asarray(y) * weight
+        yhat = np.asarray(yhat) * weight
     den = float(np.linalg.norm(y))
     return 100.0 * float(np.linalg.norm(np.asarray(y) - np.asarray(yhat))) / (den if den > 0 else 1.0)
 
@@ -42,14 +45,15 @@ def kinematics(q: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def relative_errors(
-    qm: np.ndarray, vir: np.ndarray, q_sim: np.ndarray, u_sim: np.ndarray, ts: float
+    qm: np.ndarray, vir: np.ndarray, q_sim: np.ndarray, u_sim: np.ndarray, ts: float,
+    u_weight: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Keys q, v, a, u: relative errors in percent."""
+    """Keys q, v, a, u: relative errors in percent (``u`` weighted by ``u_weight``)."""
     qf, dq, ddq = kinematics(qm, ts)
     qfs, dqs, ddqs = kinematics(q_sim, ts)
     return {
         "q": relerr(qf, qfs),
         "v": relerr(dq, dqs),
         "a": relerr(ddq, ddqs),
-        "u": relerr(vir, u_sim),
+        "u": relerr(vir, u_sim, u_weight),
     }

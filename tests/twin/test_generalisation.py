@@ -42,14 +42,13 @@ def test_null_case_names_no_cause(null_case: tuple[Identification, float, set[st
     assert {"coulomb_friction", "force_offset"} <= set(ident.final.names)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 14, open: the true model replays this estimation run (LSODA generator, trapezoids "
-    "with dwells) at u 3.4 % against a 0.42 % measurement floor, a mismatch between generator "
-    "and twin (suspected: the generator's smooth tanh friction creeps in the dwells where the "
-    "twin's sticks), and the replay fit bends Fv and the offset to it: validation u 10.0 % "
-    "against the oracle's 1.94 %"))
 def test_null_case_validation_is_near_the_oracle(
         null_case: tuple[Identification, float, set[str], set[str]]) -> None:
+    """The true model replays this estimation run (LSODA generator, trapezoids with dwells) at
+    u 3.4 % against a 0.42 % measurement floor: the generator's smooth tanh friction creeps in
+    the dwells where the twin's sticks. With every sample weighed alike the replay fit bent Fv
+    and the offset to the dwells (validation u 10.0 % against the oracle's 1.94 %); with the
+    dwells' voltage error weighed DWELL_WEIGHT (twin.diagnose.dwell_weights) it is 2.1 %."""
     ident, oracle, _, _ = null_case
     assert ident.final_validation_relerr is not None
     assert ident.final_validation_relerr["u"] <= 2.0 * oracle
