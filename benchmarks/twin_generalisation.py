@@ -20,7 +20,7 @@ on the validation run (another reference family). Printed:
 The seeds come from the ``benchmark`` block of ``SEED_BLOCKS``, never used while tuning the
 diagnosis (``--block tuning`` runs the block that was).
 
-Run time: 200 cases (20 per category) took 250-272 s on 2 workers on the shared 2-core
+Run time: 200 cases (20 per category) took 250-291 s on 2 workers on the shared 2-core
 machine (1-6 s per case; the backlash and resonance cases are the slowest).
 """
 
