@@ -46,7 +46,7 @@ on an input-only slave) in SyncManager mode, or SYNC0 in DC mode (0x0981).
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import can
@@ -263,6 +263,20 @@ class _Fmmu:
     length: int
     physical_start: int
     type: int
+
+
+def _fmmu_spans(fmmus: list[_Fmmu], lo: int, hi: int) -> Iterator[tuple[_Fmmu, int, int, int]]:
+    """The FMMUs a logical datagram on ``lo..hi`` meets: (FMMU, first and end logical address of
+    the overlap, its physical address), where the overlap lies inside the ESC's memory."""
+    for f in fmmus:
+        a = max(lo, f.logical_start)
+        b = min(hi, f.logical_start + f.length)
+        if a >= b:
+            continue
+        phys = f.physical_start + (a - f.logical_start)
+        if phys + (b - a) > ESC_MEMORY_BYTES:
+            continue
+        yield f, a, b, phys
 
 
 #: a logical datagram's accesses, per FMMU it meets: (physical address, first and end byte in the
@@ -597,15 +611,8 @@ class EthercatSlave:
         steps: list[tuple[int, int, int, bool, bool, bool, bool, bool, bool]] = []
         writes = cmd is Command.LWR or cmd is Command.LRW
         reads = cmd is Command.LRD or cmd is Command.LRW
-        for f in fmmus:
-            a = max(lo, f.logical_start)
-            b = min(hi, f.logical_start + f.length)
-            if a >= b:
-                continue
-            phys = f.physical_start + (a - f.logical_start)
+        for f, a, b, phys in _fmmu_spans(fmmus, lo, hi):
             end = phys + (b - a)
-            if end > ESC_MEMORY_BYTES:
-                continue
             if phys < PROCESS_RAM_START:
                 return None
             write = bool(f.type & FMMU_TYPE_WRITE) and writes
@@ -641,14 +648,7 @@ class EthercatSlave:
         hi = lo + len(dg.data)
         cmd = dg.cmd
         did_read = did_write = False
-        for f in fmmus:
-            a = max(lo, f.logical_start)
-            b = min(hi, f.logical_start + f.length)
-            if a >= b:
-                continue
-            phys = f.physical_start + (a - f.logical_start)
-            if phys + (b - a) > ESC_MEMORY_BYTES:
-                continue
+        for f, a, b, phys in _fmmu_spans(fmmus, lo, hi):
             if f.type & FMMU_TYPE_WRITE and cmd in (Command.LWR, Command.LRW):
                 if self._write(phys, bytes(dg.data[a - lo:b - lo])):
                     did_write = True
