@@ -96,6 +96,7 @@ from twin.fit import (
     rest_speed,
     rigid_mask,
     sim_fit,
+    u_error,
 )
 from twin.metrics import kinematics, lowpass, relerr
 from twin.replay import simulate_batch_u
@@ -449,10 +450,10 @@ def _scan(model: Model, exp: Experiment, effects: list[Effect],
     """Replay each candidate structure on the scan part: the best ``keep`` (best first), and
     the relative u gain of the best."""
     part = exp.slice(0, min(exp.n, SCAN_SAMPLES))
-    e0 = relerr(part.vir, replay(model, part).u, part.weight)
+    e0 = u_error(part, replay(model, part).u)
     ps = np.array([model.with_effect(e).flat() for e in effects])
     u = simulate_batch_u(part, ps)
-    errs = np.array([relerr(part.vir, ui, part.weight) for ui in u])
+    errs = np.array([u_error(part, ui) for ui in u])
     order = np.argsort(errs)[:keep]
     return [effects[i] for i in order], 1.0 - float(errs[order[0]]) / e0
 
@@ -936,7 +937,7 @@ def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Mode
             setattr(m.effects["external_force"], fld, float(v))
             ps.append(m.flat())
         u = simulate_batch_u(exp, np.array(ps), use_known=use_known)
-        errs = [relerr(exp.vir, ui, exp.weight) for ui in u]
+        errs = [u_error(exp, ui) for ui in u]
         best = float(vals[int(np.argmin(errs))])
         model = model.copy()
         setattr(model.effects["external_force"], fld, best)
@@ -985,7 +986,7 @@ def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True
                 m0.fixed |= cand.fixed
                 options.append(m0)
             u = simulate_batch_u(part, np.array([o.flat() for o in options]), use_known=use_known)
-            m = options[int(np.argmin([relerr(part.vir, ui, part.weight) for ui in u]))]
+            m = options[int(np.argmin([u_error(part, ui) for ui in u]))]
         starts.append(m)
     best, best_err = starts[0], np.inf
     names = cand.trial_names or None
@@ -1352,12 +1353,11 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                 say(f"known disturbance of the {which} run measured at {g:.4g}x its record")
     if isinstance(est, DriveExperiment):
         return _identify_trace(est, val, umax_v, max_steps, say)
-    if DWELL_WEIGHT != 1.0:
-        w = dwell_weights(est)
-        if w is not None:
-            est = replace(est, weight=w)
-            say(f"{100 * float(np.mean(w < 1.0)):.2g} % of the estimation samples in dwells: "
-                f"their voltage error weighed {DWELL_WEIGHT:g}")
+    w = dwell_weights(est)
+    if w is not None:
+        est = replace(est, weight=w)
+        say(f"{100 * float(np.mean(w < 1.0)):.2g} % of the estimation samples in dwells: "
+            f"their voltage error weighed {DWELL_WEIGHT:g}")
     model = baseline_model(est, umax_v, use_known)
     base = model.copy()
     err = errors(model, est, use_known=use_known)

@@ -34,7 +34,7 @@ from drives.plant.effects import (
     model_to_flat,
 )
 from twin.datasets import Experiment
-from twin.metrics import kinematics, relative_errors
+from twin.metrics import kinematics, relative_errors, relerr
 from twin.replay import DEFAULT_NSUB, Simulation, simulate_batch_u, simulate_flat
 
 IDIM_DECIMATION = 5
@@ -432,6 +432,12 @@ def _flat_index(model: Model, spec: list[tuple[str, str, float, float, float]]) 
 def replay(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
            use_known: bool = True) -> Simulation:
     return simulate_flat(exp, model.flat(), nsub, use_known)
+
+
+def u_error(exp: Experiment, u: np.ndarray) -> float:
+    """Relative error (%) of a replayed voltage ``u`` against the record's, with the record's
+    weights (:attr:`Experiment.weight`): the ``u`` of :func:`errors`, for a voltage at hand."""
+    return relerr(exp.vir, u, exp.weight)
 
 
 def errors(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,

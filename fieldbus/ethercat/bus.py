@@ -146,17 +146,15 @@ class EthercatBus:
         Returns the transmit time (ns). The master's object is not modified: the bus
         carries the encoded bytes, and the slaves work on a decoded copy.
         """
-        trace = self.trace
-        # The bytes are made for a trace only; the timing needs the length alone (what encode
-        # checks, the datagrams fitting one frame, is checked either way)
-        raw = frame.encode() if trace is not None else None
+        # the timing needs the length alone (checked_length raises as encode does); the bytes are
+        # made for a trace only
         t0 = max(self.clock.now_ns(), self._port_free_ns)
-        timing = self.timing(len(raw) if raw is not None else frame.checked_length())
+        timing = self.timing(frame.checked_length())
         self._port_free_ns = t0 + timing.wire_ns
         self.frames_sent += 1
         self.busy_ns += timing.wire_ns
-        if trace is not None and raw is not None:
-            trace.record(raw, t0)
+        if self.trace is not None:
+            self.trace.record(frame.encode(), t0)
         if not timing.port0_ns:
             return t0  # the first link is down: nothing comes back
         on_wire = frame.copy_on_wire()  # EthercatFrame.decode(raw), from the fields

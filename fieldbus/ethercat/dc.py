@@ -183,17 +183,9 @@ class DcUnit:
 
     def true_ns_at_system(self, system_ns: int) -> int:
         """The bus time at which this slave's system time reads ``system_ns`` (two fixed-point steps)."""
-        clock = self.clock
-        offset, corr0, rate, corr_t0 = self.offset_ns, self._corr0, self._rate, self._corr_t0
-        t = clock.true_ns(system_ns - offset - round(corr0 + rate * (0 - corr_t0)))
-        if type(clock) is not DcClock:
-            for _ in range(2):
-                t += system_ns - self.system_ns(t)
-            return t
-        # system_ns(t) written out, term for term as there (every SYNC0 of every slave asks)
-        start, drift_ppm = clock.start_ns, clock.drift_ppm
+        t = self.clock.true_ns(system_ns - self.offset_ns - round(self._correction(0)))
         for _ in range(2):
-            t += system_ns - (start + t + round(t * drift_ppm * 1e-6) + offset + round(corr0 + rate * (t - corr_t0)))
+            t += system_ns - self.system_ns(t)
         return t
 
     def latch(self, port0_true_ns: int, port1_true_ns: int | None) -> None:

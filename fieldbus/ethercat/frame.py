@@ -184,38 +184,17 @@ class EthercatFrame:
         return max(ETH_MIN_FRAME_BYTES, ETH_HEADER_BYTES + ECAT_HEADER_BYTES + self._checked_datagrams_length())
 
     def encode(self) -> bytes:
-        datagrams = self.datagrams
         n = self._checked_datagrams_length()
-        # Datagram.encode for each, written out (every cyclic frame is encoded for its length and
-        # the trace, at up to 16 kHz)
-        parts: list[bytes | bytearray] = [_ETH.pack(self.dst, self.src, ETHERTYPE_ETHERCAT),
-                                          _U16.pack(n | ECAT_TYPE_DATAGRAMS << 12)]
-        last = len(datagrams) - 1
-        for i, d in enumerate(datagrams):
-            data = d.data
-            word = len(data) | (_CIRCULATING if d.circulating else 0) | (_MORE if i < last else 0)
-            parts.append(_DG_HEADER.pack(int(d.cmd), d.idx & 0xFF, d.address, word, d.irq & 0xFFFF))
-            parts.append(data)
-            parts.append(_U16.pack(d.wkc & 0xFFFF))
-        return b"".join(parts).ljust(ETH_MIN_FRAME_BYTES, b"\x00")
+        body = b"".join(d.encode(i + 1 < len(self.datagrams)) for i, d in enumerate(self.datagrams))
+        raw = _ETH.pack(self.dst, self.src, ETHERTYPE_ETHERCAT) + _U16.pack(n | ECAT_TYPE_DATAGRAMS << 12) + body
+        return raw.ljust(ETH_MIN_FRAME_BYTES, b"\x00")
 
     def copy_on_wire(self) -> EthercatFrame:
         """What :meth:`decode` makes of :meth:`encode`'s bytes, made from the fields (the bus hands
         every frame it sends to the slaves as such a copy): the same datagrams, with the header
         fields cut to their widths on the wire."""
-        out = []
-        for dg in self.datagrams:
-            cmd, data = dg.cmd, dg.data
-            if type(cmd) is not Command or len(data) > MAX_DATAGRAM_DATA_BYTES:
-                out.append(Datagram(cmd, dg.address, bytearray(data), idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF,
-                                    irq=dg.irq & 0xFFFF, circulating=dg.circulating))
-                continue
-            # the fields are already what __post_init__ would make of them: it is passed by (every
-            # datagram of every frame sent is copied so)
-            copy = object.__new__(Datagram)
-            copy.__dict__.update(cmd=cmd, address=dg.address & 0xFFFFFFFF, data=bytearray(data), idx=dg.idx & 0xFF,
-                                 wkc=dg.wkc & 0xFFFF, irq=dg.irq & 0xFFFF, circulating=dg.circulating)
-            out.append(copy)
+        out = [Datagram(dg.cmd, dg.address, dg.data, idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF,
+                        irq=dg.irq & 0xFFFF, circulating=dg.circulating) for dg in self.datagrams]
         return EthercatFrame(out, bytes(self.dst), bytes(self.src))
 
     @classmethod

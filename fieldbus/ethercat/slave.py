@@ -67,9 +67,8 @@ from fieldbus.ethercat.frame import _LOGICAL, _READS, _WRITES, Command, Datagram
 from fieldbus.ethercat.sii import EEP_CONFIG, EEP_END, EepromInterface, describe, encode_sii
 
 ESC_MEMORY_BYTES = 0x10000
-_U16 = struct.Struct("<H")
 #: the little-endian unsigned registers by size
-_UNSIGNED = {1: struct.Struct("<B"), 2: _U16, 4: struct.Struct("<I"), 8: struct.Struct("<Q")}
+_UNSIGNED = {1: struct.Struct("<B"), 2: struct.Struct("<H"), 4: struct.Struct("<I"), 8: struct.Struct("<Q")}
 # the addressing classes of the commands (ETG.1000.4), as sets: every datagram passes them
 _AUTO_INCREMENT = frozenset({Command.APRD, Command.APWR, Command.APRW, Command.ARMW})
 _CONFIGURED = frozenset({Command.FPRD, Command.FPWR, Command.FPRW, Command.FRMW})
@@ -388,7 +387,7 @@ class EthercatSlave:
 
     @property
     def station_address(self) -> int:
-        return int(_U16.unpack_from(self.mem, Reg.STATION_ADDRESS)[0])
+        return self._u(Reg.STATION_ADDRESS, 2)
 
     @property
     def state(self) -> AlState:
@@ -531,7 +530,7 @@ class EthercatSlave:
             addressed = address & 0xFFFF == 0
             dg.address = (address & 0xFFFF0000) | ((address + 1) & 0xFFFF)
         elif cmd in _CONFIGURED:
-            addressed = address & 0xFFFF == _U16.unpack_from(self.mem, Reg.STATION_ADDRESS)[0]
+            addressed = address & 0xFFFF == self.station_address
         else:  # broadcast
             addressed = True
             dg.address = (address & 0xFFFF0000) | ((address + 1) & 0xFFFF)
@@ -565,11 +564,10 @@ class EthercatSlave:
         data = dg.data
         hi = lo + len(data)
         cmd = dg.cmd
-        fmmus = self._fmmu_list()
-        self._enabled_sm_list()
-        if fmmus is not self._plans_fmmus or self._sms is not self._plans_sms:
+        fmmus, sms = self._fmmu_list(), self._sm_list()
+        if fmmus is not self._plans_fmmus or sms is not self._plans_sms:
             self._plans.clear()
-            self._plans_fmmus, self._plans_sms = fmmus, self._sms
+            self._plans_fmmus, self._plans_sms = fmmus, sms
         key = (cmd, lo, hi)
         plans = self._plans
         if key in plans:
@@ -617,24 +615,18 @@ class EthercatSlave:
                 return None
             write = bool(f.type & FMMU_TYPE_WRITE) and writes
             read = bool(f.type & FMMU_TYPE_READ) and reads
+            met = [sm for sm in self._enabled_sms if sm.end > phys and sm.start < end]
+            if any(sm.mailbox for sm in met):
+                return None
             write_ok, write_flag, read_ok, read_flag = True, False, True, False
-            for sm in self._enabled_sms:
-                if sm.end <= phys or sm.start >= end:
-                    continue
-                if sm.mailbox:
-                    return None
             # _write's and _read's walks over the SyncManagers, in their order (a refusal ends
             # the walk; a flag set before it stays set)
-            for sm in self._enabled_sms:
-                if sm.end <= phys or sm.start >= end:
-                    continue
+            for sm in met:
                 if not sm.ecat_writes or sm.deactivated:
                     write_ok = False
                     break
                 write_flag = True
-            for sm in self._enabled_sms:
-                if sm.end <= phys or sm.start >= end:
-                    continue
+            for sm in met:
                 if sm.deactivated:
                     read_ok = False
                     break
@@ -987,18 +979,13 @@ class EthercatSlave:
             values = m.unpack(mem[pos:pos + n])
             pos += n
             # A value the map's struct unpacked is in its data type's range by construction: of
-            # Variable.check_value only the object's own limits are left (Variable.set, inline:
-            # every output object of every slave, every cycle).
+            # Variable.check_value only the object's own limits are left (every output object of
+            # every slave, every cycle).
             in_type_range = m.byte_aligned
             for var, value in zip(m.variables, values, strict=True):
                 try:
-                    if not in_type_range or var.high_limit is not None or var.low_limit is not None:
-                        var.check_value(value)
-                    for hook in var.write_hooks:
-                        hook(var, value)
-                    var.value = value
-                    for on_change in var.change_hooks:
-                        on_change(var)
+                    var.set(value, check=not in_type_range or var.high_limit is not None
+                            or var.low_limit is not None)
                 except SdoAbortError:
                     pass  # as an RPDO: a refused value leaves the object unchanged
 
