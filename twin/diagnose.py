@@ -30,7 +30,12 @@ effect. It can only remove one: once the forward selection stops, every effect i
 turn and the rest refitted on the estimation run (:func:`backward_check`). The effect stays only
 if it still explains ``ACCEPT_REL_GAIN`` of the estimation error that the others do not, and, with
 a validation run, if it also lowers the validation error by ``VAL_MIN_GAIN``: a cause that is
-real on one run of a machine shows on another.
+real on one run of a machine shows on another. The validation run does not outweigh decisive
+estimation evidence, though: an effect that explains ``DECISIVE_GAIN`` (half) of the estimation
+error the others leave stays whatever the validation run says. The veto took out such effects
+where the validation run is replayed poorly by the true model as well (tuning seeds: a cogging
+that explained 66 % of the estimation error, for a validation u of 26.7 against 25.9 % without
+it, the true model's 21.2 %); every false cause it caught there explained 43 % or less.
 
 **What the validation run shows by itself.** A disturbance present in the validation run and not
 in the estimation run (EMPS: the pulses of ``DATA_EMPS_PULSES.mat`` when ``pulses_N`` is not
@@ -108,10 +113,15 @@ STRUCTURAL_REL_GAIN = 0.10
 STRUCTURAL = {"resonance", "backlash"}
 #: the validation-error gain an effect must bring, in the backward check, to stay
 VAL_MIN_GAIN = 0.01
+#: an effect that explains this share of the estimation error the others leave is not taken out
+#: by the validation run alone (see :func:`backward_check`)
+DECISIVE_GAIN = 0.5
 #: stop when the estimation u error is within this factor of the measurement floor. At 1.3
 #: a noisy record (floor 3.4 %) stopped at u 4.0 %, i.e. with a model error of 2 % beside the
-#: noise, and left a 110 Hz mode unexamined (tuning seed)
-NOISE_STOP = 1.1
+#: noise, and left a 110 Hz mode unexamined (tuning seed). At 1.1, a record whose floor the
+#: true model reaches (6.55 % against a floor of 6.61 %) stopped at 7.22 %, its asymmetric
+#: friction unexamined (tuning seed asymmetric_friction#1000011)
+NOISE_STOP = 1.05
 MIN_SCORE = 0.01
 #: candidates per stage given a trial fit, ranked by :func:`predicted_gain`
 TRIAL_TOP = 3
@@ -1150,15 +1160,18 @@ def noise_floor_u(exp: Experiment, umax_v: float, use_known: bool = True) -> flo
     known = exp.known_v if (use_known and exp.known_v is not None) else 0.0
     r_c = exp.vir - known - np.clip(controller_law(exp), -umax_v, umax_v)
     sig_v = _robust_sigma(np.diff(r_c)) / math.sqrt(2)
-    energy = exp.n * sig_v**2
+    # in the metric of the errors it is compared with (relerr, with the record's weights)
+    w2 = np.ones(exp.n) if exp.weight is None else np.asarray(exp.weight) ** 2
+    energy = float(w2.sum()) * sig_v**2
     cpm = encoder_resolution(exp)
     if cpm > 0:
         step = 1.0 / cpm
         h1 = exp.kv / (2 * exp.ts)
         var = step**2 / 12 * ((exp.kp * exp.kv + h1) ** 2 + h1**2)
         moving = np.concatenate([[False, False], exp.qm[2:] != exp.qm[:-2]])
-        energy += var * float(moving.sum())
-    return 100.0 * math.sqrt(energy) / float(np.linalg.norm(exp.vir))
+        energy += var * float(w2[moving].sum())
+    vir = exp.vir if exp.weight is None else exp.vir * exp.weight
+    return 100.0 * math.sqrt(energy) / float(np.linalg.norm(vir))
 
 
 def encoder_resolution(exp: Experiment) -> float:
@@ -1217,8 +1230,9 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
     Each effect (except the baseline's viscous friction) is removed and the rest refitted on
     the estimation run. The effect stays if it explains ``required_gain`` of the estimation
     error the others do not, and, with a validation run, lowers the validation error (with the
-    findings accounted for) by ``VAL_MIN_GAIN``. The weakest offender goes first, then the
-    check runs again on what is left.
+    findings accounted for) by ``VAL_MIN_GAIN``, unless it explains ``DECISIVE_GAIN`` of the
+    estimation error (see the module doc). The weakest offender goes first, then the check
+    runs again on what is left.
     """
     removed: list[tuple[str, str]] = []
     if len(model.effects) <= 1:
@@ -1245,13 +1259,14 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
                           f"do not ({est_u:.3g} vs {e_red:.3g} % without it)")
             else:
                 vgain = np.inf
-                if val is not None and val_u is not None:
+                if val is not None and val_u is not None and gain < DECISIVE_GAIN:
                     v_red = errors(_with_findings(reduced, findings), val,
                                    use_known=use_known)["u"]
                     vgain = 1.0 - val_u / max(v_red, 1e-12)
                     if vgain < VAL_MIN_GAIN:
                         reason = (f"does not carry over to the validation run (u {val_u:.3g} % "
-                                  f"with it, {v_red:.3g} % without)")
+                                  f"with it, {v_red:.3g} % without; it explains "
+                                  f"{100 * gain:.2g} % of the estimation u error)")
                         gain = min(gain, vgain)
                 if gain > 3 * required_gain(name) and vgain > 3 * VAL_MIN_GAIN:
                     clear.add(name)

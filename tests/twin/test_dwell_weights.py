@@ -52,3 +52,37 @@ def test_a_record_that_never_rests_has_no_weights() -> None:
 def test_the_emps_runs_have_no_dwell() -> None:
     for name in ("DATA_EMPS.mat", "DATA_EMPS_PULSES.mat"):
         assert D.dwell_weights(load(EMPS_DIR / name)) is None
+
+
+def test_the_measurement_floor_is_weighed_as_the_errors_are() -> None:
+    """The floor the selection stops at (``noise_floor_u``, ``NOISE_STOP``) is the error the
+    measurement alone causes, in the metric of the errors it is compared with: on records with
+    dwells, the weighted one. On generated null cases (the Euler generator: its friction law
+    is the twin's own, so the true model's error is the measurement's), the true model does
+    not beat the weighted floor; the unweighted floor lay above the true model's error (3.29
+    against 2.78 %, 0.51 against 0.45 %, ...), so that a selection within NOISE_STOP of it had
+    stopped short of the truth (tuning seed stribeck_friction#1000014: stopped at 4.82 % on an
+    unweighted floor of 4.49 %, the true model at 4.01 %)."""
+    from dataclasses import replace
+
+    from tests.twin.generators.cases import SEED_BLOCKS, draw, record
+    from tests.twin.generators.truth import true_model
+    from twin.fit import errors
+
+    above = 0
+    checked = 0
+    for i in range(20):
+        case = draw("null", SEED_BLOCKS["tests"] + i)
+        if case.generator != "euler" or case.references[0] != "trapezoids":
+            continue
+        est, _ = record(case)
+        w = D.dwell_weights(est)
+        if w is None:
+            continue
+        weighted = replace(est, weight=w)
+        truth = errors(true_model(case), weighted)["u"]
+        assert D.noise_floor_u(weighted, case.loop.umax_v) <= 1.02 * truth
+        above += D.noise_floor_u(est, case.loop.umax_v) > 1.02 * truth
+        checked += 1
+    assert checked >= 4
+    assert above >= 2  # what the unweighted floor did on the same records
