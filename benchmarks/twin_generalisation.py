@@ -33,6 +33,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import binomtest
 
 from tests.twin.generators.cases import (
     BASE_EFFECTS,
@@ -99,6 +100,13 @@ def _pct(x: float) -> str:
     return f"{100 * x:5.1f} %"
 
 
+def wilson_interval(successes: int, n: int) -> tuple[float, float]:
+    """The 95 % (Wilson score) interval of a share measured on ``n`` cases: 160 cases pin a
+    share near 90 % down to about +-5 points, so two seed blocks may differ by that much."""
+    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
 def report(outcomes: list[Outcome]) -> None:
     cats = [c for c in CATEGORIES if any(o.category == c for o in outcomes)]
     short = {n: n.split("_")[0][:8] for n in COLUMNS}
@@ -125,9 +133,11 @@ def report(outcomes: list[Outcome]) -> None:
               f"{r.max():8.2f}{np.mean([o.seconds for o in rows]):8.2f}")
     single = [o for o in outcomes if len(o.hidden) == 1]
     if single:
-        good = np.mean([o.all_named and o.ratio <= 2.0 for o in single])
-        print(f"\nsingle-effect cases named with u within 2x of the oracle: {_pct(float(good))} "
-              f"of {len(single)} (target >= 90 %)")
+        hits = sum(o.all_named and o.ratio <= 2.0 for o in single)
+        lo, hi = wilson_interval(hits, len(single))
+        print(f"\nsingle-effect cases named with u within 2x of the oracle: "
+              f"{_pct(hits / len(single))} of {len(single)} (95 % interval {100 * lo:.1f}-"
+              f"{100 * hi:.1f} %; target >= 90 %)")
     false = np.mean([bool(o.false_causes) for o in outcomes])
     print(f"cases with a false cause: {_pct(float(false))} of {len(outcomes)} (target < 5 %)")
     lc = [o for o in outcomes if o.notes.get("limit_cycle_intended")]

@@ -1516,8 +1516,42 @@ def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
     if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
-        return polished
-    return model
+        model = polished
+    return _stribeck_shape(model, est, use_known)
+
+
+#: the Stribeck curve's exponents tried by the polish (the fit holds it: see twin.fit.FREE)
+STRIBECK_DELTAS = (1.0, 1.5, 2.0)
+
+
+def _stribeck_shape(model: Model, est: Experiment, use_known: bool) -> Model:
+    """The Stribeck exponent that fits the estimation run best.
+
+    The detector proposes the Gaussian shape (2); the generated plants and real guides have
+    1-2, and a wrong exponent is made up for by the Stribeck speed and the Coulomb level, which
+    then do not carry over to another run (tuning seed pair#1000003: validation u 2.2x the
+    oracle's at 2, 1.3x at the exponent the estimation run prefers). Each exponent is fitted
+    with the rest on the trial part and judged on the whole run; a winner is refitted on the
+    whole run and kept if it still beats the model as it was."""
+    eff = model.effects.get("stribeck_friction")
+    if not isinstance(eff, StribeckFriction):
+        return model
+    part = est.slice(0, min(est.n, TRIAL_SAMPLES))
+    u0 = errors(model, est, use_known=use_known)["u"]
+    best, best_u = None, u0
+    for delta in STRIBECK_DELTAS:
+        if delta == eff.delta:
+            continue
+        m = model.copy()
+        m.effects["stribeck_friction"] = replace(eff, delta=delta)
+        m = sim_fit(m, part, None, max_nfev=TRIAL_NFEV, use_known=use_known)
+        u = errors(m, est, use_known=use_known)["u"]
+        if u < best_u:
+            best, best_u = m, u
+    if best is None:
+        return model
+    best = sim_fit(best, est, None, max_nfev=REFIT_NFEV, use_known=use_known)
+    return best if errors(best, est, use_known=use_known)["u"] < u0 else model
 
 
 def saturated_share(exp: Experiment, umax_v: float) -> float:
