@@ -123,6 +123,9 @@ DECISIVE_GAIN = 0.5
 #: friction unexamined (tuning seed asymmetric_friction#1000011)
 NOISE_STOP = 1.05
 MIN_SCORE = 0.01
+#: a cheap hypothesis whose trial removes less than this share of the error does not take the
+#: step before the two-mass structures have been scanned too: the best of both goes first
+STRUCTURAL_ALONGSIDE = 0.2
 #: candidates per stage given a trial fit, ranked by :func:`predicted_gain`
 TRIAL_TOP = 3
 TRIAL_NFEV = 6
@@ -1410,11 +1413,13 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
         tried: set[str] = set()
         scored: list[tuple[float, Candidate, Model]] = []
         # cheap hypotheses first; the replay scans of the two-mass structures only when none
-        # of them earns a step (and the error is well above the floor)
+        # of them earns a step, or when the best of them is weak (STRUCTURAL_ALONGSIDE), and
+        # the error is well above the floor
         stages: list[set[str]] = [set(DETECTORS) - STRUCTURAL]
         if err["u"] > SCAN_ABOVE_FLOOR * floor:
             stages.append(STRUCTURAL)
         asked: dict[str, bool] = {}
+        pending: list[tuple[float, Candidate, Model]] = []
         for only in stages:
             asked.update(askable(model, excluded, only, silent))
             cands, _r = diagnose(model, est, use_known, excluded, only, r, silent)
@@ -1435,7 +1440,15 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                 say(f"  candidate {c.effect.name}: score {score:.4f} ({c.evidence})")
             stage_scored.sort(key=lambda x: -x[0])
             scored += stage_scored
-            for score, c, tm in stage_scored[:2]:
+            if only is not STRUCTURAL and len(stages) > 1 and stage_scored \
+                    and stage_scored[0][0] < STRUCTURAL_ALONGSIDE:
+                pending = stage_scored
+                continue
+            # each stage keeps its two tries; the best of both goes first
+            tries = sorted(pending[:2] + stage_scored[:2], key=lambda x: -x[0])
+            stage_scored = sorted(pending + stage_scored, key=lambda x: -x[0])
+            pending = []
+            for score, c, tm in tries:
                 if score < MIN_SCORE:
                     break
                 tried.add(c.effect.name)
