@@ -1164,7 +1164,8 @@ def noise_floor_u(exp: Experiment, umax_v: float, use_known: bool = True) -> flo
     r_c = exp.vir - known - np.clip(controller_law(exp), -umax_v, umax_v)
     sig_v = _robust_sigma(np.diff(r_c)) / math.sqrt(2)
     # in the metric of the errors it is compared with (relerr, with the record's weights)
-    w2 = np.ones(exp.n) if exp.weight is None else np.asarray(exp.weight) ** 2
+    w = np.ones(exp.n) if exp.weight is None else np.asarray(exp.weight)
+    w2 = w**2
     energy = float(w2.sum()) * sig_v**2
     cpm = encoder_resolution(exp)
     if cpm > 0:
@@ -1173,8 +1174,7 @@ def noise_floor_u(exp: Experiment, umax_v: float, use_known: bool = True) -> flo
         var = step**2 / 12 * ((exp.kp * exp.kv + h1) ** 2 + h1**2)
         moving = np.concatenate([[False, False], exp.qm[2:] != exp.qm[:-2]])
         energy += var * float(w2[moving].sum())
-    vir = exp.vir if exp.weight is None else exp.vir * exp.weight
-    return 100.0 * math.sqrt(energy) / float(np.linalg.norm(vir))
+    return 100.0 * math.sqrt(energy) / float(np.linalg.norm(exp.vir * w))
 
 
 def encoder_resolution(exp: Experiment) -> float:
@@ -1528,16 +1528,19 @@ def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
     starts from the others' values, and the check may have taken effects out)."""
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
-    if errors(polished, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
-        model = polished
-    return _stribeck_shape(model, est, use_known)
+    u_model = errors(model, est, use_known=use_known)["u"]
+    u_polished = errors(polished, est, use_known=use_known)["u"]
+    if u_polished < u_model:
+        model, u_model = polished, u_polished
+    return _stribeck_shape(model, est, use_known, u_model)
 
 
 #: the Stribeck curve's exponents tried by the polish (the fit holds it: see twin.fit.FREE)
 STRIBECK_DELTAS = (1.0, 1.5, 2.0)
 
 
-def _stribeck_shape(model: Model, est: Experiment, use_known: bool) -> Model:
+def _stribeck_shape(model: Model, est: Experiment, use_known: bool,
+                    u_model: float | None = None) -> Model:
     """The Stribeck exponent that fits the estimation run best.
 
     The detector proposes the Gaussian shape (2); the generated plants and real guides have
@@ -1545,12 +1548,13 @@ def _stribeck_shape(model: Model, est: Experiment, use_known: bool) -> Model:
     then do not carry over to another run (tuning seed pair#1000003: validation u 2.2x the
     oracle's at 2, 1.3x at the exponent the estimation run prefers). Each exponent is fitted
     with the rest on the trial part and judged on the whole run; a winner is refitted on the
-    whole run and kept if it still beats the model as it was."""
+    whole run and kept if it still beats the model as it was (``u_model``: its estimation u
+    error, when the caller has it)."""
     eff = model.effects.get("stribeck_friction")
     if not isinstance(eff, StribeckFriction):
         return model
     part = est.slice(0, min(est.n, TRIAL_SAMPLES))
-    u0 = errors(model, est, use_known=use_known)["u"]
+    u0 = errors(model, est, use_known=use_known)["u"] if u_model is None else u_model
     best, best_u = None, u0
     for delta in STRIBECK_DELTAS:
         if delta == eff.delta:

@@ -12,6 +12,8 @@ stage keeps its two tries). Here a generated backlash plant of the tests block.
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from tests.twin.generators.cases import SEED_BLOCKS, draw, record
@@ -36,6 +38,6 @@ def test_the_backlash_is_found_beside_a_weak_cheap_step(case_runs) -> None:  # t
 
 def test_without_it_the_cheap_steps_go_first(case_runs, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
     case, est, val = case_runs
-    monkeypatch.setattr(D, "STRUCTURAL_ALONGSIDE", 0.0)
+    monkeypatch.setattr(D, "STRUCTURAL_ALONGSIDE", -math.inf)  # the rule before: never
     ident = D.identify(est, val, umax_v=case.loop.umax_v)
     assert "backlash" not in ident.final.effects
