@@ -13,6 +13,12 @@ is done without the generic layers in between: the SYNC without its event object
 cycle with the kernel called on the command array directly and the actual values published
 from the kernel's outputs, without an ``Actuals`` record unless something asks for it.
 
+The steady SYNC itself is one compiled call (:class:`CompiledSync`, ``drives.cyclic_kernel``): the
+cycle, the lock to the SYNC, the RPDOs applied and the TPDOs packed, on the drive's process image
+(``fieldbus.cia301.image``: the objects the cycle and the PDOs touch, held in one int64 array
+that the compiled code reads and writes), so that what is left in Python per SYNC is the checks
+that the case is still the steady one and the TPDO frames themselves.
+
 Anything that is not the steady case (an SDO, NMT, a heartbeat, an event left in a service, a
 fault found, a remap, a stop ramp, another mode, a SYNC out of its length, a cycle that is not
 whole) is handed to the full path, which stays the reference: the fast path is an
@@ -24,22 +30,27 @@ a PDO remapped in mid-run.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import can
+import numpy as np
 
+from drives import cyclic_kernel as CK
 from drives.axis_sim import ServoAxisSim
 from drives.machine_sim import CoupledDrives
 from drives.plant import kernel as K
 from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.device import _EMCY_FIRST, _EMCY_LAST, _HEARTBEAT_FIRST, _HEARTBEAT_LAST
 from fieldbus.cia301.nmt import NmtState
+from fieldbus.cia301.pdo import TransmissionType
 from fieldbus.cia301.sync import SyncReceived
 from fieldbus.cia402.modes import ModesOfOperation
 from fieldbus.cia402.pds import PdsState
 
 if TYPE_CHECKING:
     from drives.node import DriveNode
+    from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
 
 _OPERATIONAL = NmtState.OPERATIONAL
 _ENABLED = PdsState.OPERATION_ENABLED
@@ -93,13 +104,18 @@ class CyclicPath:
         self.sync_length = 1 if ok and self.overflow_value is not None and int(self.overflow_value) >= 2 else 0
         self.rpdos = dict(pdo._rpdo_by_id)
         self.sync_hooks = device._sync_hooks
+        self.image_generation = node.image.generation
+        #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: this mapping is not one it
+        #: packs (every SYNC takes the Python steps below).
+        self.compiled = CompiledSync.build(node) if sync_id >= 0 else None
 
     def current(self) -> bool:
         """Still built from the device's routing as it is now (which has an acceptance set)."""
         device = self.node.device
         return (self.acceptance is not None and device.pdo.rpdo_ids is self.rpdo_ids and device._acceptance is self.acceptance
                 and (self.cob_var is None or self.cob_var.value == self.cob_value)
-                and (self.overflow_var is None or self.overflow_var.value == self.overflow_value))
+                and (self.overflow_var is None or self.overflow_var.value == self.overflow_value)
+                and self.node.image.generation == self.image_generation)
 
     # --- frames (the node asked current() first) ------------------------------------------------
     def on_sync(self, msg: can.Message, now_ns: int) -> list[can.Message] | None:
@@ -107,14 +123,19 @@ class CyclicPath:
         node = self.node
         device = node.device
         nmt = device.nmt
-        sync = device.sync
         if (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or not node._booted
                 or not device._booted or nmt.state is not _OPERATIONAL or len(msg.data) != self.sync_length
                 or device._events_pending() or device.app_events or node._outbox):
             return None
         node._event_ns = now_ns
-        if now_ns - node.t_ns >= node.cycle_ns:
-            node.advance_to(now_ns)
+        compiled = self.compiled
+        done = compiled.sync(msg, now_ns, self.sync_length) if compiled is not None else None
+        if done is not None and done is not _CYCLE_DONE:
+            return done
+        if done is _CYCLE_DONE or now_ns - node.t_ns >= node.cycle_ns:
+            if done is None:
+                node.advance_to(now_ns)
+            # (done: the compiled cycle ended out of its plain case, its end ran in Python)
             out = node._take_outbox()
             if device._events_pending() or nmt.state is not _OPERATIONAL:
                 # the cycle left work for the device: its own dispatch from here, as the full path
@@ -122,6 +143,13 @@ class CyclicPath:
                 return _tail(node, out)
         else:
             out = []
+        return self._sync_steps(msg, now_ns, out)
+
+    def _sync_steps(self, msg: can.Message, now_ns: int, out: list[can.Message]) -> list[can.Message]:
+        """The SYNC after the cycle it ended: the consumer, the hooks, the PDOs."""
+        node = self.node
+        device = node.device
+        sync = device.sync
         # SyncConsumer.on_frame and the device's handling of its event, without the event
         sync._last_sync_ns = now_ns
         sync._lost = False
@@ -148,6 +176,219 @@ class CyclicPath:
         rpdo.receive(msg.data, now_ns)
         out = device._handle_events(now_ns) if device._events_pending() else []
         return _tail(node, out)
+
+
+#: CompiledSync.sync: the cycle ran, ended in Python; the SYNC's own steps are left
+_CYCLE_DONE: list[can.Message] = []
+
+
+class CompiledSync:
+    """A SYNC of the steady regime in one compiled call (:func:`drives.cyclic_kernel.csp_sync`).
+
+    The cycle the SYNC ends, the lock to it, the synchronous RPDOs applied and the synchronous
+    TPDOs packed: what :meth:`CyclicPath.on_sync` does in Python, on the drive's process image
+    (the ``S_*`` objects and every object the PDOs map, bound to ``node.image``). Built with the
+    path, for a mapping it can pack: byte-aligned integer objects, RPDO objects whose only hooks
+    are the drive's controlword and csp target hooks, TPDOs sent by the SYNC or on request.
+    Each call checks what the build assumed and may have changed since (the maps, the hook
+    lists, the regime); anything else is handed back (None) before anything is done.
+    """
+
+    def __init__(self, node: DriveNode, rpdos: list, tpdos: list, rx_rows: list[list[int]],
+                 tx_rows: list[list[int]], hook_lists: list[tuple[list, int]],
+                 controlword_mapped: bool) -> None:
+        self.node = node
+        self.rpdos = rpdos
+        self.tpdos = tpdos
+        self.pdos = [*rpdos, *tpdos]
+        #: (PdoMap has no __eq__: the lists compare by identity)
+        self.pdo_maps = [p.map for p in self.pdos]
+        self.tpdo_types = [p.transmission_type for p in tpdos]
+        self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
+        self.tx_map = np.array(tx_rows, dtype=np.int64).reshape(len(tx_rows), CK.N_MAP)
+        self.tx = np.zeros(8 * max(1, len(tpdos)), dtype=np.uint8)
+        self.tx_lengths = [p.map.byte_length for p in tpdos]
+        self.rx_lengths = [p.map.byte_length for p in rpdos]
+        self.rx_blank = [bytes(n) for n in self.rx_lengths]
+        self.hook_lists = [hooks for hooks, _ in hook_lists]
+        self.hook_counts = [n for _, n in hook_lists]
+        self.controlword_mapped = controlword_mapped
+        # fixed for the node's life (DriveNode reads its factor group once); as floats, the
+        # compiled call's types
+        self.cpm = float(node.cpm)
+        self.n_per_mille = float(node._n_per_mille)
+        self.rated_a = float(node._rated_current_a)
+
+    @classmethod
+    def build(cls, node: DriveNode) -> CompiledSync | None:
+        if node.machine is not None or not isinstance(node.sim, ServoAxisSim):
+            return None  # (a coupled mechanism's member: its cycle is member_csp_cycle's)
+        image = node.image
+        if [image.bind(v) for v in node._cycle_objects()] != list(range(CK.N_CYCLE_SLOTS)):
+            return None
+        device = node.device
+        hooks = device._sync_hooks
+        if len(hooks) != 1 or hooks[0] != node._on_sync:
+            return None
+        pdo = device.pdo
+        rpdos, tpdos = list(pdo._sync_rpdos), list(pdo._sync_tpdos)
+        hook_lists: list[tuple[list, int]] = [(hooks, 1)]
+        rx_rows: list[list[int]] = []
+        joined = 0
+        controlword_mapped = False
+        for k, rpdo in enumerate(rpdos):
+            pdo_map = rpdo.map
+            if not pdo_map.byte_aligned or rpdo.callbacks:
+                return None
+            hook_lists.append((rpdo.callbacks, 0))
+            for o in pdo_map.objects:
+                var = o.variable
+                if var is None:
+                    continue  # a dummy: its bytes are skipped
+                slot = image.bind(var)
+                if slot is None or var.write_hooks or var.high_limit is not None or var.low_limit is not None:
+                    return None
+                change = var.change_hooks
+                if not change:
+                    kind = CK.K_PLAIN
+                elif var is node._v_controlword and change == [node._on_controlword]:
+                    kind = CK.K_CONTROLWORD
+                    controlword_mapped = True
+                elif var is node._v_target_pos and change == [node._on_target_position]:
+                    kind = CK.K_TARGET
+                else:
+                    return None
+                hook_lists += [(var.write_hooks, 0), (change, len(change))]
+                rx_rows.append([k, slot, joined + o.bit_offset // 8, o.bit_length // 8, int(_signed(var)), kind])
+            joined += pdo_map.byte_length
+        tx_rows: list[list[int]] = []
+        if len(tpdos) * 8 > 64:
+            return None
+        for j, tpdo in enumerate(tpdos):
+            tt = tpdo.transmission_type
+            if not tpdo.map.byte_aligned or not (tt <= 240 or tt == TransmissionType.RTR_SYNC):
+                return None
+            for o in tpdo.map.objects:
+                var = o.variable
+                slot = image.bind(var) if var is not None else None
+                if slot is None:
+                    return None
+                tx_rows.append([j, slot, o.bit_offset // 8, o.bit_length // 8, 0, 0])
+        # (binding may have taken objects in: the path is current with this generation)
+        return cls(node, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword_mapped)
+
+    def sync(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message] | None:
+        """The SYNC's frames; None: nothing done (the caller's steps); _CYCLE_DONE: the cycle
+        ran and ended in Python, the SYNC's own steps are the caller's."""
+        node = self.node
+        t_ns, cycle_ns = node.t_ns, node.cycle_ns
+        if not cycle_ns <= now_ns - t_ns < 2 * cycle_ns:
+            return None
+        sm = node.sm
+        sim = node.sim
+        if sm.stop_action is not None or node.mode != _CSP_MODE or sm.state is not _ENABLED \
+                or node.machine is not None or not node.cyclic_fast_path or type(sim).advance is not _PLAIN_ADVANCE:
+            return None
+        dt = cycle_ns / _NS_PER_S
+        if dt != sim._cycle_s:
+            return None
+        last_target_ns = node._csp_prev_target_ns
+        if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
+                and (t_ns - last_target_ns) // cycle_ns > 0:
+            return None  # a set-point missed: the loss supervision's extrapolation, or its fault
+        step_ns = node.step_ns
+        t_end = t_ns + cycle_ns
+        due, last_sync = node._sync_due_ns, node._last_sync_ns
+        if not (last_sync is not None and t_end == due and 0 <= now_ns - due < step_ns) \
+                and now_ns - t_end >= step_ns:
+            return None  # a part cycle before the lock
+        if self.controlword_mapped and not (node._v_controlword.value == node._prev_cw
+                                            and sm.state is node._state_after_cw):
+            return None  # the controlword hook would act
+        # (hooks added or a PDO remapped since the build; a remap rebuilds the dispatch too)
+        if list(map(len, self.hook_lists)) != self.hook_counts or [p.map for p in self.pdos] != self.pdo_maps:
+            return None
+        rpdos = self.rpdos
+        present = 0
+        if len(rpdos) == 1:
+            rx = rpdos[0].buffered
+            if rx is None:
+                rx = self.rx_blank[0]
+            else:
+                present = 1
+        else:
+            parts = []
+            for k, rpdo in enumerate(rpdos):
+                buffered = rpdo.buffered
+                if buffered is None:
+                    parts.append(self.rx_blank[k])
+                else:
+                    parts.append(buffered[:self.rx_lengths[k]])
+                    present |= 1 << k
+            rx = b"".join(parts)
+        fe = node._fe
+        fe_on = float(node._v_fe_window.value) != _FE_OFF
+        disabled = fe.disabled_value
+        ints, floats = node._cycle_ints, node._cycle_floats
+        image = node.image.values
+        kind = CK.csp_sync(
+            image, ints, floats, sim._n, sim._x, sim._rng, sim._pp, sim._pd, sim._cmd, sim._out,
+            sim._no_trace, rx, present, self.rx_map, self.tx, self.tx_map, now_ns, t_ns, cycle_ns,
+            step_ns, sm.statusword(), fe_on, self.cpm, float(node.position_offset_counts),
+            node._interp_period_s, self.n_per_mille, self.rated_a, sim._cpm, sim._cpm_load,
+            sim._i2t_budget, dt,
+            math.nan if disabled is None else float(disabled),
+            node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
+            due, -1 if last_sync is None else last_sync, fe.following_error,
+            float(node._csp_velocity_ff_m_s), float(fe._outside_s))
+        if kind == CK.NOT_STEADY:
+            return None
+        (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last, wrote_target) = ints.tolist()
+        velocity_ff, rate, outside_s = floats.tolist()
+        node._limited = limited != 0
+        node._csp_velocity_ff_m_s = velocity_ff
+        if kind == CK.EXCEPTIONAL:
+            _finish_csp_cycle(node, sim._out.tolist(), cycle_ns, dt)
+            return _CYCLE_DONE
+        node._lazy_actuals = (sim._out.tolist(), dt)  # (set_lazy_actuals)
+        node._standstill_cycles = 0
+        node._standstill_counts = None
+        if fe_on:
+            fe.window = float(node._v_fe_window.value)
+            fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
+            fe._outside_s = outside_s
+            fe.following_error = fe_flag != 0
+        node.t_ns = t_after
+        node._sync_due_ns = sync_due
+        node._last_sync_ns = None if sync_last < 0 else sync_last
+        if wrote_target:
+            node._csp_prev_target = prev_target
+            node._csp_prev_target_ns = prev_target_ns
+            node._csp_rate_m_s = rate
+        device = node.device
+        sync = device.sync
+        sync._last_sync_ns = now_ns
+        sync._lost = False
+        for rpdo in rpdos:
+            rpdo.buffered = None
+        out: list[can.Message] = []
+        if self.tpdos and device.pdo.sync_tpdo_frames:
+            counter = msg.data[0] if sync_length else None
+            tx = self.tx
+            for j, tpdo in enumerate(self.tpdos):
+                if tpdo.transmission_type != self.tpdo_types[j]:
+                    tpdo.on_sync(counter, now_ns, out)  # (changed since: packed by the map)
+                else:
+                    tpdo.on_sync(counter, now_ns, out, tx[8 * j:8 * j + self.tx_lengths[j]].tobytes())
+        # (no service was handed a frame, and no RPDO value was refused: no event is pending)
+        if device.app_events or node._outbox:
+            return _tail(node, out)
+        return out
+
+
+def _signed(var) -> bool:  # type: ignore[no-untyped-def]
+    lo_hi = var.data_type.range
+    return lo_hi is not None and lo_hi[0] < 0
 
 
 def _tail(node: DriveNode, out: list[can.Message]) -> list[can.Message]:
@@ -307,11 +548,12 @@ def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle
         bit12=enabled, bit13=node._fe.following_error)
 
 
-def _emcy_constants() -> tuple[int, int, int]:
+def _emcy_constants() -> tuple[EmcyCode, ErrorRegister, int]:
     from drives.axis_sim import SWITCH_NEGATIVE_LIMIT, SWITCH_POSITIVE_LIMIT
     from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
 
-    return (int(EmcyCode.FOLLOWING_ERROR), int(ErrorRegister.DEVICE_PROFILE),
+    # (the enums, as DriveNode._check_faults raises them: 0x603F holds the code it is given)
+    return (EmcyCode.FOLLOWING_ERROR, ErrorRegister.DEVICE_PROFILE,
             int(SWITCH_NEGATIVE_LIMIT | SWITCH_POSITIVE_LIMIT))
 
 

@@ -31,6 +31,7 @@ from typing import Protocol
 
 import can
 
+from drives import cyclic_kernel as CK
 from drives.axis_sim import Actuals, AxisCommand, LoopMode, ServoAxisConfig, ServoAxisSim
 from drives.cia402.homing import Homing
 from drives.cia402.objects import (
@@ -50,6 +51,7 @@ from fieldbus.can.confinement import ErrorState
 from fieldbus.cia301.device import CanopenDevice, add_communication_profile
 from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
 from fieldbus.cia301.heartbeat import HeartbeatTimeout, consumer_entry
+from fieldbus.cia301.image import ProcessImage
 from fieldbus.cia301.nmt import NmtState, NmtStateChanged
 from fieldbus.cia301.od import AccessType, DataType, ObjectDictionary, Variable
 from fieldbus.cia301.pdo import RpdoTimeout, configure_pdo
@@ -240,6 +242,9 @@ class DriveNode:
         #: (the fast csp cycle publishes from the outputs; the record is built when asked for).
         self._lazy_actuals: tuple[list[float], float] | None = None
         self._cyclic: CyclicPath | None = None
+        #: the state the compiled SYNC leaves (drives.cyclic_kernel.csp_sync)
+        self._cycle_ints = CK.new_ints()
+        self._cycle_floats = CK.new_floats()
         self.mode = 0
         #: Raw encoder counts + this = 0x6064 (set by homing; CiA 402 home offset convention).
         self.position_offset_counts = 0.0
@@ -261,6 +266,11 @@ class DriveNode:
         self._standstill_counts: int | None = None
         self._standstill_cycles = 0
         self._cache_objects()
+        #: The objects the cycle reads and writes, in one array (the slots of drives.cyclic_kernel)
+        # (bound by the compiled SYNC when it is built: a drive that never runs it, a gantry's
+        # member, keeps plain objects, which Python reads a little faster)
+        self.image = ProcessImage()
+        self.image.reserve([(v.index, v.subindex) for v in self._cycle_objects()])
         self._interp_period_s = interpolation_period_s(self.od)
         self._install_hooks()
         # Fixed for the node's life (the factor group is read once, above): cached for the cycle.
@@ -299,6 +309,14 @@ class DriveNode:
         self._v_fe_window = f(0x6065)
         self._v_fe_timeout = f(0x6066)
         self._v_vff_gain = f(CSP_VELOCITY_FEEDFORWARD)
+
+    def _cycle_objects(self) -> list[Variable]:
+        """The objects of the image slots ``drives.cyclic_kernel.S_*``, in slot order."""
+        return [self._v_controlword, self._v_statusword, self._v_target_pos, self._v_swlim_min,
+                self._v_swlim_max, self._v_vel_offset, self._v_torque_offset, self._v_fe_window,
+                self._v_fe_timeout, self._v_vff_gain, self._v_pos_internal, self._v_pos,
+                self._v_pos_demand, self._v_vel, self._v_vel_demand, self._v_torque, self._v_current,
+                self._v_fe, self._v_pos_additional, self._v_inputs]
 
     def _install_hooks(self) -> None:
         self._v_controlword.change_hooks.append(self._on_controlword)

@@ -595,12 +595,15 @@ class Tpdo(_Pdo):
         if tt == TransmissionType.SYNC_ACYCLIC or is_event_driven(tt):
             self.pending = True
 
-    def on_sync(self, counter: int | None, now_ns: int, out: list[can.Message]) -> None:
+    def on_sync(self, counter: int | None, now_ns: int, out: list[can.Message],
+                data: bytes | None = None) -> None:
+        """The SYNC's part of the transmission type; ``data``: the payload packed already (the
+        drive's compiled SYNC packs it from its process image), else packed here."""
         tt = self.transmission_type
         if tt == TransmissionType.SYNC_ACYCLIC:
             if self.pending:
                 self.pending = False
-                out.append(self.build(now_ns))
+                out.append(self.build(now_ns, data))
         elif tt <= 240:
             if self.waiting_for_start and counter is not None:
                 # CiA 301 7.5.2.35 sub 6: the first transmission waits for this SYNC counter.
@@ -608,14 +611,14 @@ class Tpdo(_Pdo):
                     return
                 self.waiting_for_start = False
                 self.sync_countdown = tt
-                out.append(self.build(now_ns))
+                out.append(self.build(now_ns, data))
                 return
             self.sync_countdown -= 1
             if self.sync_countdown <= 0:
                 self.sync_countdown = tt
-                out.append(self.build(now_ns))
+                out.append(self.build(now_ns, data))
         elif tt == TransmissionType.RTR_SYNC:
-            self.sampled = self.map.pack()
+            self.sampled = self.map.pack() if data is None else data
 
     def on_rtr(self, now_ns: int) -> can.Message | None:
         tt = self.transmission_type

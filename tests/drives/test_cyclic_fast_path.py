@@ -158,7 +158,7 @@ def test_the_fast_path_runs_in_the_steady_regime(monkeypatch: pytest.MonkeyPatch
     import drives.cyclic as cyclic
 
     calls = {"sync": 0, "cycle": 0}
-    on_sync, csp_cycle = cyclic.CyclicPath.on_sync, cyclic.csp_cycle
+    on_sync, csp_cycle, compiled = cyclic.CyclicPath.on_sync, cyclic.csp_cycle, cyclic.CompiledSync.sync
 
     def counting_sync(self, msg, now_ns):  # type: ignore[no-untyped-def]
         out = on_sync(self, msg, now_ns)
@@ -170,8 +170,14 @@ def test_the_fast_path_runs_in_the_steady_regime(monkeypatch: pytest.MonkeyPatch
         calls["cycle"] += done
         return done
 
+    def counting_compiled(self, msg, now_ns, sync_length):  # type: ignore[no-untyped-def]
+        out = compiled(self, msg, now_ns, sync_length)
+        calls["cycle"] += out is not None  # (the cycle ran, compiled: drives.cyclic_kernel)
+        return out
+
     monkeypatch.setattr(cyclic.CyclicPath, "on_sync", counting_sync)
     monkeypatch.setattr("drives.node.csp_cycle", counting_cycle)
+    monkeypatch.setattr(cyclic.CompiledSync, "sync", counting_compiled)
     _network(cut_s=10.0, remap_at_s=None)
     assert calls["sync"] > 0.95 * 3 * 400
     assert calls["cycle"] > 0.95 * 3 * 400

@@ -1,0 +1,157 @@
+"""The compiled SYNC (``drives.cyclic.CompiledSync``, ``drives.cyclic_kernel.csp_sync``) is the
+full path, bit for bit, over the cases it must hand back or pack differently.
+
+Three drives behind one 1 kHz SYNC on the in-process bus, against the reference
+(``DriveNode.cyclic_fast_path = False``), compared on every frame (instant, CAN-ID, data), the
+plant states and every object of every dictionary:
+
+* drive 1 with a mapping the default does not have: TPDO1 remapped (CiA 301 7.2.2.4) to the
+  statusword, 0x6061 (INTEGER8) and 0x60F4 and sent every second SYNC (transmission
+  type 2, 7.5.2.35), TPDO2 on (0x6062, 0x6078), RPDO2 on with 0x60B1 and a dummy entry
+  (7.4.7.1, the bytes received and dropped), and the software position limits 0x607D narrow
+  enough to clamp the target (CiA 402-2: statusword bit 11);
+* drive 2 with a following-error window 0x6065 it leaves, so its cycle ends in a following-error
+  fault (EMCY 0x8611) in mid-run: the compiled cycle hands it back to Python;
+* drive 3 whose controlword drops to "switch on" and comes back to "enable operation" in
+  mid-run (CiA 402-2 6.3 transitions 5 and 4: its hook acts, the compiled SYNC does not run),
+  and whose FE window is written as a float for a while (the object leaves the process image,
+  the path is rebuilt without it).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+import numpy as np
+import pytest
+
+import drives.cyclic as cyclic
+from benchmarks.drive_network_rtf import _bring_up as bring_up
+from drives.node import DriveNode
+from fieldbus.cia301.nmt import NmtCommand, NmtMaster
+from fieldbus.cia301.pdo import configure_pdo
+from fieldbus.cia301.service import frame
+from fieldbus.clock import SimClock
+from fieldbus.host import LockstepHost, NodeHost
+from fieldbus.local_bus import LocalBus
+from tests.drives import test_cyclic_fast_path as fast_path_test
+
+NODE_IDS = (1, 2, 3)
+CYCLE_S = 0.001
+_RPDO1 = struct.Struct("<HiH")
+_RPDO2 = struct.Struct("<iH")  # 0x60B1, then the dummy's two bytes
+
+
+class _Master(fast_path_test._Master):
+    """The other test's master (SYNC, then RPDO1 per drive), with each drive's controlword its
+    own and drive 1's RPDO2 (0x60B1 and the dummy) too."""
+
+    def __init__(self, clock: SimClock, cpm: float) -> None:
+        super().__init__(clock, cpm, cut_s=10.0)
+        self.controlword = {n: 0x000F for n in NODE_IDS}
+
+    def process(self, now_ns: int):  # type: ignore[no-untyped-def]
+        out = self.sync.process(now_ns)
+        if out:
+            self.k += 1
+            for n in NODE_IDS:
+                x = 0.004 * n * (1.0 - math.cos(2.0 * math.pi * 2.0 * self.k * CYCLE_S))
+                out.append(frame(0x200 + n, _RPDO1.pack(self.controlword[n], round(x * self.cpm), 30 * n)))
+            out.append(frame(0x301, _RPDO2.pack(round(0.002 * self.cpm) * (self.k % 3 - 1), 0xBEEF)))
+        return out
+
+
+def _network() -> dict[str, Any]:
+    clock = SimClock()
+    bus = LocalBus(clock)
+    frames: list[tuple[float, int, bytes]] = []
+    bus.add_monitor(lambda msg, t: frames.append((t, msg.arbitration_id, bytes(msg.data))))
+    drives = [DriveNode(n) for n in NODE_IDS]
+    host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
+    host.start()
+    for d in drives:
+        host.emit(d, d.boot(0))
+    d1, d2, d3 = drives
+    configure_pdo(d1.od, "tpdo", 1, [(0x6041, 0, 16), (0x6061, 0, 8), (0x60F4, 0, 32)],
+                  transmission_type=2)
+    configure_pdo(d1.od, "tpdo", 2, [(0x6062, 0, 32), (0x6078, 0, 16)], transmission_type=1)
+    configure_pdo(d1.od, "rpdo", 2, [(0x60B1, 0, 32), (0x0006, 0, 16)], transmission_type=1)
+    limit = round(0.0075 * d1.cpm)  # the target peaks at 0.008 m
+    d1.od.find(0x607D, 1).set(-limit)
+    d1.od.find(0x607D, 2).set(limit)
+    d2.od.find(0x6066).set(5)  # ms
+    bring_up(drives)  # operational, csp, enabled
+    master = _Master(clock, d1.cpm)
+    NodeHost(master, clock, bus.attach("master")).start()
+    clock.advance(0.12)
+    master.controlword[3] = 0x0007  # switched on: operation disabled
+    clock.advance(0.03)
+    master.controlword[3] = 0x000F
+    clock.advance(0.05)
+    d3.od.find(0x6065).set(5000.0)  # a float: out of the process image
+    clock.advance(0.05)
+    d3.od.find(0x6065).set(5000)
+    clock.advance(0.02)
+    d2.od.find(0x6065).set(40)  # counts: left at speed
+    clock.advance(0.35 - clock.now())
+    return {
+        "frames": frames,
+        "plant": [d.sim._x.copy() for d in drives],
+        "od": [{(v.index, v.subindex): v.value for v in d.od.variables()} for d in drives],
+        "types": [{(v.index, v.subindex): type(v.value) for v in d.od.variables()} for d in drives],
+        "states": [d.state.name for d in drives],
+        "actuals": [d.actuals for d in drives],
+    }
+
+
+def test_the_compiled_sync_is_the_full_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = {"compiled": 0, "handed_back": 0}
+    sync = cyclic.CompiledSync.sync
+
+    def counting(self, msg, now_ns, sync_length):  # type: ignore[no-untyped-def]
+        out = sync(self, msg, now_ns, sync_length)
+        calls["compiled" if isinstance(out, list) and out is not cyclic._CYCLE_DONE else "handed_back"] += 1
+        return out
+
+    monkeypatch.setattr(cyclic.CompiledSync, "sync", counting)
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
+    ref = _network()
+    assert calls == {"compiled": 0, "handed_back": 0}
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
+    new = _network()
+    assert new["frames"] == ref["frames"]
+    for a, b in zip(ref["plant"], new["plant"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert new["od"] == ref["od"]
+    assert new["types"] == ref["types"]
+    assert new["states"] == ref["states"]
+    assert new["actuals"] == ref["actuals"]
+    # the cases happened, and the compiled SYNC ran the rest
+    frames = ref["frames"]
+    emcy = {(cid, data[:2]) for _, cid, data in frames if 0x81 <= cid <= 0xFF}
+    assert (0x82, (0x8611).to_bytes(2, "little")) in emcy  # drive 2: following error
+    assert ref["states"] == ["OPERATION_ENABLED", "FAULT", "OPERATION_ENABLED"]
+    tpdo1 = [data for _, cid, data in frames if cid == 0x181]
+    assert len(tpdo1) == pytest.approx(350 / 2, abs=2)  # every second SYNC
+    assert any(int.from_bytes(d[:2], "little") & (1 << 11) for d in tpdo1)  # clamped by 0x607D
+    assert sum(1 for _, cid, _ in frames if cid == 0x281) == pytest.approx(350, abs=2)
+    assert calls["compiled"] > 0.6 * 3 * 350
+    assert calls["handed_back"] > 0
+
+
+def test_a_float_takes_an_object_out_of_the_image_and_the_path_rebuilds() -> None:
+    """ImageVariable (fieldbus.cia301.image): exact or out; the path notices (its generation)."""
+    d = DriveNode(1)
+    d.on_frame(NmtMaster().command(NmtCommand.START, 1), 0)
+    path = cyclic.CyclicPath(d)
+    assert path.compiled is not None and path.current()
+    window = d.od.find(0x6065)
+    assert d.image.slot_of(window) is not None
+    window.set(123.0)
+    assert d.image.slot_of(window) is None and window.value == 123.0 and type(window.value) is float
+    assert not path.current()
+    window.set(123)
+    rebuilt = cyclic.CyclicPath(d)
+    assert rebuilt.compiled is not None and d.image.slot_of(window) is not None and window.value == 123
