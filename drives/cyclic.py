@@ -31,7 +31,7 @@ a PDO remapped in mid-run.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -196,7 +196,7 @@ class CompiledSync:
 
     def __init__(self, node: DriveNode, rpdos: list, tpdos: list, rx_rows: list[list[int]],
                  tx_rows: list[list[int]], hook_lists: list[tuple[list, int]],
-                 controlword_mapped: bool) -> None:
+                 controlword: tuple[Any, int, int] | None) -> None:
         self.node = node
         self.rpdos = rpdos
         self.tpdos = tpdos
@@ -212,7 +212,8 @@ class CompiledSync:
         self.rx_blank = [bytes(n) for n in self.rx_lengths]
         self.hook_lists = [hooks for hooks, _ in hook_lists]
         self.hook_counts = [n for _, n in hook_lists]
-        self.controlword_mapped = controlword_mapped
+        #: (the RPDO, the byte offset and length of) the mapped controlword
+        self.controlword = controlword
         # fixed for the node's life (DriveNode reads its factor group once); as floats, the
         # compiled call's types
         self.cpm = float(node.cpm)
@@ -221,8 +222,10 @@ class CompiledSync:
 
     @classmethod
     def build(cls, node: DriveNode) -> CompiledSync | None:
-        if node.machine is not None or not isinstance(node.sim, ServoAxisSim):
-            return None  # (a coupled mechanism's member: its cycle is member_csp_cycle's)
+        if not isinstance(node.sim, ServoAxisSim) or not node.device.pdo.sync_tpdo_frames:
+            # (behind an EtherCAT ESC the process data is the ESC's image, which reads and writes
+            # the objects itself: bound ones would cost it more than the cycle saves)
+            return None
         image = node.image
         if [image.bind(v) for v in node._cycle_objects()] != list(range(CK.N_CYCLE_SLOTS)):
             return None
@@ -235,7 +238,7 @@ class CompiledSync:
         hook_lists: list[tuple[list, int]] = [(hooks, 1)]
         rx_rows: list[list[int]] = []
         joined = 0
-        controlword_mapped = False
+        controlword: tuple[Any, int, int] | None = None
         for k, rpdo in enumerate(rpdos):
             pdo_map = rpdo.map
             if not pdo_map.byte_aligned or rpdo.callbacks:
@@ -251,9 +254,9 @@ class CompiledSync:
                 change = var.change_hooks
                 if not change:
                     kind = CK.K_PLAIN
-                elif var is node._v_controlword and change == [node._on_controlword]:
+                elif var is node._v_controlword and change == [node._on_controlword] and controlword is None:
                     kind = CK.K_CONTROLWORD
-                    controlword_mapped = True
+                    controlword = (rpdo, o.bit_offset // 8, o.bit_length // 8)
                 elif var is node._v_target_pos and change == [node._on_target_position]:
                     kind = CK.K_TARGET
                 else:
@@ -275,7 +278,7 @@ class CompiledSync:
                     return None
                 tx_rows.append([j, slot, o.bit_offset // 8, o.bit_length // 8, 0, 0])
         # (binding may have taken objects in: the path is current with this generation)
-        return cls(node, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword_mapped)
+        return cls(node, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword)
 
     def sync(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message] | None:
         """The SYNC's frames; None: nothing done (the caller's steps); _CYCLE_DONE: the cycle
@@ -287,24 +290,32 @@ class CompiledSync:
         sm = node.sm
         sim = node.sim
         if sm.stop_action is not None or node.mode != _CSP_MODE or sm.state is not _ENABLED \
-                or node.machine is not None or not node.cyclic_fast_path or type(sim).advance is not _PLAIN_ADVANCE:
+                or not node.cyclic_fast_path:
             return None
         dt = cycle_ns / _NS_PER_S
-        if dt != sim._cycle_s:
-            return None
         last_target_ns = node._csp_prev_target_ns
-        if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
-                and (t_ns - last_target_ns) // cycle_ns > 0:
-            return None  # a set-point missed: the loss supervision's extrapolation, or its fault
+        member = node.machine is not None
+        if not member:
+            if type(sim).advance is not _PLAIN_ADVANCE or dt != sim._cycle_s:
+                return None
+            if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
+                    and (t_ns - last_target_ns) // cycle_ns > 0:
+                return None  # a set-point missed: the loss supervision's extrapolation, or its fault
         step_ns = node.step_ns
         t_end = t_ns + cycle_ns
         due, last_sync = node._sync_due_ns, node._last_sync_ns
         if not (last_sync is not None and t_end == due and 0 <= now_ns - due < step_ns) \
                 and now_ns - t_end >= step_ns:
             return None  # a part cycle before the lock
-        if self.controlword_mapped and not (node._v_controlword.value == node._prev_cw
-                                            and sm.state is node._state_after_cw):
-            return None  # the controlword hook would act
+        controlword = self.controlword
+        if controlword is not None:
+            cw = node._v_controlword.value
+            if not (cw == node._prev_cw and sm.state is node._state_after_cw):
+                return None  # the controlword hook would act
+            rpdo, at, n = controlword
+            buffered = rpdo.buffered
+            if buffered is not None and int.from_bytes(buffered[at:at + n], "little") != cw:
+                return None  # a new controlword: its hook acts
         # (hooks added or a PDO remapped since the build; a remap rebuilds the dispatch too)
         if list(map(len, self.hook_lists)) != self.hook_counts or [p.map for p in self.pdos] != self.pdo_maps:
             return None
@@ -326,6 +337,12 @@ class CompiledSync:
                     parts.append(buffered[:self.rx_lengths[k]])
                     present |= 1 << k
             rx = b"".join(parts)
+        if member:
+            # (every check made: from here the member's cycle is done, compiled or not)
+            entry = _member_entry(node, cycle_ns)
+            if entry is None:
+                return None
+            outputs, actuals_cycle_s = entry[0], entry[1]
         fe = node._fe
         fe_on = float(node._v_fe_window.value) != _FE_OFF
         disabled = fe.disabled_value
@@ -340,17 +357,17 @@ class CompiledSync:
             math.nan if disabled is None else float(disabled),
             node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
             due, -1 if last_sync is None else last_sync, fe.following_error,
-            float(node._csp_velocity_ff_m_s), float(fe._outside_s))
-        if kind == CK.NOT_STEADY:
-            return None
+            float(node._csp_velocity_ff_m_s), float(fe._outside_s), not member, node._limited)
+        if not member:
+            outputs, actuals_cycle_s = sim._out.tolist(), dt
         (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last, wrote_target) = ints.tolist()
         velocity_ff, rate, outside_s = floats.tolist()
         node._limited = limited != 0
         node._csp_velocity_ff_m_s = velocity_ff
         if kind == CK.EXCEPTIONAL:
-            _finish_csp_cycle(node, sim._out.tolist(), cycle_ns, dt)
+            _finish_csp_cycle(node, outputs, cycle_ns, actuals_cycle_s)
             return _CYCLE_DONE
-        node._lazy_actuals = (sim._out.tolist(), dt)  # (set_lazy_actuals)
+        node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
         node._standstill_cycles = 0
         node._standstill_counts = None
         if fe_on:
@@ -432,22 +449,33 @@ def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
     When the cycle advances the mechanism, every member must be in that regime and have seen
     the last advance (else an index or home-edge event would have to be carried: the full
     path does it). False (nothing done): the caller runs the full cycle."""
+    entry = _member_entry(node, dt_ns)
+    if entry is None:
+        return False
+    _finish_csp_cycle(node, entry[0], dt_ns, entry[1])
+    return True
+
+
+def _member_entry(node: DriveNode, dt_ns: int) -> tuple[list[float], float, tuple[float, float, float, float]] | None:
+    """member_csp_cycle up to the member's end of the cycle: the mechanism advanced if the cycle
+    needs it, and the member's record of the advance that covers its cycle (the kernel's
+    outputs, the advance's length, the command), seen; None: nothing done (the full path)."""
     link = node.machine
     assert link is not None
     mech = link.sim
     if link.t_ns is None or not isinstance(mech, CoupledDrives) or type(mech).advance is not _COUPLED_ADVANCE:
-        return False
+        return None
     key = id(node)
     step_ns = node.step_ns
     steps = (node.t_ns + dt_ns - link.t_ns + step_ns // 2) // step_ns
     if steps > 0:
         members = link.members
         if link._unseen:
-            return False
+            return None
         for m in members:
             if not (m.cyclic_fast_path and m.sm.stop_action is None and m.mode == _CSP_MODE
                     and m.sm.state is _ENABLED) or _setpoint_lost(m):
-                return False
+                return None
         span_ns = steps * step_ns
         commands = [_load_csp_command(m) for m in members]  # machine_command, in member order
         cycle_s = span_ns / _NS_PER_S
@@ -464,10 +492,9 @@ def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
             link._unseen.add(k)
     entry = link._fast.get(key)
     if entry is None:
-        return False  # covered by an advance of the full path: its record is in _latest
+        return None  # covered by an advance of the full path: its record is in _latest
     link._unseen.discard(key)
-    _finish_csp_cycle(node, entry[0], dt_ns, entry[1])
-    return True
+    return entry
 
 
 def _setpoint_lost(node: DriveNode) -> bool:

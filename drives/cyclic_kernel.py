@@ -72,11 +72,11 @@ M_KIND = 5  # RPDO: what writing the object does (K_*)
 N_MAP = 6
 K_PLAIN = 0  # nothing else: the value is stored
 K_CONTROLWORD = 1  # the drive's controlword hook: a no-op for the same word in the same state
+# (the caller checks that the word is the same)
 K_TARGET = 2  # the csp target hook (DriveNode._on_target_position)
 
 PLAIN = 0
 EXCEPTIONAL = 1  # the plant advanced, nothing else done: the caller finishes the cycle
-NOT_STEADY = 2  # nothing done: the controlword changes
 
 _NS_PER_S = 1_000_000_000
 _CSP_MAX_GAP_PERIODS = 8
@@ -127,46 +127,45 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, n_steps: int
              cpm: float, position_offset: float, interp_s: float, n_per_mille: float,
              rated_a: float, sensor_cpm: float, load_cpm: float, i2t_budget: float, dt: float,
              fe_disabled: float, prev_target: int, prev_target_ns: int, sync_due_ns: int,
-             last_sync_ns: int, fe_flag_in: bool, velocity_ff: float, fe_outside_s: float) -> int:
+             last_sync_ns: int, fe_flag_in: bool, velocity_ff: float, fe_outside_s: float,
+             advance: bool, limited_in: bool) -> int:
     """A SYNC that ends a whole csp cycle, in the steady regime: ``drives.cyclic.csp_cycle``'s
     cycle, ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
     csp target's hook) and the synchronous TPDOs packed into ``tx`` (8 bytes each).
 
     In: the image ``img`` (the ``S_*`` slots, the mapped objects') and the arguments: the node's
     state (``t_ns``: the drive's time at the cycle's start; -1 for a time that is None); the RPDOs' payloads
-    joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. Out: the image, the
+    joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. ``advance`` False: the
+    plant has advanced already (a coupled mechanism's member, ``drives.cyclic.member_csp_cycle``:
+    its command was loaded then), its outputs are in ``out``. Out: the image, the
     node's state in ``ints``/``floats`` (the ``I_*``/``F_*`` slots) and ``tx``.
     """
-    # --- a controlword that changes: the full path (its hook acts) ---
-    for r in range(rx_map.shape[0]):
-        row = rx_map[r]
-        if row[M_KIND] == K_CONTROLWORD and (rx_present >> row[M_PDO]) & 1 \
-                and _decode(rx, row) != img[row[M_SLOT]]:
-            return NOT_STEADY
-    # --- the command (DriveNode._command's csp branch, no set-point loss due) ---
-    target = img[S_TARGET]
-    lo, hi = img[S_SWLIM_LO], img[S_SWLIM_HI]
-    limited = 0
-    if lo < hi:
-        if not lo <= target <= hi:
-            limited = 1
-        target = min(max(target, lo), hi)
-    target_m = (target - position_offset) / cpm
+    limited = 1 if limited_in else 0
     velocity = velocity_ff
-    if velocity != 0.0 and prev_target_ns >= 0 \
-            and t_ns - prev_target_ns > _CSP_MAX_GAP_PERIODS * interp_s * _NS_PER_S:
-        velocity = 0.0
-    cmd[K.C_MODE] = _POSITION_MODE
-    cmd[K.C_POSITION] = target_m
-    cmd[K.C_VELOCITY] = velocity
-    cmd[K.C_FORCE] = 0.0
-    cmd[K.C_VEL_OFFSET] = img[S_VEL_OFFSET] / cpm
-    cmd[K.C_FORCE_OFFSET] = img[S_TORQUE_OFFSET] * n_per_mille
-    cmd[K.C_DECEL] = 0.0
+    if advance:
+        # --- the command (DriveNode._command's csp branch, no set-point loss due) ---
+        target = img[S_TARGET]
+        lo, hi = img[S_SWLIM_LO], img[S_SWLIM_HI]
+        limited = 0
+        if lo < hi:
+            if not lo <= target <= hi:
+                limited = 1
+            target = min(max(target, lo), hi)
+        target_m = (target - position_offset) / cpm
+        if velocity != 0.0 and prev_target_ns >= 0 \
+                and t_ns - prev_target_ns > _CSP_MAX_GAP_PERIODS * interp_s * _NS_PER_S:
+            velocity = 0.0
+        cmd[K.C_MODE] = _POSITION_MODE
+        cmd[K.C_POSITION] = target_m
+        cmd[K.C_VELOCITY] = velocity
+        cmd[K.C_FORCE] = 0.0
+        cmd[K.C_VEL_OFFSET] = img[S_VEL_OFFSET] / cpm
+        cmd[K.C_FORCE_OFFSET] = img[S_TORQUE_OFFSET] * n_per_mille
+        cmd[K.C_DECEL] = 0.0
+        K.advance_cycle(n_steps, x, rng, pp, pd, cmd, out, trace)
     # (the command's side effects, kept whatever the cycle's end)
     ints[I_LIMITED] = limited
     floats[F_VELOCITY_FF] = velocity
-    K.advance_cycle(n_steps, x, rng, pp, pd, cmd, out, trace)
     # --- the end of the cycle (_finish_csp_cycle) ---
     switches = int(out[K.O_SWITCHES])
     if switches & _LIMIT_SWITCHES or out[K.O_I2T] / i2t_budget >= 1.0:

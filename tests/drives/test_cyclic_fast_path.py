@@ -240,19 +240,25 @@ def test_a_sim_with_its_own_advance_is_the_reference(monkeypatch: pytest.MonkeyP
 
 def test_the_gantry_members_take_the_fast_cycle(monkeypatch: pytest.MonkeyPatch) -> None:
     """Not a vacuous equivalence: on the coupled gantry (drives.node.MachineLink) the steady csp
-    cycles of X1, X2 and Y go through drives.cyclic.member_csp_cycle, one kernel call per
-    advance for the three."""
+    cycles of X1, X2 and Y go through drives.cyclic.member_csp_cycle, or its part in the
+    compiled SYNC (CompiledSync), one kernel call per advance for the three."""
     calls = {"fast": 0, "full": 0}
     import drives.cyclic as cyclic
 
-    member_cycle = cyclic.member_csp_cycle
+    member_cycle, compiled = cyclic.member_csp_cycle, cyclic.CompiledSync.sync
 
     def counting(node, dt_ns):  # type: ignore[no-untyped-def]
         done = member_cycle(node, dt_ns)
         calls["fast" if done else "full"] += 1
         return done
 
+    def counting_compiled(self, msg, now_ns, sync_length):  # type: ignore[no-untyped-def]
+        out = compiled(self, msg, now_ns, sync_length)
+        calls["fast"] += out is not None
+        return out
+
     monkeypatch.setattr("drives.node.member_csp_cycle", counting)
+    monkeypatch.setattr(cyclic.CompiledSync, "sync", counting_compiled)
     scenarios.can_run(scenarios.plain_move)
     assert calls["fast"] > 1000  # three drives through the move
     assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])
@@ -261,18 +267,24 @@ def test_the_gantry_members_take_the_fast_cycle(monkeypatch: pytest.MonkeyPatch)
 def test_the_arm_on_can_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
     """Another coupled mechanism than the gantry: the SCARA's three csp joints on one planar arm
     (drives.machine_sim.ArmSim), out and back: frames, figures and plant state as the full
-    path's, and the joints' cycles do take member_csp_cycle."""
+    path's, and the joints' cycles do take member_csp_cycle (or the compiled SYNC)."""
     import drives.cyclic as cyclic
 
     calls = {"fast": 0}
-    member_cycle = cyclic.member_csp_cycle
+    member_cycle, compiled = cyclic.member_csp_cycle, cyclic.CompiledSync.sync
 
     def counting(node, dt_ns):  # type: ignore[no-untyped-def]
         done = member_cycle(node, dt_ns)
         calls["fast"] += done
         return done
 
+    def counting_compiled(self, msg, now_ns, sync_length):  # type: ignore[no-untyped-def]
+        out = compiled(self, msg, now_ns, sync_length)
+        calls["fast"] += out is not None
+        return out
+
     monkeypatch.setattr("drives.node.member_csp_cycle", counting)
+    monkeypatch.setattr(cyclic.CompiledSync, "sync", counting_compiled)
     (frames_ref, out_ref), (frames, out) = _both(scenarios.arm_run, monkeypatch)
     assert len(frames_ref) > 1000
     assert frames == frames_ref
