@@ -30,6 +30,7 @@ a PDO remapped in mid-run.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -200,25 +201,25 @@ class CompiledSync:
         self.node = node
         self.rpdos = rpdos
         self.tpdos = tpdos
-        self.pdos = [*rpdos, *tpdos]
-        #: (PdoMap has no __eq__: the lists compare by identity)
-        self.pdo_maps = [p.map for p in self.pdos]
-        self.tpdo_types = [p.transmission_type for p in tpdos]
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
         self.tx_map = np.array(tx_rows, dtype=np.int64).reshape(len(tx_rows), CK.N_MAP)
         self.tx = np.zeros(8 * max(1, len(tpdos)), dtype=np.uint8)
-        self.tx_lengths = [p.map.byte_length for p in tpdos]
+        #: each synchronous TPDO with its payload's bytes in ``tx``
+        self.tx_payloads = [(p, self.tx.data[8 * j:8 * j + p.map.byte_length]) for j, p in enumerate(tpdos)]
         self.rx_lengths = [p.map.byte_length for p in rpdos]
         self.rx_blank = [bytes(n) for n in self.rx_lengths]
         self.hook_lists = [hooks for hooks, _ in hook_lists]
         self.hook_counts = [n for _, n in hook_lists]
         #: (the RPDO, the byte offset and length of) the mapped controlword
         self.controlword = controlword
-        # fixed for the node's life (DriveNode reads its factor group once); as floats, the
-        # compiled call's types
-        self.cpm = float(node.cpm)
-        self.n_per_mille = float(node._n_per_mille)
-        self.rated_a = float(node._rated_current_a)
+        sim = self.sim = node.sim
+        # the arguments fixed for the drive (the scales: DriveNode reads its factor group once,
+        # as floats, the compiled call's types), bound once
+        self.call = functools.partial(
+            CK.csp_sync, node.image.values, node._cycle_ints, node._cycle_floats, sim._x, sim._rng,
+            sim._pp, sim._pd, sim._cmd, sim._out, sim._no_trace, self.rx_map, self.tx, self.tx_map,
+            float(node.cpm), float(node._n_per_mille), float(node._rated_current_a), sim._cpm,
+            sim._cpm_load, sim._i2t_budget)
 
     @classmethod
     def build(cls, node: DriveNode) -> CompiledSync | None:
@@ -290,7 +291,7 @@ class CompiledSync:
         sm = node.sm
         sim = node.sim
         if sm.stop_action is not None or node.mode != _CSP_MODE or sm.state is not _ENABLED \
-                or not node.cyclic_fast_path:
+                or not node.cyclic_fast_path or sim is not self.sim:
             return None
         dt = cycle_ns / _NS_PER_S
         last_target_ns = node._csp_prev_target_ns
@@ -316,8 +317,9 @@ class CompiledSync:
             buffered = rpdo.buffered
             if buffered is not None and int.from_bytes(buffered[at:at + n], "little") != cw:
                 return None  # a new controlword: its hook acts
-        # (hooks added or a PDO remapped since the build; a remap rebuilds the dispatch too)
-        if list(map(len, self.hook_lists)) != self.hook_counts or [p.map for p in self.pdos] != self.pdo_maps:
+        # (hooks added since the build; a PDO remapped or retyped rebuilds the device's dispatch,
+        # and with it the path: Rpdo/Tpdo._on_record_changed, PdoService.reset)
+        if list(map(len, self.hook_lists)) != self.hook_counts:
             return None
         rpdos = self.rpdos
         present = 0
@@ -344,24 +346,21 @@ class CompiledSync:
                 return None
             outputs, actuals_cycle_s = entry[0], entry[1]
         fe = node._fe
-        fe_on = float(node._v_fe_window.value) != _FE_OFF
+        window = float(node._v_fe_window.value)
+        fe_on = window != _FE_OFF
         disabled = fe.disabled_value
-        ints, floats = node._cycle_ints, node._cycle_floats
-        image = node.image.values
-        kind = CK.csp_sync(
-            image, ints, floats, sim._n, sim._x, sim._rng, sim._pp, sim._pd, sim._cmd, sim._out,
-            sim._no_trace, rx, present, self.rx_map, self.tx, self.tx_map, now_ns, t_ns, cycle_ns,
-            step_ns, sm.statusword(), fe_on, self.cpm, float(node.position_offset_counts),
-            node._interp_period_s, self.n_per_mille, self.rated_a, sim._cpm, sim._cpm_load,
-            sim._i2t_budget, dt,
+        kind = self.call(
+            sim._n, rx, present, now_ns, t_ns, cycle_ns, step_ns, sm.statusword(), fe_on,
+            float(node.position_offset_counts), node._interp_period_s, dt,
             math.nan if disabled is None else float(disabled),
             node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
             due, -1 if last_sync is None else last_sync, fe.following_error,
             float(node._csp_velocity_ff_m_s), float(fe._outside_s), not member, node._limited)
         if not member:
             outputs, actuals_cycle_s = sim._out.tolist(), dt
-        (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last, wrote_target) = ints.tolist()
-        velocity_ff, rate, outside_s = floats.tolist()
+        (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last,
+         wrote_target) = node._cycle_ints.tolist()
+        velocity_ff, rate, outside_s = node._cycle_floats.tolist()
         node._limited = limited != 0
         node._csp_velocity_ff_m_s = velocity_ff
         if kind == CK.EXCEPTIONAL:
@@ -371,7 +370,7 @@ class CompiledSync:
         node._standstill_cycles = 0
         node._standstill_counts = None
         if fe_on:
-            fe.window = float(node._v_fe_window.value)
+            fe.window = window
             fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
             fe._outside_s = outside_s
             fe.following_error = fe_flag != 0
@@ -391,12 +390,15 @@ class CompiledSync:
         out: list[can.Message] = []
         if self.tpdos and device.pdo.sync_tpdo_frames:
             counter = msg.data[0] if sync_length else None
-            tx = self.tx
-            for j, tpdo in enumerate(self.tpdos):
-                if tpdo.transmission_type != self.tpdo_types[j]:
-                    tpdo.on_sync(counter, now_ns, out)  # (changed since: packed by the map)
+            for tpdo, payload in self.tx_payloads:
+                if tpdo.sync_countdown == 1 and not tpdo.waiting_for_start and tpdo.transmission_type <= 240:
+                    # Tpdo.on_sync and Tpdo.build, for a TPDO due at this SYNC
+                    tpdo.sync_countdown = tpdo.transmission_type
+                    data = bytes(payload)
+                    out.append(can.Message(now_ns / _NS_PER_S, tpdo.can_id, False, False, False, None,
+                                           len(data), data))
                 else:
-                    tpdo.on_sync(counter, now_ns, out, tx[8 * j:8 * j + self.tx_lengths[j]].tobytes())
+                    tpdo.on_sync(counter, now_ns, out, bytes(payload))
         # (no service was handed a frame, and no RPDO value was refused: no event is pending)
         if device.app_events or node._outbox:
             return _tail(node, out)

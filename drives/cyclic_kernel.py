@@ -120,20 +120,22 @@ def _decode(rx: bytes, row: np.ndarray) -> int:
 
 
 @njit(cache=True)
-def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, n_steps: int, x: np.ndarray,
-             rng: np.ndarray, pp: np.ndarray, pd: np.ndarray, cmd: np.ndarray, out: np.ndarray,
-             trace: np.ndarray, rx: bytes, rx_present: int, rx_map: np.ndarray, tx: np.ndarray,
-             tx_map: np.ndarray, now_ns: int, t_ns: int, cycle_ns: int, step_ns: int, sw_base: int, fe_on: bool,
-             cpm: float, position_offset: float, interp_s: float, n_per_mille: float,
-             rated_a: float, sensor_cpm: float, load_cpm: float, i2t_budget: float, dt: float,
-             fe_disabled: float, prev_target: int, prev_target_ns: int, sync_due_ns: int,
-             last_sync_ns: int, fe_flag_in: bool, velocity_ff: float, fe_outside_s: float,
-             advance: bool, limited_in: bool) -> int:
+def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarray, rng: np.ndarray,
+             pp: np.ndarray, pd: np.ndarray, cmd: np.ndarray, out: np.ndarray, trace: np.ndarray,
+             rx_map: np.ndarray, tx: np.ndarray, tx_map: np.ndarray, cpm: float,
+             n_per_mille: float, rated_a: float, sensor_cpm: float, load_cpm: float,
+             i2t_budget: float,
+             n_steps: int, rx: bytes, rx_present: int, now_ns: int, t_ns: int, cycle_ns: int,
+             step_ns: int, sw_base: int, fe_on: bool, position_offset: float, interp_s: float,
+             dt: float, fe_disabled: float, prev_target: int, prev_target_ns: int,
+             sync_due_ns: int, last_sync_ns: int, fe_flag_in: bool, velocity_ff: float,
+             fe_outside_s: float, advance: bool, limited_in: bool) -> int:
     """A SYNC that ends a whole csp cycle, in the steady regime: ``drives.cyclic.csp_cycle``'s
     cycle, ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
     csp target's hook) and the synchronous TPDOs packed into ``tx`` (8 bytes each).
 
-    In: the image ``img`` (the ``S_*`` slots, the mapped objects') and the arguments: the node's
+    In: the image ``img`` (the ``S_*`` slots, the mapped objects') and the arguments (first those
+    fixed for the drive, bound once by the caller: its arrays, layouts and scales), the node's
     state (``t_ns``: the drive's time at the cycle's start; -1 for a time that is None); the RPDOs' payloads
     joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. ``advance`` False: the
     plant has advanced already (a coupled mechanism's member, ``drives.cyclic.member_csp_cycle``:
