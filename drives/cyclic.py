@@ -108,7 +108,7 @@ class CyclicPath:
         self.image_generation = node.image.generation
         #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: this mapping is not one it
         #: packs (every SYNC takes the Python steps below).
-        self.compiled = CompiledSync.build(node) if sync_id >= 0 else None
+        self.compiled = CompiledSync.build(self) if sync_id >= 0 else None
 
     def current(self) -> bool:
         """Still built from the device's routing as it is now (which has an acceptance set)."""
@@ -146,8 +146,9 @@ class CyclicPath:
             out = []
         return self._sync_steps(msg, now_ns, out)
 
-    def _sync_steps(self, msg: can.Message, now_ns: int, out: list[can.Message]) -> list[can.Message]:
-        """The SYNC after the cycle it ended: the consumer, the hooks, the PDOs."""
+    def _sync_steps(self, msg: can.Message, now_ns: int, out: list[can.Message], *,
+                    hooks: bool = True) -> list[can.Message]:
+        """The SYNC after the cycle it ended: the consumer, the hooks (unless run already), the PDOs."""
         node = self.node
         device = node.device
         sync = device.sync
@@ -155,8 +156,9 @@ class CyclicPath:
         sync._last_sync_ns = now_ns
         sync._lost = False
         counter = msg.data[0] if self.sync_length else None
-        for hook in self.sync_hooks:
-            hook(counter, now_ns)
+        if hooks:
+            for hook in self.sync_hooks:
+                hook(counter, now_ns)
         # (PDOs are allowed in operational; a hook does not change the NMT state)
         out += device.pdo.on_sync(counter, now_ns)
         if device._events_pending():
@@ -195,10 +197,11 @@ class CompiledSync:
     lists, the regime); anything else is handed back (None) before anything is done.
     """
 
-    def __init__(self, node: DriveNode, rpdos: list, tpdos: list, rx_rows: list[list[int]],
+    def __init__(self, path: CyclicPath, rpdos: list, tpdos: list, rx_rows: list[list[int]],
                  tx_rows: list[list[int]], hook_lists: list[tuple[list, int]],
                  controlword: tuple[Any, int, int] | None) -> None:
-        self.node = node
+        self.path = path
+        node = self.node = path.node
         self.rpdos = rpdos
         self.tpdos = tpdos
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
@@ -222,7 +225,8 @@ class CompiledSync:
             sim._cpm_load, sim._i2t_budget)
 
     @classmethod
-    def build(cls, node: DriveNode) -> CompiledSync | None:
+    def build(cls, path: CyclicPath) -> CompiledSync | None:
+        node = path.node
         if not isinstance(node.sim, ServoAxisSim) or not node.device.pdo.sync_tpdo_frames:
             # (behind an EtherCAT ESC the process data is the ESC's image, which reads and writes
             # the objects itself: bound ones would cost it more than the cycle saves)
@@ -279,35 +283,44 @@ class CompiledSync:
                     return None
                 tx_rows.append([j, slot, o.bit_offset // 8, o.bit_length // 8, 0, 0])
         # (binding may have taken objects in: the path is current with this generation)
-        return cls(node, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword)
+        return cls(path, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword)
 
     def sync(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message] | None:
         """The SYNC's frames; None: nothing done (the caller's steps); _CYCLE_DONE: the cycle
         ran and ended in Python, the SYNC's own steps are the caller's."""
         node = self.node
         t_ns, cycle_ns = node.t_ns, node.cycle_ns
-        if not cycle_ns <= now_ns - t_ns < 2 * cycle_ns:
+        elapsed_ns = now_ns - t_ns
+        if not 0 <= elapsed_ns < 2 * cycle_ns:
             return None
         sm = node.sm
         sim = node.sim
         if sm.stop_action is not None or node.mode != _CSP_MODE or sm.state is not _ENABLED \
                 or not node.cyclic_fast_path or sim is not self.sim:
             return None
-        dt = cycle_ns / _NS_PER_S
-        last_target_ns = node._csp_prev_target_ns
         member = node.machine is not None
-        if not member:
-            if type(sim).advance is not _PLAIN_ADVANCE or dt != sim._cycle_s:
+        step_ns = node.step_ns
+        due, last_sync = node._sync_due_ns, node._last_sync_ns
+        # The cycle the SYNC ends, as CyclicPath.on_sync and DriveNode._on_sync run it: a whole
+        # one that is due, or else the whole plant steps up to the SYNC (none if the drive's
+        # cycle ended at its deadline before it, or if the SYNC is late by less than a step).
+        if elapsed_ns >= cycle_ns:
+            dt_ns = cycle_ns
+            t_end = t_ns + cycle_ns
+            late = last_sync is not None and t_end == due and 0 <= now_ns - due < step_ns
+            if not late and now_ns - t_end >= step_ns:
+                return None  # a part cycle after the whole one
+        else:
+            late = last_sync is not None and t_ns == due and 0 <= now_ns - due < step_ns
+            dt_ns = 0 if late else elapsed_ns // step_ns * step_ns
+        dt = dt_ns / _NS_PER_S
+        last_target_ns = node._csp_prev_target_ns
+        if dt_ns and not member:
+            if type(sim).advance is not _PLAIN_ADVANCE:
                 return None
             if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
                     and (t_ns - last_target_ns) // cycle_ns > 0:
                 return None  # a set-point missed: the loss supervision's extrapolation, or its fault
-        step_ns = node.step_ns
-        t_end = t_ns + cycle_ns
-        due, last_sync = node._sync_due_ns, node._last_sync_ns
-        if not (last_sync is not None and t_end == due and 0 <= now_ns - due < step_ns) \
-                and now_ns - t_end >= step_ns:
-            return None  # a part cycle before the lock
         controlword = self.controlword
         if controlword is not None:
             cw = node._v_controlword.value
@@ -339,24 +352,32 @@ class CompiledSync:
                     parts.append(buffered[:self.rx_lengths[k]])
                     present |= 1 << k
             rx = b"".join(parts)
-        if member:
+        if not dt_ns:
+            mode = CK.CYCLE_NONE
+        elif member:
             # (every check made: from here the member's cycle is done, compiled or not)
-            entry = _member_entry(node, cycle_ns)
+            entry = _member_entry(node, dt_ns)
             if entry is None:
                 return None
+            mode = CK.CYCLE_PLANT_DONE
             outputs, actuals_cycle_s = entry[0], entry[1]
+        else:
+            mode = CK.CYCLE_KERNEL
+            if dt != sim._cycle_s:  # (ServoAxisSim.advance: a cycle of another length)
+                sim._n = sim.steps_per_cycle(dt)
+                sim._cycle_s = dt
         fe = node._fe
         window = float(node._v_fe_window.value)
         fe_on = window != _FE_OFF
         disabled = fe.disabled_value
         kind = self.call(
-            sim._n, rx, present, now_ns, t_ns, cycle_ns, step_ns, sm.statusword(), fe_on,
+            sim._n, rx, present, now_ns, t_ns, dt_ns, step_ns, sm.statusword(), fe_on,
             float(node.position_offset_counts), node._interp_period_s, dt,
             math.nan if disabled is None else float(disabled),
             node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
             due, -1 if last_sync is None else last_sync, fe.following_error,
-            float(node._csp_velocity_ff_m_s), float(fe._outside_s), not member, node._limited)
-        if not member:
+            float(node._csp_velocity_ff_m_s), float(fe._outside_s), mode, node._limited, late)
+        if mode == CK.CYCLE_KERNEL:
             outputs, actuals_cycle_s = sim._out.tolist(), dt
         (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last,
          wrote_target) = node._cycle_ints.tolist()
@@ -364,16 +385,25 @@ class CompiledSync:
         node._limited = limited != 0
         node._csp_velocity_ff_m_s = velocity_ff
         if kind == CK.EXCEPTIONAL:
-            _finish_csp_cycle(node, outputs, cycle_ns, actuals_cycle_s)
-            return _CYCLE_DONE
-        node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
-        node._standstill_cycles = 0
-        node._standstill_counts = None
-        if fe_on:
-            fe.window = window
-            fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
-            fe._outside_s = outside_s
-            fe.following_error = fe_flag != 0
+            _finish_csp_cycle(node, outputs, dt_ns, actuals_cycle_s)
+            if dt_ns == cycle_ns:
+                return _CYCLE_DONE
+            # the part cycle DriveNode._on_sync runs before it locks: its lock, then the SYNC's
+            # steps after the hook
+            node.t_ns = now_ns
+            sim.lock_loops_to_now()
+            node._sync_due_ns = -1 if last_sync is None else 2 * now_ns - last_sync
+            node._last_sync_ns = now_ns
+            return self.path._sync_steps(msg, now_ns, [], hooks=False)
+        if mode != CK.CYCLE_NONE:
+            node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
+            node._standstill_cycles = 0
+            node._standstill_counts = None
+            if fe_on:
+                fe.window = window
+                fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
+                fe._outside_s = outside_s
+                fe.following_error = fe_flag != 0
         node.t_ns = t_after
         node._sync_due_ns = sync_due
         node._last_sync_ns = None if sync_last < 0 else sync_last

@@ -75,6 +75,11 @@ K_CONTROLWORD = 1  # the drive's controlword hook: a no-op for the same word in 
 # (the caller checks that the word is the same)
 K_TARGET = 2  # the csp target hook (DriveNode._on_target_position)
 
+# --- the cycle the SYNC ends (``mode``) ---
+CYCLE_NONE = 0  # none: the drive's cycle ended before the SYNC came (at its deadline)
+CYCLE_KERNEL = 1  # a cycle of ``dt_ns``, the kernel called here
+CYCLE_PLANT_DONE = 2  # a cycle of ``dt_ns`` whose plant has advanced (a coupled mechanism's member)
+
 PLAIN = 0
 EXCEPTIONAL = 1  # the plant advanced, nothing else done: the caller finishes the cycle
 
@@ -125,26 +130,28 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
              rx_map: np.ndarray, tx: np.ndarray, tx_map: np.ndarray, cpm: float,
              n_per_mille: float, rated_a: float, sensor_cpm: float, load_cpm: float,
              i2t_budget: float,
-             n_steps: int, rx: bytes, rx_present: int, now_ns: int, t_ns: int, cycle_ns: int,
+             n_steps: int, rx: bytes, rx_present: int, now_ns: int, t_ns: int, dt_ns: int,
              step_ns: int, sw_base: int, fe_on: bool, position_offset: float, interp_s: float,
              dt: float, fe_disabled: float, prev_target: int, prev_target_ns: int,
              sync_due_ns: int, last_sync_ns: int, fe_flag_in: bool, velocity_ff: float,
-             fe_outside_s: float, advance: bool, limited_in: bool) -> int:
-    """A SYNC that ends a whole csp cycle, in the steady regime: ``drives.cyclic.csp_cycle``'s
-    cycle, ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
+             fe_outside_s: float, mode: int, limited_in: bool, late: bool) -> int:
+    """A SYNC of the steady regime: the csp cycle it ends (``drives.cyclic.csp_cycle``'s, whole
+    or the part up to an early SYNC, or none), ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
     csp target's hook) and the synchronous TPDOs packed into ``tx`` (8 bytes each).
 
     In: the image ``img`` (the ``S_*`` slots, the mapped objects') and the arguments (first those
     fixed for the drive, bound once by the caller: its arrays, layouts and scales), the node's
     state (``t_ns``: the drive's time at the cycle's start; -1 for a time that is None); the RPDOs' payloads
-    joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. ``advance`` False: the
-    plant has advanced already (a coupled mechanism's member, ``drives.cyclic.member_csp_cycle``:
-    its command was loaded then), its outputs are in ``out``. Out: the image, the
+    joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. ``mode``: the cycle of
+    ``dt_ns`` the SYNC ends (``CYCLE_*``; ``late``: the SYNC keeps the drive's grid, else the
+    drive locks to it; with ``CYCLE_PLANT_DONE`` the plant has advanced already,
+    a coupled mechanism's member in ``drives.cyclic.member_csp_cycle`` whose command was loaded
+    then, its outputs in ``out``). Out: the image, the
     node's state in ``ints``/``floats`` (the ``I_*``/``F_*`` slots) and ``tx``.
     """
     limited = 1 if limited_in else 0
     velocity = velocity_ff
-    if advance:
+    if mode == CYCLE_KERNEL:
         # --- the command (DriveNode._command's csp branch, no set-point loss due) ---
         target = img[S_TARGET]
         lo, hi = img[S_SWLIM_LO], img[S_SWLIM_HI]
@@ -168,59 +175,64 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
     # (the command's side effects, kept whatever the cycle's end)
     ints[I_LIMITED] = limited
     floats[F_VELOCITY_FF] = velocity
-    # --- the end of the cycle (_finish_csp_cycle) ---
-    switches = int(out[K.O_SWITCHES])
-    if switches & _LIMIT_SWITCHES or out[K.O_I2T] / i2t_budget >= 1.0:
-        return EXCEPTIONAL
-    for k in _ROUNDED:
-        if not -9e18 < out[k] < 9e18:
-            # NaN, on which Python's round raises, or beyond an int64, where the reference's
-            # Python ints saturate: the reference does it
+    if mode == CYCLE_NONE:
+        ints[I_FE_FLAG] = 1 if fe_flag_in else 0
+        floats[F_FE_OUTSIDE_S] = fe_outside_s
+    else:
+        # --- the end of the cycle (_finish_csp_cycle) ---
+        switches = int(out[K.O_SWITCHES])
+        if switches & _LIMIT_SWITCHES or out[K.O_I2T] / i2t_budget >= 1.0:
             return EXCEPTIONAL
-    counts = int(out[K.O_QM_COUNTS])
-    fe_flag = 1 if fe_flag_in else 0
-    outside = fe_outside_s
-    if fe_on:
-        window = float(img[S_FE_WINDOW])
-        if fe_disabled == fe_disabled and window == fe_disabled:
-            outside, fe_flag = 0.0, 0
-        else:
-            if abs(out[K.O_Q_DEMAND] * cpm - counts / sensor_cpm * cpm) > window:
-                outside += dt
+        for k in _ROUNDED:
+            if not -9e18 < out[k] < 9e18:
+                # NaN, on which Python's round raises, or beyond an int64, where the reference's
+                # Python ints saturate: the reference does it
+                return EXCEPTIONAL
+        counts = int(out[K.O_QM_COUNTS])
+        fe_flag = 1 if fe_flag_in else 0
+        outside = fe_outside_s
+        if fe_on:
+            window = float(img[S_FE_WINDOW])
+            if fe_disabled == fe_disabled and window == fe_disabled:
+                outside, fe_flag = 0.0, 0
             else:
-                outside = 0.0
-            fe_flag = 1 if outside > img[S_FE_TIMEOUT] * 1e-3 else 0
-            if fe_flag != 0:
-                return EXCEPTIONAL  # the fault: the reference raises it
-    floats[F_FE_OUTSIDE_S] = outside
-    ints[I_FE_FLAG] = fe_flag
-    # DriveNode._publish_values
-    off = position_offset
-    img[S_POS_INTERNAL] = min(max(counts, _I32_MIN), _I32_MAX)
-    img[S_POS] = _saturated(counts + off, _I32_MIN, _I32_MAX)
-    img[S_POS_DEMAND] = _saturated(out[K.O_Q_DEMAND] * cpm + off, _I32_MIN, _I32_MAX)
-    img[S_VEL] = _saturated(out[K.O_V_EST] * cpm, _I32_MIN, _I32_MAX)
-    img[S_VEL_DEMAND] = _saturated(out[K.O_V_DEMAND] * cpm, _I32_MIN, _I32_MAX)
-    img[S_TORQUE] = _saturated(out[K.O_FORCE] / n_per_mille, _I16_MIN, _I16_MAX)
-    img[S_CURRENT] = _saturated(1000.0 * out[K.O_CURRENT] / rated_a, _I16_MIN, _I16_MAX)
-    img[S_FE] = _saturated(out[K.O_FE] * cpm, _I32_MIN, _I32_MAX)
-    if load_cpm > 0.0:
-        load_m = int(out[K.O_QL_COUNTS]) / load_cpm
-        img[S_POS_ADDITIONAL] = _saturated(load_m * cpm + off, _I32_MIN, _I32_MAX)
-    img[S_INPUTS] = switches
-    # DriveNode._publish_status, csp, enabled
-    word = sw_base | _SW_BIT12
-    if out[K.O_RAMP_DONE] > 0.0:
-        word |= _SW_TARGET_REACHED
-    if out[K.O_LIMIT_ACTIVE] > 0.0 or limited != 0:
-        word |= _SW_INTERNAL_LIMIT
-    if fe_flag != 0:
-        word |= _SW_BIT13
-    img[S_STATUSWORD] = word
-    # --- DriveNode._on_sync: the lock to the SYNC (no partial cycle: the caller checked) ---
-    t_end = t_ns + cycle_ns
+                if abs(out[K.O_Q_DEMAND] * cpm - counts / sensor_cpm * cpm) > window:
+                    outside += dt
+                else:
+                    outside = 0.0
+                fe_flag = 1 if outside > img[S_FE_TIMEOUT] * 1e-3 else 0
+                if fe_flag != 0:
+                    return EXCEPTIONAL  # the fault: the reference raises it
+        floats[F_FE_OUTSIDE_S] = outside
+        ints[I_FE_FLAG] = fe_flag
+        # DriveNode._publish_values
+        off = position_offset
+        img[S_POS_INTERNAL] = min(max(counts, _I32_MIN), _I32_MAX)
+        img[S_POS] = _saturated(counts + off, _I32_MIN, _I32_MAX)
+        img[S_POS_DEMAND] = _saturated(out[K.O_Q_DEMAND] * cpm + off, _I32_MIN, _I32_MAX)
+        img[S_VEL] = _saturated(out[K.O_V_EST] * cpm, _I32_MIN, _I32_MAX)
+        img[S_VEL_DEMAND] = _saturated(out[K.O_V_DEMAND] * cpm, _I32_MIN, _I32_MAX)
+        img[S_TORQUE] = _saturated(out[K.O_FORCE] / n_per_mille, _I16_MIN, _I16_MAX)
+        img[S_CURRENT] = _saturated(1000.0 * out[K.O_CURRENT] / rated_a, _I16_MIN, _I16_MAX)
+        img[S_FE] = _saturated(out[K.O_FE] * cpm, _I32_MIN, _I32_MAX)
+        if load_cpm > 0.0:
+            load_m = int(out[K.O_QL_COUNTS]) / load_cpm
+            img[S_POS_ADDITIONAL] = _saturated(load_m * cpm + off, _I32_MIN, _I32_MAX)
+        img[S_INPUTS] = switches
+        # DriveNode._publish_status, csp, enabled
+        word = sw_base | _SW_BIT12
+        if out[K.O_RAMP_DONE] > 0.0:
+            word |= _SW_TARGET_REACHED
+        if out[K.O_LIMIT_ACTIVE] > 0.0 or limited != 0:
+            word |= _SW_INTERNAL_LIMIT
+        if fe_flag != 0:
+            word |= _SW_BIT13
+        img[S_STATUSWORD] = word
+    # --- DriveNode._on_sync: the lock to the SYNC (no part cycle left: the caller checked) ---
+    t_end = t_ns + dt_ns
     due, last = sync_due_ns, last_sync_ns
-    if last >= 0 and t_end == due and 0 <= now_ns - due < step_ns:
+    if late:
+        # a SYNC late by less than a plant step (the caller judged it as _on_sync does): the grid kept
         ints[I_SYNC_DUE_NS] = 2 * due - last
         ints[I_LAST_SYNC_NS] = due
     else:

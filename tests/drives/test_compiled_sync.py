@@ -63,7 +63,8 @@ class _Master(fast_path_test._Master):
         return out
 
 
-def _network() -> dict[str, Any]:
+def _drives_on_a_bus() -> tuple[SimClock, LocalBus, list[tuple[float, int, bytes]], list[DriveNode]]:
+    """Three drives booted under one LockstepHost on the in-process bus, every frame recorded."""
     clock = SimClock()
     bus = LocalBus(clock)
     frames: list[tuple[float, int, bytes]] = []
@@ -73,6 +74,22 @@ def _network() -> dict[str, Any]:
     host.start()
     for d in drives:
         host.emit(d, d.boot(0))
+    return clock, bus, frames, drives
+
+
+def _snapshot(frames: list[tuple[float, int, bytes]], drives: list[DriveNode]) -> dict[str, Any]:
+    return {
+        "frames": frames,
+        "plant": [d.sim._x.copy() for d in drives],
+        "od": [{(v.index, v.subindex): v.value for v in d.od.variables()} for d in drives],
+        "types": [{(v.index, v.subindex): type(v.value) for v in d.od.variables()} for d in drives],
+        "states": [d.state.name for d in drives],
+        "actuals": [d.actuals for d in drives],
+    }
+
+
+def _network() -> dict[str, Any]:
+    clock, bus, frames, drives = _drives_on_a_bus()
     d1, d2, d3 = drives
     configure_pdo(d1.od, "tpdo", 1, [(0x6041, 0, 16), (0x6061, 0, 8), (0x60F4, 0, 32)],
                   transmission_type=2)
@@ -96,14 +113,15 @@ def _network() -> dict[str, Any]:
     clock.advance(0.02)
     d2.od.find(0x6065).set(40)  # counts: left at speed
     clock.advance(0.35 - clock.now())
-    return {
-        "frames": frames,
-        "plant": [d.sim._x.copy() for d in drives],
-        "od": [{(v.index, v.subindex): v.value for v in d.od.variables()} for d in drives],
-        "types": [{(v.index, v.subindex): type(v.value) for v in d.od.variables()} for d in drives],
-        "states": [d.state.name for d in drives],
-        "actuals": [d.actuals for d in drives],
-    }
+    return _snapshot(frames, drives)
+
+
+def _same(ref: dict[str, Any], new: dict[str, Any]) -> None:
+    assert new["frames"] == ref["frames"]
+    for a, b in zip(ref["plant"], new["plant"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    for key in ("od", "types", "states", "actuals"):
+        assert new[key] == ref[key], key
 
 
 def test_the_compiled_sync_is_the_full_path(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -121,13 +139,7 @@ def test_the_compiled_sync_is_the_full_path(monkeypatch: pytest.MonkeyPatch) -> 
     assert calls == {"compiled": 0, "handed_back": 0}
     monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
     new = _network()
-    assert new["frames"] == ref["frames"]
-    for a, b in zip(ref["plant"], new["plant"], strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert new["od"] == ref["od"]
-    assert new["types"] == ref["types"]
-    assert new["states"] == ref["states"]
-    assert new["actuals"] == ref["actuals"]
+    _same(ref, new)
     # the cases happened, and the compiled SYNC ran the rest
     frames = ref["frames"]
     emcy = {(cid, data[:2]) for _, cid, data in frames if 0x81 <= cid <= 0xFF}
@@ -155,3 +167,66 @@ def test_a_float_takes_an_object_out_of_the_image_and_the_path_rebuilds() -> Non
     window.set(123)
     rebuilt = cyclic.CyclicPath(d)
     assert rebuilt.compiled is not None and d.image.slot_of(window) is not None and window.value == 123
+
+
+class _JitteryMaster(_Master):
+    """SYNC off its grid as a master on wall time sends it: early by up to a third of a cycle (the
+    drives end a part cycle at it), late by up to a third (their cycle ended at its deadline, the
+    SYNC ends none), or late by less than a plant step (the grid kept: DriveNode._on_sync)."""
+
+    OFFSETS_US = (0, -300, 0, 40, 330, 0, -20, 10, 0, -150, 250, 3)
+
+    def __init__(self, clock: SimClock, cpm: float) -> None:
+        super().__init__(clock, cpm)
+        self.next_ns = 1_000_000
+
+    def process(self, now_ns: int):  # type: ignore[no-untyped-def]
+        if now_ns < self.next_ns:
+            return []
+        self.k += 1
+        self.next_ns = (self.k + 1) * 1_000_000 + 1000 * self.OFFSETS_US[self.k % len(self.OFFSETS_US)]
+        out = [frame(0x80, b"")]
+        for n in NODE_IDS:
+            x = 0.004 * n * (1.0 - math.cos(2.0 * math.pi * 2.0 * self.k * CYCLE_S))
+            out.append(frame(0x200 + n, _RPDO1.pack(0x000F, round(x * self.cpm), 30 * n)))
+        return out
+
+    def next_deadline_ns(self) -> int | None:
+        return self.next_ns
+
+
+def _jittery_network() -> dict[str, Any]:
+    clock, bus, frames, drives = _drives_on_a_bus()
+    bring_up(drives)
+    drives[1].od.find(0x6066).set(3)  # ms
+    NodeHost(_JitteryMaster(clock, drives[0].cpm), clock, bus.attach("master")).start()
+    clock.advance(0.2)
+    drives[1].od.find(0x6065).set(30)  # counts: drive 2 faults at speed, in some cycle
+    clock.advance(0.3 - clock.now())
+    return _snapshot(frames, drives)
+
+
+def test_syncs_off_the_grid_are_the_full_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The SYNC that ends a part cycle, none, or keeps the grid (CiA 301 7.2.5: the drive's cycle
+    synchronised to the SYNC it receives), compiled as the full path runs it."""
+    import drives.cyclic_kernel as CK
+
+    modes: dict[int, int] = {}
+    call = CK.csp_sync
+
+    def counting(*args):  # type: ignore[no-untyped-def]
+        mode = args[-3]
+        modes[mode] = modes.get(mode, 0) + 1
+        return call(*args)
+
+    monkeypatch.setattr(CK, "csp_sync", counting)
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
+    ref = _jittery_network()
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
+    new = _jittery_network()
+    _same(ref, new)
+    assert ref["states"] == ["OPERATION_ENABLED", "FAULT", "OPERATION_ENABLED"]
+    # every kind of SYNC came, and went through the compiled call
+    assert modes.get(CK.CYCLE_KERNEL, 0) > 300 and modes.get(CK.CYCLE_NONE, 0) > 50
+    sync_times = [t for t, cid, _ in ref["frames"] if cid == 0x80]
+    assert min(b - a for a, b in zip(sync_times, sync_times[1:], strict=False)) < 0.0008
