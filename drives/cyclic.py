@@ -359,33 +359,16 @@ class CompiledSync:
             entry = _member_entry(node, dt_ns)
             if entry is None:
                 return None
-            mode = CK.CYCLE_PLANT_DONE
-            outputs, actuals_cycle_s = entry[0], entry[1]
+            mode, outputs, actuals_cycle_s = CK.CYCLE_PLANT_DONE, entry[0], entry[1]
         else:
             mode = CK.CYCLE_KERNEL
             if dt != sim._cycle_s:  # (ServoAxisSim.advance: a cycle of another length)
                 sim._n = sim.steps_per_cycle(dt)
                 sim._cycle_s = dt
-        fe = node._fe
-        window = float(node._v_fe_window.value)
-        fe_on = window != _FE_OFF
-        disabled = fe.disabled_value
-        kind = self.call(
-            sim._n, rx, present, now_ns, t_ns, dt_ns, step_ns, sm.statusword(), fe_on,
-            float(node.position_offset_counts), node._interp_period_s, dt,
-            math.nan if disabled is None else float(disabled),
-            node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
-            due, -1 if last_sync is None else last_sync, fe.following_error,
-            float(node._csp_velocity_ff_m_s), float(fe._outside_s), mode, node._limited, late)
-        if mode == CK.CYCLE_KERNEL:
-            outputs, actuals_cycle_s = sim._out.tolist(), dt
-        (limited, fe_flag, t_after, prev_target, prev_target_ns, sync_due, sync_last,
-         wrote_target) = node._cycle_ints.tolist()
-        velocity_ff, rate, outside_s = node._cycle_floats.tolist()
-        node._limited = limited != 0
-        node._csp_velocity_ff_m_s = velocity_ff
+        if mode != CK.CYCLE_PLANT_DONE:
+            outputs, actuals_cycle_s = [], dt  # (none, or the kernel's: _run)
+        kind, ints, floats = self._run(rx, present, now_ns, dt_ns, mode, late, True, outputs, actuals_cycle_s)
         if kind == CK.EXCEPTIONAL:
-            _finish_csp_cycle(node, outputs, dt_ns, actuals_cycle_s)
             if dt_ns == cycle_ns:
                 return _CYCLE_DONE
             # the part cycle DriveNode._on_sync runs before it locks: its lock, then the SYNC's
@@ -395,15 +378,8 @@ class CompiledSync:
             node._sync_due_ns = -1 if last_sync is None else 2 * now_ns - last_sync
             node._last_sync_ns = now_ns
             return self.path._sync_steps(msg, now_ns, [], hooks=False)
-        if mode != CK.CYCLE_NONE:
-            node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
-            node._standstill_cycles = 0
-            node._standstill_counts = None
-            if fe_on:
-                fe.window = window
-                fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
-                fe._outside_s = outside_s
-                fe.following_error = fe_flag != 0
+        (_, _, t_after, prev_target, prev_target_ns, sync_due, sync_last, wrote_target) = ints
+        rate = floats[CK.F_RATE]
         node.t_ns = t_after
         node._sync_due_ns = sync_due
         node._last_sync_ns = None if sync_last < 0 else sync_last
@@ -435,6 +411,79 @@ class CompiledSync:
         return out
 
 
+    def cycle(self, dt_ns: int) -> bool:
+        """A steady csp cycle that ends at its deadline, before any SYNC (``DriveNode.process``):
+        csp_cycle's or member_csp_cycle's, compiled. False: nothing done (theirs in Python)."""
+        node = self.node
+        sim = node.sim
+        if sim is not self.sim or node.image.generation != self.path.image_generation:
+            return False
+        dt = dt_ns / _NS_PER_S
+        last_target_ns = node._csp_prev_target_ns
+        member = node.machine is not None
+        if member:
+            entry = _member_entry(node, dt_ns)
+            if entry is None:
+                return False
+            mode, outputs, actuals_cycle_s = CK.CYCLE_PLANT_DONE, entry[0], entry[1]
+        else:
+            if type(sim).advance is not _PLAIN_ADVANCE or dt != sim._cycle_s:
+                return False
+            if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
+                    and (node.t_ns - last_target_ns) // node.cycle_ns > 0:
+                return False
+            mode = CK.CYCLE_KERNEL
+            outputs, actuals_cycle_s = [], dt  # (the kernel's: _run)
+        kind, _, _ = self._run(b"", 0, node.t_ns, dt_ns, mode, False, False, outputs, actuals_cycle_s)
+        if kind == CK.PLAIN:
+            node.t_ns += dt_ns
+        return True
+
+    def _run(self, rx: bytes, present: int, now_ns: int, dt_ns: int, mode: int, late: bool,
+             at_sync: bool, outputs: list[float], actuals_cycle_s: float) -> tuple[int, list[int], list[float]]:
+        """The compiled call with the node's state, and the cycle's end: the command's side
+        effects kept, then either the plain end (the lazy actuals, the following-error monitor)
+        or, EXCEPTIONAL, the end in Python (_finish_csp_cycle). The kind, and the state left."""
+        node = self.node
+        sim = node.sim
+        fe = node._fe
+        window = float(node._v_fe_window.value)
+        fe_on = window != _FE_OFF
+        disabled = fe.disabled_value
+        last_target_ns, last_sync = node._csp_prev_target_ns, node._last_sync_ns
+        dt = dt_ns / _NS_PER_S
+        kind = self.call(
+            sim._n, rx, present, now_ns, node.t_ns, dt_ns, node.step_ns, node.sm.statusword(), fe_on,
+            float(node.position_offset_counts), node._interp_period_s, dt,
+            math.nan if disabled is None else float(disabled),
+            node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
+            node._sync_due_ns, -1 if last_sync is None else last_sync, fe.following_error,
+            float(node._csp_velocity_ff_m_s), float(fe._outside_s), mode, node._limited, late, at_sync)
+        if mode == CK.CYCLE_KERNEL:
+            outputs = sim._out.tolist()
+        ints = node._cycle_ints.tolist()
+        floats = node._cycle_floats.tolist()
+        node._limited = ints[CK.I_LIMITED] != 0
+        node._csp_velocity_ff_m_s = floats[CK.F_VELOCITY_FF]
+        if kind == CK.EXCEPTIONAL:
+            _finish_csp_cycle(node, outputs, dt_ns, actuals_cycle_s)
+        elif mode != CK.CYCLE_NONE:
+            node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
+            node._standstill_cycles = 0
+            node._standstill_counts = None
+            if fe_on:
+                fe.window = window
+                fe.timeout_s = float(node._v_fe_timeout.value) * 1e-3
+                fe._outside_s = floats[CK.F_FE_OUTSIDE_S]
+                fe.following_error = ints[CK.I_FE_FLAG] != 0
+        return kind, ints, floats
+
+
+def _compiled(node: DriveNode) -> CompiledSync | None:
+    path = node._cyclic
+    return path.compiled if path is not None else None
+
+
 def _signed(var) -> bool:  # type: ignore[no-untyped-def]
     lo_hi = var.data_type.range
     return lo_hi is not None and lo_hi[0] < 0
@@ -457,6 +506,9 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
     """One whole csp cycle of a standalone drive, enabled, no stop ramp: :meth:`DriveNode._cycle`
     with the kernel called on the command array and the actuals published from its outputs.
     False (nothing done): not that case, the caller runs the full cycle."""
+    compiled = _compiled(node)
+    if compiled is not None and compiled.cycle(dt_ns):
+        return True
     sim = node.sim
     if type(sim).advance is not _PLAIN_ADVANCE:
         # a sim that adds to the kernel's step (the up-axis's coupled mechanics): its own
@@ -481,7 +533,10 @@ def member_csp_cycle(node: DriveNode, dt_ns: int) -> bool:
     When the cycle advances the mechanism, every member must be in that regime and have seen
     the last advance (else an index or home-edge event would have to be carried: the full
     path does it). False (nothing done): the caller runs the full cycle."""
-    entry = _member_entry(node, dt_ns)
+    compiled = _compiled(node)
+    if compiled is not None and compiled.cycle(dt_ns):
+        return True
+    entry = _member_entry(node, dt_ns)  # (None, doing nothing, where the compiled cycle found None)
     if entry is None:
         return False
     _finish_csp_cycle(node, entry[0], dt_ns, entry[1])

@@ -134,7 +134,8 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
              step_ns: int, sw_base: int, fe_on: bool, position_offset: float, interp_s: float,
              dt: float, fe_disabled: float, prev_target: int, prev_target_ns: int,
              sync_due_ns: int, last_sync_ns: int, fe_flag_in: bool, velocity_ff: float,
-             fe_outside_s: float, mode: int, limited_in: bool, late: bool) -> int:
+             fe_outside_s: float, mode: int, limited_in: bool, late: bool,
+             sync: bool) -> int:
     """A SYNC of the steady regime: the csp cycle it ends (``drives.cyclic.csp_cycle``'s, whole
     or the part up to an early SYNC, or none), ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
     csp target's hook) and the synchronous TPDOs packed into ``tx`` (8 bytes each).
@@ -146,7 +147,8 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
     ``dt_ns`` the SYNC ends (``CYCLE_*``; ``late``: the SYNC keeps the drive's grid, else the
     drive locks to it; with ``CYCLE_PLANT_DONE`` the plant has advanced already,
     a coupled mechanism's member in ``drives.cyclic.member_csp_cycle`` whose command was loaded
-    then, its outputs in ``out``). Out: the image, the
+    then, its outputs in ``out``). ``sync`` False: the cycle alone, ended at its deadline (no
+    lock, no PDO). Out: the image, the
     node's state in ``ints``/``floats`` (the ``I_*``/``F_*`` slots) and ``tx``.
     """
     limited = 1 if limited_in else 0
@@ -228,6 +230,15 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
         if fe_flag != 0:
             word |= _SW_BIT13
         img[S_STATUSWORD] = word
+    if not sync:
+        # a cycle that ended at its deadline, no SYNC (DriveNode.process): the drive's state as it was
+        ints[I_T_NS] = t_ns + dt_ns
+        ints[I_SYNC_DUE_NS] = sync_due_ns
+        ints[I_LAST_SYNC_NS] = last_sync_ns
+        ints[I_PREV_TARGET] = prev_target
+        ints[I_PREV_TARGET_NS] = prev_target_ns
+        ints[I_WROTE_TARGET] = 0
+        return PLAIN
     # --- DriveNode._on_sync: the lock to the SYNC (no part cycle left: the caller checked) ---
     t_end = t_ns + dt_ns
     due, last = sync_due_ns, last_sync_ns

@@ -30,18 +30,21 @@ import pytest
 import drives.cyclic as cyclic
 from benchmarks.drive_network_rtf import _bring_up as bring_up
 from drives.node import DriveNode
+from emulator.build import build_drives
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.pdo import configure_pdo
 from fieldbus.cia301.service import frame
 from fieldbus.clock import SimClock
 from fieldbus.host import LockstepHost, NodeHost
 from fieldbus.local_bus import LocalBus
+from master.config import default_config
 from tests.drives import test_cyclic_fast_path as fast_path_test
 
 NODE_IDS = (1, 2, 3)
 CYCLE_S = 0.001
 _RPDO1 = struct.Struct("<HiH")
 _RPDO2 = struct.Struct("<iH")  # 0x60B1, then the dummy's two bytes
+GANTRY_START_M = {"X1": 0.05, "X2": 0.05, "Y": 0.02}
 
 
 class _Master(fast_path_test._Master):
@@ -63,13 +66,20 @@ class _Master(fast_path_test._Master):
         return out
 
 
-def _drives_on_a_bus() -> tuple[SimClock, LocalBus, list[tuple[float, int, bytes]], list[DriveNode]]:
-    """Three drives booted under one LockstepHost on the in-process bus, every frame recorded."""
+def _drives_on_a_bus(gantry: bool = False) -> tuple[SimClock, LocalBus, list[tuple[float, int, bytes]],
+                                                   list[DriveNode]]:
+    """Three drives booted under one LockstepHost on the in-process bus, every frame recorded;
+    with ``gantry``, the default gantry's X1, X2 and Y on its coupled mechanics (MachineLink)."""
     clock = SimClock()
     bus = LocalBus(clock)
     frames: list[tuple[float, int, bytes]] = []
     bus.add_monitor(lambda msg, t: frames.append((t, msg.arbitration_id, bytes(msg.data))))
-    drives = [DriveNode(n) for n in NODE_IDS]
+    if gantry:
+        built = build_drives(default_config(), start_positions_m=GANTRY_START_M)
+        drives = sorted(built.values(), key=lambda d: d.node_id)
+        assert [d.node_id for d in drives] == list(NODE_IDS) and all(d.machine for d in drives)
+    else:
+        drives = [DriveNode(n) for n in NODE_IDS]
     host = LockstepHost(clock, [(d, bus.attach(f"drive{d.node_id}")) for d in drives])
     host.start()
     for d in drives:
@@ -176,9 +186,11 @@ class _JitteryMaster(_Master):
 
     OFFSETS_US = (0, -300, 0, 40, 330, 0, -20, 10, 0, -150, 250, 3)
 
-    def __init__(self, clock: SimClock, cpm: float) -> None:
-        super().__init__(clock, cpm)
+    def __init__(self, clock: SimClock, drives: list[DriveNode], start_m: dict[int, float]) -> None:
+        super().__init__(clock, drives[0].cpm)
         self.next_ns = 1_000_000
+        self.cpms = {d.node_id: d.cpm for d in drives}
+        self.start_m = start_m
 
     def process(self, now_ns: int):  # type: ignore[no-untyped-def]
         if now_ns < self.next_ns:
@@ -187,46 +199,56 @@ class _JitteryMaster(_Master):
         self.next_ns = (self.k + 1) * 1_000_000 + 1000 * self.OFFSETS_US[self.k % len(self.OFFSETS_US)]
         out = [frame(0x80, b"")]
         for n in NODE_IDS:
-            x = 0.004 * n * (1.0 - math.cos(2.0 * math.pi * 2.0 * self.k * CYCLE_S))
-            out.append(frame(0x200 + n, _RPDO1.pack(0x000F, round(x * self.cpm), 30 * n)))
+            # (drives 1 and 2 together: the gantry's X1 and X2 carry one beam)
+            x = self.start_m.get(n, 0.0) \
+                + 0.004 * (1 if n < 3 else 2) * (1.0 - math.cos(2.0 * math.pi * 2.0 * self.k * CYCLE_S))
+            out.append(frame(0x200 + n, _RPDO1.pack(0x000F, round(x * self.cpms[n]), 30 * n)))
         return out
 
     def next_deadline_ns(self) -> int | None:
         return self.next_ns
 
 
-def _jittery_network() -> dict[str, Any]:
-    clock, bus, frames, drives = _drives_on_a_bus()
+def _jittery_network(gantry: bool = False) -> dict[str, Any]:
+    clock, bus, frames, drives = _drives_on_a_bus(gantry)
     bring_up(drives)
     drives[1].od.find(0x6066).set(3)  # ms
-    NodeHost(_JitteryMaster(clock, drives[0].cpm), clock, bus.attach("master")).start()
+    start_m = {1: GANTRY_START_M["X1"], 2: GANTRY_START_M["X2"], 3: GANTRY_START_M["Y"]} if gantry else {}
+    NodeHost(_JitteryMaster(clock, drives, start_m), clock, bus.attach("master")).start()
     clock.advance(0.2)
     drives[1].od.find(0x6065).set(30)  # counts: drive 2 faults at speed, in some cycle
     clock.advance(0.3 - clock.now())
     return _snapshot(frames, drives)
 
 
-def test_syncs_off_the_grid_are_the_full_path(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("gantry", [False, True], ids=["standalone", "gantry"])
+def test_syncs_off_the_grid_are_the_full_path(gantry: bool, monkeypatch: pytest.MonkeyPatch) -> None:
     """The SYNC that ends a part cycle, none, or keeps the grid (CiA 301 7.2.5: the drive's cycle
-    synchronised to the SYNC it receives), compiled as the full path runs it."""
+    synchronised to the SYNC it receives), and the cycle that ends at its deadline before a late
+    SYNC, compiled as the full path runs them: three drives on their own, and the default
+    gantry's three on one mechanism (as the daemon runs them on wall time)."""
     import drives.cyclic_kernel as CK
 
     modes: dict[int, int] = {}
     call = CK.csp_sync
 
     def counting(*args):  # type: ignore[no-untyped-def]
-        mode = args[-3]
-        modes[mode] = modes.get(mode, 0) + 1
+        mode, at_sync = args[-4], args[-1]  # (csp_sync's mode, ..., sync)
+        if at_sync:
+            modes[mode] = modes.get(mode, 0) + 1
+        else:
+            modes[-1] = modes.get(-1, 0) + 1  # a cycle ended at its deadline
         return call(*args)
 
     monkeypatch.setattr(CK, "csp_sync", counting)
     monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
-    ref = _jittery_network()
+    ref = _jittery_network(gantry)
     monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
-    new = _jittery_network()
+    new = _jittery_network(gantry)
     _same(ref, new)
-    assert ref["states"] == ["OPERATION_ENABLED", "FAULT", "OPERATION_ENABLED"]
+    assert ref["states"][1] == "FAULT"  # (on the gantry, its partner's reaction may follow)
     # every kind of SYNC came, and went through the compiled call
-    assert modes.get(CK.CYCLE_KERNEL, 0) > 300 and modes.get(CK.CYCLE_NONE, 0) > 50
+    cycle = CK.CYCLE_PLANT_DONE if gantry else CK.CYCLE_KERNEL  # (the mechanism advanced in Python)
+    assert modes.get(cycle, 0) > 300 and modes.get(CK.CYCLE_NONE, 0) > 50 and modes.get(-1, 0) > 50
     sync_times = [t for t, cid, _ in ref["frames"] if cid == 0x80]
     assert min(b - a for a, b in zip(sync_times, sync_times[1:], strict=False)) < 0.0008
