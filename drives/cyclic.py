@@ -207,8 +207,7 @@ class CompiledSync:
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
         self.tx_map = np.array(tx_rows, dtype=np.int64).reshape(len(tx_rows), CK.N_MAP)
         self.tx = np.zeros(8 * max(1, len(tpdos)), dtype=np.uint8)
-        #: each synchronous TPDO with its payload's bytes in ``tx``
-        self.tx_payloads = [(p, self.tx.data[8 * j:8 * j + p.map.byte_length]) for j, p in enumerate(tpdos)]
+        self._view_payloads()
         self.rx_lengths = [p.map.byte_length for p in rpdos]
         self.rx_blank = [bytes(n) for n in self.rx_lengths]
         self.hook_lists = [hooks for hooks, _ in hook_lists]
@@ -223,6 +222,20 @@ class CompiledSync:
             sim._pp, sim._pd, sim._cmd, sim._out, sim._no_trace, self.rx_map, self.tx, self.tx_map,
             float(node.cpm), float(node._n_per_mille), float(node._rated_current_a), sim._cpm,
             sim._cpm_load, sim._i2t_budget)
+
+    def _view_payloads(self) -> None:
+        #: each synchronous TPDO with its payload's bytes in ``tx`` (views: made again when the
+        #: object is unpickled, as a pickled memoryview would come back a copy)
+        self.tx_payloads = [(p, self.tx.data[8 * j:8 * j + p.map.byte_length]) for j, p in enumerate(self.tpdos)]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        del state["tx_payloads"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._view_payloads()
 
     @classmethod
     def build(cls, path: CyclicPath) -> CompiledSync | None:

@@ -252,3 +252,22 @@ def test_syncs_off_the_grid_are_the_full_path(gantry: bool, monkeypatch: pytest.
     assert modes.get(cycle, 0) > 300 and modes.get(CK.CYCLE_NONE, 0) > 50 and modes.get(-1, 0) > 50
     sync_times = [t for t, cid, _ in ref["frames"] if cid == 0x80]
     assert min(b - a for a, b in zip(sync_times, sync_times[1:], strict=False)) < 0.0008
+
+
+def test_a_pickled_drive_packs_its_tpdos_from_its_own_image() -> None:
+    """A campaign runs from a pickled snapshot of the homed machine (campaign.run.snapshot): the
+    restored drive's compiled SYNC packs its TPDO from the restored image, not from a copy."""
+    import pickle
+
+    from campaign.run import snapshot
+
+    clock, bus, frames, drives = _drives_on_a_bus()
+    bring_up(drives)
+    NodeHost(_JitteryMaster(clock, drives, {}), clock, bus.attach("master")).start()
+    clock.advance(0.05)
+    copy = pickle.loads(snapshot(drives[0]))
+    compiled = copy._cyclic.compiled
+    assert compiled is not None
+    for _, payload in compiled.tx_payloads:
+        assert payload.obj is compiled.tx
+    assert compiled.call.args[0] is copy.image.values and copy._v_pos._cells.obj is copy.image.values
