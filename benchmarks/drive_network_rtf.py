@@ -14,6 +14,10 @@ Reported: simulated seconds per wall second, side by side in one run, for
   daemon runs them and the master on a ``NodeHost``;
 * the drives' compiled cascades alone (the floor set by the physics).
 
+In the steady regime each drive's SYNC is one compiled call (``drives.cyclic.CompiledSync``:
+the cycle, the lock, the RPDOs and TPDOs on the drive's process image); what the ratio of (b) to
+(c) still shows is the per-frame delivery, the RPDO's route and the master's step in Python.
+
 Each case is run ``--repeat`` times (default 3) and the median is printed.
 """
 
@@ -165,7 +169,9 @@ def main() -> None:
         ("(c) compiled cascades alone (physics floor)", floor),
     ):
         print(f"  {name:<52} {rtf:>6.1f}x {100 * rtf / floor:>13.0f} %")
-    print("  target: >= 10x")
+    # (issue 13: the in-process bus within 2x of the physics, the bit-exact link within 4x)
+    print(f"  wall time over the physics' alone: (b) {floor / rtf_local:.1f}x (target <= 2), "
+          f"(a) {floor / rtf_can:.1f}x (target <= 4)")
 
 
 if __name__ == "__main__":
