@@ -214,11 +214,14 @@ class CompiledSync:
         self.hook_counts = [n for _, n in hook_lists]
         #: (the RPDO, the byte offset and length of) the mapped controlword
         self.controlword = controlword
+        #: the node's state the compiled call leaves (drives.cyclic_kernel I_*, F_* slots)
+        self.ints = CK.new_ints()
+        self.floats = CK.new_floats()
         sim = self.sim = node.sim
         # the arguments fixed for the drive (the scales: DriveNode reads its factor group once,
         # as floats, the compiled call's types), bound once
         self.call = functools.partial(
-            CK.csp_sync, node.image.values, node._cycle_ints, node._cycle_floats, sim._x, sim._rng,
+            CK.csp_sync, node.image.values, self.ints, self.floats, sim._x, sim._rng,
             sim._pp, sim._pd, sim._cmd, sim._out, sim._no_trace, self.rx_map, self.tx, self.tx_map,
             float(node.cpm), float(node._n_per_mille), float(node._rated_current_a), sim._cpm,
             sim._cpm_load, sim._i2t_budget)
@@ -283,8 +286,6 @@ class CompiledSync:
                 rx_rows.append([k, slot, joined + o.bit_offset // 8, o.bit_length // 8, int(_signed(var)), kind])
             joined += pdo_map.byte_length
         tx_rows: list[list[int]] = []
-        if len(tpdos) * 8 > 64:
-            return None
         for j, tpdo in enumerate(tpdos):
             tt = tpdo.transmission_type
             if not tpdo.map.byte_aligned or not (tt <= 240 or tt == TransmissionType.RTR_SYNC):
@@ -326,14 +327,8 @@ class CompiledSync:
         else:
             late = last_sync is not None and t_ns == due and 0 <= now_ns - due < step_ns
             dt_ns = 0 if late else elapsed_ns // step_ns * step_ns
-        dt = dt_ns / _NS_PER_S
-        last_target_ns = node._csp_prev_target_ns
-        if dt_ns and not member:
-            if type(sim).advance is not _PLAIN_ADVANCE:
-                return None
-            if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
-                    and (t_ns - last_target_ns) // cycle_ns > 0:
-                return None  # a set-point missed: the loss supervision's extrapolation, or its fault
+        if dt_ns and not member and not _plain_standalone(node):
+            return None
         controlword = self.controlword
         if controlword is not None:
             cw = node._v_controlword.value
@@ -365,22 +360,11 @@ class CompiledSync:
                     parts.append(buffered[:self.rx_lengths[k]])
                     present |= 1 << k
             rx = b"".join(parts)
-        if not dt_ns:
-            mode = CK.CYCLE_NONE
-        elif member:
-            # (every check made: from here the member's cycle is done, compiled or not)
-            entry = _member_entry(node, dt_ns)
-            if entry is None:
-                return None
-            mode, outputs, actuals_cycle_s = CK.CYCLE_PLANT_DONE, entry[0], entry[1]
-        else:
-            mode = CK.CYCLE_KERNEL
-            if dt != sim._cycle_s:  # (ServoAxisSim.advance: a cycle of another length)
-                sim._n = sim.steps_per_cycle(dt)
-                sim._cycle_s = dt
-        if mode != CK.CYCLE_PLANT_DONE:
-            outputs, actuals_cycle_s = [], dt  # (none, or the kernel's: _run)
-        kind, ints, floats = self._run(rx, present, now_ns, dt_ns, mode, late, True, outputs, actuals_cycle_s)
+        # (every check made: from here a member's cycle is done, compiled or not)
+        plant = self._plant(dt_ns) if dt_ns else (CK.CYCLE_NONE, [], 0.0)
+        if plant is None:
+            return None
+        kind, ints, floats = self._run(rx, present, now_ns, dt_ns, late, True, *plant)
         if kind == CK.EXCEPTIONAL:
             if dt_ns == cycle_ns:
                 return _CYCLE_DONE
@@ -410,14 +394,7 @@ class CompiledSync:
         if self.tpdos and device.pdo.sync_tpdo_frames:
             counter = msg.data[0] if sync_length else None
             for tpdo, payload in self.tx_payloads:
-                if tpdo.sync_countdown == 1 and not tpdo.waiting_for_start and tpdo.transmission_type <= 240:
-                    # Tpdo.on_sync and Tpdo.build, for a TPDO due at this SYNC
-                    tpdo.sync_countdown = tpdo.transmission_type
-                    data = bytes(payload)
-                    out.append(can.Message(now_ns / _NS_PER_S, tpdo.can_id, False, False, False, None,
-                                           len(data), data))
-                else:
-                    tpdo.on_sync(counter, now_ns, out, bytes(payload))
+                tpdo.on_sync(counter, now_ns, out, bytes(payload))
         # (no service was handed a frame, and no RPDO value was refused: no event is pending)
         if device.app_events or node._outbox:
             return _tail(node, out)
@@ -431,29 +408,34 @@ class CompiledSync:
         sim = node.sim
         if sim is not self.sim or node.image.generation != self.path.image_generation:
             return False
-        dt = dt_ns / _NS_PER_S
-        last_target_ns = node._csp_prev_target_ns
-        member = node.machine is not None
-        if member:
-            entry = _member_entry(node, dt_ns)
-            if entry is None:
-                return False
-            mode, outputs, actuals_cycle_s = CK.CYCLE_PLANT_DONE, entry[0], entry[1]
-        else:
-            if type(sim).advance is not _PLAIN_ADVANCE or dt != sim._cycle_s:
-                return False
-            if node.config.setpoint_loss_cycles is not None and last_target_ns is not None \
-                    and (node.t_ns - last_target_ns) // node.cycle_ns > 0:
-                return False
-            mode = CK.CYCLE_KERNEL
-            outputs, actuals_cycle_s = [], dt  # (the kernel's: _run)
-        kind, _, _ = self._run(b"", 0, node.t_ns, dt_ns, mode, False, False, outputs, actuals_cycle_s)
+        if node.machine is None and (dt_ns / _NS_PER_S != sim._cycle_s or not _plain_standalone(node)):
+            return False  # (another length: csp_cycle leaves it to ServoAxisSim.advance)
+        plant = self._plant(dt_ns)
+        if plant is None:
+            return False
+        kind, _, _ = self._run(b"", 0, node.t_ns, dt_ns, False, False, *plant)
         if kind == CK.PLAIN:
             node.t_ns += dt_ns
         return True
 
-    def _run(self, rx: bytes, present: int, now_ns: int, dt_ns: int, mode: int, late: bool,
-             at_sync: bool, outputs: list[float], actuals_cycle_s: float) -> tuple[int, list[int], list[float]]:
+    def _plant(self, dt_ns: int) -> tuple[int, list[float], float] | None:
+        """The plant's part of a cycle of ``dt_ns``: (mode, outputs, the outputs' cycle length).
+        A member's mechanism advances here (outputs recorded); a standalone drive's kernel runs
+        in the compiled call (outputs read after it). None: nothing done (a member's cycle the
+        full path covers)."""
+        node = self.node
+        dt = dt_ns / _NS_PER_S
+        if node.machine is not None:
+            entry = _member_entry(node, dt_ns)
+            return None if entry is None else (CK.CYCLE_PLANT_DONE, entry[0], entry[1])
+        sim = node.sim
+        if dt != sim._cycle_s:  # (ServoAxisSim.advance: a cycle of another length)
+            sim._n = sim.steps_per_cycle(dt)
+            sim._cycle_s = dt
+        return CK.CYCLE_KERNEL, [], dt
+
+    def _run(self, rx: bytes, present: int, now_ns: int, dt_ns: int, late: bool, at_sync: bool,
+             mode: int, outputs: list[float], actuals_cycle_s: float) -> tuple[int, list[int], list[float]]:
         """The compiled call with the node's state, and the cycle's end: the command's side
         effects kept, then either the plain end (the lazy actuals, the following-error monitor)
         or, EXCEPTIONAL, the end in Python (_finish_csp_cycle). The kind, and the state left."""
@@ -474,8 +456,8 @@ class CompiledSync:
             float(node._csp_velocity_ff_m_s), float(fe._outside_s), mode, node._limited, late, at_sync)
         if mode == CK.CYCLE_KERNEL:
             outputs = sim._out.tolist()
-        ints = node._cycle_ints.tolist()
-        floats = node._cycle_floats.tolist()
+        ints = self.ints.tolist()
+        floats = self.floats.tolist()
         node._limited = ints[CK.I_LIMITED] != 0
         node._csp_velocity_ff_m_s = floats[CK.F_VELOCITY_FF]
         if kind == CK.EXCEPTIONAL:
@@ -490,6 +472,15 @@ class CompiledSync:
                 fe._outside_s = floats[CK.F_FE_OUTSIDE_S]
                 fe.following_error = ints[CK.I_FE_FLAG] != 0
         return kind, ints, floats
+
+
+def _plain_standalone(node: DriveNode) -> bool:
+    """A standalone drive's cycle is the kernel's alone, its set-point not missed (else the
+    loss supervision extrapolates or faults: the Python cycle)."""
+    last_ns = node._csp_prev_target_ns
+    return type(node.sim).advance is _PLAIN_ADVANCE and not (
+        node.config.setpoint_loss_cycles is not None and last_ns is not None
+        and (node.t_ns - last_ns) // node.cycle_ns > 0)
 
 
 def _compiled(node: DriveNode) -> CompiledSync | None:

@@ -1,12 +1,13 @@
-"""The steady csp cycle of one drive, compiled: command, plant, following error, actual values.
+"""A drive's steady SYNC, compiled: its csp cycle, the lock to the SYNC, its RPDOs and TPDOs.
 
-:func:`drives.cyclic.csp_cycle` is the drive's whole csp cycle in the steady regime. Written in
-Python, its cost was about three times the plant kernel's own: the command read from the OD and
-scaled, the following-error check, ten actual values rounded and saturated to their data types,
-the statusword's bits. Here that is one compiled call around the kernel
-(:func:`drives.plant.kernel.advance_cycle`, called from inside), which reads what it needs from
-its arguments and leaves the values to publish in two small arrays (``ints``, ``floats``: the
-slots below).
+In the steady regime (``drives.cyclic``) the SYNC a drive receives ends its csp cycle (the
+command read from the OD and scaled, the plant kernel, the following-error check, ten actual
+values rounded and saturated to their data types, the statusword's bits), locks the drive's
+cycle to it, applies the synchronous RPDOs and packs the synchronous TPDOs. :func:`csp_sync` does
+all of it in one call around the kernel (:func:`drives.plant.kernel.advance_cycle`, called from
+inside), on the drive's process image (``fieldbus.cia301.image``: the objects it reads and
+writes, in the ``S_*`` slots and the PDO layouts' slots), leaving the node's state in two small
+arrays (``ints``, ``floats``: the ``I_*``/``F_*`` slots).
 
 It computes what the Python code computes, in the same order and with the same floating-point
 operations (numba keeps IEEE semantics: no fast-math; ``round`` of a float is Python's, half to
@@ -51,8 +52,8 @@ N_CYCLE_SLOTS = 20
 I_LIMITED = 0  # the target was clamped by 0x607D (statusword bit 11)
 I_FE_FLAG = 1  # following error (statusword bit 13)
 I_T_NS = 2  # the drive's time after the cycle and the SYNC's lock (out)
-I_PREV_TARGET = 3  # the last csp target, counts
-I_PREV_TARGET_NS = 4  # the drive's time at it (-1: none)
+I_PREV_TARGET = 3  # the last csp target, counts (if I_WROTE_TARGET)
+I_PREV_TARGET_NS = 4  # the drive's time at it (if I_WROTE_TARGET)
 I_SYNC_DUE_NS = 5
 I_LAST_SYNC_NS = 6  # (-1: none)
 I_WROTE_TARGET = 7  # an RPDO wrote the csp target (its hook ran)
@@ -136,20 +137,20 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
              sync_due_ns: int, last_sync_ns: int, fe_flag_in: bool, velocity_ff: float,
              fe_outside_s: float, mode: int, limited_in: bool, late: bool,
              sync: bool) -> int:
-    """A SYNC of the steady regime: the csp cycle it ends (``drives.cyclic.csp_cycle``'s, whole
-    or the part up to an early SYNC, or none), ``DriveNode._on_sync``'s lock to the SYNC, the synchronous RPDOs applied (with the
-    csp target's hook) and the synchronous TPDOs packed into ``tx`` (8 bytes each).
+    """A SYNC of the steady regime, or a cycle alone.
 
-    In: the image ``img`` (the ``S_*`` slots, the mapped objects') and the arguments (first those
-    fixed for the drive, bound once by the caller: its arrays, layouts and scales), the node's
-    state (``t_ns``: the drive's time at the cycle's start; -1 for a time that is None); the RPDOs' payloads
-    joined in ``rx``, bit ``k`` of ``rx_present`` set if the k-th has one. ``mode``: the cycle of
-    ``dt_ns`` the SYNC ends (``CYCLE_*``; ``late``: the SYNC keeps the drive's grid, else the
-    drive locks to it; with ``CYCLE_PLANT_DONE`` the plant has advanced already,
-    a coupled mechanism's member in ``drives.cyclic.member_csp_cycle`` whose command was loaded
-    then, its outputs in ``out``). ``sync`` False: the cycle alone, ended at its deadline (no
-    lock, no PDO). Out: the image, the
-    node's state in ``ints``/``floats`` (the ``I_*``/``F_*`` slots) and ``tx``.
+    The csp cycle of ``dt_ns`` the SYNC ends (``mode``, ``CYCLE_*``: none, a whole or part cycle
+    with the kernel called here, or one whose plant has advanced already, a coupled mechanism's
+    member whose command ``drives.cyclic.member_csp_cycle`` loaded, its outputs in ``out``);
+    ``DriveNode._on_sync``'s lock to the SYNC (``late``: the SYNC keeps the drive's grid, as the
+    caller judged it); the synchronous RPDOs applied (with the csp target's hook); the
+    synchronous TPDOs packed into ``tx`` (8 bytes each). ``sync`` False: the cycle alone, ended at
+    its deadline (no lock, no PDO).
+
+    In: the image ``img`` and the arguments, first those fixed for the drive (bound once by the
+    caller: its arrays, layouts and scales), then the node's state (``t_ns``: the drive's time at
+    the cycle's start; -1 for a time that is None) and the RPDOs' payloads joined in ``rx`` (bit
+    ``k`` of ``rx_present`` set if the k-th has one). Out: the image, ``ints``/``floats`` and ``tx``.
     """
     limited = 1 if limited_in else 0
     velocity = velocity_ff
@@ -231,14 +232,7 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
             word |= _SW_BIT13
         img[S_STATUSWORD] = word
     if not sync:
-        # a cycle that ended at its deadline, no SYNC (DriveNode.process): the drive's state as it was
-        ints[I_T_NS] = t_ns + dt_ns
-        ints[I_SYNC_DUE_NS] = sync_due_ns
-        ints[I_LAST_SYNC_NS] = last_sync_ns
-        ints[I_PREV_TARGET] = prev_target
-        ints[I_PREV_TARGET_NS] = prev_target_ns
-        ints[I_WROTE_TARGET] = 0
-        return PLAIN
+        return PLAIN  # (a cycle that ended at its deadline: DriveNode.process; no SYNC state)
     # --- DriveNode._on_sync: the lock to the SYNC (no part cycle left: the caller checked) ---
     t_end = t_ns + dt_ns
     due, last = sync_due_ns, last_sync_ns
@@ -276,9 +270,7 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
         floats[F_VELOCITY_FF] = gain * rate
         ints[I_WROTE_TARGET] = 1
     else:
-        ints[I_PREV_TARGET_NS] = prev_target_ns
-        ints[I_PREV_TARGET] = prev_target
-        ints[I_WROTE_TARGET] = 0
+        ints[I_WROTE_TARGET] = 0  # (I_PREV_TARGET*, F_RATE: not written, the caller keeps its own)
     # --- the synchronous TPDOs (PdoMap.pack) ---
     for r in range(tx_map.shape[0]):
         row = tx_map[r]

@@ -31,7 +31,6 @@ from typing import Protocol
 
 import can
 
-from drives import cyclic_kernel as CK
 from drives.axis_sim import Actuals, AxisCommand, LoopMode, ServoAxisConfig, ServoAxisSim
 from drives.cia402.homing import Homing
 from drives.cia402.objects import (
@@ -242,9 +241,6 @@ class DriveNode:
         #: (the fast csp cycle publishes from the outputs; the record is built when asked for).
         self._lazy_actuals: tuple[list[float], float] | None = None
         self._cyclic: CyclicPath | None = None
-        #: the state the compiled SYNC leaves (drives.cyclic_kernel.csp_sync)
-        self._cycle_ints = CK.new_ints()
-        self._cycle_floats = CK.new_floats()
         self.mode = 0
         #: Raw encoder counts + this = 0x6064 (set by homing; CiA 402 home offset convention).
         self.position_offset_counts = 0.0
