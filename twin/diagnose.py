@@ -622,6 +622,25 @@ def _sampled_train_timing(bursts: list[list[int]], full: np.ndarray, period_s: f
     return float(res.x[0]), float(res.x[1]), float(res.x[2])
 
 
+def _two_means(xs: np.ndarray, where: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """Two-means split of the samples in ``where``: the mask of the minority level over all of
+    ``xs``, the levels' distance, and the larger spread within them (None: too few samples)."""
+    v = xs[where]
+    if len(v) < 50:
+        return None
+    lo, hi = np.percentile(v, [10, 90])
+    for _ in range(20):
+        split = 0.5 * (lo + hi)
+        a, b = v[v <= split], v[v > split]
+        if len(a) == 0 or len(b) == 0:
+            return None
+        lo, hi = float(np.median(a)), float(np.median(b))
+    spread = max(_robust_sigma(a), _robust_sigma(b))
+    split = 0.5 * (lo + hi)
+    minority = xs > split if len(b) < len(a) else xs <= split
+    return minority, hi - lo, spread
+
+
 def _two_levels(xs: np.ndarray, where: np.ndarray) -> np.ndarray:
     """Samples at the minority level of a signal that switches between two levels (a pulse
     train on a base), or none when it does not.
@@ -629,23 +648,15 @@ def _two_levels(xs: np.ndarray, where: np.ndarray) -> np.ndarray:
     Two-means on the samples in ``where``; the levels must be apart by 4 times the spread
     within them, and the minority level must hold 2-60 % of the samples. A threshold on a
     robust spread of the whole signal would not do: the pulses themselves widen it."""
-    v = xs[where]
-    if len(v) < 50:
-        return np.zeros(len(xs), bool)
-    lo, hi = np.percentile(v, [10, 90])
-    for _ in range(20):
-        split = 0.5 * (lo + hi)
-        a, b = v[v <= split], v[v > split]
-        if len(a) == 0 or len(b) == 0:
-            return np.zeros(len(xs), bool)
-        lo, hi = float(np.median(a)), float(np.median(b))
-    spread = max(_robust_sigma(a), _robust_sigma(b))
-    minority_high = len(b) < len(a)
-    share = min(len(a), len(b)) / len(v)
-    if hi - lo < 4 * spread or not 0.02 <= share <= 0.6:
-        return np.zeros(len(xs), bool)
-    split = 0.5 * (lo + hi)
-    return xs > split if minority_high else xs <= split
+    none = np.zeros(len(xs), bool)
+    split = _two_means(xs, where)
+    if split is None:
+        return none
+    minority, distance, spread = split
+    share = float(np.mean(minority[where]))
+    if distance < 4 * spread or not 0.02 <= share <= 0.6:
+        return none
+    return minority
 
 
 def _load_force_residual(model: Model, r: Residuals, exp: Experiment) -> np.ndarray:
@@ -661,6 +672,7 @@ def _load_force_residual(model: Model, r: Residuals, exp: Experiment) -> np.ndar
     tau = r.d.tau
     use = r.moving.copy()
     res = tau.copy()
+    bursts = np.zeros(len(tau), bool)
     for _ in range(2):
         if use.sum() < 50:
             break
@@ -668,20 +680,37 @@ def _load_force_residual(model: Model, r: Residuals, exp: Experiment) -> np.ndar
         res = tau - x @ coef
         bursts = _two_levels(np.convolve(res, np.ones(25) / 25, mode="same"), r.moving)
         use = r.moving & ~bursts
+    if not bursts.any():
+        # a train long enough (40 % of the record, 69 N on a 13 N friction: tuning seed) biases
+        # the fit of the others, and the base level's spread then hides the train. So the
+        # fit is made again with the tentative split of the residual as a column of its own:
+        # with a train there, the other columns are freed of it and the base narrows; on a
+        # residual of one level, a split at its middle explains no more than it did, and the
+        # levels stay as close as two halves of one level are
+        split = _two_means(np.convolve(res, np.ones(25) / 25, mode="same"), r.moving)
+        if split is not None:
+            xi = np.column_stack([x, split[0].astype(float)])
+            coef, *_ = np.linalg.lstsq(xi[r.moving], tau[r.moving], rcond=None)
+            res = tau - x @ coef[:-1]
     return res / exp.gtau
 
 
 def _fragmented_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
-                      ts: float) -> tuple[float, float, float, int] | None:
-    """(first onset, period, width, index of the last pulse) of a regular pulse train seen
-    through gaps, or None.
+                      ts: float) -> tuple[float, float, float, int, np.ndarray] | None:
+    """(first onset, period, width, index of the last pulse, the bursts on the train) of a
+    regular pulse train seen through gaps, or None.
 
     A force on the load shows in the inverse dynamics only while the axis moves: a pulse that
     arrives while the axis rests on its dry friction is lost in part or whole, so the bursts
     are a regular train with some pulses missing and some cut in pieces. The whole bursts
-    (at least 60 % of the widest) carry the timing: their onset differences must be whole
-    multiples of the smallest one (to 5 %); every other piece must lie inside a pulse of the
-    train so placed."""
+    (at least 60 % of the widest) carry the timing: the beat is the period, a whole fraction
+    of the gap between two of them, that puts the most of them on it (to 5 %; of equal
+    counts, the longest period). Every other piece must lie inside a pulse of the train so
+    placed, except, when four or more whole bursts keep the beat, pieces that make up less
+    than a third of the train's: dry friction at a start or a reversal leaves bursts of its
+    own beside a train (a 40 N Coulomb level beside a 62 N train: tuning seed). Such bursts
+    that fall on a whole fraction of the beat outvote it: the train found then has that
+    shorter period, and its trial fit has to earn the step as any other."""
     if len(onsets) < 3 or not full.any():
         return None
     wmax = float(np.max(widths[full]))
@@ -689,21 +718,61 @@ def _fragmented_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
     if strong.sum() < 2:
         return None
     so = onsets[strong]
-    gaps = np.diff(so)
-    p0 = float(np.min(gaps))
-    if p0 <= 2 * wmax * 0.5 or np.any(np.abs(gaps / p0 - np.round(gaps / p0)) > 0.05):
+    best: tuple[int, float, np.ndarray] | None = None
+    for i in range(len(so)):
+        for j in range(i + 1, len(so)):
+            gap = float(so[j] - so[i])
+            for k in range(1, j - i + 1):
+                p = gap / k
+                if p <= wmax:
+                    break
+                phase = (so - so[i]) / p
+                beat = np.abs(phase - np.round(phase)) <= 0.05
+                n_on = int(beat.sum())
+                if best is None or n_on > best[0] or (n_on == best[0] and p > best[1]):
+                    best = (n_on, p, beat)
+    if best is None or best[0] < 2:
         return None
-    n = np.round((so - so[0]) / p0)
+    n_on, _, beat = best
+    so = so[beat]
+    n = np.round((so - so[0]) / best[1])
     period, onset0 = (float(v) for v in np.polyfit(n, so, 1))
-    width = float(np.median(widths[strong]))
+    width = float(np.median(widths[strong][beat]))
     tol = 0.05 * period + 3 * ts
-    for o, w in zip(onsets, widths, strict=True):
-        k = round((o - onset0) / period)
+    on = np.zeros(len(onsets), bool)
+    ks = np.zeros(len(onsets), int)
+    for i, (o, w) in enumerate(zip(onsets, widths, strict=True)):
+        ks[i] = k = round((o - onset0) / period)
         start = onset0 + k * period
-        if o < start - tol or o + w > start + width + tol:
+        on[i] = not (o < start - tol or o + w > start + width + tol)
+    if not on.all():
+        off = float(np.sum(widths[~on]))
+        if n_on < 4 or off >= float(np.sum(widths[on])) / 3:
             return None
-    last = int(round((float(onsets[-1]) - onset0) / period))
-    return onset0, period, width, last
+    # the train begins at the first pulse a piece shows, whole or not (a first pulse cut in
+    # two by a rest started the train a period late: tuning seed)
+    onset0 += int(ks[on].min()) * period
+    last = int(ks[on].max() - ks[on].min())
+    return onset0, period, width, last, on
+
+
+def _regular_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
+                   ts: float) -> tuple[bool, np.ndarray, float]:
+    """Whether bursts are a regular train: on one beat (onset gaps within 5 % of each other)
+    and of one width (to a quarter, or two samples); the whole bursts, and their width.
+
+    A burst on the beat whose width is not the others' is a pulse cut short (the voltage limit
+    clipped the first of three in a sines run, 0.124 against 0.184 s: tuning seed): it keeps
+    the train's timing, not its width, when two or more whole bursts agree on the width."""
+    width = float(np.median(widths[full])) if full.any() else float(np.median(widths))
+    dt = np.diff(onsets)
+    on_time = len(dt) == 1 or float(np.std(dt)) < 0.05 * float(np.mean(dt))
+    odd = full & ~(np.abs(widths - width) < 0.25 * width + 2 * ts)
+    if on_time and odd.any() and (full & ~odd).sum() >= 2:
+        full = full & ~odd
+        width = float(np.median(widths[full]))
+    similar = bool(np.all(np.abs(widths[full] - width) < 0.25 * width + 2 * ts))
+    return similar and on_time, full, width
 
 
 def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
@@ -761,9 +830,7 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     count = 1.0
     regular = False
     if len(onsets) >= 2:
-        dt = np.diff(onsets)
-        similar = bool(np.all(np.abs(widths[full] - width) < 0.25 * width + 2 * exp.ts))
-        regular = similar and (len(dt) == 1 or float(np.std(dt)) < 0.05 * float(np.mean(dt)))
+        regular, full, width = _regular_train(onsets, widths, full, exp.ts)
     last = len(onsets) - 1
     train = None if (regular or at_drive) else _fragmented_train(onsets, widths, full, exp.ts)
     if regular:
@@ -771,7 +838,9 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         period, onset0 = (float(v) for v in np.polyfit(i, onsets, 1)) if len(onsets) > 2 else (
             float(onsets[1] - onsets[0]), float(onsets[0]))
     elif train is not None:
-        onset0, period, width, last = train
+        onset0, period, width, last, on = train
+        merged = [m for m, keep in zip(merged, on, strict=True) if keep]
+        full = full[on]
         regular = True
     if not regular and len(merged) >= 3:
         # the vocabulary's force is one pulse or a regular train: three or more bursts at no
@@ -929,33 +998,65 @@ def predicted_gain(c: Candidate) -> float:
     return 1.0 - math.sqrt(1.0 - min(max(c.strength, 0.0), 1.0))
 
 
+#: most passes of the pulse-timing scans (:func:`_refine_pulse_timing`)
+TIMING_SWEEPS = 3
+
+
+def _moved_pulse(e: ExternalForce, move: str, d: float, middle: int) -> None:
+    """Move a pulse train's timing by ``d`` seconds, in one of four ways: ``shift`` the whole
+    train, move its ``lead`` (onset) or ``trail`` (end) edge alone, or ``stretch`` its period
+    about pulse ``middle``, which stays where it is."""
+    if move == "shift":
+        e.onset_s += d
+    elif move == "lead":
+        e.onset_s += d
+        e.width_s -= d
+    elif move == "trail":
+        e.width_s += d
+    else:
+        e.period_s += d
+        e.onset_s -= d * middle
+
+
 def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Model:
-    """Onset, width and period of a load-side pulse train by a 1-D replay scan each (steps of
-    a quarter sample): the replay error is piecewise constant in them, which a gradient step
-    does not see."""
+    """A load-side pulse train's timing by 1-D replay scans, in steps of a sample and then of
+    a quarter sample: the replay error is piecewise constant in the timing, which a gradient
+    step does not see.
+
+    The scans move what the record shows apart (:func:`_moved_pulse`): the train as a whole
+    (its bursts can place it 5 ms late when it is seen through rests, :func:`_fragmented_train`:
+    hence steps of a sample, 8 out), each edge alone (scanned as onset and width, an onset
+    found late came back with the width cut short, the end held), and the period about the
+    middle pulse (with the first onset held, every later pulse moves, and the period and onset
+    scans trade against each other)."""
     ext = model.effects.get("external_force")
     if not isinstance(ext, ExternalForce) or ext.at_drive >= 0.5:
         return model  # at the drive the bursts fix the timing to the sample (no replay needed)
     pulses = max((exp.t[-1] - ext.onset_s) / ext.period_s, 1.0) if ext.period_s > 0 else 1.0
-    for fld in ("onset_s", "width_s", "period_s"):
-        if fld == "period_s" and ext.period_s <= 0:
-            continue
-        # a quarter sample on the edges; on the period, a quarter sample over the train
-        step = exp.ts / 4 / (pulses if fld == "period_s" else 1.0)
-        base = float(getattr(ext, fld))
-        vals = base + step * np.arange(-8, 9)
-        ps = []
-        for v in vals:
-            m = model.copy()
-            setattr(m.effects["external_force"], fld, float(v))
-            ps.append(m.flat())
-        u = simulate_batch_u(exp, np.array(ps), use_known=use_known)
-        errs = [u_error(exp, ui) for ui in u]
-        best = float(vals[int(np.argmin(errs))])
-        model = model.copy()
-        setattr(model.effects["external_force"], fld, best)
-        ext = model.effects["external_force"]
-        assert isinstance(ext, ExternalForce)
+    middle = math.floor(pulses / 2)
+    moves = ["shift", "lead", "trail"] + (["stretch"] if ext.period_s > 0 else [])
+    err = np.inf
+    for _ in range(TIMING_SWEEPS):
+        # the moves again while they gain: each scan starts from the others' values
+        start = err
+        for move in moves:
+            # on the period, a step of a sample over the train
+            per = pulses if move == "stretch" else 1.0
+            for step, reach in ((exp.ts / per, 8), (exp.ts / 4 / per, 4)):
+                ms = []
+                for d in step * np.arange(-reach, reach + 1):
+                    m = model.copy()
+                    e = m.effects["external_force"]
+                    assert isinstance(e, ExternalForce)
+                    _moved_pulse(e, move, float(d), middle)
+                    if e.width_s > 0 and (e.period_s == 0 or e.period_s > e.width_s):
+                        ms.append(m)
+                u = simulate_batch_u(exp, np.array([m.flat() for m in ms]), use_known=use_known)
+                errs = [u_error(exp, ui) for ui in u]
+                i = int(np.argmin(errs))
+                model, err = ms[i], errs[i]
+        if err >= start:
+            break
     return model
 
 
@@ -1401,6 +1502,16 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
     for _ in range(max_steps + len(DETECTORS)):
         if len(steps) >= max_steps or err["u"] < NOISE_STOP * floor:
             break
+        if "external_force" in model.effects:
+            # a pulse train was timed against the model of its own step: the effects taken
+            # since move its best timing, and a train off by a fraction of a sample hides the
+            # small forces still to be found (a 1.2 N offset rejected at 5.5 % beside a 106 N
+            # train, where the final fit reached 1.75 %: tuning seed)
+            timed = _refine_pulse_timing(model, part, use_known)
+            timed_err = errors(timed, est, use_known=use_known)
+            if timed_err["u"] < err["u"]:
+                say(f"  pulse train retimed: u {err['u']:.3g} -> {timed_err['u']:.3g} %")
+                model, err = timed, timed_err
         # the yardstick of the step: the current model given the same extra fitting a trial
         # gets, so that no candidate is credited with what more iterations alone would bring
         more = sim_fit(model, part, None, max_nfev=TRIAL_NFEV, use_known=use_known)
@@ -1753,10 +1864,11 @@ def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, us
     """The forward selection and backward check of :func:`identify`, judged on the IDIM-LS
     force error of the estimation run instead of the replay (see ``REPLAY_LOST_U``).
 
-    Only the effects the inverse dynamics can see are looked for: the linear load forces and a
+    Only the effects the inverse dynamics can see are looked for: the linear load forces, a
+    pulse train on the load (linear in its amplitude once the detector has its timing) and a
     drive delay. An injection at the drive is part of the recorded voltage, so it is no force
     the inverse dynamics miss; the two-mass structures need a replay."""
-    only = only if only is not None else LINEAR | {"time_delay"}
+    only = only if only is not None else LINEAR | {"time_delay", "external_force"}
     model, e = _idim_refit(Model.baseline(umax_v), est)
     say(f"inverse dynamics of {model.names}: force error {e:.3g} %")
     steps: list[Step] = []
