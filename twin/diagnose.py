@@ -247,6 +247,14 @@ class _PartialFit:
         r0 = self.y - self.x @ coef0
         self.r0_sq = float(r0 @ r0)
 
+    def unexplained(self, col: np.ndarray) -> float:
+        """The share of a new column's energy (on the moving samples) that the current columns
+        do not hold: near 0, the data cannot tell the new effect from the ones in the model."""
+        c = col[self.moving]
+        coef, *_ = np.linalg.lstsq(self.x, c, rcond=None)
+        rest = c - self.x @ coef
+        return float(rest @ rest) / max(float(c @ c), 1e-300)
+
     def r2(self, cols: np.ndarray) -> tuple[float, np.ndarray]:
         c = np.atleast_2d(cols.T).T[self.moving]
         xc = np.column_stack([self.x, c])
@@ -261,10 +269,22 @@ def _partial_r2(model: Model, r: Residuals, cols: np.ndarray) -> tuple[float, np
 
 
 def detect_coulomb(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
-    r2, c = _partial_r2(model, r, np.sign(r.d.dq))
-    return Candidate(CoulombFriction(max(float(c[0]), 0.0)),
-                     f"sign(dq) explains {100 * r2:.2g} % of the inverse-dynamic force error the "
-                     f"current structure leaves (Fc ~ {c[0]:.3g} N by IDIM-LS)", r2)
+    fit = _PartialFit(model, r)
+    col = np.sign(r.d.dq)
+    r2, c = fit.r2(col)
+    evidence = (f"sign(dq) explains {100 * r2:.2g} % of the inverse-dynamic force error the "
+                f"current structure leaves (Fc ~ {c[0]:.3g} N by IDIM-LS)")
+    unseen = fit.unexplained(col)
+    if unseen < COULOMB_COLLINEAR and r2 < GATES["coulomb_friction"]:
+        # the run moves at about one speed each way (PRBS): the columns already in the model
+        # hold all but a few % of sign(dq), a viscous term takes the Coulomb level's place in
+        # the inverse dynamics and its gate is no evidence either way; the replay, which sees
+        # the starts from rest, judges it (a 6.3 N level beside a 1.2-sample delay: IDIM-LS
+        # -0.3 N, the fit without it 5.1 % against the true model's 0.57 %: tuning-range seed)
+        evidence += (f"; but the current columns hold {100 * (1 - unseen):.3g} % of sign(dq), "
+                     "so the replay judges")
+        r2 = GATES["coulomb_friction"]
+    return Candidate(CoulombFriction(max(float(c[0]), 0.0)), evidence, r2)
 
 
 def detect_offset(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
@@ -919,6 +939,9 @@ GATES = {
     "position_spring": 0.002,
     "asymmetric_friction": 0.002,
 }
+#: below this share of sign(dq) unexplained by the model's columns, the IDIM-LS gate of
+#: Coulomb friction is waived (see :func:`detect_coulomb`)
+COULOMB_COLLINEAR = 0.05
 #: nested hypotheses: the more specific effect is only tested once the simpler one is in the
 #: model or has been rejected. A direction-dependent friction residual has a mean, which a
 #: constant offset explains with fewer assumptions; a Stribeck excess is an excess over Coulomb.

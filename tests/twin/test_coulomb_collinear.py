@@ -1,0 +1,54 @@
+"""Coulomb friction on a run that moves at about one speed each way (PRBS): the inverse
+dynamics cannot see it, so its IDIM-LS gate is waived and the replay judges
+(``twin.diagnose.COULOMB_COLLINEAR``).
+
+On such a run ``sign(dq)`` is ``dq`` over a constant almost everywhere: the model's columns hold
+95-97 % of it, a viscous term takes the Coulomb level's place in the inverse dynamics, and the
+partial R2 the gate asks of it is near zero whatever the level. On a tuning-range seed
+(time_delay#1000035, a 6.3 N level beside a 1.2-sample drive delay) IDIM-LS put it at -0.3 N,
+it was never tried, and the final fit stayed at 5.1 % on the estimation run against the true
+model's 0.57 % (validation 74 % against 0.28 %). The replay sees the starts from rest. Here a
+tests-block plant with a 1.2-sample delay and PRBS as its estimation reference (the generators
+integrate it independently of the twin).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from tests.twin.generators.cases import SEED_BLOCKS, Case, draw, record
+from twin import diagnose as D
+from twin.datasets import Experiment
+
+
+@pytest.fixture(scope="module")
+def runs() -> tuple[Case, Experiment, Experiment]:
+    case = draw("time_delay", SEED_BLOCKS["tests"] + 20)
+    effects = dict(case.plant.effects)
+    effects["time_delay"] = {"delay_samples": 1.2}
+    case = replace(case, references=("prbs", "sines"), generator="euler",
+                   plant=replace(case.plant, effects=effects))
+    est, val = record(case)
+    return case, est, val
+
+
+def test_the_replay_judges_the_coulomb_level_the_inverse_dynamics_cannot_see(runs) -> None:  # type: ignore[no-untyped-def]
+    case, est, val = runs
+    lines: list[str] = []
+    ident = D.identify(est, val, umax_v=case.loop.umax_v, log=lines.append)
+    assert any("so the replay judges" in s for s in lines)  # the premise: the gate was waived
+    fc = ident.final.effects["coulomb_friction"]
+    assert fc.fc_n == pytest.approx(case.plant.effects["coulomb_friction"]["fc_n"], rel=0.1)  # type: ignore[attr-defined]
+
+
+def test_with_the_gate_kept_the_level_is_missed(runs, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    case, est, val = runs
+    with_rule = D.identify(est, val, umax_v=case.loop.umax_v)
+    monkeypatch.setattr(D, "COULOMB_COLLINEAR", 0.0)  # the gate as before: always asked
+    without = D.identify(est, val, umax_v=case.loop.umax_v)
+    assert "coulomb_friction" not in without.final.effects
+    assert with_rule.final_validation_relerr is not None
+    assert without.final_validation_relerr is not None
+    assert with_rule.final_validation_relerr["u"] < 0.6 * without.final_validation_relerr["u"]
