@@ -715,6 +715,11 @@ def _load_force_residual(model: Model, r: Residuals, exp: Experiment) -> np.ndar
     return res / exp.gtau
 
 
+#: whole bursts beyond which no train is looked for through gaps (a 5 s record of 1 kHz
+#: holds at most 200 bursts of 25 samples; a train seen through rests shows a handful)
+MAX_TRAIN_BURSTS = 60
+
+
 def _fragmented_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
                       ts: float) -> tuple[float, float, float, int, np.ndarray] | None:
     """(first onset, period, width, index of the last pulse, the bursts on the train) of a
@@ -738,6 +743,8 @@ def _fragmented_train(onsets: np.ndarray, widths: np.ndarray, full: np.ndarray,
     if strong.sum() < 2:
         return None
     so = onsets[strong]
+    if len(so) > MAX_TRAIN_BURSTS:
+        return None  # the beat search below is cubic in them
     best: tuple[int, float, np.ndarray] | None = None
     for i in range(len(so)):
         for j in range(i + 1, len(so)):
@@ -1074,6 +1081,8 @@ def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Mode
                     _moved_pulse(e, move, float(d), middle)
                     if e.width_s > 0 and (e.period_s == 0 or e.period_s > e.width_s):
                         ms.append(m)
+                if not ms:
+                    continue
                 u = simulate_batch_u(exp, np.array([m.flat() for m in ms]), use_known=use_known)
                 errs = [u_error(exp, ui) for ui in u]
                 i = int(np.argmin(errs))
