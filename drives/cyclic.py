@@ -43,6 +43,7 @@ from drives.machine_sim import CoupledDrives
 from drives.plant import kernel as K
 from fieldbus.cia301.abort import SdoAbortError
 from fieldbus.cia301.device import _EMCY_FIRST, _EMCY_LAST, _HEARTBEAT_FIRST, _HEARTBEAT_LAST
+from fieldbus.cia301.image import RebuiltOnUnpickle
 from fieldbus.cia301.nmt import NmtState
 from fieldbus.cia301.pdo import TransmissionType
 from fieldbus.cia301.sync import SyncReceived
@@ -185,7 +186,7 @@ class CyclicPath:
 _CYCLE_DONE: list[can.Message] = []
 
 
-class CompiledSync:
+class CompiledSync(RebuiltOnUnpickle):
     """A SYNC of the steady regime in one compiled call (:func:`drives.cyclic_kernel.csp_sync`).
 
     The cycle the SYNC ends, the lock to it, the synchronous RPDOs applied and the synchronous
@@ -197,6 +198,8 @@ class CompiledSync:
     lists, the regime); anything else is handed back (None) before anything is done.
     """
 
+    _rebuilt = ("tx_payloads",)
+
     def __init__(self, path: CyclicPath, rpdos: list, tpdos: list, rx_rows: list[list[int]],
                  tx_rows: list[list[int]], hook_lists: list[tuple[list, int]],
                  controlword: tuple[Any, int, int] | None) -> None:
@@ -207,7 +210,7 @@ class CompiledSync:
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
         self.tx_map = np.array(tx_rows, dtype=np.int64).reshape(len(tx_rows), CK.N_MAP)
         self.tx = np.zeros(8 * max(1, len(tpdos)), dtype=np.uint8)
-        self._view_payloads()
+        self._rebuild()
         self.rx_lengths = [p.map.byte_length for p in rpdos]
         self.rx_blank = [bytes(n) for n in self.rx_lengths]
         self.hook_lists = [hooks for hooks, _ in hook_lists]
@@ -226,19 +229,11 @@ class CompiledSync:
             float(node.cpm), float(node._n_per_mille), float(node._rated_current_a), sim._cpm,
             sim._cpm_load, sim._i2t_budget)
 
-    def _view_payloads(self) -> None:
+    def _rebuild(self) -> None:
         #: each synchronous TPDO with its payload's bytes in ``tx`` (views: made again when the
         #: object is unpickled, as a pickled memoryview would come back a copy)
         self.tx_payloads = [(p, self.tx.data[8 * j:8 * j + p.map.byte_length]) for j, p in enumerate(self.tpdos)]
 
-    def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        del state["tx_payloads"]
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._view_payloads()
 
     @classmethod
     def build(cls, path: CyclicPath) -> CompiledSync | None:

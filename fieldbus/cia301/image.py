@@ -16,7 +16,7 @@ no read hook. A value of another type written to it, or a read hook set on it, t
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -26,8 +26,31 @@ from fieldbus.cia301.od import DataType, Variable
 CAPACITY = 128
 
 
-class ProcessImage:
+class RebuiltOnUnpickle:
+    """Pickles without the attributes named in ``_rebuilt`` and makes them again from the rest
+    (``_rebuild``) when unpickled: memoryviews of an array, which do not pickle, and which
+    cloudpickle (a campaign's snapshots) would turn into copies of their bytes."""
+
+    _rebuilt: ClassVar[tuple[str, ...]] = ()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        for name in self._rebuilt:
+            del state[name]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        raise NotImplementedError
+
+
+class ProcessImage(RebuiltOnUnpickle):
     """Slots of int64, one per bound object (see the module doc)."""
+
+    _rebuilt = ("cells",)
 
     def __init__(self, capacity: int = CAPACITY) -> None:
         self.values = np.zeros(capacity, dtype=np.int64)
@@ -38,13 +61,7 @@ class ProcessImage:
         #: Bumped whenever an object leaves the image.
         self.generation = 0
 
-    def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        del state["cells"]  # (a memoryview does not pickle: the array does, and makes it again)
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+    def _rebuild(self) -> None:
         self.cells = self.values.data
 
     def reserve(self, keys: list[tuple[int, int]]) -> None:
@@ -98,20 +115,15 @@ class ProcessImage:
         self.generation += 1
 
 
-class ImageVariable(Variable):
+class ImageVariable(Variable, RebuiltOnUnpickle):
     """A :class:`Variable` whose value is a slot of a :class:`ProcessImage` (made by ``bind``)."""
 
     _process_image: ProcessImage
     _cells: memoryview
     _slot: int
+    _rebuilt = ("_cells",)
 
-    def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        del state["_cells"]
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+    def _rebuild(self) -> None:
         self.__dict__["_cells"] = self._process_image.cells
 
     # Through a memoryview of the array: its items are Python ints both ways, at a third of the
