@@ -22,7 +22,8 @@ diagnosis (``--block tuning`` runs the block that was; ``--block tests``, the bl
 tests draw from, is a third sample). The single-effect share comes with its 95 % interval: on
 160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-24:
 tuning 92.5 %, benchmark 88.8 %, tests 85.6 %). More seeds of one block: ``--first 20 --cases 80
---categories external_force`` runs seeds 20-99 of the category (tuning, 2026-12-24: 93.8 %).
+--categories external_force`` runs seeds 20-99 of the category (tuning, 2026-12-24: 95.0 % named
+within 2x, 82.5 % before 8499cce).
 
 Run time: 200 cases (20 per category) took 250-291 s on 2 workers on the shared 2-core
 machine (1-6 s per case; the backlash and resonance cases are the slowest).
