@@ -95,6 +95,7 @@ from twin.fit import (
     errors,
     idim_data,
     idim_fit,
+    impact_fit,
     inverse_residual,
     regressor_matrix,
     replay,
@@ -1665,12 +1666,15 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
 
 
 def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
-    """A longer replay fit of everything together, kept if it lowers the estimation error; a
-    load-side pulse train's timing (which the gradient does not see) scanned first, on the whole
+    """A longer replay fit of everything together (with a backlash, followed by the search
+    without derivatives that its impacts need: :func:`twin.fit.impact_fit`), kept if it lowers
+    the estimation error; a load-side pulse train's timing (which the gradient does not see) scanned first, on the whole
     record (a second pass after the one before the backward check: each of its 1-D scans
     starts from the others' values, and the check may have taken effects out)."""
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
+    if "backlash" in polished.effects:
+        polished = impact_fit(polished, est, use_known)
     u_model = errors(model, est, use_known=use_known)["u"]
     u_polished = errors(polished, est, use_known=use_known)["u"]
     if u_polished < u_model:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, minimize
 from scipy.signal import decimate
 
 from drives.plant.effects import (
@@ -415,6 +415,115 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
     for (n, f, *_), xi, s in zip(spec, res.x, scale, strict=True):
         _set(model, n, f, xi * s)
     return model
+
+
+#: steps of the pattern search, in units of each parameter (:func:`_unit`), coarse to fine
+PATTERN_STEPS = (0.03, 0.01, 0.003, 0.001)
+#: moves tried either way along a parameter at each step: 1 to PATTERN_REACH steps
+PATTERN_REACH = 3
+PATTERN_SWEEPS = 2
+#: the simplex's first edges, in units of each parameter; a load mass fraction's in absolute
+#: terms (the valley of an impact in it is about 0.01 wide)
+SIMPLEX_STEP = 0.01
+SIMPLEX_STEP_FRACTION = 0.005
+SIMPLEX_NFEV = 400
+#: passes of :func:`impact_fit`, the next one run while the last lowered the error by
+#: IMPACT_PASS_GAIN or more (a tests-block record: 2.68 % -> 2.02 % -> 1.77 %, the true model's
+#: 1.83 %)
+IMPACT_PASSES = 3
+IMPACT_PASS_GAIN = 0.02
+
+
+def _unit(fld: str, value: float, scale: float) -> float:
+    """The size a search step is a fraction of: the value itself (at least its fit scale), a
+    whole for a mass fraction."""
+    return 1.0 if fld == "load_mass_fraction" else max(abs(value), scale)
+
+
+def _pattern_search(model: Model, exp: Experiment, use_known: bool) -> tuple[Model, float]:
+    """Coordinate search: along each free parameter in turn, the best of PATTERN_REACH steps
+    either way (one parallel batch of replays) replaces the model when it lowers the error;
+    steps shrink through PATTERN_STEPS, each size swept until nothing moves (PATTERN_SWEEPS at
+    most)."""
+    spec = free_parameters(model)
+    best = model.copy()
+    best_u = u_error(exp, simulate_flat(exp, best.flat(), use_known=use_known).u)
+    for step in PATTERN_STEPS:
+        for _ in range(PATTERN_SWEEPS):
+            moved = False
+            for name, fld, scale, lo, hi in spec:
+                x0 = _get(best, name, fld)
+                d = step * _unit(fld, x0, scale)
+                options = []
+                for j in range(-PATTERN_REACH, PATTERN_REACH + 1):
+                    if j != 0 and lo <= x0 + j * d <= hi:
+                        m = best.copy()
+                        _set(m, name, fld, x0 + j * d)
+                        options.append(m)
+                if not options:
+                    continue
+                us = simulate_batch_u(exp, np.array([o.flat() for o in options]),
+                                      use_known=use_known)
+                es = [u_error(exp, ui) for ui in us]
+                i = int(np.argmin(es))
+                if es[i] < best_u:
+                    best, best_u, moved = options[i], es[i], True
+            if not moved:
+                break
+    return best, best_u
+
+
+def _simplex_search(model: Model, exp: Experiment, use_known: bool) -> tuple[Model, float]:
+    """Nelder-Mead over every free parameter, each in its own unit, bounds by clipping; it
+    follows a valley that runs across the parameters, which the coordinate search zigzags."""
+    spec = free_parameters(model)
+    x0 = np.array([_get(model, n, f) for n, f, *_ in spec])
+    units = np.array([_unit(f, x, s) for (_n, f, s, _lo, _hi), x in zip(spec, x0, strict=True)])
+    lo = np.array([p[3] for p in spec])
+    hi = np.array([p[4] for p in spec])
+
+    def at(z: np.ndarray) -> Model:
+        m = model.copy()
+        for (name, fld, *_), v in zip(spec, np.clip(x0 + z * units, lo, hi), strict=True):
+            _set(m, name, fld, float(v))
+        return m
+
+    def cost(z: np.ndarray) -> float:
+        return u_error(exp, simulate_flat(exp, at(z).flat(), use_known=use_known).u)
+
+    edges = [SIMPLEX_STEP_FRACTION if f == "load_mass_fraction" else SIMPLEX_STEP
+             for _n, f, *_ in spec]
+    simplex = np.vstack([np.zeros(len(spec)), np.diag(edges)])
+    res = minimize(cost, np.zeros(len(spec)), method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "maxfev": SIMPLEX_NFEV,
+                            "xatol": 1e-5, "fatol": 1e-4})
+    return at(res.x), float(res.fun)
+
+
+def impact_fit(model: Model, exp: Experiment, use_known: bool = True,
+               nfev: int = 10) -> Model:
+    """A replay fit for a model with impacts (a backlash gap), without derivatives.
+
+    Each contact's instant moves with the parameters, and the voltage spike of the impact moves
+    with it, so the replay error is a narrow V about the right values (a generated backlash
+    record: 0.66 % at the true load mass fraction, 4-5 % at +-0.01) with a corner that a
+    secant Jacobian steps across (the fit stopped at 4.8 %). A coordinate search, a short
+    gradient fit, a simplex and a second coordinate search follow the valley down (0.42 %
+    there), in passes while they gain (IMPACT_PASSES); the best model met is returned, never
+    one worse than the start."""
+    best = model
+    best_u = u_error(exp, simulate_flat(exp, model.flat(), use_known=use_known).u)
+    for _ in range(IMPACT_PASSES):
+        a, _u = _pattern_search(best, exp, use_known)
+        a = sim_fit(a, exp, None, max_nfev=nfev, use_known=use_known)
+        b, _u = _simplex_search(a, exp, use_known)
+        c, c_u = _pattern_search(b, exp, use_known)
+        gain = 1.0 - c_u / best_u
+        if c_u < best_u:
+            best, best_u = c, c_u
+        if gain < IMPACT_PASS_GAIN:
+            break
+    return best
 
 
 def _flat_index(model: Model, spec: list[tuple[str, str, float, float, float]]) -> list[int]:
