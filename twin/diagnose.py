@@ -218,6 +218,9 @@ class Candidate:
     #: ``companions`` added (see :func:`with_companions`)
     base: Model | None = None
     companions: list[str] = field(default_factory=list)
+    #: the inverse dynamics see this effect with the wrong sign: its fits start from the
+    #: detector's value only, never from IDIM-LS (see :func:`detect_stribeck`)
+    idim_blind: bool = False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -334,6 +337,12 @@ def detect_asymmetric(model: Model, r: Residuals, exp: Experiment) -> Candidate 
 #: Stribeck speeds, as fractions of the record's top speed, of a friction deficit (Fs < Fc)
 #: the detector proposes (the EMPS screw's is at 12-20 %)
 DEFICIT_SPEEDS = (0.05, 0.25)
+#: a deficit under the smear of the reversals stands for an excess the replay is asked to
+#: judge from this many times the speed the velocity estimate rests at (its noise) up to the
+#: band of DEFICIT_SPEEDS; nearer the rest speed the deficit is sticking, which no Stribeck
+#: term is (two tuning-seed null cases, at 2 and 2.5x, took a -26 and a -44 N term at
+#: 30-40 um/s for 0.2 % of their error; the Stribeck excess it was built for showed at 6x)
+SMEAR_ABOVE_REST = 4.0
 
 
 def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
@@ -346,9 +355,11 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     dq = _mov(r, r.d.dq)
     rr = _mov(r, r.r_id)
     vmax = float(np.max(np.abs(dq)))
+    still = rest_speed(dq)
     best = (0.0, 0.0, 0.0)
+    low = (0.0, 0.0, 0.0)  # the strongest deficit below the band
     fit = _PartialFit(model, r)
-    for vs in np.geomspace(max(rest_speed(dq) * 2, 1e-5), vmax * 0.5, 40):
+    for vs in np.geomspace(max(still * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
         r2, c = fit.r2(col)
         # either sign: a dry friction that rises with speed, Fs < Fc,
@@ -365,6 +376,18 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
                         and "force_offset" in model.effects)
         if r2 > best[0] and (c[0] > 0 or (c[0] < 0 and deficit_band)):
             best = (r2, float(c[0]), float(vs))
+        if c[0] < 0 and SMEAR_ABOVE_REST * still <= vs < DEFICIT_SPEEDS[0] * vmax and r2 > low[0]:
+            low = (r2, float(c[0]), float(vs))
+    if low[0] > best[0]:
+        # the smeared sign change at the reversals outweighs everything else at low speed,
+        # and an excess of static friction there is hidden under it: the replay, which
+        # passes the reversals with the true velocity, judges an excess of that size
+        r2, dfs, vs = low
+        return Candidate(StribeckFriction(-dfs, vs, 2.0),
+                         f"friction at low speed hidden under the reversals' smear "
+                         f"(|dq|<{vs:.2g} m/s: {dfs:.3g} N as a deficit, R2={r2:.3f}): an "
+                         f"excess Fs-Fc~{-dfs:.3g} N tried by the replay", r2,
+                         idim_blind=True)
     r2, dfs, vs = best
     if vs == 0.0:
         return None
@@ -1118,7 +1141,7 @@ def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True
     for eff in [cand.effect, *cand.alternatives]:
         m = base.with_effect(eff)
         m.fixed |= cand.fixed
-        if cand.reinit_linear or eff.name in LINEAR:
+        if not cand.idim_blind and (cand.reinit_linear or eff.name in LINEAR):
             # other starts: every linear parameter from IDIM-LS (when the current replay fit
             # compensated for the missing effect, e.g. a viscous term absorbing Coulomb under
             # clipping, its values are a poor start for the extended model), and the current
@@ -1179,14 +1202,16 @@ def refit(model: Model, exp: Experiment, use_known: bool = True,
     return sim_fit(model, exp, None, max_nfev=max_nfev, use_known=use_known)
 
 
-def _refit_with_restart(model: Model, exp: Experiment,
-                        use_known: bool) -> tuple[Model, dict[str, float]]:
+def _refit_with_restart(model: Model, exp: Experiment, use_known: bool,
+                        idim_blind: bool = False) -> tuple[Model, dict[str, float]]:
     """The replay refit of a step, from the trial's values and from a fresh IDIM-LS of the
     whole structure; the better one. A chain of replay fits can drift into compensations
     (clipping on one record: 8.5 % from the chain, 0.74 % from IDIM-LS) that a restart of the
     linear parameters leaves behind."""
     a = refit(model, exp, use_known)
     ea = errors(a, exp, use_known=use_known)
+    if idim_blind:
+        return a, ea
     b = model.copy()
     idim_fit(b, exp)
     b = refit(b, exp, use_known)
@@ -1255,10 +1280,16 @@ class Identification:
 RESONANCE_MAX_DAMPING = 0.5
 
 
-def implausible(name: str, model: Model) -> str:
+def implausible(name: str, model: Model, rest_m_s: float = 0.0) -> str:
     """Why a fitted effect is outside its own meaning (empty when it is not): the fit then
-    uses its freedom to stand in for something else, and the step is not taken."""
+    uses its freedom to stand in for something else, and the step is not taken. ``rest_m_s``:
+    the speed the record's velocity estimate rests at (:func:`twin.fit.rest_speed`)."""
     e = model.effects.get(name)
+    if isinstance(e, StribeckFriction) and e.vs_m_s < rest_m_s:
+        # the friction law at rest (sticking, a generator's or a guide's), which the
+        # vocabulary does not model; a Stribeck curve falls over speeds the axis moves at
+        return (f"put the Stribeck speed below the speed the record rests at "
+                f"({e.vs_m_s * 1e6:.3g} < {rest_m_s * 1e6:.3g} um/s)")
     if isinstance(e, Resonance):
         lo, hi = 0.05, 0.95  # the bounds of load_mass_fraction in twin.fit.FREE
         if e.damping_ratio > RESONANCE_MAX_DAMPING:
@@ -1596,8 +1627,8 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
                 if score < MIN_SCORE:
                     break
                 tried.add(c.effect.name)
-                new, new_err = _refit_with_restart(tm, est, use_known)
-                odd = implausible(c.effect.name, new)
+                new, new_err = _refit_with_restart(tm, est, use_known, c.idim_blind)
+                odd = implausible(c.effect.name, new, rest_speed(_mov(r, r.d.dq)))
                 if odd:
                     rejected.append((c.effect.name, float(score), f"{c.evidence}; fit {odd}"))
                     excluded.add(c.effect.name)
