@@ -991,7 +991,9 @@ def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None
     """The effects :func:`diagnose` looks for now: not settled (in the model, or rejected in
     ``exclude``), not ``silent`` (looked for on this model, nothing proposed), in ``only`` if
     given, at most one motor-load coupling, and each with its prerequisite settled
-    (``PREREQUISITES``). Each maps to whether it is looked for in its widest form
+    (``PREREQUISITES``) or silent: an offset looked for and not seen leaves the asymmetry to be
+    asked (one that cancels most of the offset while moving was never tried: tuning seed,
+    validation u 3.3x the oracle's). Each maps to whether it is looked for in its widest form
     (``WIDENED_BY``)."""
     settled = model.effects.keys() | (exclude or set())
     out = {}
@@ -1001,7 +1003,7 @@ def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None
         if name in STRUCTURAL and (model.effects.keys() & STRUCTURAL):
             continue  # one coupling between motor and load
         pre = PREREQUISITES.get(name)
-        if pre and pre not in settled:
+        if pre and pre not in settled and not (silent and pre in silent):
             continue
         wider = WIDENED_BY.get(name)
         out[name] = wider is None or wider in settled
