@@ -378,16 +378,21 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
             best = (r2, float(c[0]), float(vs))
         if c[0] < 0 and SMEAR_ABOVE_REST * still <= vs < DEFICIT_SPEEDS[0] * vmax and r2 > low[0]:
             low = (r2, float(c[0]), float(vs))
-    if low[0] > best[0]:
+    if low[0] > best[0] and "force_offset" in model.effects:
         # the smeared sign change at the reversals outweighs everything else at low speed,
         # and an excess of static friction there is hidden under it: the replay, which
-        # passes the reversals with the true velocity, judges an excess of that size
+        # passes the reversals with the true velocity, judges an excess of that size (once
+        # the offset is in, as for a deficit: before, it would take the offset's trial slot)
         r2, dfs, vs = low
+        # the best excess the inverse dynamics do see is another start (a tuning seed: 25 N
+        # at 15 mm/s, seen at 21 mm/s, and from the smear alone fitted at 11 mm/s)
+        also: list[Effect] = ([StribeckFriction(best[1], best[2], 2.0)] if best[1] > 0.0
+                              else [])
         return Candidate(StribeckFriction(-dfs, vs, 2.0),
                          f"friction at low speed hidden under the reversals' smear "
                          f"(|dq|<{vs:.2g} m/s: {dfs:.3g} N as a deficit, R2={r2:.3f}): an "
                          f"excess Fs-Fc~{-dfs:.3g} N tried by the replay", r2,
-                         idim_blind=True)
+                         alternatives=also, idim_blind=True)
     r2, dfs, vs = best
     if vs == 0.0:
         return None
