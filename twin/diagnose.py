@@ -358,6 +358,7 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     still = rest_speed(dq)
     best = (0.0, 0.0, 0.0)
     low = (0.0, 0.0, 0.0)  # the strongest deficit below the band
+    seen = (0.0, 0.0, 0.0)  # the strongest excess
     fit = _PartialFit(model, r)
     for vs in np.geomspace(max(still * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
@@ -378,6 +379,8 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
             best = (r2, float(c[0]), float(vs))
         if c[0] < 0 and SMEAR_ABOVE_REST * still <= vs < DEFICIT_SPEEDS[0] * vmax and r2 > low[0]:
             low = (r2, float(c[0]), float(vs))
+        if c[0] > 0 and r2 > seen[0]:
+            seen = (r2, float(c[0]), float(vs))
     if low[0] > best[0] and "force_offset" in model.effects:
         # the smeared sign change at the reversals outweighs everything else at low speed,
         # and an excess of static friction there is hidden under it: the replay, which
@@ -386,7 +389,7 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         r2, dfs, vs = low
         # the best excess the inverse dynamics do see is another start (a tuning seed: 25 N
         # at 15 mm/s, seen at 21 mm/s, and from the smear alone fitted at 11 mm/s)
-        also: list[Effect] = ([StribeckFriction(best[1], best[2], 2.0)] if best[1] > 0.0
+        also: list[Effect] = ([StribeckFriction(seen[1], seen[2], 2.0)] if seen[1] > 0.0
                               else [])
         return Candidate(StribeckFriction(-dfs, vs, 2.0),
                          f"friction at low speed hidden under the reversals' smear "
