@@ -20,13 +20,15 @@ on the validation run (another reference family). Printed:
 The seeds come from the ``benchmark`` block of ``SEED_BLOCKS``, never used while tuning the
 diagnosis (``--block tuning`` runs the block that was; ``--block tests``, the block the unit
 tests draw from, is a third sample). The single-effect share comes with its 95 % interval: on
-160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-24:
-tuning 92.5 %, benchmark 88.8 %, tests 85.6 %). More seeds of one block: ``--first 20 --cases 80
---categories external_force`` runs seeds 20-99 of the category (tuning, 2026-12-24: 95.0 % named
-within 2x, 82.5 % before 8499cce).
+160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-24,
+final code of the seventh session: tuning 93.1 %, benchmark 90.6 %, tests 85.0 %; the two blocks
+never tuned on, pooled: 87.8 %). More seeds of one block: ``--first 20 --cases 80 --categories
+external_force`` runs seeds 20-99 of the category (tuning, 2026-12-24: 95.0 % named within 2x,
+82.5 % before 8499cce; backlash seeds 0-79: 85 %, 76 % before 82f0837).
 
-Run time: 200 cases (20 per category) took 250-291 s on 2 workers on the shared 2-core
-machine (1-6 s per case; the backlash and resonance cases are the slowest).
+Run time: 200 cases (20 per category) took 330-411 s on 2 workers on the shared 2-core
+machine (1-13 s per case; the backlash cases, whose final fit searches without derivatives,
+are the slowest).
 """
 
 from __future__ import annotations
