@@ -985,6 +985,8 @@ COULOMB_COLLINEAR = 0.05
 #: model or has been rejected. A direction-dependent friction residual has a mean, which a
 #: constant offset explains with fewer assumptions; a Stribeck excess is an excess over Coulomb.
 PREREQUISITES = {"asymmetric_friction": "force_offset", "stribeck_friction": "coulomb_friction"}
+#: the effects whose prerequisite, looked for and not seen, counts as settled (see askable)
+SETTLED_BY_SILENCE = {"asymmetric_friction"}
 LINEAR = {"coulomb_friction", "force_offset", "asymmetric_friction", "stribeck_friction",
           "cogging", "position_spring"}
 
@@ -995,14 +997,17 @@ WIDENED_BY = {"cogging": "force_offset"}
 
 
 def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None = None,
-            silent: set[str] | None = None) -> dict[str, bool]:
+            silent: set[str] | None = None, silence_settles: bool = True) -> dict[str, bool]:
     """The effects :func:`diagnose` looks for now: not settled (in the model, or rejected in
     ``exclude``), not ``silent`` (looked for on this model, nothing proposed), in ``only`` if
     given, at most one motor-load coupling, and each with its prerequisite settled
-    (``PREREQUISITES``) or silent: an offset looked for and not seen leaves the asymmetry to be
-    asked (one that cancels most of the offset while moving was never tried: tuning seed,
-    validation u 3.3x the oracle's). Each maps to whether it is looked for in its widest form
-    (``WIDENED_BY``)."""
+    (``PREREQUISITES``). With ``silence_settles``, a silent prerequisite of SETTLED_BY_SILENCE
+    counts as settled: an offset looked for and not seen leaves the asymmetry to be asked (one
+    that cancels most of the offset while moving was never tried: tuning seed, validation u
+    3.3x the oracle's). Not Coulomb friction for Stribeck, whose excess is over a Coulomb
+    level, and not on the inverse dynamics of a limit-cycling record, where an asymmetry asked
+    without the offset took the clipping's bias (two generated records, a tests-block one
+    among them). Each maps to whether it is looked for in its widest form (``WIDENED_BY``)."""
     settled = model.effects.keys() | (exclude or set())
     out = {}
     for name in DETECTORS:
@@ -1011,7 +1016,8 @@ def askable(model: Model, exclude: set[str] | None = None, only: set[str] | None
         if name in STRUCTURAL and (model.effects.keys() & STRUCTURAL):
             continue  # one coupling between motor and load
         pre = PREREQUISITES.get(name)
-        if pre and pre not in settled and not (silent and pre in silent):
+        if pre and pre not in settled and not (
+                silence_settles and name in SETTLED_BY_SILENCE and silent and pre in silent):
             continue
         wider = WIDENED_BY.get(name)
         out[name] = wider is None or wider in settled
@@ -1035,12 +1041,13 @@ def _anything_new(asked: dict[str, bool], now: dict[str, bool]) -> bool:
 def diagnose(model: Model, exp: Experiment, use_known: bool = True,
              exclude: set[str] | None = None, only: set[str] | None = None,
              r: Residuals | None = None,
-             silent: set[str] | None = None) -> tuple[list[Candidate], Residuals]:
+             silent: set[str] | None = None,
+             silence_settles: bool = True) -> tuple[list[Candidate], Residuals]:
     """Run the detectors of the effects :func:`askable` names; return the candidates that pass
     their evidence gate."""
     r = r or residuals(model, exp, use_known)
     out = []
-    for name, widest in askable(model, exclude, only, silent).items():
+    for name, widest in askable(model, exclude, only, silent, silence_settles).items():
         if name == "cogging":  # its long periods once the offset is settled (WIDENED_BY)
             c = detect_cogging(model, r, exp, long_periods=widest)
         else:
@@ -1956,8 +1963,9 @@ def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, us
     verr = errors(model, val, use_known=use_known) if val is not None else None
     while len(steps) < max_steps:
         r = residuals(model, est, use_known)
-        asked = askable(model, excluded, only, silent)
-        cands, _ = diagnose(model, est, use_known, excluded, only, r, silent)
+        asked = askable(model, excluded, only, silent, silence_settles=False)
+        cands, _ = diagnose(model, est, use_known, excluded, only, r, silent,
+                            silence_settles=False)
         trials = []
         for c in cands:
             m = model.with_effect(c.effect)
@@ -1984,7 +1992,8 @@ def _identify_inverse(est: Experiment, val: Experiment | None, umax_v: float, us
             rejected.append((c.effect.name, 1.0 - ex / e, c.evidence))
             excluded.add(c.effect.name)
         _silence(asked, silent)
-        if not _anything_new(asked, askable(model, excluded, only, silent)):
+        if not _anything_new(asked, askable(model, excluded, only, silent,
+                                            silence_settles=False)):
             break
     # the delay again, now against the whole structure (it was placed with the effects found
     # before it)

@@ -30,6 +30,10 @@ def test_a_silent_prerequisite_unlocks_what_waits_for_it() -> None:
     assert "asymmetric_friction" not in D.askable(model, settled)
     assert "asymmetric_friction" in D.askable(model, settled, silent={"force_offset"})
     assert "asymmetric_friction" in D.askable(model, settled | {"force_offset"})
+    # not on the inverse dynamics of a limit-cycling record, and not Stribeck for Coulomb
+    assert "asymmetric_friction" not in D.askable(model, settled, silent={"force_offset"},
+                                                  silence_settles=False)
+    assert "stribeck_friction" not in D.askable(model, set(), silent={"coulomb_friction"})
 
 
 @pytest.mark.parametrize(("dfc_per_offset", "dfv_n_s_m"), [(-0.8, -60.0), (-1.0, -100.0)])
