@@ -91,6 +91,7 @@ from twin.fit import (
     IdimData,
     IdimResult,
     Model,
+    best_replayed,
     delayed,
     errors,
     idim_data,
@@ -1124,10 +1125,8 @@ def _refine_pulse_timing(model: Model, exp: Experiment, use_known: bool) -> Mode
                         ms.append(m)
                 if not ms:
                     continue
-                u = simulate_batch_u(exp, np.array([m.flat() for m in ms]), use_known=use_known)
-                errs = [u_error(exp, ui) for ui in u]
-                i = int(np.argmin(errs))
-                model, err = ms[i], errs[i]
+                i, err = best_replayed(ms, exp, use_known)
+                model = ms[i]
         if err >= start:
             break
     return model
@@ -1172,8 +1171,7 @@ def trial(model: Model, cand: Candidate, exp: Experiment, use_known: bool = True
                 m0 = base.with_effect(_zeroed(eff))
                 m0.fixed |= cand.fixed
                 options.append(m0)
-            u = simulate_batch_u(part, np.array([o.flat() for o in options]), use_known=use_known)
-            m = options[int(np.argmin([u_error(part, ui) for ui in u]))]
+            m = options[best_replayed(options, part, use_known)[0]]
         starts.append(m)
     best, best_err = starts[0], np.inf
     names = cand.trial_names or None
@@ -1716,9 +1714,10 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
 def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
     """A longer replay fit of everything together (with a backlash, followed by the search
     without derivatives that its impacts need: :func:`twin.fit.impact_fit`), kept if it lowers
-    the estimation error; a load-side pulse train's timing (which the gradient does not see) scanned first, on the whole
-    record (a second pass after the one before the backward check: each of its 1-D scans
-    starts from the others' values, and the check may have taken effects out)."""
+    the estimation error; a load-side pulse train's timing (which the gradient does not see)
+    scanned first, on the whole record (a second pass after the one before the backward check:
+    each of its 1-D scans starts from the others' values, and the check may have taken effects
+    out)."""
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
     if "backlash" in polished.effects:

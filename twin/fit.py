@@ -462,12 +462,9 @@ def _pattern_search(model: Model, exp: Experiment, use_known: bool) -> tuple[Mod
                         options.append(m)
                 if not options:
                     continue
-                us = simulate_batch_u(exp, np.array([o.flat() for o in options]),
-                                      use_known=use_known)
-                es = [u_error(exp, ui) for ui in us]
-                i = int(np.argmin(es))
-                if es[i] < best_u:
-                    best, best_u, moved = options[i], es[i], True
+                i, e = best_replayed(options, exp, use_known)
+                if e < best_u:
+                    best, best_u, moved = options[i], e, True
             if not moved:
                 break
     return best, best_u
@@ -547,6 +544,16 @@ def u_error(exp: Experiment, u: np.ndarray) -> float:
     """Relative error (%) of a replayed voltage ``u`` against the record's, with the record's
     weights (:attr:`Experiment.weight`): the ``u`` of :func:`errors`, for a voltage at hand."""
     return relerr(exp.vir, u, exp.weight)
+
+
+def best_replayed(models: list[Model], exp: Experiment,
+                  use_known: bool = True) -> tuple[int, float]:
+    """The index of the model whose replay of ``exp`` has the lowest voltage error (the first
+    of equals), and that error; the replays in one parallel batch."""
+    us = simulate_batch_u(exp, np.array([m.flat() for m in models]), use_known=use_known)
+    errs = [u_error(exp, u) for u in us]
+    i = int(np.argmin(errs))
+    return i, errs[i]
 
 
 def errors(model: Model, exp: Experiment, nsub: int = DEFAULT_NSUB,
