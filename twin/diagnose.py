@@ -83,6 +83,7 @@ from drives.plant.effects import (
     Saturation,
     StribeckFriction,
     TimeDelay,
+    ViscousFriction,
 )
 from twin.datasets import Experiment
 from twin.defaults import MAX_STEPS
@@ -1568,6 +1569,14 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
             f"{100 * saturated_share(est, umax_v):.2g} % of the samples at the voltage limit): "
             "steps judged on the inverse dynamics")
         ident = _identify_inverse(est, val, umax_v, use_known, max_steps, say)
+        polished = lost_replay_polish(ident.final, est, use_known)
+        polished_err = errors(polished, est, use_known=use_known)
+        if polished_err["u"] < ident.final_relerr["u"]:
+            say(f"  values polished on the replay: u {ident.final_relerr['u']:.3g} -> "
+                f"{polished_err['u']:.3g} % (the structure stays as the inverse dynamics chose it)")
+            ident.final, ident.final_relerr = polished, polished_err
+            if val is not None:
+                ident.final_validation_relerr = errors(polished, val, use_known=use_known)
         ident.baseline, ident.baseline_relerr, ident.baseline_validation_relerr = (
             base, base_err, base_verr)
         ident.noise_floor_u = floor
@@ -1768,6 +1777,55 @@ def _stribeck_shape(model: Model, est: Experiment, use_known: bool,
 def saturated_share(exp: Experiment, umax_v: float) -> float:
     """Share of the samples whose recorded voltage is at the limit (within 1 %)."""
     return float(np.mean(np.abs(exp.vir) >= 0.99 * umax_v))
+
+
+#: starts of the replay polish of a limit-cycling record (:func:`lost_replay_polish`): the
+#: inverse dynamics' viscous coefficient scaled by these, its delay moved by these samples
+LOST_POLISH_FV_SCALES = (0.5, 0.7, 1.0, 1.4, 2.0)
+LOST_POLISH_DELAY_SHIFTS = (-0.1, -0.05, 0.0, 0.05, 0.1)
+#: short replay fit from each start, and how many of the best go on to the derivative-free fit
+LOST_POLISH_NFEV = 10
+LOST_POLISH_TOP = 4
+
+
+def lost_replay_polish(model: Model, exp: Experiment, use_known: bool = True) -> Model:
+    """The values of a structure chosen on the inverse dynamics of a limit-cycling record,
+    refitted on its replay: the structure is not changed, the estimation run's replay error
+    is what the values are fitted to, and the model returned is never worse on it than ``model``.
+
+    The replay judges no step on such a record (see ``REPLAY_LOST_U``), but it still fits the
+    values better than the inverse dynamics do. Under the limit cycle the IDIM-LS viscous
+    coefficient is off by up to 40 % either way (tuning seeds: 637 against 450 N s/m, 25
+    against 36), and the replay of a limit cycle locks to the record only close to the truth:
+    one tuning case replays at u 53 % with the true values and at 2.0 % after a 0.4 % change
+    of the mass and of the delay. Its error is so rugged that one fit from the IDIM values
+    stops in the nearest pit (u 5.5 %, the viscous coefficient pushed to 790), so the fit
+    starts from a grid of viscous coefficients and delays (``LOST_POLISH_FV_SCALES``,
+    ``LOST_POLISH_DELAY_SHIFTS``), each fitted briefly, and the best ``LOST_POLISH_TOP`` are
+    followed down by the derivative-free fit of impacts (:func:`twin.fit.impact_fit`, made for
+    the same kind of narrow valleys). Limit-cycling delays of tuning seeds 0-99: 18 -> 23 of
+    29 within 2x of the true model's validation error."""
+    starts: list[Model] = []
+    delay = model.effects.get("time_delay")
+    shifts = LOST_POLISH_DELAY_SHIFTS if isinstance(delay, TimeDelay) else (0.0,)
+    for scale in LOST_POLISH_FV_SCALES:
+        for shift in shifts:
+            m = model.copy()
+            fv = m.effects.get("viscous_friction")
+            if isinstance(fv, ViscousFriction):
+                fv.fv_n_s_m *= scale
+            elif scale != 1.0:
+                continue
+            d = m.effects.get("time_delay")
+            if isinstance(d, TimeDelay):
+                d.delay_samples = max(d.delay_samples + shift, 0.0)
+            starts.append(m)
+    fits = [sim_fit(m, exp, None, max_nfev=LOST_POLISH_NFEV, use_known=use_known) for m in starts]
+    us = simulate_batch_u(exp, np.array([m.flat() for m in fits]), use_known=use_known)
+    order = np.argsort([u_error(exp, u) for u in us], kind="stable")
+    finals = [model] + [impact_fit(fits[int(k)], exp, use_known) for k in order[:LOST_POLISH_TOP]]
+    best, _ = best_replayed(finals, exp, use_known)
+    return finals[best]
 
 
 def replay_lost(exp: Experiment, baseline_u: float, umax_v: float) -> bool:
