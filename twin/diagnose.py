@@ -1730,12 +1730,52 @@ def _polish(model: Model, est: Experiment, use_known: bool) -> Model:
     polished = _refine_pulse_timing(model, est, use_known)
     polished = sim_fit(polished, est, None, max_nfev=2 * REFIT_NFEV, use_known=use_known)
     if "backlash" in polished.effects:
-        polished = impact_fit(polished, est, use_known)
+        # a restart in another valley is followed down beside the fit's own: the two can end
+        # within a few per cent of each other on the estimation run and far apart on another
+        # (tests-block seed: u 1.88 against 1.90 %, validation 0.9x against 13x the oracle's)
+        restarted = _backlash_restarts(polished, est, use_known)
+        starts = [polished] if restarted is polished else [polished, restarted]
+        ends = [impact_fit(m, est, use_known) for m in starts]
+        polished = ends[best_replayed(ends, est, use_known)[0]]
     u_model = errors(model, est, use_known=use_known)["u"]
     u_polished = errors(polished, est, use_known=use_known)["u"]
     if u_polished < u_model:
         model, u_model = polished, u_polished
     return _stribeck_shape(model, est, use_known, u_model)
+
+
+#: restarts of a backlash's final fit (:func:`_backlash_restarts`): load mass fractions, and
+#: the contact frequency as a multiple of the fitted one
+BACKLASH_RESTART_FRACTIONS = (0.3, 0.45, 0.6, 0.75)
+BACKLASH_RESTART_FREQUENCY = (0.8, 1.0, 1.25)
+#: a restart replaces the fit only when it lowers the estimation error by this share
+BACKLASH_RESTART_GAIN = 0.05
+
+
+def _backlash_restarts(model: Model, est: Experiment, use_known: bool) -> Model:
+    """The fit of a backlash started again from a grid of load mass fractions and contact
+    frequencies (the other values held at the fit's), each fitted briefly on the whole run;
+    the best replaces ``model`` only when it lowers the estimation error by
+    ``BACKLASH_RESTART_GAIN``.
+
+    The gap's scan seeds the fraction and the frequency coarsely, and the impacts' error is a
+    set of narrow valleys: a fit that leaves the scan's seed can settle in the wrong one (tuning
+    seed backlash#1000015: fraction 0.24 and 71 Hz against the truth's 0.47 and 89 Hz, u 3.7 %
+    where the true structure reaches 0.49 %), where neither a gradient nor the derivative-free
+    search finds the way out. Restarted at 0.45, the short fit is at 0.51 % already."""
+    eff = model.effects["backlash"]
+    assert isinstance(eff, Backlash)
+    starts = []
+    for fraction in BACKLASH_RESTART_FRACTIONS:
+        for scale in BACKLASH_RESTART_FREQUENCY:
+            m = model.copy()
+            m.effects["backlash"] = replace(eff, load_mass_fraction=fraction,
+                                            contact_frequency_hz=eff.contact_frequency_hz * scale)
+            starts.append(sim_fit(m, est, None, max_nfev=LOST_POLISH_NFEV, use_known=use_known))
+    k, u = best_replayed([model, *starts], est, use_known)
+    u_model = errors(model, est, use_known=use_known)["u"]
+    return ([model, *starts][k] if k > 0 and u < (1.0 - BACKLASH_RESTART_GAIN) * u_model
+            else model)
 
 
 #: the Stribeck curve's exponents tried by the polish (the fit holds it: see twin.fit.FREE)

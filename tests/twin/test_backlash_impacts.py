@@ -19,6 +19,7 @@ from dataclasses import replace
 
 import pytest
 
+from drives.plant.effects import Backlash
 from tests.twin.generators.cases import SEED_BLOCKS, draw, record
 from tests.twin.generators.truth import oracle_u, true_model
 from twin import diagnose as D
@@ -61,3 +62,28 @@ def test_the_search_never_returns_a_model_worse_than_its_start() -> None:
     b = found.effects["backlash"]
     assert 0.05 <= b.load_mass_fraction <= 0.95  # type: ignore[attr-defined]
     assert b.gap_m > 0.0  # type: ignore[attr-defined]
+
+
+def test_a_fit_in_the_wrong_impact_valley_is_restarted() -> None:
+    """Tuning seed backlash#1000015 (52 kg, a gap of a few um, contact at 89 Hz), the machine
+    the miss was found on: the selection left its backlash at a load mass fraction of 0.24 and
+    71 Hz (truth 0.47), where the impact search stays (u 3.7 % against the true model's 0.52 %).
+    The polish restarts the fraction and the contact frequency on a grid
+    (:func:`twin.diagnose._backlash_restarts`) and reaches the truth's valley."""
+    case = draw("backlash", SEED_BLOCKS["tuning"] + 15)
+    est, val = record(case)
+    truth = true_model(case)
+    b = truth.effects["backlash"]
+    assert isinstance(b, Backlash)
+    stuck = truth.copy()
+    stuck.effects["backlash"] = replace(b, load_mass_fraction=0.24, contact_frequency_hz=71.0)
+    u_truth = errors(truth, est)["u"]
+    alone = impact_fit(sim_fit(stuck, est, None, max_nfev=20), est)
+    assert errors(alone, est)["u"] > 3.0 * u_truth  # the premise: the valley holds the search
+    out = D._polish(stuck, est, True)
+    assert errors(out, est)["u"] < 1.05 * u_truth
+    eff = out.effects["backlash"]
+    assert isinstance(eff, Backlash)
+    assert eff.load_mass_fraction == pytest.approx(b.load_mass_fraction, abs=0.03)
+    assert eff.contact_frequency_hz == pytest.approx(b.contact_frequency_hz, rel=0.1)
+    assert errors(out, val)["u"] < 1.2 * oracle_u(case, est, val)
