@@ -1406,6 +1406,15 @@ def validation_findings(model: Model, val: Experiment, use_known: bool = True) -
     return out
 
 
+#: values the refit without an effect holds (:func:`backward_check`): the question is whether
+#: the others, as they were found, explain what it did. Free, a cogging's period stretched
+#: until the sine stood in for the constant force taken out (tuning seed cogging#1000035: 30 mm
+#: found, truth 29, over 10.9 mm of travel; 52 mm once the offset was out, which the estimation
+#: run could not tell from the offset, u 0.705 against 0.677 %; the validation run, longer, at
+#: 13x the oracle's error)
+HELD_IN_BACKWARD = {"cogging.period_m"}
+
+
 def backward_check(model: Model, est: Experiment, val: Experiment | None,
                    findings: list[Finding], use_known: bool = True,
                    say: Callable[[str], None] = lambda s: None) -> tuple[Model, list[tuple[str, str]]]:
@@ -1433,8 +1442,11 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
         for name in list(model.effects):
             if name == "viscous_friction" or name in clear:
                 continue
-            reduced = sim_fit(model.without(name), part, None, max_nfev=BACKWARD_NFEV,
-                              use_known=use_known)
+            without = model.without(name)
+            held = without.copy()
+            held.fixed |= {k for k in HELD_IN_BACKWARD if k.split(".")[0] in held.effects}
+            reduced = sim_fit(held, part, None, max_nfev=BACKWARD_NFEV, use_known=use_known)
+            reduced.fixed = set(without.fixed)
             e_red = errors(reduced, est, use_known=use_known)["u"]
             gain = 1.0 - est_u / max(e_red, 1e-12)
             reason = ""
