@@ -101,6 +101,7 @@ from twin.fit import (
     inverse_residual,
     regressor_matrix,
     replay,
+    replayed_errors,
     rest_speed,
     rigid_mask,
     sim_fit,
@@ -1762,6 +1763,8 @@ BACKLASH_RESTART_FRACTIONS = (0.3, 0.45, 0.6, 0.75)
 BACKLASH_RESTART_FREQUENCY = (0.8, 1.0, 1.25)
 #: a restart replaces the fit only when it lowers the estimation error by this share
 BACKLASH_RESTART_GAIN = 0.05
+#: the short replay fit from each restart (of a backlash, and of a limit-cycling record's values)
+SHORT_FIT_NFEV = 10
 
 
 def _backlash_restarts(model: Model, est: Experiment, use_known: bool) -> Model:
@@ -1783,11 +1786,10 @@ def _backlash_restarts(model: Model, est: Experiment, use_known: bool) -> Model:
             m = model.copy()
             m.effects["backlash"] = replace(eff, load_mass_fraction=fraction,
                                             contact_frequency_hz=eff.contact_frequency_hz * scale)
-            starts.append(sim_fit(m, est, None, max_nfev=LOST_POLISH_NFEV, use_known=use_known))
-    k, u = best_replayed([model, *starts], est, use_known)
-    u_model = errors(model, est, use_known=use_known)["u"]
-    return ([model, *starts][k] if k > 0 and u < (1.0 - BACKLASH_RESTART_GAIN) * u_model
-            else model)
+            starts.append(sim_fit(m, est, None, max_nfev=SHORT_FIT_NFEV, use_known=use_known))
+    u_model, *u_starts = replayed_errors([model, *starts], est, use_known)
+    k = int(np.argmin(u_starts))
+    return starts[k] if u_starts[k] < (1.0 - BACKLASH_RESTART_GAIN) * u_model else model
 
 
 #: the Stribeck curve's exponents tried by the polish (the fit holds it: see twin.fit.FREE)
@@ -1835,8 +1837,7 @@ def saturated_share(exp: Experiment, umax_v: float) -> float:
 #: inverse dynamics' viscous coefficient scaled by these, its delay moved by these samples
 LOST_POLISH_FV_SCALES = (0.5, 0.7, 1.0, 1.4, 2.0)
 LOST_POLISH_DELAY_SHIFTS = (-0.1, -0.05, 0.0, 0.05, 0.1)
-#: short replay fit from each start, and how many of the best go on to the derivative-free fit
-LOST_POLISH_NFEV = 10
+#: how many of the starts, each fitted briefly (SHORT_FIT_NFEV), go on to the derivative-free fit
 LOST_POLISH_TOP = 4
 
 
@@ -1857,24 +1858,22 @@ def lost_replay_polish(model: Model, exp: Experiment, use_known: bool = True) ->
     followed down by the derivative-free fit of impacts (:func:`twin.fit.impact_fit`, made for
     the same kind of narrow valleys). Limit-cycling delays of tuning seeds 0-99: 18 -> 23 of
     29 within 2x of the true model's validation error."""
-    starts: list[Model] = []
+    fv = model.effects.get("viscous_friction")
     delay = model.effects.get("time_delay")
+    scales = LOST_POLISH_FV_SCALES if isinstance(fv, ViscousFriction) else (1.0,)
     shifts = LOST_POLISH_DELAY_SHIFTS if isinstance(delay, TimeDelay) else (0.0,)
-    for scale in LOST_POLISH_FV_SCALES:
+    starts: list[Model] = []
+    for scale in scales:
         for shift in shifts:
             m = model.copy()
-            fv = m.effects.get("viscous_friction")
             if isinstance(fv, ViscousFriction):
-                fv.fv_n_s_m *= scale
-            elif scale != 1.0:
-                continue
-            d = m.effects.get("time_delay")
-            if isinstance(d, TimeDelay):
-                d.delay_samples = max(d.delay_samples + shift, 0.0)
+                m.effects["viscous_friction"] = replace(fv, fv_n_s_m=fv.fv_n_s_m * scale)
+            if isinstance(delay, TimeDelay):
+                m.effects["time_delay"] = replace(
+                    delay, delay_samples=max(delay.delay_samples + shift, 0.0))
             starts.append(m)
-    fits = [sim_fit(m, exp, None, max_nfev=LOST_POLISH_NFEV, use_known=use_known) for m in starts]
-    us = simulate_batch_u(exp, np.array([m.flat() for m in fits]), use_known=use_known)
-    order = np.argsort([u_error(exp, u) for u in us], kind="stable")
+    fits = [sim_fit(m, exp, None, max_nfev=SHORT_FIT_NFEV, use_known=use_known) for m in starts]
+    order = np.argsort(replayed_errors(fits, exp, use_known), kind="stable")
     finals = [model] + [impact_fit(fits[int(k)], exp, use_known) for k in order[:LOST_POLISH_TOP]]
     best, _ = best_replayed(finals, exp, use_known)
     return finals[best]

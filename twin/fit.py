@@ -507,7 +507,8 @@ def impact_fit(model: Model, exp: Experiment, use_known: bool = True,
     secant Jacobian steps across (the fit stopped at 4.8 %). A coordinate search, a short
     gradient fit, a simplex and a second coordinate search follow the valley down (0.42 %
     there), in passes while they gain (IMPACT_PASSES); the best model met is returned, never
-    one worse than the start."""
+    one worse than the start. The replay of a limit cycle, which locks to its record only close
+    to the truth, has valleys of the same kind (``twin.diagnose.lost_replay_polish``)."""
     best = model
     best_u = u_error(exp, simulate_flat(exp, model.flat(), use_known=use_known).u)
     for _ in range(IMPACT_PASSES):
@@ -546,12 +547,18 @@ def u_error(exp: Experiment, u: np.ndarray) -> float:
     return relerr(exp.vir, u, exp.weight)
 
 
+def replayed_errors(models: list[Model], exp: Experiment, use_known: bool = True) -> list[float]:
+    """The voltage error (%) of each model's replay of ``exp``, the replays in one parallel
+    batch."""
+    us = simulate_batch_u(exp, np.array([m.flat() for m in models]), use_known=use_known)
+    return [u_error(exp, u) for u in us]
+
+
 def best_replayed(models: list[Model], exp: Experiment,
                   use_known: bool = True) -> tuple[int, float]:
     """The index of the model whose replay of ``exp`` has the lowest voltage error (the first
-    of equals), and that error; the replays in one parallel batch."""
-    us = simulate_batch_u(exp, np.array([m.flat() for m in models]), use_known=use_known)
-    errs = [u_error(exp, u) for u in us]
+    of equals), and that error (:func:`replayed_errors`)."""
+    errs = replayed_errors(models, exp, use_known)
     i = int(np.argmin(errs))
     return i, errs[i]
 
