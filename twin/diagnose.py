@@ -30,7 +30,10 @@ effect. It can only remove one: once the forward selection stops, every effect i
 turn and the rest refitted on the estimation run (:func:`backward_check`). The effect stays only
 if it still explains ``ACCEPT_REL_GAIN`` of the estimation error that the others do not, and, with
 a validation run, if it also lowers the validation error by ``VAL_MIN_GAIN``: a cause that is
-real on one run of a machine shows on another. The validation run does not outweigh decisive
+real on one run of a machine shows on another. Nor does the estimation run alone take out an
+effect it admitted whose removal would double the validation error (``VAL_KEEPS``): a Stribeck
+excess taken after Coulomb friction can stand in for it on one run and not on the other. The
+validation run still admits nothing. The validation run does not outweigh decisive
 estimation evidence, though: an effect that explains ``DECISIVE_GAIN`` (half) of the estimation
 error the others leave stays whatever the validation run says. The veto took out such effects
 where the validation run is replayed poorly by the true model as well (tuning seeds: a cogging
@@ -132,7 +135,9 @@ MIN_SCORE = 0.01
 STRUCTURAL_ALONGSIDE = 0.2
 #: candidates per stage given a trial fit, ranked by :func:`predicted_gain`
 TRIAL_TOP = 3
-#: the same for the cheap hypotheses (the first stage)
+#: the same for the cheap hypotheses (the first stage), whose R2 ranks their trials' gains
+#: loosely: an asymmetric friction at R2 0.0034, fourth by it, took 75 % of the estimation
+#: error in its trial (a tests-block seed outside the 20 reported, asymmetric#3000026)
 TRIAL_TOP_CHEAP = 5
 TRIAL_NFEV = 6
 REFIT_NFEV = 10
@@ -977,6 +982,9 @@ GATES = {
     # a delay, a missing Stribeck term let a replay fit take a 0.8-sample delay on 0.022
     "time_delay": 0.05,
     "cogging": 0.01,  # R2 in position, and above the best time periodicity
+    # none: its column's R2 says little of what its trial finds (tuning seed
+    # stribeck_friction#1000006: best R2 0.0086, of the wrong sign; the trial, also started
+    # from IDIM-LS and from zero, found the excess at 16 % of the estimation error)
     "stribeck_friction": 0.0,
     "coulomb_friction": 0.002,  # R2 of the inverse-dynamic residual
     "force_offset": 0.002,
@@ -1409,54 +1417,10 @@ def validation_findings(model: Model, val: Experiment, use_known: bool = True) -
     return out
 
 
-#: a validation run left at this many times its own measurement floor, once the estimation
-#: run's steps are done, shows what the estimation run did not excite enough to be judged on
-#: (tuning seed stribeck_friction#1000008: estimation u 1.95 % at its floor of 1.90 %, the loop
-#: stopped there; validation u 9.2 % against the oracle's 1.37 %: the Stribeck excess that the
-#: validation run's slow passes show and the estimation run's fast ones do not)
-VAL_GAP = 2.0
-#: the share of the validation error an effect fitted on the estimation run alone must remove
-#: to be taken on the validation run's word (the same seed: 75 %, the estimation run 0.8 %;
-#: on the tuning seeds' single-effect cases, a wrong effect fitted so removed at most 10 %)
-VAL_CONFIRM_GAIN = DECISIVE_GAIN
-
-
-def validation_confirmed(model: Model, est: Experiment, val: Experiment, err: dict[str, float],
-                         umax_v: float, use_known: bool = True) -> Step | None:
-    """A step the estimation run cannot judge and the validation run can: the candidates of
-    the linear effects (friction laws at speeds, position-dependent forces over travel, that
-    one run may visit and the other not), each fitted on the estimation run alone as any trial
-    is, taken when the estimation error does not rise and the validation error falls by
-    ``VAL_CONFIRM_GAIN``; the best of them. Only looked for when the validation error is at
-    ``VAL_GAP`` times its own floor or more: a validation run the model already explains down
-    to its noise has nothing to confirm. The validation run decides but fits nothing, as in
-    :func:`backward_check`, which judges such an effect on the same run."""
-    vfloor = noise_floor_u(val, umax_v, use_known)
-    v0 = errors(model, val, use_known=use_known)
-    if v0["u"] < VAL_GAP * vfloor:
-        return None
-    cands, r = diagnose(model, est, use_known, None, LINEAR)
-    best: tuple[float, Candidate, Model, dict[str, float], dict[str, float]] | None = None
-    for c in sorted(cands, key=predicted_gain, reverse=True)[:TRIAL_TOP]:
-        tm = trial(model, c, est, use_known)
-        new, new_err = _refit_with_restart(tm, est, use_known, c.idim_blind)
-        if new_err["u"] > err["u"] or implausible(c.effect.name, new,
-                                                  rest_speed(_mov(r, r.d.dq))):
-            continue
-        v1 = errors(new, val, use_known=use_known)
-        gain = 1.0 - v1["u"] / v0["u"]
-        if gain >= VAL_CONFIRM_GAIN and (best is None or gain > best[0]):
-            best = (gain, c, new, new_err, v1)
-    if best is None:
-        return None
-    gain, c, new, new_err, v1 = best
-    idim = idim_fit(new.copy(), est)
-    evidence = (f"{c.evidence}; validation u {v0['u']:.3g} -> {v1['u']:.3g} % "
-                f"(its floor {vfloor:.3g} %), estimation u {err['u']:.3g} -> "
-                f"{new_err['u']:.3g} %")
-    return Step(c.effect.name, evidence, float(gain), new.effect_params(c.effect.name), err,
-                new_err, v0, v1, new, [(c.effect.name, float(gain), c.evidence)], idim.values,
-                idim.std)
+#: an effect the estimation run admitted stays, whatever the estimation run says of it beside the
+#: others, while taking it out would raise the validation u error by this share of the error
+#: without it (the error doubles): see :func:`backward_check`
+VAL_KEEPS = DECISIVE_GAIN
 
 
 #: values the refit without an effect holds (:func:`backward_check`): the question is whether
@@ -1470,8 +1434,7 @@ HELD_IN_BACKWARD = {"cogging.period_m"}
 
 def backward_check(model: Model, est: Experiment, val: Experiment | None,
                    findings: list[Finding], use_known: bool = True,
-                   say: Callable[[str], None] = lambda s: None,
-                   confirmed: set[str] | None = None) -> tuple[Model, list[tuple[str, str]]]:
+                   say: Callable[[str], None] = lambda s: None) -> tuple[Model, list[tuple[str, str]]]:
     """Take out, one at a time, every effect that does not pull its weight in the full model.
 
     Each effect (except the baseline's viscous friction) is removed and the rest refitted on
@@ -1479,12 +1442,9 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
     error the others do not, and, with a validation run, lowers the validation error (with the
     findings accounted for) by ``VAL_MIN_GAIN``, unless it explains ``DECISIVE_GAIN`` of the
     estimation error (see the module doc). The weakest offender goes first, then the check
-    runs again on what is left. An effect taken on the validation run's word
-    (``confirmed``, :func:`validation_confirmed`) is judged by that run alone: it stays while
-    the validation error without it is ``VAL_CONFIRM_GAIN`` higher; and no effect whose removal
-    raises the validation error so is taken out on the estimation run's say.
+    runs again on what is left. An effect whose removal would raise the validation error by
+    ``VAL_KEEPS`` (double it) is not taken out on the estimation run's say.
     """
-    confirmed = confirmed or set()
     removed: list[tuple[str, str]] = []
     if len(model.effects) <= 1:
         return model, removed
@@ -1508,24 +1468,19 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
             e_red = errors(reduced, est, use_known=use_known)["u"]
             gain = 1.0 - est_u / max(e_red, 1e-12)
             reason = ""
-            if name in confirmed and val is not None and val_u is not None:
-                v_red = errors(_with_findings(reduced, findings), val, use_known=use_known)["u"]
-                gain = 1.0 - val_u / max(v_red, 1e-12)
-                if gain < VAL_CONFIRM_GAIN:
-                    reason = (f"no longer carries the validation run (u {val_u:.3g} % with it, "
-                              f"{v_red:.3g} % without)")
-            elif gain < required_gain(name):
+            if gain < required_gain(name):
                 reason = (f"explains {100 * gain:.2g} % of the estimation u error the others "
                           f"do not ({est_u:.3g} vs {e_red:.3g} % without it)")
                 if val is not None and val_u is not None:
-                    # what the estimation run cannot tell from the others, the validation run
-                    # may: kept when it halves that run's error (VAL_CONFIRM_GAIN). Tuning
-                    # seed stribeck_friction#1000008: the Coulomb friction explained 3.2 % of
-                    # the estimation error beside the Stribeck excess, which took over on that
-                    # run; without it the validation u went 2.3 -> 9.1 %
+                    # admitted on the estimation run, and now hard to tell from the others
+                    # there: the validation run may tell them apart (VAL_KEEPS). Tuning seed
+                    # stribeck_friction#1000008 with twice its Stribeck excess: the Coulomb
+                    # friction, taken first, explained 3.2 % of the estimation error beside the
+                    # excess, which took its place on that run; without it the validation u
+                    # rose to 4.2x the oracle's
                     v_red = errors(_with_findings(reduced, findings), val,
                                    use_known=use_known)["u"]
-                    if 1.0 - val_u / max(v_red, 1e-12) >= VAL_CONFIRM_GAIN:
+                    if 1.0 - val_u / max(v_red, 1e-12) >= VAL_KEEPS:
                         reason = ""
             else:
                 vgain = np.inf
@@ -1779,18 +1734,6 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
             _silence(asked, silent)
             if not _anything_new(asked, askable(model, excluded, set().union(*stages), silent)):
                 break
-    confirmed: set[str] = set()
-    if val is not None:
-        # before the validation run's own disturbances: an effect of the plant, which both
-        # runs share, is the simpler account of a validation error than a force only that run
-        # saw (tuning seed stribeck_friction#1000008: two pulses of 5 N found in the
-        # validation run where the Stribeck excess was missing)
-        vstep = validation_confirmed(model, est, val, err, umax_v, use_known)
-        if vstep is not None:
-            steps.append(vstep)
-            confirmed.add(vstep.effect)
-            say(f"step +{vstep.effect} on the validation run's word: {vstep.evidence}")
-            model, err = vstep.model, vstep.relerr_after
     findings = validation_findings(model, val, use_known) if val is not None else []
     for f in findings:
         say(f"validation finding: {f.effect}: {f.evidence}")
@@ -1807,7 +1750,7 @@ def _identify(est: Experiment, val: Experiment | None, umax_v: float, use_known:
         timed = _refine_pulse_timing(model, est, use_known)
         if errors(timed, est, use_known=use_known)["u"] < errors(model, est, use_known=use_known)["u"]:
             model = timed
-        model, removed = backward_check(model, est, val, findings, use_known, say, confirmed)
+        model, removed = backward_check(model, est, val, findings, use_known, say)
         for name, reason in removed:
             rejected.append((name, 0.0, reason))
         model = _polish(model, est, use_known)

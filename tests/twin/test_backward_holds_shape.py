@@ -44,11 +44,11 @@ def test_a_long_cogging_period_does_not_take_the_offsets_place(
     assert ident.final_validation_relerr is not None
     assert ident.final_validation_relerr["u"] < 2.5 * oracle
     # the premise: with the period free in the refit, the offset is taken out and the
-    # validation error is far above the oracle's (once the validation run's word, which
-    # keeps an effect whose removal would double its error, is not asked either: it keeps
+    # validation error is far above the oracle's (once the validation run, which keeps an
+    # effect whose removal would double its error, VAL_KEEPS, is not asked either: it keeps
     # this offset on its own)
     monkeypatch.setattr(D, "HELD_IN_BACKWARD", set())
-    monkeypatch.setattr(D, "VAL_CONFIRM_GAIN", float("inf"))
+    monkeypatch.setattr(D, "VAL_KEEPS", float("inf"))
     free = D.identify(est, val, umax_v=case.loop.umax_v)
     assert "force_offset" not in free.final.names
     assert free.final_validation_relerr is not None
