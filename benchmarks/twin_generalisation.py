@@ -21,14 +21,15 @@ The seeds come from the ``benchmark`` block of ``SEED_BLOCKS``, never used while
 diagnosis (``--block tuning`` runs the block that was; ``--block tests``, the block the unit
 tests draw from, is a third sample). The single-effect share comes with its 95 % interval: on
 160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-24,
-final code of the eighth session: tuning 93.1 %, benchmark 90.6 %, tests 86.2 %; the two blocks
-never tuned on, pooled: 88.4 %; the seventh session's: 93.1, 90.6, 85.0 and 87.8 %). More seeds
+final code of the ninth session: tuning 93.8 %, benchmark 92.5 %, tests 86.9 %; the two blocks
+never tuned on, pooled: 89.7 %, 287 of 320; false causes 0.0, 2.5 and 3.0 %; the eighth
+session's: 93.1, 90.6, 86.2 and 88.4 %). More seeds
 of one block: ``--first 20 --cases 80 --categories external_force`` runs seeds 20-99 of the
 category (tuning, 2026-12-24: 95.0 % named within 2x, 82.5 % before 8499cce; backlash seeds
 0-79: 87.5 %, 85 % before f25b39f, 76 % before 82f0837). The limit-cycling delays (printed
 apart) are the noisiest figure: their validation replay locks to the record or does not.
 
-Run time: 200 cases (20 per category) took 430-450 s on 2 workers on the shared 2-core
+Run time: 200 cases (20 per category) took 430-470 s on 2 workers on the shared 2-core
 machine (1-16 s per case; the backlash cases, whose final fit restarts and searches without
 derivatives, are the slowest).
 """
