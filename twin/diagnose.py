@@ -33,7 +33,7 @@ a validation run, if it also lowers the validation error by ``VAL_MIN_GAIN``: a 
 real on one run of a machine shows on another. Nor does the estimation run alone take out an
 effect it admitted whose removal would double the validation error (``VAL_KEEPS``): a Stribeck
 excess taken after Coulomb friction can stand in for it on one run and not on the other. The
-validation run still admits nothing. The validation run does not outweigh decisive
+validation run does not outweigh decisive
 estimation evidence, though: an effect that explains ``DECISIVE_GAIN`` (half) of the estimation
 error the others leave stays whatever the validation run says. The veto took out such effects
 where the validation run is replayed poorly by the true model as well (tuning seeds: a cogging
@@ -1455,6 +1455,13 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
     val_u = (errors(_with_findings(model, findings), val, use_known=use_known)["u"]
              if val is not None else None)
     clear: set[str] = set()  # effects far above both thresholds: not re-examined
+
+    def on_validation(reduced: Model) -> tuple[float, float]:
+        """The validation u error without the effect, and the share of it the effect removes."""
+        assert val is not None and val_u is not None
+        v_red = errors(_with_findings(reduced, findings), val, use_known=use_known)["u"]
+        return v_red, 1.0 - val_u / max(v_red, 1e-12)
+
     for _ in range(len(model.effects)):
         worst: tuple[float, str, Model, str] | None = None
         for name in list(model.effects):
@@ -1478,16 +1485,12 @@ def backward_check(model: Model, est: Experiment, val: Experiment | None,
                     # friction, taken first, explained 3.2 % of the estimation error beside the
                     # excess, which took its place on that run; without it the validation u
                     # rose to 4.2x the oracle's
-                    v_red = errors(_with_findings(reduced, findings), val,
-                                   use_known=use_known)["u"]
-                    if 1.0 - val_u / max(v_red, 1e-12) >= VAL_KEEPS:
+                    if on_validation(reduced)[1] >= VAL_KEEPS:
                         reason = ""
             else:
                 vgain = np.inf
                 if val is not None and val_u is not None and gain < DECISIVE_GAIN:
-                    v_red = errors(_with_findings(reduced, findings), val,
-                                   use_known=use_known)["u"]
-                    vgain = 1.0 - val_u / max(v_red, 1e-12)
+                    v_red, vgain = on_validation(reduced)
                     if vgain < VAL_MIN_GAIN:
                         reason = (f"does not carry over to the validation run (u {val_u:.3g} % "
                                   f"with it, {v_red:.3g} % without; it explains "

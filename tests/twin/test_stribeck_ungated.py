@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import pytest
 
+from drives.plant.effects import StribeckFriction
 from tests.twin.generators.cases import SEED_BLOCKS, draw, record
 from tests.twin.generators.truth import oracle_u
 from twin import diagnose as D
@@ -38,9 +39,10 @@ def test_a_weak_stribeck_column_still_gets_its_trial(vs_m_s: float | None,
     assert ident.final_validation_relerr is not None
     assert ident.final_validation_relerr["u"] < 1.5 * oracle
     s = ident.final.effects["stribeck_friction"]
+    assert isinstance(s, StribeckFriction)
     true = case.plant.effects["stribeck_friction"]
-    assert s.dfs_n == pytest.approx(true["dfs_n"], rel=0.4)  # type: ignore[attr-defined]
-    assert s.vs_m_s == pytest.approx(true["vs_m_s"], rel=0.4)  # type: ignore[attr-defined]
+    assert s.dfs_n == pytest.approx(true["dfs_n"], rel=0.4)
+    assert s.vs_m_s == pytest.approx(true["vs_m_s"], rel=0.4)
     # the premise: behind the old gate the excess is not named
     monkeypatch.setitem(D.GATES, "stribeck_friction", 0.01)
     gated = D.identify(est, val, umax_v=case.loop.umax_v)
