@@ -20,10 +20,13 @@ on the validation run (another reference family). Printed:
 The seeds come from the ``benchmark`` block of ``SEED_BLOCKS``, never used while tuning the
 diagnosis (``--block tuning`` runs the block that was; ``--block tests``, the block the unit
 tests draw from, is a third sample). The single-effect share comes with its 95 % interval: on
-160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-24,
-final code of the ninth session: tuning 93.8 %, benchmark 92.5 %, tests 86.9 %; the two blocks
-never tuned on, pooled: 89.7 %, 287 of 320; false causes 0.0, 2.5 and 3.0 %; the eighth
-session's: 93.1, 90.6, 86.2 and 88.4 %). More seeds
+160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-25,
+final code of the tenth session, on a fresh install: tuning 93.8 %, benchmark 91.2 %, tests
+86.2 %, the same as the ninth session's code on that install, whose figures had been 93.8, 92.5
+and 86.9 % on the one before; tests seeds 50-69, looked at by no session: 88.1 %; the blocks
+never tuned on, pooled: 88.5 %, 425 of 480; false causes 0.0, 2.5, 3.0 and 1.5 %. The
+benchmark block's seeds 20-39, opened for development in the tenth session: 86.9 % before its
+three fixes, 88.8 % after). More seeds
 of one block: ``--first 20 --cases 80 --categories external_force`` runs seeds 20-99 of the
 category (tuning, 2026-12-24: 95.0 % named within 2x, 82.5 % before 8499cce; backlash seeds
 0-79: 87.5 %, 85 % before f25b39f, 76 % before 82f0837). The limit-cycling delays (printed

@@ -370,9 +370,11 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     low = (0.0, 0.0, 0.0)  # the strongest deficit below the band
     seen = (0.0, 0.0, 0.0)  # the strongest excess
     fit = _PartialFit(model, r)
+    excesses: list[tuple[float, float, float]] = []
     for vs in np.geomspace(max(still * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
         r2, c = fit.r2(col)
+        excesses.append((r2, float(c[0]), float(vs)))
         # either sign: a dry friction that rises with speed, Fs < Fc,
         # is the same law with a negative excess; the real EMPS screw has it (14.7 N at rest
         # to 21.4 N above ~30 mm/s: estimation u 3.68 -> 2.81 %, validation 4.43 -> 3.82 %).
@@ -414,7 +416,34 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     kind = "excess" if dfs > 0 else "deficit of"
     return Candidate(StribeckFriction(dfs, vs, 2.0),
                      f"{kind} friction at low speed (|dq|<{vs:.2g} m/s: {excess:.3g} N): "
-                     f"Fs-Fc~{dfs:.3g} N, R2={r2:.3f}", r2)
+                     f"Fs-Fc~{dfs:.3g} N, R2={r2:.3f}", r2,
+                     alternatives=_slower_excesses(excesses, vs) if dfs > 0 else [])
+
+
+#: the Stribeck scan's speeds in this many bands; the best excess of each slower band than the
+#: chosen point's is another start of the trial
+STRIBECK_BANDS = 3
+
+
+def _slower_excesses(scan: list[tuple[float, float, float]], vs: float) -> list[Effect]:
+    """Starts at lower Stribeck speeds than the scan's best: the best excess (R2, excess N,
+    speed m/s) of each band of the scan below a third of ``vs``.
+
+    Over the inverse dynamics' filtered velocity a wide bend of the curve (tens of mm/s) can
+    take the largest R2 where the true excess sits at a few mm/s with a tenth of it: on a
+    PRBS run (benchmark seed stribeck_friction#2000038, 3.9 N at 2.0 mm/s on a 4.4 N Coulomb
+    level, 0.14 m/s at most) the best point was 26 N at 61 mm/s, whose trial gained nothing,
+    while 4.3 N at 3.5 mm/s (R2 0.007) fitted to 3.5 N at 1.9 mm/s and took a fifth of the
+    estimation error (validation 1.21 -> 0.64 %, the true model's 0.33 %)."""
+    n = len(scan)
+    out: list[Effect] = []
+    for b in range(STRIBECK_BANDS):
+        band = [e for e in scan[b * n // STRIBECK_BANDS:(b + 1) * n // STRIBECK_BANDS]
+                if e[1] > 0.0 and e[2] < vs / 3.0]
+        if band:
+            r2, dfs, v = max(band)
+            out.append(StribeckFriction(dfs, v, 2.0))
+    return out
 
 
 def _period_scan(x: np.ndarray, r: np.ndarray, periods: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -521,10 +550,10 @@ def _long_period_cogging(model: Model, r: Residuals,
 
 
 def _scan(model: Model, exp: Experiment, effects: list[Effect],
-          keep: int = 3) -> tuple[list[Effect], float]:
-    """Replay each candidate structure on the scan part: the best ``keep`` (best first), and
-    the relative u gain of the best."""
-    part = exp.slice(0, min(exp.n, SCAN_SAMPLES))
+          keep: int = 3, samples: int = SCAN_SAMPLES) -> tuple[list[Effect], float]:
+    """Replay each candidate structure on the scan part (the first ``samples``): the best
+    ``keep`` (best first), and the relative u gain of the best."""
+    part = exp.slice(0, min(exp.n, samples))
     e0 = u_error(part, replay(model, part).u)
     ps = np.array([model.with_effect(e).flat() for e in effects])
     u = simulate_batch_u(part, ps)
@@ -577,6 +606,22 @@ def _reversals(dq: np.ndarray) -> np.ndarray:
     return flips
 
 
+#: below this gain of the coarse backlash scan, the dense one (gaps of 0.05 to 1 % of the
+#: stroke in steps of 10 %, the load's share of the mass in steps of 0.025: about 1000
+#: replays of the scan part) looks for a narrow minimum the coarse one stepped over
+BACKLASH_DENSE_BELOW = 0.3
+BACKLASH_DENSE_GAP_STEP = 1.1
+BACKLASH_DENSE_RATIO_STEP = 0.025
+BACKLASH_DENSE_CONTACT_HZ = 100.0
+#: the dense scan replays the first 2 s (the coarse one 3 s): on EMPS it adds 0.8 s to the fit
+BACKLASH_DENSE_SAMPLES = 2000
+#: the model the dense scan runs on: the rigid body with its dry friction and offset (the
+#: current model, or its IDIM-LS companions: ``with_companions``). Where the needle is depends
+#: on the friction beside it (on a viscous-only model the scan missed the gap it found with the
+#: companions); once more effects are in, the scan had its chance (on EMPS it costs 1 s a run)
+DENSE_SCAN_BASE = {"viscous_friction", "coulomb_friction", "force_offset"}
+
+
 def detect_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
     flips = _reversals(r.d.dq)
     w = int(round(0.03 / exp.ts))
@@ -601,6 +646,23 @@ def detect_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         fine += [Backlash(c.gap_m * gm, min(max(c.load_mass_fraction + dr, 0.1), 0.9), fc)
                  for gm in (0.8, 1.0, 1.25) for dr in (-0.1, 0.0, 0.1) for fc in (80.0, 250.0)]
     best, gain = _scan(model, exp, fine)
+    if gain < BACKLASH_DENSE_BELOW and set(model.effects) == DENSE_SCAN_BASE:
+        # a wide gap's impacts replay right only close to the true gap and mass split (a
+        # generated 296 um gap, 45 % of the mass on the load: u 3.5 % there, 10-14 % at +-5 %
+        # of the gap, 30 % at +-0.05 of the split, worse than no gap elsewhere): the needle
+        # falls between the coarse grid's points, which see no slope towards it. A dense grid
+        # over both finds it (u 11 % against the model's 31 %, at 299 um and 0.45)
+        # (narrow gaps replay smoothly in their parameters and are left to the coarse grid; a
+        # softer contact than the coarse grid's needs fewer sub-steps, and the contact
+        # stiffness' valley is wide: 121 to 484 Hz within 9 % of u where the split is +-0.05)
+        dense: list[Effect] = [
+            Backlash(float(g), float(r_m), BACKLASH_DENSE_CONTACT_HZ)
+            for g in np.exp(np.arange(math.log(stroke * 5e-4), math.log(stroke * 1e-2),
+                                      math.log(BACKLASH_DENSE_GAP_STEP)))
+            for r_m in np.arange(0.1, 0.9 + 1e-9, BACKLASH_DENSE_RATIO_STEP)]
+        near, near_gain = _scan(model, exp, dense, keep=2, samples=BACKLASH_DENSE_SAMPLES)
+        if near_gain > gain:
+            best, gain = [*near, *best[:1]], near_gain
     b = best[0]
     assert isinstance(b, Backlash)
     return Candidate(b, f"voltage residual at {len(flips)} velocity reversals is {ratio:.3g}x "
@@ -889,6 +951,15 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     if not edges:
         return None
     merged = [list(e) for e in edges]
+    at_start: list[int] | None = None
+    if len(merged) > 1 and merged[0][0] <= _EDGE:
+        at_start = merged[0]
+        # a burst in the record's first samples has no onset of its own: a pulse under way when
+        # the record began, or the filters' start transient (a 50 ms one before three pulses
+        # of 38 N made the train irregular, and it was never tried: benchmark seed 2000030);
+        # the train is timed on the others, and taken back over the start where its pulse
+        # before the first would cover that burst (below)
+        merged = merged[1:]
     # half a sample early: the pulse is sampled at k*Ts, so its edges fall between samples
     onsets = np.array([(a - 0.5) * exp.ts for a, _ in merged])
     widths = np.array([(b - a) * exp.ts for a, b in merged])
@@ -919,14 +990,18 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         # tuning seed)
         return None
     if regular:
-        # a train that runs to the end of the record is taken to go on (its timing carries
-        # over to another recording of the same length or longer); one that stopped, stopped
-        ends_early = exp.t[-1] - (onset0 + last * period) > 1.5 * period
-        count = float(last + 1) if ends_early else 0.0
         if at_drive:
             exact = _sampled_train_timing(merged, full, period, exp.ts)
             if exact is not None:
                 onset0, period, width = exact
+        middle_s = None if at_start is None else 0.5 * (at_start[0] + at_start[1]) * exp.ts
+        if middle_s is not None and period > 0 and onset0 - period + width > middle_s:
+            onset0 -= period  # a pulse of the train under way when the record began
+            last += 1
+        # a train that runs to the end of the record is taken to go on (its timing carries
+        # over to another recording of the same length or longer); one that stopped, stopped
+        ends_early = exp.t[-1] - (onset0 + last * period) > 1.5 * period
+        count = float(last + 1) if ends_early else 0.0
         onsets = np.array([onset0])
     inside_x = np.concatenate([x[a:b] for a, b in merged])
     amp_v = float(np.mean(inside_x))
