@@ -14,13 +14,12 @@ the coarse scan gains little, on the rigid model with its dry friction and offse
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import pytest
 
 from drives.plant.effects import Backlash
 from tests.twin.generators.cases import SEED_BLOCKS, Case, draw, record
-from tests.twin.generators.truth import true_model
+from tests.twin.generators.truth import rigid_start, true_model
 from twin import diagnose as D
 from twin.datasets import Experiment
 from twin.fit import Model, errors
@@ -30,14 +29,7 @@ WIDE_GAP = SEED_BLOCKS["benchmark"] + 23
 
 def _rigid_and_record() -> tuple[Case, Model, Experiment, Experiment]:
     case = draw("backlash", WIDE_GAP)
-    est, val = record(case)
-    est, _ = D.calibrate_known(est, case.loop.umax_v)
-    w = D.dwell_weights(est)
-    if w is not None:
-        est = replace(est, weight=w)
-    comp = D.with_companions(D.baseline_model(est, case.loop.umax_v, True), est)
-    assert comp is not None
-    return case, comp[0], est, val
+    return (case, *rigid_start(case))
 
 
 def test_the_dense_scan_finds_the_needle_the_coarse_one_misses(

@@ -12,14 +12,12 @@ way there.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from drives.plant.effects import ExternalForce
 from tests.twin.generators.cases import SEED_BLOCKS, draw, record
-from tests.twin.generators.truth import oracle_u
+from tests.twin.generators.truth import oracle_u, rigid_start
 from tests.twin.test_pulse_trains import detect_on_baseline, with_train
 from twin import diagnose as D
 from twin.fit import sim_fit
@@ -30,14 +28,8 @@ STARTS_WITH_A_TRANSIENT = SEED_BLOCKS["benchmark"] + 30
 def test_the_train_is_timed_on_its_pulses_not_on_the_start_transient() -> None:
     case = draw("external_force", STARTS_WITH_A_TRANSIENT)
     truth = case.plant.effects["external_force"]
-    est, _val = record(case)
-    est, _ = D.calibrate_known(est, case.loop.umax_v)
-    w = D.dwell_weights(est)
-    if w is not None:
-        est = replace(est, weight=w)
-    comp = D.with_companions(D.baseline_model(est, case.loop.umax_v, True), est)
-    assert comp is not None
-    model = sim_fit(comp[0], est, None, max_nfev=20)
+    rigid, est, _val = rigid_start(case)
+    model = sim_fit(rigid, est, None, max_nfev=20)
     r = D.residuals(model, est, True)
     # the premise: the load-side residual's two levels start with a burst at sample 0
     xs = D._load_force_residual(model, r, est)

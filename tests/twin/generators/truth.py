@@ -8,7 +8,7 @@ against the best the vocabulary can do on the same data, not against zero.
 from __future__ import annotations
 
 from drives.plant.effects import effect_from_dict
-from tests.twin.generators.cases import Case
+from tests.twin.generators.cases import Case, record
 from twin.datasets import Experiment
 from twin.fit import Model, errors, sim_fit
 
@@ -27,3 +27,21 @@ def oracle_u(case: Case, est: Experiment, val: Experiment, polish_nfev: int = 8)
         fitted = sim_fit(true, est, None, max_nfev=polish_nfev)
         best = min(best, errors(fitted, val)["u"])
     return best
+
+
+def rigid_start(case: Case) -> tuple[Model, Experiment, Experiment]:
+    """The rigid model with its dry friction and offset from IDIM-LS (the twin's
+    ``with_companions`` of its baseline), on the estimation run as the selection sees it (the
+    known disturbance calibrated, the dwells weighed), and the two runs."""
+    from dataclasses import replace as _replace
+
+    from twin import diagnose as D
+
+    est, val = record(case)
+    est, _ = D.calibrate_known(est, case.loop.umax_v)
+    w = D.dwell_weights(est)
+    if w is not None:
+        est = _replace(est, weight=w)
+    comp = D.with_companions(D.baseline_model(est, case.loop.umax_v, True), est)
+    assert comp is not None
+    return comp[0], est, val
