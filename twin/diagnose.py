@@ -370,11 +370,11 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     low = (0.0, 0.0, 0.0)  # the strongest deficit below the band
     seen = (0.0, 0.0, 0.0)  # the strongest excess
     fit = _PartialFit(model, r)
-    excesses: list[tuple[float, float, float]] = []
+    scan_points: list[tuple[float, float, float]] = []  # (R2, excess N, speed m/s)
     for vs in np.geomspace(max(still * 2, 1e-5), vmax * 0.5, 40):
         col = np.exp(-((np.abs(r.d.dq) / vs) ** 2)) * np.sign(r.d.dq)
         r2, c = fit.r2(col)
-        excesses.append((r2, float(c[0]), float(vs)))
+        scan_points.append((r2, float(c[0]), float(vs)))
         # either sign: a dry friction that rises with speed, Fs < Fc,
         # is the same law with a negative excess; the real EMPS screw has it (14.7 N at rest
         # to 21.4 N above ~30 mm/s: estimation u 3.68 -> 2.81 %, validation 4.43 -> 3.82 %).
@@ -417,7 +417,7 @@ def detect_stribeck(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     return Candidate(StribeckFriction(dfs, vs, 2.0),
                      f"{kind} friction at low speed (|dq|<{vs:.2g} m/s: {excess:.3g} N): "
                      f"Fs-Fc~{dfs:.3g} N, R2={r2:.3f}", r2,
-                     alternatives=_slower_excesses(excesses, vs) if dfs > 0 else [])
+                     alternatives=_slower_excesses(scan_points, vs) if dfs > 0 else [])
 
 
 #: the Stribeck scan's speeds in this many bands; the best excess of each slower band than the
@@ -441,7 +441,7 @@ def _slower_excesses(scan: list[tuple[float, float, float]], vs: float) -> list[
         band = [e for e in scan[b * n // STRIBECK_BANDS:(b + 1) * n // STRIBECK_BANDS]
                 if e[1] > 0.0 and e[2] < vs / 3.0]
         if band:
-            r2, dfs, v = max(band)
+            _r2, dfs, v = max(band)
             out.append(StribeckFriction(dfs, v, 2.0))
     return out
 
@@ -613,13 +613,31 @@ BACKLASH_DENSE_BELOW = 0.3
 BACKLASH_DENSE_GAP_STEP = 1.1
 BACKLASH_DENSE_RATIO_STEP = 0.025
 BACKLASH_DENSE_CONTACT_HZ = 100.0
-#: the dense scan replays the first 2 s (the coarse one 3 s): on EMPS it adds 0.8 s to the fit
+#: the dense scan replays the first 2 s (the coarse one 3 s): 0.6 s on EMPS, where it runs once
 BACKLASH_DENSE_SAMPLES = 2000
 #: the model the dense scan runs on: the rigid body with its dry friction and offset (the
 #: current model, or its IDIM-LS companions: ``with_companions``). Where the needle is depends
 #: on the friction beside it (on a viscous-only model the scan missed the gap it found with the
-#: companions); once more effects are in, the scan had its chance (on EMPS it costs 1 s a run)
+#: companions); once more effects are in, the scan had its chance (it ran three times on EMPS
+#: before, 4 s of a 7.4 s fit)
 DENSE_SCAN_BASE = {"viscous_friction", "coulomb_friction", "force_offset"}
+
+
+def _dense_backlash_grid(stroke_m: float) -> list[Effect]:
+    """Gaps x load shares for the dense backlash scan.
+
+    A wide gap's impacts replay right only close to the true gap and mass split (a generated
+    296 um gap, 45 % of the mass on the load: u 3.5 % there, 10-14 % at +-5 % of the gap, 30 %
+    at +-0.05 of the split, worse than no gap elsewhere): the needle falls between the coarse
+    grid's points, which see no slope towards it; this grid finds it (u 11 % against the
+    model's 31 %, at 299 um and 0.45). Narrow gaps replay smoothly in their parameters and are
+    left to the coarse grid. One contact stiffness, softer than the coarse grid's (fewer
+    sub-steps): its valley is wide, 121 to 484 Hz within 9 % of u where the split is +-0.05."""
+    gaps = np.exp(np.arange(math.log(stroke_m * 5e-4), math.log(stroke_m * 1e-2),
+                            math.log(BACKLASH_DENSE_GAP_STEP)))
+    shares = np.arange(0.1, 0.9 + 1e-9, BACKLASH_DENSE_RATIO_STEP)
+    return [Backlash(float(g), float(r_m), BACKLASH_DENSE_CONTACT_HZ)
+            for g in gaps for r_m in shares]
 
 
 def detect_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | None:
@@ -647,20 +665,8 @@ def detect_backlash(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
                  for gm in (0.8, 1.0, 1.25) for dr in (-0.1, 0.0, 0.1) for fc in (80.0, 250.0)]
     best, gain = _scan(model, exp, fine)
     if gain < BACKLASH_DENSE_BELOW and set(model.effects) == DENSE_SCAN_BASE:
-        # a wide gap's impacts replay right only close to the true gap and mass split (a
-        # generated 296 um gap, 45 % of the mass on the load: u 3.5 % there, 10-14 % at +-5 %
-        # of the gap, 30 % at +-0.05 of the split, worse than no gap elsewhere): the needle
-        # falls between the coarse grid's points, which see no slope towards it. A dense grid
-        # over both finds it (u 11 % against the model's 31 %, at 299 um and 0.45)
-        # (narrow gaps replay smoothly in their parameters and are left to the coarse grid; a
-        # softer contact than the coarse grid's needs fewer sub-steps, and the contact
-        # stiffness' valley is wide: 121 to 484 Hz within 9 % of u where the split is +-0.05)
-        dense: list[Effect] = [
-            Backlash(float(g), float(r_m), BACKLASH_DENSE_CONTACT_HZ)
-            for g in np.exp(np.arange(math.log(stroke * 5e-4), math.log(stroke * 1e-2),
-                                      math.log(BACKLASH_DENSE_GAP_STEP)))
-            for r_m in np.arange(0.1, 0.9 + 1e-9, BACKLASH_DENSE_RATIO_STEP)]
-        near, near_gain = _scan(model, exp, dense, keep=2, samples=BACKLASH_DENSE_SAMPLES)
+        near, near_gain = _scan(model, exp, _dense_backlash_grid(stroke), keep=2,
+                                samples=BACKLASH_DENSE_SAMPLES)
         if near_gain > gain:
             best, gain = [*near, *best[:1]], near_gain
     b = best[0]
@@ -951,9 +957,9 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     if not edges:
         return None
     merged = [list(e) for e in edges]
-    at_start: list[int] | None = None
+    start_burst_mid_s: float | None = None
     if len(merged) > 1 and merged[0][0] <= _EDGE:
-        at_start = merged[0]
+        start_burst_mid_s = 0.5 * (merged[0][0] + merged[0][1]) * exp.ts
         # a burst in the record's first samples has no onset of its own: a pulse under way when
         # the record began, or the filters' start transient (a 50 ms one before three pulses
         # of 38 N made the train irregular, and it was never tried: benchmark seed 2000030);
@@ -994,8 +1000,8 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
             exact = _sampled_train_timing(merged, full, period, exp.ts)
             if exact is not None:
                 onset0, period, width = exact
-        middle_s = None if at_start is None else 0.5 * (at_start[0] + at_start[1]) * exp.ts
-        if middle_s is not None and period > 0 and onset0 - period + width > middle_s:
+        if start_burst_mid_s is not None and period > 0 \
+                and onset0 - period + width > start_burst_mid_s:
             onset0 -= period  # a pulse of the train under way when the record began
             last += 1
         # a train that runs to the end of the record is taken to go on (its timing carries
