@@ -195,14 +195,19 @@ class Residuals:
     moving: np.ndarray  # samples where the axis moves and the filter has settled
 
 
+def voltage_limit(model: Model) -> float:
+    """The drive's voltage limit in the model: its saturation effect's, else the amplifier's."""
+    sat = model.effects.get("saturation")
+    return float(getattr(sat, "umax_v", model.umax_v)) if sat is not None else model.umax_v
+
+
 def residuals(model: Model, exp: Experiment, use_known: bool = True) -> Residuals:
     d = idim_data(exp, model.delay_samples)
     r_id = inverse_residual(model, d)
     sim = replay(model, exp, use_known=use_known)
     known = exp.known_v if (use_known and exp.known_v is not None) else 0.0
     law = controller_law(exp)
-    sat = model.effects.get("saturation")
-    umax = float(getattr(sat, "umax_v", model.umax_v)) if sat is not None else model.umax_v
+    umax = voltage_limit(model)
     r_c = exp.vir - known - np.clip(law, -umax, umax)
     moving = (np.abs(d.dq) > rest_speed(d.dq)) & rigid_mask(model, d)
     moving[:_EDGE] = False
@@ -920,6 +925,12 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     xs = np.convolve(x, kern, mode="same")
     mask = np.abs(xs) > max(8 * sig / np.sqrt(5), 1e-9)
     segs = [s for s in _segments(mask) if s[1] - s[0] >= 10]
+    # where the law asks for more than the limit and the drive gives the limit, the controller
+    # residual is zero whatever is injected: a pulse is not seen there, not absent
+    blind = np.zeros(exp.n, bool)
+    if segs:
+        umax = voltage_limit(model)
+        blind = (np.abs(r.law) >= umax) & (np.abs(exp.vir) > umax - 8 * sig)
     if not segs:
         # on the load: the force the inverse dynamics cannot place (in volts, as r_u), and
         # failing that the replay residual
@@ -936,14 +947,23 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         if not segs or sum(b - a for a, b in segs) > 0.6 * exp.n:
             return None
     # merge gaps shorter than 10 ms (noise crossings inside one burst)
+    # and across a stretch the residual is blind to (the voltage at its limit): a 610 ms pulse
+    # of -37 N at the drive, cut in two by 43 ms at 10 V, made an irregular train of five
+    # bursts that was never tried (tests seed external_force#3000066: 42x the oracle)
     merged = [list(segs[0])]
     for a, b in segs[1:]:
-        if a - merged[-1][1] < int(0.01 / exp.ts) + 1:
+        gap = blind[merged[-1][1]:a]
+        if a - merged[-1][1] < int(0.01 / exp.ts) + 1 or float(np.mean(gap)) >= 0.8:
             merged[-1][1] = b
         else:
             merged.append([a, b])
+
+    def seen(a: int, b: int) -> np.ndarray:
+        keep = ~blind[a:b]
+        return x[a:b][keep] if keep.any() else x[a:b]
+
     # refine the edges to the sample: the first/last sample beyond half the burst level
-    amp_v = float(np.median(np.concatenate([x[a:b] for a, b in merged])))
+    amp_v = float(np.median(np.concatenate([seen(a, b) for a, b in merged])))
     half = 0.5 * amp_v
     w = int(0.01 / exp.ts) + 3
     edges = []
@@ -1009,7 +1029,7 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
         ends_early = exp.t[-1] - (onset0 + last * period) > 1.5 * period
         count = float(last + 1) if ends_early else 0.0
         onsets = np.array([onset0])
-    inside_x = np.concatenate([x[a:b] for a, b in merged])
+    inside_x = np.concatenate([seen(a, b) for a, b in merged])
     amp_v = float(np.mean(inside_x))
     amp = amp_v * exp.gtau if at_drive else -amp_v * exp.gtau
     # what the bursts hold of the residual: the share of its energy a step of amp_v explains
@@ -1073,8 +1093,11 @@ GATES = {
     "asymmetric_friction": 0.002,
 }
 #: below this share of sign(dq) unexplained by the model's columns, the IDIM-LS gate of
-#: Coulomb friction is waived (see :func:`detect_coulomb`)
-COULOMB_COLLINEAR = 0.05
+#: Coulomb friction is waived (see :func:`detect_coulomb`). At 5 %, a PRBS run with 5.4 %
+#: unexplained had its 4.9 N Coulomb level read as -0.09 N and never tried; the replay fit
+#: finds 4.6 N and halves the estimation error (tests seed external_force#3000060: validation
+#: u 9.1 % without it, 1.1 % with it)
+COULOMB_COLLINEAR = 0.15
 #: nested hypotheses: the more specific effect is only tested once the simpler one is in the
 #: model or has been rejected. A direction-dependent friction residual has a mean, which a
 #: constant offset explains with fewer assumptions; a Stribeck excess is an excess over Coulomb.

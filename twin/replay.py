@@ -9,7 +9,13 @@ Per sample k (period Ts, 1 kHz for EMPS), in this order:
    added and the sum is clipped to ``+/- umax`` (:func:`drives.plant.effects.drive_voltage`);
    this total is what the recording calls ``vir``;
 4. the drive force ``gtau * u(k - delay)`` is held for one sample (zero-order hold) while the
-   mechanics advance in ``nsub`` fixed sub-steps (:func:`drives.plant.effects.plant_substep`).
+   mechanics advance in ``nsub`` fixed sub-steps (:func:`drives.plant.effects.plant_substep`);
+   a fractional delay shifts the instant the held force changes, as a transport delay does
+   (``u(k - d0 - 1)`` for the first ``frac`` of the sample, then ``u(k - d0)``; the sub-step
+   the change falls in is split there). A blend of the two held for the whole sample, as
+   before, has the same impulse but not the same timing: on generated delayed loops the true
+   model's validation error fell with the shifted hold (0.37 -> 0.28 %, 1.12 -> 0.84 %,
+   benchmark seeds time_delay#2000029 and #2000034), and nothing changed without a delay.
    On the rigid body each sub-step is the exact solution of ``M dv/dt = F - Fv v - F_dry``
    with the position-dependent forces held, plus a stick/slip switch for dry friction; so a
    rigid body under forces that hold over the sample (mass, viscous and Coulomb friction,
@@ -114,6 +120,9 @@ def replay_kernel(
     d = max(p[P_DELAY], 0.0)
     d0 = int(math.floor(d))
     frac = d - d0
+    # a transport delay shifts the instants at which the held force changes: for the first
+    # frac of a sample the older voltage still acts, then the newer one
+    split = frac * ts
     for k in range(n):
         t = k * ts
         qmk = quantise(state[0], p[P_QUANT])
@@ -126,9 +135,18 @@ def replay_kernel(
         ib = ia - 1
         ua = u_out[ia] if ia >= 0 else u_out[0]
         ub = u_out[ib] if ib >= 0 else u_out[0]
-        f = gtau * ((1.0 - frac) * ua + frac * ub)
+        fa = gtau * ua
+        fb = gtau * ub
         for j in range(nsub):
-            plant_substep(state, f, t + (j + 0.5) * h, h, p)
+            t0 = j * h
+            if split <= t0:
+                plant_substep(state, fa, t + t0 + 0.5 * h, h, p)
+            elif split >= t0 + h:
+                plant_substep(state, fb, t + t0 + 0.5 * h, h, p)
+            else:
+                h1 = split - t0
+                plant_substep(state, fb, t + t0 + 0.5 * h1, h1, p)
+                plant_substep(state, fa, t + split + 0.5 * (h - h1), h - h1, p)
         qm2 = qm1
         qm1 = qmk
     return qm_out, u_out

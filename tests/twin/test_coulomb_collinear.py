@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from tests.twin.generators.cases import SEED_BLOCKS, Case, draw, record
@@ -52,3 +53,34 @@ def test_with_the_gate_kept_the_level_is_missed(runs, monkeypatch: pytest.Monkey
     assert with_rule.final_validation_relerr is not None
     assert without.final_validation_relerr is not None
     assert with_rule.final_validation_relerr["u"] < 0.6 * without.final_validation_relerr["u"]
+
+
+def test_a_run_a_little_less_collinear_is_judged_by_the_replay_too() -> None:
+    """Tests seed external_force#3000060 (of the block's seeds 50-69, opened for development in
+    the eleventh session; 22 kg, PRBS estimation run, a -84 N load-side train, a 4.9 N Coulomb
+    level): once the train is in, the model's columns leave 5.4 % of sign(dq) unexplained, just
+    above the old 5 %, and IDIM-LS reads the level as -0.09 N. With the gate kept it was never
+    tried (validation u 9.1 % against the true model's 0.53 %); the replay finds it."""
+    from drives.plant.effects import ExternalForce
+    from tests.twin.generators.truth import oracle_u, rigid_start
+    from twin.fit import sim_fit
+
+    case = draw("external_force", SEED_BLOCKS["tests"] + 60)
+    rigid, est, val = rigid_start(case)
+    model = rigid.copy()
+    del model.effects["coulomb_friction"]
+    model = model.with_effect(ExternalForce(**case.plant.effects["external_force"]))
+    model = sim_fit(model, est, None, max_nfev=20)
+    r = D.residuals(model, est, True)
+    fit = D._PartialFit(model, r)
+    col = np.sign(r.d.dq)
+    assert 0.05 < fit.unexplained(col) < D.COULOMB_COLLINEAR  # the premise
+    assert fit.r2(col)[0] < D.GATES["coulomb_friction"]
+    cand = D.detect_coulomb(model, r, est)
+    assert cand is not None and "so the replay judges" in cand.evidence
+    est_raw, val_raw = record(case)
+    ident = D.identify(est_raw, val_raw, umax_v=case.loop.umax_v)
+    fc = ident.final.effects["coulomb_friction"]
+    assert fc.fc_n == pytest.approx(case.plant.effects["coulomb_friction"]["fc_n"], rel=0.15)  # type: ignore[attr-defined]
+    assert ident.final_validation_relerr is not None
+    assert ident.final_validation_relerr["u"] < 1.5 * oracle_u(case, est_raw, val_raw)

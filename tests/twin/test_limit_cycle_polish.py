@@ -5,9 +5,11 @@ A loop that limit-cycles against the voltage limit is identified on the inverse 
 replay judges no step there. Its values, though, came from IDIM-LS alone, whose viscous
 coefficient is off by tens of per cent under the limit cycle, and a replay of a limit cycle
 follows the record only close to the true values. Of the limit-cycling delays of tests-block
-seeds 20-79 (18 cases), 6 replayed the validation run at more than 2x the true model's error
-with the IDIM values; after :func:`twin.diagnose.lost_replay_polish`, 2. The two machines
-below are two of those six, each with its own delay, mass and references.
+seeds 20-79 (18 cases), 7 replayed the validation run at more than 2x the true model's error
+with the IDIM values; after :func:`twin.diagnose.lost_replay_polish`, 3 (6 and 2 before the
+replay held a fractional delay's force as a shifted hold: the truth's own replays moved, and
+seed 64, here before, no longer made the premise). The two machines below are two of those
+seven, each with its own delay, mass and references.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from twin.fit import Model, errors
 
 #: limit-cycling time-delay machines of the tests block, outside the 20 per effect the
 #: generalisation benchmark reports
-SEEDS = [SEED_BLOCKS["tests"] + 48, SEED_BLOCKS["tests"] + 64]
+SEEDS = [SEED_BLOCKS["tests"] + 48, SEED_BLOCKS["tests"] + 42]
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -74,3 +74,31 @@ def test_published_model_replays_emps_within_the_published_errors() -> None:
     # and without the pulses the replay misses them: the voltage error explodes
     sim0 = simulate(val, 95.1089, PUBLISHED, use_known=False)
     assert relative_errors(val.qm, val.vir, sim0.q, sim0.u, val.ts)["u"] > 3 * err["u"]
+
+
+@pytest.mark.parametrize("family", ["prbs", "trapezoids"])
+@pytest.mark.parametrize("delay", [0.5, 1.5])
+def test_a_fractional_delay_shifts_the_hold(family: str, delay: float) -> None:
+    """A transport delay of d samples moves the instant the held force changes: for the first
+    frac(d) of a sample the older voltage still acts. Checked against an integration written
+    apart from the twin (tests.twin.generators.ivp_plant: LSODA, each sample's hold split at
+    that instant) on a mass with viscous friction under the EMPS cascade, noiseless. The blend
+    of the two voltages held for the whole sample, which the replay used before, has the same
+    impulse and was 0.10-1.08 % off on these runs; the shifted hold is 0.014-0.079 % off."""
+    from tests.twin.generators import ivp_plant
+    from tests.twin.generators.references import FAMILIES
+    from tests.twin.generators.spec import Loop, Plant, Sensors
+    from twin.datasets import Experiment
+    from twin.fit import Model, errors
+
+    t = np.arange(3000) * 1e-3
+    qg = FAMILIES[family](t, np.random.default_rng(5), 0.1, 0.2, 4.0)
+    loop = Loop(180.0, 300.0, 30.0)
+    plant = Plant(40.0, {"viscous_friction": {"fv_n_s_m": 80.0},
+                         "time_delay": {"delay_samples": delay}})
+    qm, vir = ivp_plant.simulate(plant, loop, Sensors(0.0, 0.0), qg, seed=0)
+    assert np.max(np.abs(vir)) < loop.umax_v  # the premise: a linear loop, never clipped
+    exp = Experiment(t, qg, qm, vir, loop.kp_1_s, loop.kv_v_s_m, loop.gtau_n_v)
+    model = Model(40.0, {"viscous_friction": ViscousFriction(80.0),
+                         "time_delay": TimeDelay(delay)}, loop.umax_v)
+    assert errors(model, exp)["u"] < 0.1
