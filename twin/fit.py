@@ -405,6 +405,23 @@ def sim_fit(model: Model, exp: Experiment, names: list[str] | None = None, max_n
         h = np.where(x + h <= hi, h, -h)  # step inwards at an upper bound
         xs = [x] + [x + h[i] * (np.arange(len(x)) == i) for i in range(len(x))]
         u = simulate_batch_u(exp, np.array([flat_of(xi) for xi in xs]), nsub, use_known)
+        lost = [i for i in range(len(x)) if not np.all(np.isfinite(u[i + 1]))]
+        if lost:
+            # a perturbed replay that diverged (an impact model stepped past what it can
+            # integrate: tests seed backlash#3000088, a restart at a 0.3 load share)
+            # would put NaN in the Jacobian, which least_squares cannot take: the difference
+            # on the other side, where that is inside the bounds, else no slope this step
+            u = np.array(u, copy=True)
+            for i in lost:
+                xo = x - h[i] * (np.arange(len(x)) == i)
+                uo = None
+                if lo[i] <= xo[i] <= hi[i]:
+                    uo = simulate_batch_u(exp, np.array([flat_of(xo)]), nsub, use_known)[0]
+                if uo is not None and np.all(np.isfinite(uo)):
+                    h[i] = -h[i]
+                    u[i + 1] = uo
+                else:
+                    u[i + 1] = u[0]
         J = np.column_stack([w * (u[i + 1] - u[0]) / (norm * h[i]) for i in range(len(x))])
         r0 = w * (u[0] - exp.vir) / norm
         track.update(J=J, J_cost=0.5 * float(r0 @ r0))
