@@ -20,14 +20,14 @@ on the validation run (another reference family). Printed:
 The seeds come from the ``benchmark`` block of ``SEED_BLOCKS``, never used while tuning the
 diagnosis (``--block tuning`` runs the block that was; ``--block tests``, the block the unit
 tests draw from, is a third sample). The single-effect share comes with its 95 % interval: on
-160 cases it is about +-5 points wide, and the three blocks differ by that much (2026-12-25,
-final code of the tenth session, on a fresh install: tuning 93.8 %, benchmark 91.2 %, tests
-86.2 %, the same as the ninth session's code on that install, whose figures had been 93.8, 92.5
-and 86.9 % on the one before; tests seeds 50-69, looked at by no session: 88.1 %; the blocks
-never tuned on, pooled: 88.5 %, 425 of 480; false causes 0.0, 2.5, 3.0 and 1.5 %. The
-benchmark block's seeds 20-39, opened for development in the tenth session: 86.9 % before its
-three fixes, 88.8 % after). More seeds
-of one block: ``--first 20 --cases 80 --categories external_force`` runs seeds 20-99 of the
+160 cases it is about +-5 points wide, and the blocks differ by that much. Final code of the
+eleventh session (2026-12-25), single-effect cases named within 2x, counted as printed here
+(a case with a false cause beside its named effect still counts; the false causes are the second
+figure): benchmark 0-19 92.5 %, tests 0-19 88.1 %, and two blocks no session had looked at,
+benchmark 40-59 88.8 % and tests 70-89 93.8 %; the four blocks never tuned on, pooled, 90.8 %
+(581 of 640; 90.0 % if a false cause also fails the case), false causes 2.5, 2.5, 3.5 and 0.0 %.
+The blocks opened for development: tuning 94.4 %, benchmark 20-39 90.6 %, tests 50-69 90.6 %.
+More seeds of one block: ``--first 20 --cases 80 --categories external_force`` runs seeds 20-99 of the
 category (tuning, 2026-12-24: 95.0 % named within 2x, 82.5 % before 8499cce; backlash seeds
 0-79: 87.5 %, 85 % before f25b39f, 76 % before 82f0837). The limit-cycling delays (printed
 apart) are the noisiest figure: their validation replay locks to the record or does not.
