@@ -927,10 +927,9 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     segs = [s for s in _segments(mask) if s[1] - s[0] >= 10]
     # where the law asks for more than the limit and the drive gives the limit, the controller
     # residual is zero whatever is injected: a pulse is not seen there, not absent
-    blind = np.zeros(exp.n, bool)
-    if segs:
-        umax = voltage_limit(model)
-        blind = (np.abs(r.law) >= umax) & (np.abs(exp.vir) > umax - 8 * sig)
+    umax = voltage_limit(model)
+    blind = ((np.abs(r.law) >= umax) & (np.abs(exp.vir) > umax - 8 * sig) if segs
+             else np.zeros(exp.n, bool))
     if not segs:
         # on the load: the force the inverse dynamics cannot place (in volts, as r_u), and
         # failing that the replay residual
@@ -952,8 +951,8 @@ def detect_external(model: Model, r: Residuals, exp: Experiment) -> Candidate | 
     # bursts that was never tried (tests seed external_force#3000066: 42x the oracle)
     merged = [list(segs[0])]
     for a, b in segs[1:]:
-        gap = blind[merged[-1][1]:a]
-        if a - merged[-1][1] < int(0.01 / exp.ts) + 1 or float(np.mean(gap)) >= 0.8:
+        if (a - merged[-1][1] < int(0.01 / exp.ts) + 1
+                or float(np.mean(blind[merged[-1][1]:a])) >= 0.8):
             merged[-1][1] = b
         else:
             merged.append([a, b])

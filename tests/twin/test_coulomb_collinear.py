@@ -84,3 +84,22 @@ def test_a_run_a_little_less_collinear_is_judged_by_the_replay_too() -> None:
     assert fc.fc_n == pytest.approx(case.plant.effects["coulomb_friction"]["fc_n"], rel=0.15)  # type: ignore[attr-defined]
     assert ident.final_validation_relerr is not None
     assert ident.final_validation_relerr["u"] < 1.5 * oracle_u(case, est_raw, val_raw)
+
+
+@pytest.mark.parametrize(("generator", "fc_n"), [("euler", 3.0), ("ivp", 7.0)])
+def test_the_level_is_found_at_other_sizes_and_on_either_integrator(generator: str,
+                                                                    fc_n: float) -> None:
+    """The same machine as above with another Coulomb level, on either generator: found within
+    10 % and carried over (3.0 N -> 3.27, 7.0 N -> 7.02 N; validation 1.34x and 1.16x the
+    oracle)."""
+    from tests.twin.generators.truth import oracle_u
+
+    case = draw("external_force", SEED_BLOCKS["tests"] + 60)
+    effects = {**case.plant.effects, "coulomb_friction": {"fc_n": fc_n}}
+    case = replace(case, generator=generator, plant=replace(case.plant, effects=effects))
+    est, val = record(case)
+    ident = D.identify(est, val, umax_v=case.loop.umax_v)
+    fc = ident.final.effects["coulomb_friction"]
+    assert fc.fc_n == pytest.approx(fc_n, rel=0.1)  # type: ignore[attr-defined]
+    assert ident.final_validation_relerr is not None
+    assert ident.final_validation_relerr["u"] < 1.5 * oracle_u(case, est, val)

@@ -12,6 +12,8 @@ now bridges a gap the residual is blind to, and takes the pulse's level from the
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -45,6 +47,32 @@ def test_the_pulse_cut_by_the_limit_is_one_burst_of_a_regular_train() -> None:
     assert abs(f.period_s / truth["period_s"] - 1.0) < 0.005
     assert abs(f.width_s - truth["width_s"]) < 3e-3
     assert f.amplitude_n == pytest.approx(truth["amplitude_n"], rel=0.05)
+
+
+@pytest.mark.parametrize(("generator", "amplitude_n", "period_s"),
+                         [("euler", -30.0, 1.2), ("ivp", -45.0, 1.5)])
+def test_the_bridge_holds_for_other_trains_and_integrators(generator: str, amplitude_n: float,
+                                                            period_s: float) -> None:
+    """The same machine with another train (level, period) and either generator: the first
+    pulse still falls on the stretch at the limit, and the train is still found whole."""
+    case = draw("external_force", CLIPPED_PULSE)
+    effects = dict(case.plant.effects)
+    effects["external_force"] = {**effects["external_force"], "amplitude_n": amplitude_n,
+                                 "period_s": period_s}
+    case = replace(case, generator=generator, plant=replace(case.plant, effects=effects))
+    rigid, est, _val = rigid_start(case)
+    model = sim_fit(rigid, est, None, max_nfev=20)
+    r = D.residuals(model, est, True)
+    sig = D._robust_sigma(np.diff(r.r_c)) / np.sqrt(2)
+    xs = np.convolve(r.r_c, np.ones(5) / 5, mode="same")
+    assert len([s for s in D._segments(np.abs(xs) > 8 * sig / np.sqrt(5))
+                if s[1] - s[0] >= 10]) == 5  # the premise: one pulse cut in two
+    cand = D.detect_external(model, r, est)
+    assert cand is not None and isinstance(cand.effect, ExternalForce)
+    f = cand.effect
+    assert abs(f.onset_s - effects["external_force"]["onset_s"]) < 3e-3
+    assert abs(f.period_s / period_s - 1.0) < 0.005
+    assert f.amplitude_n == pytest.approx(amplitude_n, rel=0.05)
 
 
 def test_the_train_is_named_and_carries_over() -> None:

@@ -7,8 +7,11 @@ against the best the vocabulary can do on the same data, not against zero.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from drives.plant.effects import effect_from_dict
 from tests.twin.generators.cases import Case, record
+from twin import diagnose as D
 from twin.datasets import Experiment
 from twin.fit import Model, errors, sim_fit
 
@@ -33,15 +36,11 @@ def rigid_start(case: Case) -> tuple[Model, Experiment, Experiment]:
     """The rigid model with its dry friction and offset from IDIM-LS (the twin's
     ``with_companions`` of its baseline), on the estimation run as the selection sees it (the
     known disturbance calibrated, the dwells weighed), and the two runs."""
-    from dataclasses import replace as _replace
-
-    from twin import diagnose as D
-
     est, val = record(case)
     est, _ = D.calibrate_known(est, case.loop.umax_v)
     w = D.dwell_weights(est)
     if w is not None:
-        est = _replace(est, weight=w)
+        est = replace(est, weight=w)
     comp = D.with_companions(D.baseline_model(est, case.loop.umax_v, True), est)
     assert comp is not None
     return comp[0], est, val
