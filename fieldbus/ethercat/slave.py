@@ -356,6 +356,9 @@ class EthercatSlave:
         self._clock: Clock | None = None
         self._sync0_timer: Timer | None = None
         self._sync0_number = 0
+        #: 0x0990 and 0x09A0 as they were when SYNC0 was activated (:meth:`_configure_sync0`)
+        self._sync0_start = 0
+        self._sync0_cycle = 0
         self._sms: list[_Sm] | None = None
         self._enabled_sms: list[_Sm] = []
         self._fmmus: list[_Fmmu] | None = None
@@ -1029,12 +1032,15 @@ class EthercatSlave:
         now_sys = dc.system_ns(self._now_ns)
         k = 0 if start > now_sys else (now_sys - start) // cycle + 1
         self._sync0_number = int(k)
+        # The pulse train runs on the start time and cycle of its activation: every write to
+        # either (or to 0x0981) comes back here (_sync_config_written), so the registers need
+        # not be read again at every pulse (16 000 a second per slave on the up-axis).
+        self._sync0_start, self._sync0_cycle = start, cycle
         self._schedule_sync0()
 
     def _schedule_sync0(self) -> None:
         assert self.dc is not None and self._clock is not None
-        cycle = self._u(Reg.DC_SYNC0_CYCLE_TIME, 4)
-        due = self._u(Reg.DC_SYNC0_START_TIME, 8) + self._sync0_number * cycle
+        due = self._sync0_start + self._sync0_number * self._sync0_cycle
         when = self.dc.true_ns_at_system(due) + self.dc.jitter.sample_ns()
         self._sync0_timer = self._clock.call_at_ns(when, self._on_sync0, self._sync0_number, due)
 
