@@ -16,6 +16,7 @@ of the repeats is shown (the least disturbed by the rest of the machine), and th
 from __future__ import annotations
 
 import argparse
+import cProfile
 import dataclasses
 import statistics
 import time
@@ -38,8 +39,9 @@ def machine(bus: str, homing: str):  # type: ignore[no-untyped-def]
     return config
 
 
-def measure(bus: str, homing: str) -> dict[str, float]:
-    """Boot + home (untimed), then the timed moves: simulated s, wall s, and what the bus carried."""
+def measure(bus: str, homing: str, profile: cProfile.Profile | None = None) -> dict[str, float]:
+    """Boot + home (untimed), then the timed moves: simulated s, wall s, and what the bus carried
+    (``profile``, if given, runs over the timed moves alone)."""
     from emulator.bench import make_bench
 
     bench = make_bench(machine(bus, homing), start_positions_m={"X1": 0.05, "X2": 0.05, "Y": 0.02})
@@ -58,9 +60,13 @@ def measure(bus: str, homing: str) -> dict[str, float]:
     bench.run(prepare())
     frames0 = _frames(bench)
     sim0 = bench.clock.now()
+    if profile is not None:
+        profile.enable()
     t0 = time.perf_counter()
     bench.run(moves())
     wall = time.perf_counter() - t0
+    if profile is not None:
+        profile.disable()
     sim = bench.clock.now() - sim0
     figures = m.figures()
     return {"sim_s": sim, "wall_s": wall, "rtf": sim / wall, "frames_per_cycle": (_frames(bench) - frames0)

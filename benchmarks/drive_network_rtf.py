@@ -24,6 +24,7 @@ Each case is run ``--repeat`` times (default 3) and the median is printed.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import math
 import statistics
 import struct
@@ -82,16 +83,21 @@ def _bring_up(drives: list[DriveNode]) -> None:
             d.od.find(0x6040).set(cw)
 
 
-def _timed_run(clock: SimClock, drives: list[DriveNode], sim_s: float) -> float:
+def _timed_run(clock: SimClock, drives: list[DriveNode], sim_s: float,
+               profile: cProfile.Profile | None = None) -> float:
     clock.advance(0.01)  # warm-up (numba cache load happens in the first advance)
+    if profile is not None:
+        profile.enable()
     t0 = time.perf_counter()
     clock.advance(sim_s)
     wall = time.perf_counter() - t0
+    if profile is not None:
+        profile.disable()
     assert all(d.state.name == "OPERATION_ENABLED" for d in drives), [d.state for d in drives]
     return sim_s / wall
 
 
-def network_rtf(sim_s: float) -> tuple[float, float]:
+def network_rtf(sim_s: float, profile: cProfile.Profile | None = None) -> tuple[float, float]:
     """3 drives + master on ``SimCanNetwork``: (real-time factor, bus load)."""
     clock = SimClock()
     net = SimCanNetwork(clock, bitrate=1_000_000)
@@ -106,11 +112,11 @@ def network_rtf(sim_s: float) -> tuple[float, float]:
     master = CyclicMaster(drives[0].cpm)
     mhost = NodeHost(master, clock, net.attach("master"))
     mhost.start()
-    rtf = _timed_run(clock, drives, sim_s)
+    rtf = _timed_run(clock, drives, sim_s, profile)
     return rtf, net.bus_load()
 
 
-def local_bus_rtf(sim_s: float) -> tuple[float, int]:
+def local_bus_rtf(sim_s: float, profile: cProfile.Profile | None = None) -> tuple[float, int]:
     """3 drives (one ``LockstepHost``) + master (``NodeHost``) on ``LocalBus``: (RTF, frames)."""
     clock = SimClock()
     bus = LocalBus(clock)
@@ -123,7 +129,7 @@ def local_bus_rtf(sim_s: float) -> tuple[float, int]:
     master = CyclicMaster(drives[0].cpm)
     mhost = NodeHost(master, clock, bus.attach("master"))
     mhost.start()
-    rtf = _timed_run(clock, drives, sim_s)
+    rtf = _timed_run(clock, drives, sim_s, profile)
     return rtf, bus.frames
 
 
