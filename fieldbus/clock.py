@@ -258,11 +258,32 @@ class _SimSelector(selectors.DefaultSelector):
             scheduled = loop._scheduled  # type: ignore[attr-defined]
             n_scheduled = len(scheduled)
             head = scheduled[0] if scheduled else None
+            # clock.next_timer_ns() and clock.advance_to_ns(nxt), written out: this loop runs once
+            # per instant a simulated network has an event at (13 to 19 a cycle on the gantry
+            # and the up-axis), and the two calls were a third of what each instant cost here.
+            # The same steps in the same order: every timer due at the instant (those its
+            # callbacks add for it too), each with the instant as the end of the advance.
+            heap = clock._heap
+            pop = heapq.heappop
             while True:
-                nxt = clock.next_timer_ns()
-                if nxt is None or (target is not None and nxt >= target):
+                while heap and heap[0][2].cancelled:
+                    pop(heap)
+                if not heap:
                     break
-                clock.advance_to_ns(nxt)
+                nxt = heap[0][0]
+                if target is not None and nxt >= target:
+                    break
+                outer_until = clock._until_ns
+                clock._until_ns = nxt
+                while heap and heap[0][0] <= nxt:
+                    when_ns, _, timer = pop(heap)
+                    if timer.cancelled:
+                        continue
+                    clock._now_ns = when_ns
+                    timer.cancelled = True  # one-shot (Timer._fire, inline)
+                    timer.callback(*timer.args)
+                clock._now_ns = nxt
+                clock._until_ns = nxt if nxt > outer_until else outer_until
                 if ready or len(scheduled) != n_scheduled or (scheduled and scheduled[0] is not head):
                     return events
         else:
