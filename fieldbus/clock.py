@@ -148,6 +148,12 @@ class SimClock(Clock):
         """Fire, in order, every timer due up to and including ``until_ns``."""
         if until_ns < self._now_ns:
             raise ValueError(f"cannot go back in time: {until_ns} ns < now {self._now_ns} ns")
+        self._fire_through(until_ns)
+
+    def _fire_through(self, until_ns: int) -> None:
+        """:meth:`advance_to_ns` once ``until_ns`` is known not to lie in the past (its caller in
+        the simulated loop takes it from the heap): every timer due up to it, those the callbacks
+        add for it included, each at its instant, with ``until_ns`` the end of the advance."""
         outer_until = self._until_ns
         self._until_ns = until_ns
         heap = self._heap
@@ -160,7 +166,7 @@ class SimClock(Clock):
             timer.cancelled = True  # one-shot (Timer._fire, inline)
             timer.callback(*timer.args)
         self._now_ns = until_ns
-        self._until_ns = max(until_ns, outer_until)
+        self._until_ns = until_ns if until_ns > outer_until else outer_until
 
     def advance_to(self, until_s: float) -> None:
         self.advance_to_ns(s_to_ns(until_s))
@@ -258,13 +264,13 @@ class _SimSelector(selectors.DefaultSelector):
             scheduled = loop._scheduled  # type: ignore[attr-defined]
             n_scheduled = len(scheduled)
             head = scheduled[0] if scheduled else None
-            # clock.next_timer_ns() and clock.advance_to_ns(nxt), written out: this loop runs once
-            # per instant a simulated network has an event at (13 to 19 a cycle on the gantry
-            # and the up-axis), and the two calls were a third of what each instant cost here.
-            # The same steps in the same order: every timer due at the instant (those its
-            # callbacks add for it too), each with the instant as the end of the advance.
+            # clock.next_timer_ns() written out and advance_to_ns's check left out (a heap time
+            # is never in the past): this loop runs once per instant a simulated network has an
+            # event at (13 to 19 a cycle on the gantry and the up-axis), and the calls were a
+            # third of what each instant cost here. The same steps in the same order.
             heap = clock._heap
             pop = heapq.heappop
+            fire_through = clock._fire_through
             while True:
                 while heap and heap[0][2].cancelled:
                     pop(heap)
@@ -273,17 +279,7 @@ class _SimSelector(selectors.DefaultSelector):
                 nxt = heap[0][0]
                 if target is not None and nxt >= target:
                     break
-                outer_until = clock._until_ns
-                clock._until_ns = nxt
-                while heap and heap[0][0] <= nxt:
-                    when_ns, _, timer = pop(heap)
-                    if timer.cancelled:
-                        continue
-                    clock._now_ns = when_ns
-                    timer.cancelled = True  # one-shot (Timer._fire, inline)
-                    timer.callback(*timer.args)
-                clock._now_ns = nxt
-                clock._until_ns = nxt if nxt > outer_until else outer_until
+                fire_through(nxt)
                 if ready or len(scheduled) != n_scheduled or (scheduled and scheduled[0] is not head):
                     return events
         else:
