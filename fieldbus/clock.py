@@ -276,10 +276,10 @@ class _SimSelector(selectors.DefaultSelector):
                     pop(heap)
                 if not heap:
                     break
-                nxt = heap[0][0]
-                if target is not None and nxt >= target:
+                due_ns = heap[0][0]
+                if target is not None and due_ns >= target:
                     break
-                fire_through(nxt)
+                fire_through(due_ns)
                 if ready or len(scheduled) != n_scheduled or (scheduled and scheduled[0] is not head):
                     return events
         else:
