@@ -17,7 +17,9 @@ The steady SYNC itself is one compiled call (:class:`CompiledSync`, ``drives.cyc
 cycle, the lock to the SYNC, the RPDOs applied and the TPDOs packed, on the drive's process image
 (``fieldbus.cia301.image``: the objects the cycle and the PDOs touch, held in one int64 array
 that the compiled code reads and writes), so that what is left in Python per SYNC is the checks
-that the case is still the steady one and the TPDO frames themselves.
+that the case is still the steady one and the TPDO frames themselves. Behind an EtherCAT ESC
+(:class:`EscCompiledSync`) the same call takes the ESC's cycle: the outputs of its SM2 buffer
+applied as the RPDO payload, the inputs packed for its SM3 buffer.
 
 Anything that is not the steady case (an SDO, NMT, a heartbeat, an event left in a service, a
 fault found, a remap, a stop ramp, another mode, a SYNC out of its length, a cycle that is not
@@ -32,7 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -53,6 +55,8 @@ from fieldbus.cia402.pds import PdsState
 if TYPE_CHECKING:
     from drives.node import DriveNode
     from fieldbus.cia301.emcy import EmcyCode, ErrorRegister
+    from fieldbus.cia301.pdo_map import PdoMap
+    from fieldbus.ethercat.slave import CycleOffer
 
 _OPERATIONAL = NmtState.OPERATIONAL
 _ENABLED = PdsState.OPERATION_ENABLED
@@ -110,6 +114,10 @@ class CyclicPath:
         #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: this mapping is not one it
         #: packs (every SYNC takes the Python steps below).
         self.compiled = CompiledSync.build(self) if sync_id >= 0 else None
+
+    def invalidate(self) -> None:
+        """Built from what is no longer so (an ESC's maps): the next frame builds the path again."""
+        self.image_generation = -1
 
     def current(self) -> bool:
         """Still built from the device's routing as it is now (which has an acceptance set)."""
@@ -202,20 +210,21 @@ class CompiledSync(RebuiltOnUnpickle):
 
     def __init__(self, path: CyclicPath, rpdos: list, tpdos: list, rx_rows: list[list[int]],
                  tx_rows: list[list[int]], hook_lists: list[tuple[list, int]],
-                 controlword: tuple[Any, int, int] | None) -> None:
+                 controlword: tuple[int, int, int] | None, *, tx_bytes: int = 0) -> None:
         self.path = path
         node = self.node = path.node
         self.rpdos = rpdos
         self.tpdos = tpdos
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
         self.tx_map = np.array(tx_rows, dtype=np.int64).reshape(len(tx_rows), CK.N_MAP)
-        self.tx = np.zeros(8 * max(1, len(tpdos)), dtype=np.uint8)
+        self.tx = np.zeros(max(8 * max(1, len(tpdos)), tx_bytes), dtype=np.uint8)
         self._rebuild()
         self.rx_lengths = [p.map.byte_length for p in rpdos]
         self.rx_blank = [bytes(n) for n in self.rx_lengths]
         self.hook_lists = [hooks for hooks, _ in hook_lists]
         self.hook_counts = [n for _, n in hook_lists]
-        #: (the RPDO, the byte offset and length of) the mapped controlword
+        #: the mapped controlword: its RPDO's bit in the payload's presence mask, its byte
+        #: offset in the payloads joined and its length
         self.controlword = controlword
         #: the node's state the compiled call leaves (drives.cyclic_kernel I_*, F_* slots)
         self.ints = CK.new_ints()
@@ -238,10 +247,11 @@ class CompiledSync(RebuiltOnUnpickle):
     @classmethod
     def build(cls, path: CyclicPath) -> CompiledSync | None:
         node = path.node
-        if not isinstance(node.sim, ServoAxisSim) or not node.device.pdo.sync_tpdo_frames:
-            # (behind an EtherCAT ESC the process data is the ESC's image, which reads and writes
-            # the objects itself: bound ones would cost it more than the cycle saves)
+        if not isinstance(node.sim, ServoAxisSim):
             return None
+        offer = node.esc_offer
+        if offer is None and not node.device.pdo.sync_tpdo_frames:
+            return None  # (no TPDO frames, and no ESC to take the inputs packed)
         image = node.image
         if [image.bind(v) for v in node._cycle_objects()] != list(range(CK.N_CYCLE_SLOTS)):
             return None
@@ -249,50 +259,58 @@ class CompiledSync(RebuiltOnUnpickle):
         hooks = device._sync_hooks
         if len(hooks) != 1 or hooks[0] != node._on_sync:
             return None
+        hook_lists: list[tuple[list, int]] = [(hooks, 1)]
+        if offer is not None:
+            return EscCompiledSync.build_behind(path, offer, hook_lists)
         pdo = device.pdo
         rpdos, tpdos = list(pdo._sync_rpdos), list(pdo._sync_tpdos)
-        hook_lists: list[tuple[list, int]] = [(hooks, 1)]
-        rx_rows: list[list[int]] = []
-        joined = 0
-        controlword: tuple[Any, int, int] | None = None
-        for k, rpdo in enumerate(rpdos):
-            pdo_map = rpdo.map
-            if not pdo_map.byte_aligned or rpdo.callbacks:
+        for rpdo in rpdos:
+            if rpdo.callbacks:
                 return None
             hook_lists.append((rpdo.callbacks, 0))
-            for o in pdo_map.objects:
-                var = o.variable
-                if var is None:
-                    continue  # a dummy: its bytes are skipped
-                slot = image.bind(var)
-                if slot is None or var.write_hooks or var.high_limit is not None or var.low_limit is not None:
-                    return None
-                change = var.change_hooks
-                if not change:
-                    kind = CK.K_PLAIN
-                elif var is node._v_controlword and change == [node._on_controlword] and controlword is None:
-                    kind = CK.K_CONTROLWORD
-                    controlword = (rpdo, o.bit_offset // 8, o.bit_length // 8)
-                elif var is node._v_target_pos and change == [node._on_target_position]:
-                    kind = CK.K_TARGET
-                else:
-                    return None
-                hook_lists += [(var.write_hooks, 0), (change, len(change))]
-                rx_rows.append([k, slot, joined + o.bit_offset // 8, o.bit_length // 8, int(_signed(var)), kind])
-            joined += pdo_map.byte_length
-        tx_rows: list[list[int]] = []
-        for j, tpdo in enumerate(tpdos):
+        rx = _rx_rows(node, [(k, rpdo.map) for k, rpdo in enumerate(rpdos)], hook_lists)
+        if rx is None:
+            return None
+        for tpdo in tpdos:
             tt = tpdo.transmission_type
-            if not tpdo.map.byte_aligned or not (tt <= 240 or tt == TransmissionType.RTR_SYNC):
+            if not (tt <= 240 or tt == TransmissionType.RTR_SYNC):
                 return None
-            for o in tpdo.map.objects:
-                var = o.variable
-                slot = image.bind(var) if var is not None else None
-                if slot is None:
-                    return None
-                tx_rows.append([j, slot, o.bit_offset // 8, o.bit_length // 8, 0, 0])
+        tx_rows = _tx_rows(node, [(j, tpdo.map, 0) for j, tpdo in enumerate(tpdos)])
+        if tx_rows is None:
+            return None
         # (binding may have taken objects in: the path is current with this generation)
-        return cls(path, rpdos, tpdos, rx_rows, tx_rows, hook_lists, controlword)
+        return cls(path, rpdos, tpdos, rx[0], tx_rows, hook_lists, rx[1])
+
+    def _rx(self) -> tuple[bytes, int] | None:
+        """The synchronous RPDOs' payloads joined (a blank for one not received) and the mask of
+        those received; None: nothing to be done compiled."""
+        rpdos = self.rpdos
+        present = 0
+        if len(rpdos) == 1:
+            rx = rpdos[0].buffered
+            if rx is None:
+                return self.rx_blank[0], 0
+            return rx, 1
+        parts = []
+        for k, rpdo in enumerate(rpdos):
+            buffered = rpdo.buffered
+            if buffered is None:
+                parts.append(self.rx_blank[k])
+            else:
+                parts.append(buffered[:self.rx_lengths[k]])
+                present |= 1 << k
+        return b"".join(parts), present
+
+    def _delivered(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message]:
+        """After the compiled SYNC: the RPDOs taken, the synchronous TPDOs' frames."""
+        for rpdo in self.rpdos:
+            rpdo.buffered = None
+        out: list[can.Message] = []
+        if self.tpdos and self.node.device.pdo.sync_tpdo_frames:
+            counter = msg.data[0] if sync_length else None
+            for tpdo, payload in self.tx_payloads:
+                tpdo.on_sync(counter, now_ns, out, bytes(payload))
+        return out
 
     def sync(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message] | None:
         """The SYNC's frames; None: nothing done (the caller's steps); _CYCLE_DONE: the cycle
@@ -324,37 +342,22 @@ class CompiledSync(RebuiltOnUnpickle):
             dt_ns = 0 if late else elapsed_ns // step_ns * step_ns
         if dt_ns and not member and not _plain_standalone(node):
             return None
+        payload = self._rx()
+        if payload is None:
+            return None
+        rx, present = payload
         controlword = self.controlword
         if controlword is not None:
             cw = node._v_controlword.value
             if not (cw == node._prev_cw and sm.state is node._state_after_cw):
                 return None  # the controlword hook would act
-            rpdo, at, n = controlword
-            buffered = rpdo.buffered
-            if buffered is not None and int.from_bytes(buffered[at:at + n], "little") != cw:
+            k, at, n = controlword
+            if (present >> k) & 1 and int.from_bytes(rx[at:at + n], "little") != cw:
                 return None  # a new controlword: its hook acts
         # (hooks added since the build; a PDO remapped or retyped rebuilds the device's dispatch,
         # and with it the path: Rpdo/Tpdo._on_record_changed, PdoService.reset)
         if list(map(len, self.hook_lists)) != self.hook_counts:
             return None
-        rpdos = self.rpdos
-        present = 0
-        if len(rpdos) == 1:
-            rx = rpdos[0].buffered
-            if rx is None:
-                rx = self.rx_blank[0]
-            else:
-                present = 1
-        else:
-            parts = []
-            for k, rpdo in enumerate(rpdos):
-                buffered = rpdo.buffered
-                if buffered is None:
-                    parts.append(self.rx_blank[k])
-                else:
-                    parts.append(buffered[:self.rx_lengths[k]])
-                    present |= 1 << k
-            rx = b"".join(parts)
         # (every check made: from here a member's cycle is done, compiled or not)
         plant = self._plant(dt_ns) if dt_ns else (CK.CYCLE_NONE, [], 0.0)
         if plant is None:
@@ -383,13 +386,7 @@ class CompiledSync(RebuiltOnUnpickle):
         sync = device.sync
         sync._last_sync_ns = now_ns
         sync._lost = False
-        for rpdo in rpdos:
-            rpdo.buffered = None
-        out: list[can.Message] = []
-        if self.tpdos and device.pdo.sync_tpdo_frames:
-            counter = msg.data[0] if sync_length else None
-            for tpdo, payload in self.tx_payloads:
-                tpdo.on_sync(counter, now_ns, out, bytes(payload))
+        out = self._delivered(msg, now_ns, sync_length)
         # (no service was handed a frame, and no RPDO value was refused: no event is pending)
         if device.app_events or node._outbox:
             return _tail(node, out)
@@ -476,6 +473,119 @@ def _plain_standalone(node: DriveNode) -> bool:
     return type(node.sim).advance is _PLAIN_ADVANCE and not (
         node.config.setpoint_loss_cycles is not None and last_ns is not None
         and (node.t_ns - last_ns) // node.cycle_ns > 0)
+
+
+class EscCompiledSync(CompiledSync):
+    """The compiled SYNC of a drive behind an EtherCAT ESC (``fieldbus.ethercat.node_host``).
+
+    The ESC's cycle is the SYNC's order already: the drive's cycle (its SYNC0 hook), the
+    outputs of the SM2 buffer applied to the mapped objects, the mapped inputs packed into the
+    SM3 buffer (``EthercatSlave._cycle``). Here the ESC offers the outputs' bytes
+    (:class:`fieldbus.ethercat.slave.CycleOffer`) as the one RPDO payload of the compiled call,
+    its maps (0x1C12, 0x1C13 and the 0x16xx, 0x1Axx they assign) as the rows, and takes the
+    inputs' bytes it packs; what the call does not take (a cycle ended in Python, a controlword
+    that changes, maps changed since the build) the ESC applies and packs itself, as before.
+    """
+
+    offer: CycleOffer
+    rx_maps: list[PdoMap]
+    tx_maps: list[PdoMap]
+    input_bytes: int
+    rx_blank_all: bytes
+
+    @classmethod
+    def build_behind(cls, path: CyclicPath, offer: CycleOffer,
+                     hook_lists: list[tuple[list, int]]) -> EscCompiledSync | None:
+        node = path.node
+        rx_maps, tx_maps = offer.rx_maps, offer.tx_maps
+        vff_gain = node._v_vff_gain
+        if any(vff_gain in m.variables for m in rx_maps):
+            # the csp target hook reads the gain: the ESC writes and hooks object by object,
+            # the compiled call stores all before the hook
+            return None
+        rx = _rx_rows(node, [(0, m) for m in rx_maps], hook_lists)
+        if rx is None:
+            return None
+        tx: list[tuple[int, PdoMap, int]] = []
+        at = 0
+        for m in tx_maps:
+            tx.append((0, m, at))
+            at += m.byte_length
+        tx_rows = _tx_rows(node, tx)
+        if tx_rows is None:
+            return None
+        built = cls(path, [], [], rx[0], tx_rows, hook_lists, rx[1], tx_bytes=at)
+        built.offer, built.rx_maps, built.tx_maps, built.input_bytes = offer, rx_maps, tx_maps, at
+        built.rx_blank_all = bytes(sum(m.byte_length for m in rx_maps))
+        return built
+
+    def _rx(self) -> tuple[bytes, int] | None:
+        offer = self.offer
+        if offer.rx_maps is not self.rx_maps or offer.tx_maps is not self.tx_maps:
+            # remapped in PRE-OP: built again at the next SYNC (the NMT state the ESC's AL state
+            # brings about rebuilds the path as well; this holds without it)
+            self.path.invalidate()
+            return None
+        rx = offer.rx
+        return (self.rx_blank_all, 0) if rx is None else (rx, 1)
+
+    def _delivered(self, msg: can.Message, now_ns: int, sync_length: int) -> list[can.Message]:
+        offer = self.offer
+        offer.tx = self.tx[:self.input_bytes].tobytes()
+        offer.taken = True
+        return []
+
+
+def _rx_rows(node: DriveNode, pdos: list[tuple[int, PdoMap]],
+             hook_lists: list[tuple[list, int]]) -> tuple[list[list[int]], tuple[int, int, int] | None] | None:
+    """The compiled call's RPDO rows for ``pdos`` (each map with its bit in the presence mask),
+    their payloads joined in that order, and the mapped controlword; the objects' hook lists
+    added to ``hook_lists``. None: a map the call cannot apply."""
+    image = node.image
+    rows: list[list[int]] = []
+    joined = 0
+    controlword: tuple[int, int, int] | None = None
+    for k, pdo_map in pdos:
+        if not pdo_map.byte_aligned:
+            return None
+        for o in pdo_map.objects:
+            var = o.variable
+            if var is None:
+                continue  # a dummy: its bytes are skipped
+            slot = image.bind(var)
+            if slot is None or var.write_hooks or var.high_limit is not None or var.low_limit is not None:
+                return None
+            change = var.change_hooks
+            if not change:
+                kind = CK.K_PLAIN
+            elif var is node._v_controlword and change == [node._on_controlword] and controlword is None:
+                kind = CK.K_CONTROLWORD
+                controlword = (k, joined + o.bit_offset // 8, o.bit_length // 8)
+            elif var is node._v_target_pos and change == [node._on_target_position]:
+                kind = CK.K_TARGET
+            else:
+                return None
+            hook_lists += [(var.write_hooks, 0), (change, len(change))]
+            rows.append([k, slot, joined + o.bit_offset // 8, o.bit_length // 8, int(_signed(var)), kind])
+        joined += pdo_map.byte_length
+    return rows, controlword
+
+
+def _tx_rows(node: DriveNode, pdos: list[tuple[int, PdoMap, int]]) -> list[list[int]] | None:
+    """The compiled call's TPDO rows: each map packed at ``8 j + offset`` of the call's buffer
+    (``j`` the TPDO's place, ``offset`` where its payload starts there). None: one it cannot pack."""
+    image = node.image
+    rows: list[list[int]] = []
+    for j, pdo_map, offset in pdos:
+        if not pdo_map.byte_aligned:
+            return None
+        for o in pdo_map.objects:
+            var = o.variable
+            slot = image.bind(var) if var is not None else None
+            if slot is None:
+                return None
+            rows.append([j, slot, offset + o.bit_offset // 8, o.bit_length // 8, 0, 0])
+    return rows
 
 
 def _compiled(node: DriveNode) -> CompiledSync | None:

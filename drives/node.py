@@ -27,7 +27,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import can
 
@@ -60,6 +60,9 @@ from fieldbus.cia402.objects import ABORT_CONNECTION_OPTION_CODE
 from fieldbus.cia402.pds import Command, PdsState, command_word
 from fieldbus.cia402.scaling import ScalingFactors
 from fieldbus.clock import NS_PER_S, s_to_ns
+
+if TYPE_CHECKING:
+    from fieldbus.ethercat.slave import CycleOffer
 
 #: CiA 301 0x1000: device profile 402 in bits 0..15, "servo drive" (2) in bits 16..23.
 DEVICE_TYPE_CIA402_SERVO = 0x00020192
@@ -203,6 +206,9 @@ class DriveNode:
     #: steady regime. False: every frame and cycle through the full path (the reference the
     #: fast path is tested against, bit for bit).
     cyclic_fast_path = True
+    #: The ESC this drive sits behind offers its cycle's process data here (set by
+    #: ``fieldbus.ethercat.node_host.SlaveNodeHost``): the compiled SYNC applies and packs it.
+    esc_offer: CycleOffer | None = None
 
     def __init__(self, node_id: int, config: DriveConfig | None = None, *,
                  sim: ServoAxisSim | None = None, machine: MachineLink | None = None) -> None:

@@ -33,7 +33,7 @@ from fieldbus.cia301.service import frame
 from fieldbus.clock import Clock
 from fieldbus.ethercat.dc import DcClock, JitterModel
 from fieldbus.ethercat.sii import SlaveDescription, describe, encode_sii
-from fieldbus.ethercat.slave import EthercatSlave, assign_valid_pdos
+from fieldbus.ethercat.slave import CycleOffer, EthercatSlave, assign_valid_pdos
 from fieldbus.host import NodeHost
 from fieldbus.transport import FrameCallback
 
@@ -102,6 +102,11 @@ class SlaveNodeHost:
         # The ESC packs the inputs from the mapped objects each cycle; the TPDO frames the device
         # would build at its SYNC have no meaning here (_ToSlave would drop them): not built.
         device.pdo.sync_tpdo_frames = False
+        if hasattr(node, "esc_offer"):
+            # a drive whose compiled SYNC can take the ESC's cycle (drives.cyclic.EscCompiledSync)
+            offer = CycleOffer()
+            self.slave.offer_cycles(offer)
+            node.esc_offer = offer
         self.host = NodeHost(node, clock, _ToSlave(self.slave))
         self._sync = frame(device.sync.can_id)
         self.slave.add_cycle_hook(self._on_cycle, before_outputs=True)

@@ -285,6 +285,25 @@ _LogicalPlan = tuple[tuple[int, int, int, bool, bool, bool, bool, bool, bool], .
 _PLANS_KEPT = 64
 
 
+class CycleOffer:
+    """The process data of one cycle, offered by the ESC to a compiled cycle of its application
+    (``drives.cyclic.EscCompiledSync``, for the drive of a :class:`~fieldbus.ethercat.node_host.SlaveNodeHost`).
+
+    Before its pre-output hooks (the drive's SYNC) the ESC puts the outputs its SM2 buffer holds
+    in :attr:`rx` (None when none are new or it is not in OP). A compiled cycle that applies them
+    and packs the inputs sets :attr:`taken` and leaves the inputs' bytes in :attr:`tx`; the ESC
+    then writes them to its SM3 buffer instead of applying and packing the objects itself. The
+    maps are the ESC's, kept here as they are compiled (``_compile_process_image``).
+    """
+
+    def __init__(self) -> None:
+        self.rx_maps: list[PdoMap] = []
+        self.tx_maps: list[PdoMap] = []
+        self.rx: bytes | None = None
+        self.tx = b""
+        self.taken = False
+
+
 class EthercatSlave:
     """One ESC and its application. Attach it to an :class:`EthercatBus`, which feeds it frames."""
 
@@ -345,6 +364,8 @@ class EthercatSlave:
         self.alive = True
         self.cycle_hooks: list[CycleHook] = []
         self.pre_output_hooks: list[CycleHook] = []
+        #: the cycle's process data offered to the application's compiled cycle (:meth:`offer_cycles`)
+        self.offer: CycleOffer | None = None
         #: the last SYNC0 pulses, at least :data:`SYNC0_EVENTS_KEPT` of them (a jitter record)
         self.sync0_events: list[Sync0Event] = []
         self.events: list[Event] = []
@@ -387,6 +408,11 @@ class EthercatSlave:
         has and samples its actual values, and only then takes over the synchronous RPDO data.
         """
         (self.pre_output_hooks if before_outputs else self.cycle_hooks).append(hook)
+
+    def offer_cycles(self, offer: CycleOffer) -> None:
+        """Offer each cycle's outputs to the application through ``offer`` (see :class:`CycleOffer`)."""
+        offer.rx_maps, offer.tx_maps = self.rx_maps, self.tx_maps
+        self.offer = offer
 
     @property
     def station_address(self) -> int:
@@ -972,6 +998,8 @@ class EthercatSlave:
                 raise ValueError(f"{self.name}: a PDO of {m.bit_length} bits is not byte-aligned")
         self.output_bytes = sum(m.byte_length for m in self.rx_maps)
         self.input_bytes = sum(m.byte_length for m in self.tx_maps)
+        if self.offer is not None:
+            self.offer.rx_maps, self.offer.tx_maps = self.rx_maps, self.tx_maps
 
     def _apply_outputs(self) -> None:
         sm = self._sm_list()[SM_OUTPUTS]
@@ -1000,8 +1028,29 @@ class EthercatSlave:
         self.mem[sm.start:sm.start + len(data)] = data
 
     def _cycle(self, now_ns: int) -> None:
-        for hook in self.pre_output_hooks:
-            hook(None, now_ns)
+        offer = self.offer
+        # (offered where the drive's SYNC is the only hook before the outputs and none runs
+        # between them and the inputs: what the compiled cycle stands in for)
+        if offer is not None and len(self.pre_output_hooks) == 1 and not self.cycle_hooks:
+            fresh = self.al.state is AlState.OP and self._outputs_fresh
+            if fresh:
+                start = self._sm_list()[SM_OUTPUTS].start
+                offer.rx = bytes(self.mem[start:start + self.output_bytes])
+            offer.taken = False
+            self.pre_output_hooks[0](None, now_ns)
+            offer.rx = None
+            if offer.taken:
+                offer.taken = False
+                if fresh:
+                    self._outputs_fresh = False
+                if self.tx_maps:
+                    start = self._sm_list()[SM_INPUTS].start
+                    self.mem[start:start + self.input_bytes] = offer.tx
+                self.cycles += 1
+                return
+        else:
+            for hook in self.pre_output_hooks:
+                hook(None, now_ns)
         # The firmware takes over outputs on the SM2 buffer's write event only: after a lost
         # frame it sees no new write (as a CANopen drive sees no RPDO), not the old one again.
         if self.al.state is AlState.OP and self._outputs_fresh:

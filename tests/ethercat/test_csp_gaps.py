@@ -33,17 +33,27 @@ def csp_line() -> tuple[SimClock, DriveNode, EthercatMaster]:
     return clock, drive, EthercatMaster(bus)
 
 
-async def enable_in_csp(m: EthercatMaster) -> int:
-    """Bring the line to OP with SYNC0 at 1 ms, the drive enabled in csp; its position in counts."""
+async def to_preop(m: EthercatMaster) -> None:
+    """Scan, address the slaves, set up their mailboxes, PRE-OP (where the PDOs may be mapped)."""
     await m.assign_station_addresses(await m.scan())
     await m.configure_mailboxes()
     await m.request_state(AlState.PRE_OP)
+
+
+async def to_op_in_csp(m: EthercatMaster) -> None:
+    """From PRE-OP: csp (0x6060 = 8), the process data as mapped, SYNC0 at 1 ms, SAFE-OP, OP."""
     await m.sdo_download(0, 0x6060, 0, struct.pack("<b", 8))
     await m.configure_process_data()
     await m.configure_dc()
     await m.configure_sync0(CYCLE_S)
     await m.request_state(AlState.SAFE_OP)
     await m.request_state(AlState.OP)
+
+
+async def enable_in_csp(m: EthercatMaster) -> int:
+    """Bring the line to OP with SYNC0 at 1 ms, the drive enabled in csp; its position in counts."""
+    await to_preop(m)
+    await to_op_in_csp(m)
     await m.run_cyclic(CYCLE_S, 3)
     start: int = TXPDO.unpack(bytes(m.input_image(0)))[1]
     for cw in (0x06, 0x07, 0x0F):
