@@ -111,9 +111,13 @@ class CyclicPath:
         self.rpdos = dict(pdo._rpdo_by_id)
         self.sync_hooks = device._sync_hooks
         self.image_generation = node.image.generation
-        #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: this mapping is not one it
-        #: packs (every SYNC takes the Python steps below).
-        self.compiled = CompiledSync.build(self) if sync_id >= 0 else None
+        #: The mode of operation the path was built in: the SYNC is compiled for csp alone, and
+        #: the objects a compiled SYNC binds to the image cost the Python path of another mode
+        #: (the up-axis's cst drives behind their ESCs) more than they save it.
+        self.mode = node.mode
+        #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: not in csp, or this
+        #: mapping is not one it packs (every SYNC takes the Python steps below).
+        self.compiled = CompiledSync.build(self) if sync_id >= 0 and node.mode == _CSP_MODE else None
 
     def invalidate(self) -> None:
         """Built from what is no longer so (an ESC's maps): the next frame builds the path again."""
@@ -125,7 +129,7 @@ class CyclicPath:
         return (self.acceptance is not None and device.pdo.rpdo_ids is self.rpdo_ids and device._acceptance is self.acceptance
                 and (self.cob_var is None or self.cob_var.value == self.cob_value)
                 and (self.overflow_var is None or self.overflow_var.value == self.overflow_value)
-                and self.node.image.generation == self.image_generation)
+                and self.node.image.generation == self.image_generation and self.node.mode == self.mode)
 
     # --- frames (the node asked current() first) ------------------------------------------------
     def on_sync(self, msg: can.Message, now_ns: int) -> list[can.Message] | None:

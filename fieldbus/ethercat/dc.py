@@ -183,9 +183,19 @@ class DcUnit:
 
     def true_ns_at_system(self, system_ns: int) -> int:
         """The bus time at which this slave's system time reads ``system_ns`` (two fixed-point steps)."""
-        t = self.clock.true_ns(system_ns - self.offset_ns - round(self._correction(0)))
+        clock = self.clock
+        if type(clock) is not DcClock:
+            t = clock.true_ns(system_ns - self.offset_ns - round(self._correction(0)))
+            for _ in range(2):
+                t += system_ns - self.system_ns(t)
+            return t
+        # The same steps with DcClock.true_ns, local_ns and _correction written out: every SYNC0
+        # pulse of every slave is scheduled here (16 000 a second per slave on the up-axis).
+        start, ppm = clock.start_ns, clock.drift_ppm
+        offset, corr0, rate, corr_t0 = self.offset_ns, self._corr0, self._rate, self._corr_t0
+        t = round((system_ns - offset - round(corr0 + rate * (0 - corr_t0)) - start) / (1.0 + ppm * 1e-6))
         for _ in range(2):
-            t += system_ns - self.system_ns(t)
+            t += system_ns - (start + t + round(t * ppm * 1e-6) + offset + round(corr0 + rate * (t - corr_t0)))
         return t
 
     def latch(self, port0_true_ns: int, port1_true_ns: int | None) -> None:

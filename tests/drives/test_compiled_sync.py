@@ -167,6 +167,7 @@ def test_a_float_takes_an_object_out_of_the_image_and_the_path_rebuilds() -> Non
     """ImageVariable (fieldbus.cia301.image): exact or out; the path notices (its generation)."""
     d = DriveNode(1)
     d.on_frame(NmtMaster().command(NmtCommand.START, 1), 0)
+    d.od.find(0x6060).set(8)  # csp: the SYNC is compiled for it alone (CyclicPath.mode)
     path = cyclic.CyclicPath(d)
     assert path.compiled is not None and path.current()
     window = d.od.find(0x6065)

@@ -223,7 +223,9 @@ def test_the_fast_path_is_built_once_on_ethercat(tmp_path: Path, monkeypatch: py
     scenarios.ethercat_run(tmp_path / "line.pcap")
     assert calls["fast"] > 1000
     assert calls["fast"] > 0.9 * (calls["fast"] + calls["full"])
-    assert calls["built"] < 10
+    # a few builds per drive (the routing at boot and NMT start, the mode of operation set to
+    # csp: CyclicPath.mode), none per SYNC
+    assert calls["built"] < 20
 
 
 def test_a_sim_with_its_own_advance_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
