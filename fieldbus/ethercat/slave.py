@@ -526,7 +526,7 @@ class EthercatSlave:
         """The frame passes: ``port0_ns`` its arrival (bus time, ns) on port 0; ``port1_ns`` its arrival back
         on port 1, or None when port 1 is closed (the last slave). The frame is modified in place."""
         self.pass_frame(frame, port0_ns, port1_ns)
-        self.after_frame()
+        self._after_frame(self._now_ns)  # (after_frame)
 
     def pass_frame(self, frame: EthercatFrame, port0_ns: int, port1_ns: int | None) -> None:
         """The ESC's part alone: every datagram read or written as the frame passes. The firmware's
@@ -831,14 +831,20 @@ class EthercatSlave:
             self.coe.on_mailbox(raw, now_ns, reply_bytes=self._sm_list()[SM_MAILBOX_IN].length)
         if self._mailbox_repeat:
             self._repeat_mailbox()
-        self.coe.process(now_ns)
-        self._fill_mailbox_in()
+        # (CoeServer.process has an SDO transfer's timeout to check, and _fill_mailbox_in a
+        # mailbox to send, only when they are there: not asked otherwise, as after the two cyclic
+        # frames of every cycle, which carry neither)
+        coe = self.coe
+        if coe.sdo_server.busy:
+            coe.process(now_ns)
+        if coe.outbox:
+            self._fill_mailbox_in()
         if self._sync_config_written:
             self._configure_sync0()
         if self._outputs_written and self.al.state is AlState.OP:
             self._arm_watchdog(now_ns)
             self._outputs_fresh = True
-        if not self._dc_synchronous() and self.al.state in (AlState.SAFE_OP, AlState.OP):
+        if self._sync0_timer is None and self.al.state in (AlState.SAFE_OP, AlState.OP):  # (not DC-synchronous)
             triggered = self._outputs_written if self.output_bytes else self._inputs_read
             if triggered:
                 self._cycle(now_ns)
@@ -1062,9 +1068,6 @@ class EthercatSlave:
         self.cycles += 1
 
     # --- SYNC0 ----------------------------------------------------------------------------
-    def _dc_synchronous(self) -> bool:
-        return self._sync0_timer is not None
-
     def _stop_sync0(self) -> None:
         if self._sync0_timer is not None:
             self._sync0_timer.cancel()
