@@ -526,8 +526,9 @@ class EscCompiledSync(CompiledSync):
     def _rx(self) -> tuple[bytes, int] | None:
         offer = self.offer
         if offer.rx_maps is not self.rx_maps or offer.tx_maps is not self.tx_maps:
-            # remapped in PRE-OP: built again at the next SYNC (the NMT state the ESC's AL state
-            # brings about rebuilds the path as well; this holds without it)
+            # the ESC's image compiled again: built again at the next SYNC (a remap in PRE-OP
+            # also rebuilds the path through the NMT state the AL state brings about; this holds
+            # without it: tests/ethercat/test_esc_compiled_cycle.py compiles the image in OP)
             self.path.invalidate()
             return None
         rx = offer.rx

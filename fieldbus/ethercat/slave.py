@@ -1046,7 +1046,6 @@ class EthercatSlave:
             self.pre_output_hooks[0](None, now_ns)
             offer.rx = None
             if offer.taken:
-                offer.taken = False
                 if fresh:
                     self._outputs_fresh = False
                 if self.tx_maps:

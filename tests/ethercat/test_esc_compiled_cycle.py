@@ -25,6 +25,7 @@ from drives.node import DriveConfig, DriveNode
 from fieldbus.clock import SimClock
 from fieldbus.ethercat.al import AlState
 from fieldbus.ethercat.bus import EthercatBus
+from fieldbus.ethercat.dc import JitterModel
 from fieldbus.ethercat.master import EthercatMaster
 from fieldbus.ethercat.node_host import SlaveNodeHost
 from fieldbus.trace.pcap import EthernetPcapWriter
@@ -65,12 +66,13 @@ async def _remap(m: EthercatMaster, mapping: int, entries: list[bytes]) -> None:
     await m.request_state(AlState.OP)
 
 
-def _line(*, remap_tx: bool = False, rx_with_mode: bool = False) -> dict[str, Any]:
+def _line(*, remap_tx: bool = False, rx_with_mode: bool = False, jitter_ns: float = 0.0,
+          recompile_at: int | None = None) -> dict[str, Any]:
     clock = SimClock()
     pcap = io.BytesIO()
     bus = EthercatBus(clock, trace=EthernetPcapWriter(pcap))
     drive = DriveNode(4, DriveConfig(start_position_m=0.02))
-    host = SlaveNodeHost(drive, clock)
+    host = SlaveNodeHost(drive, clock, jitter=JitterModel(sigma_ns=jitter_ns, seed=5))
     bus.attach(host.slave)
     host.start()
     m = EthercatMaster(bus)
@@ -78,6 +80,10 @@ def _line(*, remap_tx: bool = False, rx_with_mode: bool = False) -> dict[str, An
 
     async def ramp(start: int, n: int, pack: Callable[[int, int], bytes] = _default) -> None:
         for k in range(n):
+            if k == recompile_at:
+                # the ESC's image compiled again in OP, the maps as they were (new lists of the
+                # same maps): nothing in the CANopen device changes with it
+                host.slave._compile_process_image()
             m.output_image(0)[:] = pack(0x0F, start + 9 * k)
             await m.run_cyclic(CYCLE_S, 1)
             inputs.append(bytes(m.input_image(0)))
@@ -132,28 +138,35 @@ async def _enable(m: EthercatMaster, pack: Callable[[int, int], bytes]) -> int:
 
 
 def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
-    calls = {"taken": 0}
+    calls = {"taken": 0, "built": 0}
     delivered = cyclic.EscCompiledSync._delivered
+    build = cyclic.EscCompiledSync.build_behind.__func__  # type: ignore[attr-defined]
 
     def counting(self, msg, now_ns, sync_length):  # type: ignore[no-untyped-def]
         calls["taken"] += 1
         return delivered(self, msg, now_ns, sync_length)
 
+    def counting_build(cls, path, offer, hook_lists):  # type: ignore[no-untyped-def]
+        calls["built"] += 1
+        return build(cls, path, offer, hook_lists)
+
     monkeypatch.setattr(cyclic.EscCompiledSync, "_delivered", counting)
+    monkeypatch.setattr(cyclic.EscCompiledSync, "build_behind", classmethod(counting_build))
     return calls
 
 
-def _both(monkeypatch: pytest.MonkeyPatch, **kw: bool) -> tuple[dict[str, Any], dict[str, Any], int]:
+def _both(monkeypatch: pytest.MonkeyPatch, **kw: Any) -> tuple[dict[str, Any], dict[str, Any], dict[str, int]]:
     monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
     ref = _line(**kw)
     monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
     calls = _counting(monkeypatch)
     new = _line(**kw)
-    return ref, new, calls["taken"]
+    return ref, new, calls
 
 
 def test_a_ramp_and_a_txpdo_remapped_in_preop_are_the_references(monkeypatch: pytest.MonkeyPatch) -> None:
-    ref, new, taken = _both(monkeypatch, remap_tx=True)
+    ref, new, calls = _both(monkeypatch, remap_tx=True)
+    taken = calls["taken"]
     assert len(ref["pcap"]) > 50_000
     assert new["pcap"] == ref["pcap"]
     assert new == ref
@@ -169,13 +182,32 @@ def test_a_ramp_and_a_txpdo_remapped_in_preop_are_the_references(monkeypatch: py
 
 
 def test_the_steady_ramp_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
-    ref, new, taken = _both(monkeypatch)
+    ref, new, calls = _both(monkeypatch)
     assert new == ref
-    assert taken > 280
+    assert calls["taken"] > 280
+
+
+@pytest.mark.parametrize("jitter_ns", [500.0, 20_000.0])
+def test_a_jittered_sync0_is_the_reference(jitter_ns: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SYNC0 off the drive's grid (the ESC's output jitter, ``JitterModel``): early pulses end a
+    part cycle, late ones a cycle ended at its deadline; the compiled call takes what it can."""
+    ref, new, calls = _both(monkeypatch, jitter_ns=jitter_ns)
+    assert new == ref
+    assert calls["taken"] > 100
+
+
+def test_an_image_compiled_again_rebuilds_the_compiled_cycle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ESC's maps replaced with the device's routing as it was (EscCompiledSync._rx sees
+    other map lists): the cycle after it is the ESC's own, the next ones compiled again."""
+    ref, new, calls = _both(monkeypatch, recompile_at=100)
+    assert new == ref
+    assert calls["built"] == 2
+    assert calls["taken"] > 280
 
 
 def test_a_mapping_the_compiled_cycle_leaves_to_the_esc_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
-    ref, new, taken = _both(monkeypatch, rx_with_mode=True)
+    ref, new, calls = _both(monkeypatch, rx_with_mode=True)
+    taken = calls["taken"]
     assert new == ref
     # 0x6060 in the RxPDO: its hook (a mode change, CiA 402-2 6.3) is not one the compiled call
     # runs, so every cycle is applied and packed by the ESC

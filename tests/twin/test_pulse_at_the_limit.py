@@ -18,24 +18,26 @@ import numpy as np
 import pytest
 
 from drives.plant.effects import ExternalForce
-from tests.twin.generators.cases import SEED_BLOCKS, draw, record
-from tests.twin.generators.truth import oracle_u, rigid_start
+from tests.twin.generators.cases import SEED_BLOCKS, draw
+from tests.twin.generators.truth import fitted_rigid_residuals, identified_against_oracle
 from twin import diagnose as D
-from twin.fit import sim_fit
 
 CLIPPED_PULSE = SEED_BLOCKS["tests"] + 66
+
+
+def _raw_bursts(r: D.Residuals) -> list[tuple[int, int]]:
+    """The controller residual's bursts of 10 samples or more, above 8 sigma of its noise."""
+    sig = D._robust_sigma(np.diff(r.r_c)) / np.sqrt(2)
+    xs = np.convolve(r.r_c, np.ones(5) / 5, mode="same")
+    return [s for s in D._segments(np.abs(xs) > 8 * sig / np.sqrt(5)) if s[1] - s[0] >= 10]
 
 
 def test_the_pulse_cut_by_the_limit_is_one_burst_of_a_regular_train() -> None:
     case = draw("external_force", CLIPPED_PULSE)
     truth = case.plant.effects["external_force"]
-    rigid, est, _val = rigid_start(case)
-    model = sim_fit(rigid, est, None, max_nfev=20)
-    r = D.residuals(model, est, True)
+    model, r, est = fitted_rigid_residuals(case)
     # the premise: five raw bursts, the first two apart by a stretch at the voltage limit
-    sig = D._robust_sigma(np.diff(r.r_c)) / np.sqrt(2)
-    xs = np.convolve(r.r_c, np.ones(5) / 5, mode="same")
-    segs = [s for s in D._segments(np.abs(xs) > 8 * sig / np.sqrt(5)) if s[1] - s[0] >= 10]
+    segs = _raw_bursts(r)
     assert len(segs) == 5
     gap = slice(segs[0][1], segs[1][0])
     assert np.all(np.abs(est.vir[gap]) > 9.9) and segs[1][0] - segs[0][1] > 20
@@ -60,13 +62,8 @@ def test_the_bridge_holds_for_other_trains_and_integrators(generator: str, ampli
     effects["external_force"] = {**effects["external_force"], "amplitude_n": amplitude_n,
                                  "period_s": period_s}
     case = replace(case, generator=generator, plant=replace(case.plant, effects=effects))
-    rigid, est, _val = rigid_start(case)
-    model = sim_fit(rigid, est, None, max_nfev=20)
-    r = D.residuals(model, est, True)
-    sig = D._robust_sigma(np.diff(r.r_c)) / np.sqrt(2)
-    xs = np.convolve(r.r_c, np.ones(5) / 5, mode="same")
-    assert len([s for s in D._segments(np.abs(xs) > 8 * sig / np.sqrt(5))
-                if s[1] - s[0] >= 10]) == 5  # the premise: one pulse cut in two
+    model, r, est = fitted_rigid_residuals(case)
+    assert len(_raw_bursts(r)) == 5  # the premise: one pulse cut in two
     cand = D.detect_external(model, r, est)
     assert cand is not None and isinstance(cand.effect, ExternalForce)
     f = cand.effect
@@ -76,9 +73,7 @@ def test_the_bridge_holds_for_other_trains_and_integrators(generator: str, ampli
 
 
 def test_the_train_is_named_and_carries_over() -> None:
-    case = draw("external_force", CLIPPED_PULSE)
-    est, val = record(case)
-    ident = D.identify(est, val, umax_v=case.loop.umax_v)
+    ident, oracle = identified_against_oracle(draw("external_force", CLIPPED_PULSE))
     assert "external_force" in ident.final.names
     assert ident.final_validation_relerr is not None
-    assert ident.final_validation_relerr["u"] < 1.5 * oracle_u(case, est, val)
+    assert ident.final_validation_relerr["u"] < 1.5 * oracle

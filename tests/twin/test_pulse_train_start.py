@@ -16,11 +16,10 @@ import numpy as np
 import pytest
 
 from drives.plant.effects import ExternalForce
-from tests.twin.generators.cases import SEED_BLOCKS, draw, record
-from tests.twin.generators.truth import oracle_u, rigid_start
+from tests.twin.generators.cases import SEED_BLOCKS, draw
+from tests.twin.generators.truth import fitted_rigid_residuals, identified_against_oracle
 from tests.twin.test_pulse_trains import detect_on_baseline, with_train
 from twin import diagnose as D
-from twin.fit import sim_fit
 
 STARTS_WITH_A_TRANSIENT = SEED_BLOCKS["benchmark"] + 30
 
@@ -28,9 +27,7 @@ STARTS_WITH_A_TRANSIENT = SEED_BLOCKS["benchmark"] + 30
 def test_the_train_is_timed_on_its_pulses_not_on_the_start_transient() -> None:
     case = draw("external_force", STARTS_WITH_A_TRANSIENT)
     truth = case.plant.effects["external_force"]
-    rigid, est, _val = rigid_start(case)
-    model = sim_fit(rigid, est, None, max_nfev=20)
-    r = D.residuals(model, est, True)
+    model, r, est = fitted_rigid_residuals(case)
     # the premise: the load-side residual's two levels start with a burst at sample 0
     xs = D._load_force_residual(model, r, est)
     mask = D._two_levels(np.convolve(xs, np.ones(25) / 25, mode="same"), r.moving)
@@ -46,12 +43,10 @@ def test_the_train_is_timed_on_its_pulses_not_on_the_start_transient() -> None:
 
 
 def test_the_train_is_named_and_carries_over() -> None:
-    case = draw("external_force", STARTS_WITH_A_TRANSIENT)
-    est, val = record(case)
-    ident = D.identify(est, val, umax_v=case.loop.umax_v)
+    ident, oracle = identified_against_oracle(draw("external_force", STARTS_WITH_A_TRANSIENT))
     assert "external_force" in ident.final.names
     assert ident.final_validation_relerr is not None
-    assert ident.final_validation_relerr["u"] < 1.2 * oracle_u(case, est, val)
+    assert ident.final_validation_relerr["u"] < 1.2 * oracle
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])

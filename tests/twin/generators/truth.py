@@ -44,3 +44,18 @@ def rigid_start(case: Case) -> tuple[Model, Experiment, Experiment]:
     comp = D.with_companions(D.baseline_model(est, case.loop.umax_v, True), est)
     assert comp is not None
     return comp[0], est, val
+
+
+def fitted_rigid_residuals(case: Case) -> tuple[Model, D.Residuals, Experiment]:
+    """:func:`rigid_start`'s model fitted on the estimation run (a short replay fit), its residuals
+    there, and the run: what the twin's detectors are handed at the first selection step."""
+    rigid, est, _val = rigid_start(case)
+    model = sim_fit(rigid, est, None, max_nfev=20)
+    return model, D.residuals(model, est, True), est
+
+
+def identified_against_oracle(case: Case) -> tuple[D.Identification, float]:
+    """The twin's identification of the case's two runs, and the true model's validation u (%)
+    it is judged against (:func:`oracle_u`)."""
+    est, val = record(case)
+    return D.identify(est, val, umax_v=case.loop.umax_v), oracle_u(case, est, val)
