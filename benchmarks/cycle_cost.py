@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import pstats
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 #: (path fragment, layer), the first that matches names the layer of a function.
@@ -85,11 +87,27 @@ def _cost(prof: cProfile.Profile, cycles: float, minus: tuple[cProfile.Profile, 
     return CycleCost(cycles, calls / cycles, timers / cycles, {k: v / cycles for k, v in layers.items()})
 
 
+@contextmanager
+def _no_collector() -> Iterator[None]:
+    """The cyclic garbage collected first and the collector off while a case runs: what it would
+    collect in the profiled window is an earlier run's garbage (in a test session, other tests'),
+    whose finalizers and weakref callbacks would count as calls of the cycle."""
+    gc.collect()
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def drive_network(kind: str, sim_s: float) -> CycleCost:
     from benchmarks import drive_network_rtf as D
 
     prof = cProfile.Profile()
-    (D.local_bus_rtf if kind == "local" else D.network_rtf)(sim_s, prof)
+    with _no_collector():
+        (D.local_bus_rtf if kind == "local" else D.network_rtf)(sim_s, prof)
     return _cost(prof, sim_s / D.CYCLE_S)
 
 
@@ -97,7 +115,8 @@ def gantry(bus: str) -> CycleCost:
     from benchmarks import bus_rtf as B
 
     prof = cProfile.Profile()
-    run = B.measure(bus, "37", prof)
+    with _no_collector():
+        run = B.measure(bus, "37", prof)
     return _cost(prof, run["sim_s"] / 1e-3)
 
 
@@ -111,9 +130,10 @@ def up_axis() -> CycleCost:
     for v_mm_min in (2000.0, 5000.0):
         m = machine()
         prof = cProfile.Profile()
-        prof.enable()
-        run = bus_line(m, v_mm_min / 6e4, JERK_M_S3, "none")
-        prof.disable()
+        with _no_collector():
+            prof.enable()
+            run = bus_line(m, v_mm_min / 6e4, JERK_M_S3, "none")
+            prof.disable()
         runs.append((prof, run.simulated_s / m.cycle_s))
     (long_prof, long_cycles), short = runs
     return _cost(long_prof, long_cycles, minus=short)
