@@ -495,13 +495,21 @@ class ServoAxisSim:
     # -- the hot path --------------------------------------------------------------------------
     def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
         """Run the loops and the plant for one bus cycle of ``cycle_s`` seconds."""
+        self._load_command(command)
+        return self._actuals(self.advance_loaded(cycle_s))
+
+    def advance_loaded(self, cycle_s: float) -> float:
+        """:meth:`advance` on the command already in the command array (``_load_command``'s, or
+        the drive's fast path's), without the record: the kernel's outputs are left in ``_out``.
+        Returns the cycle length the outputs' record is of (``_actuals``' ``cycle_s``): this
+        cycle's here; a sim that runs the kernel a plant step at a time (the up-axis's coupled
+        mechanics) returns the step's."""
         if cycle_s != self._cycle_s:
             self._n = self.steps_per_cycle(cycle_s)
             self._cycle_s = cycle_s
-        self._load_command(command)
         K.advance_cycle(self._n, self._x, self._rng, self._pp, self._pd, self._cmd, self._out,
                         self._no_trace)
-        return self._actuals(cycle_s)
+        return cycle_s
 
     def advance_traced(self, cycle_s: float, command: AxisCommand) -> tuple[Actuals, np.ndarray]:
         """:meth:`advance`, also returning every plant step (columns ``kernel.T_*``)."""

@@ -19,7 +19,11 @@ cycle, the lock to the SYNC, the RPDOs applied and the TPDOs packed, on the driv
 that the compiled code reads and writes), so that what is left in Python per SYNC is the checks
 that the case is still the steady one and the TPDO frames themselves. Behind an EtherCAT ESC
 (:class:`EscCompiledSync`) the same call takes the ESC's cycle: the outputs of its SM2 buffer
-applied as the RPDO payload, the inputs packed for its SM3 buffer.
+applied as the RPDO payload, the inputs packed for its SM3 buffer. In cyclic synchronous torque
+(the up-axis's drives, which run only their current loop) the cycle's plant stays in Python, the
+torque command loaded and the sim's own advance run (the kernel's cycle, or the up-axis's coupled
+mechanics stepped with it), and the call does the rest: the actual values, the statusword, the
+lock, the RPDOs and the TPDOs.
 
 Anything that is not the steady case (an SDO, NMT, a heartbeat, an event left in a service, a
 fault found, a remap, a stop ramp, another mode, a SYNC out of its length, a cycle that is not
@@ -40,7 +44,7 @@ import can
 import numpy as np
 
 from drives import cyclic_kernel as CK
-from drives.axis_sim import ServoAxisSim
+from drives.axis_sim import LoopMode, ServoAxisSim
 from drives.machine_sim import CoupledDrives
 from drives.plant import kernel as K
 from fieldbus.cia301.abort import SdoAbortError
@@ -115,9 +119,9 @@ class CyclicPath:
         #: the objects a compiled SYNC binds to the image cost the Python path of another mode
         #: (the up-axis's cst drives behind their ESCs) more than they save it.
         self.mode = node.mode
-        #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: not in csp, or this
-        #: mapping is not one it packs (every SYNC takes the Python steps below).
-        self.compiled = CompiledSync.build(self) if sync_id >= 0 and node.mode == _CSP_MODE else None
+        #: The SYNC compiled (drives.cyclic_kernel.csp_sync), or None: not in csp or cst, or
+        #: this mapping is not one it packs (every SYNC takes the Python steps below).
+        self.compiled = CompiledSync.build(self) if sync_id >= 0 and node.mode in _COMPILED_MODES else None
 
     def invalidate(self) -> None:
         """Built from what is no longer so (an ESC's maps): the next frame builds the path again."""
@@ -207,7 +211,9 @@ class CompiledSync(RebuiltOnUnpickle):
     path, for a mapping it can pack: byte-aligned integer objects, RPDO objects whose only hooks
     are the drive's controlword and csp target hooks, TPDOs sent by the SYNC or on request.
     Each call checks what the build assumed and may have changed since (the maps, the hook
-    lists, the regime); anything else is handed back (None) before anything is done.
+    lists, the regime); anything else is handed back (None) before anything is done. Built for
+    the mode of operation the path is (csp or cst: a cst cycle's plant runs in Python first,
+    :meth:`_plant`, and the call takes it as a coupled member's, ``CYCLE_PLANT_DONE``).
     """
 
     _rebuilt = ("tx_payloads",)
@@ -217,6 +223,9 @@ class CompiledSync(RebuiltOnUnpickle):
                  controlword: tuple[int, int, int] | None, *, tx_bytes: int = 0) -> None:
         self.path = path
         node = self.node = path.node
+        #: the mode of operation it is built for (csp or cst: CyclicPath.mode)
+        self.mode = path.mode
+        self.cst = path.mode == _CST_MODE
         self.rpdos = rpdos
         self.tpdos = tpdos
         self.rx_map = np.array(rx_rows, dtype=np.int64).reshape(len(rx_rows), CK.N_MAP)
@@ -326,10 +335,12 @@ class CompiledSync(RebuiltOnUnpickle):
             return None
         sm = node.sm
         sim = node.sim
-        if sm.stop_action is not None or node.mode != _CSP_MODE or sm.state is not _ENABLED \
+        if sm.stop_action is not None or node.mode != self.mode or sm.state is not _ENABLED \
                 or not node.cyclic_fast_path or sim is not self.sim:
             return None
         member = node.machine is not None
+        if member and self.cst:
+            return None  # (a coupled mechanism's member in cst: its machine's Python cycle)
         step_ns = node.step_ns
         due, last_sync = node._sync_due_ns, node._last_sync_ns
         # The cycle the SYNC ends, as CyclicPath.on_sync and DriveNode._on_sync run it: a whole
@@ -344,7 +355,7 @@ class CompiledSync(RebuiltOnUnpickle):
         else:
             late = last_sync is not None and t_ns == due and 0 <= now_ns - due < step_ns
             dt_ns = 0 if late else elapsed_ns // step_ns * step_ns
-        if dt_ns and not member and not _plain_standalone(node):
+        if dt_ns and not member and not self.cst and not _plain_standalone(node):
             return None
         payload = self._rx()
         if payload is None:
@@ -402,8 +413,8 @@ class CompiledSync(RebuiltOnUnpickle):
         csp_cycle's or member_csp_cycle's, compiled. False: nothing done (theirs in Python)."""
         node = self.node
         sim = node.sim
-        if sim is not self.sim or node.image.generation != self.path.image_generation:
-            return False
+        if self.cst or sim is not self.sim or node.image.generation != self.path.image_generation:
+            return False  # (cst: its deadline cycles are the full path's)
         if node.machine is None and (dt_ns / _NS_PER_S != sim._cycle_s or not _plain_standalone(node)):
             return False  # (another length: csp_cycle leaves it to ServoAxisSim.advance)
         plant = self._plant(dt_ns)
@@ -421,6 +432,13 @@ class CompiledSync(RebuiltOnUnpickle):
         full path covers)."""
         node = self.node
         dt = dt_ns / _NS_PER_S
+        if self.cst:
+            # the command in Python (the kernel's command is csp's) and the sim's own advance of
+            # it, the up-axis's coupled mechanics included; the rest of the cycle compiled
+            sim = node.sim
+            _load_cst_command(node)
+            cycle_s = sim.advance_loaded(dt)
+            return CK.CYCLE_PLANT_DONE, sim._out.tolist(), cycle_s
         if node.machine is not None:
             entry = _member_entry(node, dt_ns)
             return None if entry is None else (CK.CYCLE_PLANT_DONE, entry[0], entry[1])
@@ -439,7 +457,10 @@ class CompiledSync(RebuiltOnUnpickle):
         sim = node.sim
         fe = node._fe
         window = float(node._v_fe_window.value)
-        fe_on = window != _FE_OFF
+        cst = self.cst
+        # (cst: no following-error monitor, and no statusword bit 13: DriveNode._check_faults and
+        # _publish_status watch it in csp alone)
+        fe_on = window != _FE_OFF and not cst
         disabled = fe.disabled_value
         last_target_ns, last_sync = node._csp_prev_target_ns, node._last_sync_ns
         dt = dt_ns / _NS_PER_S
@@ -448,7 +469,7 @@ class CompiledSync(RebuiltOnUnpickle):
             float(node.position_offset_counts), node._interp_period_s, dt,
             math.nan if disabled is None else float(disabled),
             node._csp_prev_target, -1 if last_target_ns is None else last_target_ns,
-            node._sync_due_ns, -1 if last_sync is None else last_sync, fe.following_error,
+            node._sync_due_ns, -1 if last_sync is None else last_sync, fe.following_error and not cst,
             float(node._csp_velocity_ff_m_s), float(fe._outside_s), mode, node._limited, late, at_sync)
         if mode == CK.CYCLE_KERNEL:
             outputs = sim._out.tolist()
@@ -457,7 +478,7 @@ class CompiledSync(RebuiltOnUnpickle):
         node._limited = ints[CK.I_LIMITED] != 0
         node._csp_velocity_ff_m_s = floats[CK.F_VELOCITY_FF]
         if kind == CK.EXCEPTIONAL:
-            _finish_csp_cycle(node, outputs, dt_ns, actuals_cycle_s)
+            (_finish_cycle if cst else _finish_csp_cycle)(node, outputs, dt_ns, actuals_cycle_s)
         elif mode != CK.CYCLE_NONE:
             node._lazy_actuals = (outputs, actuals_cycle_s)  # (set_lazy_actuals)
             node._standstill_cycles = 0
@@ -474,7 +495,8 @@ def _plain_standalone(node: DriveNode) -> bool:
     """A standalone drive's cycle is the kernel's alone, its set-point not missed (else the
     loss supervision extrapolates or faults: the Python cycle)."""
     last_ns = node._csp_prev_target_ns
-    return type(node.sim).advance is _PLAIN_ADVANCE and not (
+    cls = type(node.sim)  # (the kernel's cycle alone: no coupled mechanics stepped beside it)
+    return cls.advance is _PLAIN_ADVANCE and cls.advance_loaded is _PLAIN_ADVANCE_LOADED and not (
         node.config.setpoint_loss_cycles is not None and last_ns is not None
         and (node.t_ns - last_ns) // node.cycle_ns > 0)
 
@@ -567,7 +589,8 @@ def _rx_rows(node: DriveNode, pdos: list[tuple[int, PdoMap]],
                 kind = CK.K_CONTROLWORD
                 controlword = (k, joined + o.bit_offset // 8, o.bit_length // 8)
             elif var is node._v_target_pos and change == [node._on_target_position]:
-                kind = CK.K_TARGET
+                # (the hook acts in csp; in cst it does nothing: the value is stored)
+                kind = CK.K_PLAIN if node.mode == _CST_MODE else CK.K_TARGET
             else:
                 return None
             hook_lists += [(var.write_hooks, 0), (change, len(change))]
@@ -624,7 +647,8 @@ def csp_cycle(node: DriveNode, dt_ns: int) -> bool:
     if compiled is not None and compiled.cycle(dt_ns):
         return True
     sim = node.sim
-    if type(sim).advance is not _PLAIN_ADVANCE:
+    cls = type(sim)
+    if cls.advance is not _PLAIN_ADVANCE or cls.advance_loaded is not _PLAIN_ADVANCE_LOADED:
         # a sim that adds to the kernel's step (the up-axis's coupled mechanics): its own
         # advance, which the kernel call here would bypass
         return False
@@ -736,6 +760,34 @@ def _load_csp_command(node: DriveNode) -> tuple[float, float, float, float]:
     return target_m, velocity, vel_offset, force_offset
 
 
+def _load_cst_command(node: DriveNode) -> None:
+    """DriveNode._command's cst branch, written into the sim's command array as
+    ServoAxisSim._load_command writes its AxisCommand (the target torque 0x6071 and the torque
+    offset 0x60B2 as forces: ScalingFactors.per_mille_to_force, the node's cached factor)."""
+    n_per_mille = node._n_per_mille
+    cmd = node.sim._cmd
+    cmd[K.C_MODE] = _TORQUE_MODE
+    cmd[K.C_POSITION] = 0.0
+    cmd[K.C_VELOCITY] = 0.0
+    cmd[K.C_FORCE] = node._v_target_torque.value * n_per_mille
+    cmd[K.C_VEL_OFFSET] = 0.0
+    cmd[K.C_FORCE_OFFSET] = node._v_torque_offset.value * n_per_mille
+    cmd[K.C_DECEL] = 0.0
+
+
+def _finish_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle_s: float) -> None:
+    """The rest of DriveNode._cycle after the plant's cycle (enabled, no stop ramp), as the full
+    path runs it: the record, the drive's time, its fault checks and the published values."""
+    node.set_lazy_actuals(o, actuals_cycle_s)
+    node.t_ns += dt_ns
+    node._standstill_cycles = 0
+    node._standstill_counts = None
+    act = node.actuals
+    assert act is not None
+    node._check_faults(dt_ns / _NS_PER_S, act)
+    node._publish(act)
+
+
 def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle_s: float) -> None:
     """The rest of DriveNode._cycle after the plant's cycle, enabled in csp with no stop ramp:
     the kernel's outputs ``o`` (over ``actuals_cycle_s``) as the lazy actuals, the drive's time,
@@ -789,6 +841,13 @@ _EMCY_FOLLOWING_ERROR, _REGISTER_DEVICE_PROFILE, _LIMIT_SWITCHES = _emcy_constan
 
 #: the kernel's own cycle: csp_cycle stands in for this advance and no other
 _PLAIN_ADVANCE = ServoAxisSim.advance
+_PLAIN_ADVANCE_LOADED = ServoAxisSim.advance_loaded
 #: the coupled mechanisms' own advance: member_csp_cycle stands in for this one and no other
 _COUPLED_ADVANCE = CoupledDrives.advance
 _CSP_MODE = int(ModesOfOperation.CYCLIC_SYNC_POSITION)
+_CST_MODE = int(ModesOfOperation.CYCLIC_SYNC_TORQUE)
+#: the modes whose SYNC is compiled (csp's cycle in the kernel; cst's plant in Python, the rest
+#: of its SYNC in the kernel)
+_COMPILED_MODES = (_CSP_MODE, _CST_MODE)
+_TORQUE_MODE = float(LoopMode.TORQUE)  # (as ServoAxisSim._load_command stores the mode)
+

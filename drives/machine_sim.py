@@ -183,8 +183,14 @@ class GantryMember(ServoAxisSim):
             self.machine._place_member(self.index, position_m, velocity_m_s)
 
     def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
-        raise RuntimeError(f"member {self.name} is advanced by its machine: "
-                           f"{type(self.machine).__name__}.advance(cycle_s, commands)")
+        raise self._advanced_by_machine()
+
+    def advance_loaded(self, cycle_s: float) -> float:
+        raise self._advanced_by_machine()
+
+    def _advanced_by_machine(self) -> RuntimeError:
+        return RuntimeError(f"member {self.name} is advanced by its machine: "
+                            f"{type(self.machine).__name__}.advance(cycle_s, commands)")
 
     def advance_traced(self, cycle_s: float, command: AxisCommand) -> tuple[Actuals, np.ndarray]:
         raise RuntimeError(f"member {self.name} is advanced by its machine: "
@@ -630,18 +636,20 @@ class UpAxisSim(ServoAxisSim):
         if mech is not None:
             mech.reset(position_m)
 
-    def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
+    def advance_loaded(self, cycle_s: float) -> float:
         # one plant step at a time: the mechanics take each step's force (a cycle is one step
-        # when the current loop runs at the bus rate; a late SYNC's catch-up may be several)
+        # when the current loop runs at the bus rate; a late SYNC's catch-up may be several);
+        # the record is the last step's
         steps = self.steps_per_cycle(cycle_s)
         h = self.plant_step_s
-        actuals: Actuals | None = None
+        run_step = super().advance_loaded
+        forces = self._z_forces
+        x = self._x
         for _ in range(steps):
-            actuals = super().advance(h, command)
-            self._z_forces.append(float(self._x[K.X_F_DRIVE]))
+            run_step(h)
+            forces.append(float(x[K.X_F_DRIVE]))
             self._step_mechanics()
-        assert actuals is not None
-        return actuals
+        return h
 
     def _step_mechanics(self) -> None:
         """Step the mechanics for every plant step both drives have run (Z alone: each)."""
@@ -675,17 +683,18 @@ class UpAxisGuideSim(ServoAxisSim):
         self.z: UpAxisSim | None = None
         self.forces: list[float] = []
 
-    def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
-        if self.z is None:
+    def advance_loaded(self, cycle_s: float) -> float:
+        z = self.z
+        if z is None:
             raise ValueError("UpAxisGuideSim: attach it to the Z drive's UpAxisSim first")
         steps = self.steps_per_cycle(cycle_s)
-        actuals: Actuals | None = None
+        h = self.plant_step_s
+        run_step = super().advance_loaded
         for _ in range(steps):
-            actuals = super().advance(self.plant_step_s, command)
+            run_step(h)
             self.forces.append(float(self._x[K.X_F_DRIVE]))
-            self.z._step_mechanics()
-        assert actuals is not None
-        return actuals
+            z._step_mechanics()
+        return h
 
 
 __all__ = ["MEMBER_NAMES", "ArmLink", "ArmParams", "ArmSim", "ArmTruth", "ColumnParams",

@@ -36,17 +36,23 @@ from tests.fieldbus import equivalence_scenarios as scenarios
 NODE_IDS = (1, 2, 3)
 CYCLE_S = 0.001
 _RPDO = struct.Struct("<HiH")
+_RPDO_CST = struct.Struct("<Hih")
+CST = 10  # 0x6060: cyclic synchronous torque (CiA 402-2 6.2)
+CSP = 8
 
 
 class _Master:
-    """SYNC plus one csp set-point per drive per cycle; drive 3's set-points stop at ``cut_s``."""
+    """SYNC plus one csp set-point per drive per cycle; drive 3's set-points stop at ``cut_s``.
+    With ``torque``, for drives in cst: the RPDO's third object (0x60B2, the torque offset, the
+    force a cst drive adds to its target torque 0x6071) a sine of zero mean, in per mille."""
 
-    def __init__(self, clock: SimClock, cpm: float, cut_s: float) -> None:
+    def __init__(self, clock: SimClock, cpm: float, cut_s: float, torque: bool = False) -> None:
         self.clock = clock
         self.sync = SyncProducer(period_s=CYCLE_S)
         self.cpm = cpm
         self.cut_ns = round(cut_s * 1e9)
         self.k = 0
+        self.torque = torque
 
     def accepts(self, cob_id: int) -> bool:
         return False
@@ -58,9 +64,14 @@ class _Master:
         out = self.sync.process(now_ns)
         if out:
             self.k += 1
-            out += [frame(0x200 + n, _RPDO.pack(0x000F, self._target(n), 40 * n))
-                    for n in NODE_IDS if n != 3 or now_ns < self.cut_ns]
+            out += [frame(0x200 + n, self._rpdo(n)) for n in NODE_IDS if n != 3 or now_ns < self.cut_ns]
         return out
+
+    def _rpdo(self, n: int) -> bytes:
+        if self.torque:
+            return _RPDO_CST.pack(0x000F, self._target(n),
+                                  round(30 * n * math.sin(2.0 * math.pi * 4.0 * self.k * CYCLE_S)))
+        return _RPDO.pack(0x000F, self._target(n), 40 * n)
 
     def _target(self, n: int) -> int:
         x = 0.005 * n * (1.0 - math.cos(2.0 * math.pi * 1.5 * self.k * CYCLE_S))
@@ -70,7 +81,8 @@ class _Master:
         return self.sync.next_deadline_ns()
 
 
-def _network(cut_s: float, remap_at_s: float | None, *, up_axis_z: bool = False) -> dict[str, Any]:
+def _network(cut_s: float, remap_at_s: float | None, *, up_axis_z: bool = False,
+             mode: int = CSP) -> dict[str, Any]:
     clock = SimClock()
     bus = LocalBus(clock)
     frames: list[tuple[float, int, bytes]] = []
@@ -99,10 +111,10 @@ def _network(cut_s: float, remap_at_s: float | None, *, up_axis_z: bool = False)
     nmt = NmtMaster()
     for d in drives:
         d.on_frame(nmt.command(NmtCommand.START, d.node_id), 0)
-        d.od.find(0x6060).set(8)
+        d.od.find(0x6060).set(mode)
         for cw in (0x06, 0x07, 0x0F):
             d.od.find(0x6040).set(cw)
-    master = _Master(clock, drives[0].cpm, cut_s)
+    master = _Master(clock, drives[0].cpm, cut_s, torque=mode == CST)
     NodeHost(master, clock, bus.attach("master")).start()
     if remap_at_s is not None:
         clock.advance(remap_at_s)
@@ -292,3 +304,45 @@ def test_the_arm_on_can_is_the_reference(monkeypatch: pytest.MonkeyPatch) -> Non
     assert frames == frames_ref
     assert out == out_ref
     assert calls["fast"] > 1000
+
+
+@pytest.mark.parametrize("up_axis_z", [False, True], ids=["kernel", "own-advance"])
+def test_drives_in_cst_are_the_references(up_axis_z: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Cyclic synchronous torque (CiA 402-2 6.2, 0x6060 = 10): the SYNC compiled with its plant
+    in Python (the torque command, the sim's advance: the kernel's cycle, or the up-axis's
+    coupled mechanics with it) against the full path, through a remap of drive 2's RPDO1 to
+    the target torque 0x6071 in mid-run (CiA 301 7.2.2.4: the master's frames then too long,
+    EMCY 0x8220); and the steady SYNCs do take the compiled call."""
+    import drives.cyclic as cyclic
+
+    calls = {"compiled": 0}
+    run = cyclic.CompiledSync._run
+
+    def counting(self, *args):  # type: ignore[no-untyped-def]
+        out = run(self, *args)
+        calls["compiled"] += out[0] == cyclic.CK.PLAIN
+        return out
+
+    def line() -> dict[str, Any]:
+        monkeypatch.setattr(cyclic.CompiledSync, "_run", counting)
+        return _network(cut_s=10.0, remap_at_s=0.1, up_axis_z=up_axis_z, mode=CST)
+
+    ref, new = _both(line, monkeypatch)
+    _compare(ref, new)
+    emcy = {(cid, data[:2]) for _, cid, data in ref["frames"] if 0x81 <= cid <= 0xFF}
+    assert (0x82, (0x8220).to_bytes(2, "little")) in emcy
+    # the torque offset moved the drives: the force actual 0x6077 follows the sine
+    assert {int(ref["od"][k][(0x6077, 0)]) for k in (1, 2)} != {0}
+    assert ref["states"][1:] == ["OPERATION_ENABLED"] * 2
+    if up_axis_z:
+        assert abs(float(ref["mechanics"][1])) > 0.0  # the base moved: the mechanics stepped
+        # drive 1 on the up-axis's mechanics (not tuned for this drive) draws more than its
+        # continuous current: the I2t fault (EMCY 0x2310), which the compiled call hands to
+        # the cycle's end in Python, as the full path raises it
+        assert (0x81, (0x2310).to_bytes(2, "little")) in emcy
+        assert ref["states"][0] == "FAULT_REACTION_ACTIVE"
+    else:
+        assert ref["states"][0] == "OPERATION_ENABLED"
+    # the drives' SYNCs for 0.4 s in the compiled call (all but the boot's and those around
+    # the remap and the fault); the reference takes none
+    assert calls["compiled"] > (0.5 if up_axis_z else 0.9) * 3 * 400

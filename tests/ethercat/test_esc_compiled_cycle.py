@@ -9,11 +9,16 @@ it must change nothing the line carries. Here against the full path (``DriveNode
 objects, through enable in csp, a ramp of targets, a remap of the TxPDO in PRE-OP (0x1A00,
 ETG.1000.6 5.6.7.4) and the ramp again on the new layout; and a mapping it must leave to the
 ESC (the modes of operation 0x6060 in the RxPDO, whose hook the compiled call does not run).
+In cyclic synchronous torque too (0x6060 = 10, CiA 402-2 6.2: the up-axis's drives), whose
+plant runs in Python before the compiled rest of the cycle: on the kernel's cycle, and on the
+up-axis's coupled mechanics (drives.machine_sim.UpAxisSim), through a torque sine and a
+controlword that disables the drive and enables it again.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -21,6 +26,7 @@ from typing import Any
 import pytest
 
 import drives.cyclic as cyclic
+from drives.machine_sim import UpAxisSim
 from drives.node import DriveConfig, DriveNode
 from fieldbus.clock import SimClock
 from fieldbus.ethercat.al import AlState
@@ -213,3 +219,64 @@ def test_a_mapping_the_compiled_cycle_leaves_to_the_esc_is_the_reference(monkeyp
     # runs, so every cycle is applied and packed by the ESC
     assert taken == 0
     assert ref["state"].name == "OPERATION_ENABLED"
+
+
+def _cst_line(*, own_advance: bool) -> dict[str, Any]:
+    """The drive in cst behind its ESC: the torque offset of the RxPDO (0x60B2, the third
+    object: the force a cst drive adds to its target torque) a sine, the drive disabled at
+    cycle 120 (controlword 0x07: switched on, CiA 402-2 6.3) and enabled again at 160."""
+    from emulator.reproduce.up_axis import up_axis
+
+    clock = SimClock()
+    pcap = io.BytesIO()
+    bus = EthercatBus(clock, trace=EthernetPcapWriter(pcap))
+    drive = DriveNode(4, DriveConfig(start_position_m=0.02))
+    if own_advance:
+        drive.sim = UpAxisSim(drive.sim.config, up_axis().params, position_m=0.02)
+    host = SlaveNodeHost(drive, clock)
+    bus.attach(host.slave)
+    host.start()
+    m = EthercatMaster(bus)
+    inputs: list[bytes] = []
+
+    async def main() -> None:
+        await to_preop(m)
+        await m.sdo_download(0, MODES_OF_OPERATION, 0, struct.pack("<b", 10))
+        await m.configure_process_data()
+        await m.configure_dc()
+        await m.configure_sync0(CYCLE_S)
+        await m.request_state(AlState.SAFE_OP)
+        await m.request_state(AlState.OP)
+        await m.run_cyclic(CYCLE_S, 3)
+        for cw in (0x06, 0x07, 0x0F):
+            m.output_image(0)[:] = RXPDO.pack(cw, 0, 0)
+            await m.run_cyclic(CYCLE_S, 4)
+        for k in range(260):
+            cw = 0x07 if 120 <= k < 160 else 0x0F
+            m.output_image(0)[:] = RXPDO.pack(cw, 0, round(25 * math.sin(2 * math.pi * k / 50)))
+            await m.run_cyclic(CYCLE_S, 1)
+            inputs.append(bytes(m.input_image(0)))
+
+    clock.run(main())
+    od = drive.od
+    return {"pcap": pcap.getvalue(), "inputs": inputs, "state": drive.sm.state,
+            "x": drive.sim._x.tolist(),
+            "mechanics": drive.sim.up_axis.x.tolist() if own_advance else None,
+            "objects": [od.get(i) for i in (0x6041, 0x6064, 0x606C, 0x6077, 0x6078)]}
+
+
+@pytest.mark.parametrize("own_advance", [False, True], ids=["kernel", "up-axis-mechanics"])
+def test_a_drive_in_cst_is_the_reference(own_advance: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
+    ref = _cst_line(own_advance=own_advance)
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
+    calls = _counting(monkeypatch)
+    new = _cst_line(own_advance=own_advance)
+    assert len(ref["pcap"]) > 50_000
+    assert new == ref
+    assert ref["state"].name == "OPERATION_ENABLED"
+    # the force actual 0x6077 followed the sine (and the drive moved)
+    torques = [struct.unpack_from("<h", b, 6)[0] for b in ref["inputs"]]
+    assert max(torques) > 10 and min(torques) < -10
+    # the cycles in operation enabled compiled (220 of 260: not the 40 switched on)
+    assert 200 < calls["taken"] <= 230
