@@ -65,6 +65,8 @@ RPDO_CODES = {"controlword": "H", "target_position": "i", "torque_offset": "h",
               "target_torque": "h", "target_velocity": "i", "velocity_offset": "i",
               "modes_of_operation": "b"}
 _DEFAULT_RPDO1 = ("controlword", "target_position", "torque_offset")
+#: the cst axes' RPDO1 (the master's own loop sends the current as the target torque)
+_CST_RPDO1 = ("controlword", "target_torque")
 _DEFAULT_TPDO1 = ("statusword", "position_counts", "torque_per_mille")  # as Axis attributes
 _MODE_CODES = {"csp": 8, "csv": 9, "cst": 10}  # 0x6060 (CiA 402-2, 6.5.1)
 _INT_RANGE = {"h": (-(2**15), 2**15 - 1), "i": (-(2**31), 2**31 - 1), "b": (-128, 127),
@@ -140,6 +142,9 @@ class Axis:
                        tuple(_TPDO_FIELDS[o][1] for o in m.objects)) for m in config.pdo.tpdo]
         self._rpdo = [(pdo_struct(m, RPDO_CODES, "rpdo", self.name), m.objects)
                       for m in config.pdo.rpdo]
+        #: whether an RPDO carries the torque offset (0x60B2): the feed-forward force is worked
+        #: out only for one that does (a pure function of the set-point, :meth:`_setpoint`)
+        self._sends_torque_offset = any("torque_offset" in m.objects for m in config.pdo.rpdo)
         # 0x6078 is per mille of the rated current 0x6075, the motor's continuous current
         self._maps_current = any("current_actual_value" in m.objects for m in config.pdo.tpdo)
         #: Target torque (0x6071) per mille of rated torque: the controller's current (cst).
@@ -295,12 +300,16 @@ class Axis:
 
     def rpdos(self) -> list[can.Message]:
         """This cycle's RPDOs, by their mappings (RPDO n on COB-ID 0x200 + 0x100 (n - 1) + node)."""
-        x, v, counts, torque = self._setpoint()
+        x, v, counts, torque = self._setpoint(self._sends_torque_offset)
         out = []
         for n, (layout, names) in enumerate(self._rpdo):
             cob = 0x200 + 0x100 * n + self.node_id
             if names == _DEFAULT_RPDO1:  # the CiA 402 default: packed straight (every cycle)
                 out.append(frame(cob, layout.pack(self.controlword & 0xFFFF, counts, torque)))
+                continue
+            if names == _CST_RPDO1:  # cst's, likewise
+                # (the target torque is clamped to INTEGER16 where loop_step sets it)
+                out.append(frame(cob, layout.pack(self.controlword & 0xFFFF, self.target_torque_per_mille)))
                 continue
             values = {"controlword": self.controlword & 0xFFFF, "target_position": counts,
                       "torque_offset": torque, "target_torque": self.target_torque_per_mille,
@@ -325,20 +334,21 @@ class Axis:
             self._shaped_this_cycle = x
         return x
 
-    def _setpoint(self) -> tuple[float, float, int, int]:
+    def _setpoint(self, with_torque: bool = True) -> tuple[float, float, int, int]:
         """This cycle's set-point (shaped, corrected), its velocity, counts and feed-forward
-        torque (per mille, clamped); the target is remembered for the following error."""
+        torque (per mille, clamped; 0 unless ``with_torque``: no RPDO sends it); the target is
+        remembered for the following error."""
         x, v, a = self._shaped_target_m(), self.velocity_m_s, self.acceleration_m_s2
         self._shaped_this_cycle = None
         x += self.correction_position_m
-        force = float(self.feedforward.force_n(x, v, a)) + self.correction_force_n
+        force = float(self.feedforward.force_n(x, v, a)) + self.correction_force_n if with_torque else 0.0
         if self.force_table is not None:  # in step with the set-point: one entry per cycle
             if self.loop is None:
                 force += self.force_table.next_force_n(self.last_following_error_m)
             elif not self._table_taken:  # cst, the loop held this cycle: the entry passes with it
                 self.force_table.next_force_n(self.last_following_error_m)
         self._table_taken = False
-        torque = min(max(self.scaling.force_to_per_mille(force), -32768), 32767)
+        torque = min(max(self.scaling.force_to_per_mille(force), -32768), 32767) if with_torque else 0
         # the csp target leads the trajectory by what the drive's loop needs (feedforward
         # "timing"); the following error stays measured against the trajectory
         lead = self.feedforward.position_lead_m(a) if self.mode == "csp" else 0.0
