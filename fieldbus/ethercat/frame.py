@@ -51,6 +51,24 @@ _U16 = struct.Struct("<H")
 _LEN_MASK = 0x07FF
 _CIRCULATING = 0x4000
 _MORE = 0x8000
+#: A frame's layout, by the lengths of its datagrams' data: one pack for the whole frame (the
+#: Ethernet header, the EtherCAT header, each datagram, the padding to the minimum). The
+#: EtherType is big-endian, the rest little-endian: it is packed as the little-endian number
+#: of its big-endian bytes. Every cyclic frame is encoded twice on its way (sent and back).
+_FRAME_LAYOUTS: dict[tuple[int, ...], struct.Struct] = {}
+_ETHERTYPE_LE = int.from_bytes(ETHERTYPE_ETHERCAT.to_bytes(2, "big"), "little")
+_LAYOUTS_KEPT = 256
+
+
+def _frame_layout(lengths: tuple[int, ...]) -> struct.Struct:
+    fmt = "<6s6sHH" + "".join(f"BBIHH{n}sH" for n in lengths)
+    size = ETH_HEADER_BYTES + ECAT_HEADER_BYTES + sum(DATAGRAM_OVERHEAD_BYTES + n for n in lengths)
+    if size < ETH_MIN_FRAME_BYTES:
+        fmt += f"{ETH_MIN_FRAME_BYTES - size}x"
+    if len(_FRAME_LAYOUTS) >= _LAYOUTS_KEPT:
+        _FRAME_LAYOUTS.clear()
+    layout = _FRAME_LAYOUTS[lengths] = struct.Struct(fmt)
+    return layout
 
 
 class Command(IntEnum):
@@ -184,6 +202,24 @@ class EthercatFrame:
         return max(ETH_MIN_FRAME_BYTES, ETH_HEADER_BYTES + ECAT_HEADER_BYTES + self._checked_datagrams_length())
 
     def encode(self) -> bytes:
+        """The frame's bytes (padded to the Ethernet minimum): :meth:`encode_by_datagram`'s, in
+        one pack of the frame's layout."""
+        n = self._checked_datagrams_length()
+        dgs = self.datagrams
+        lengths = tuple([len(d.data) for d in dgs])
+        layout = _FRAME_LAYOUTS.get(lengths)
+        if layout is None:
+            layout = _frame_layout(lengths)
+        args: list[object] = [self.dst, self.src, _ETHERTYPE_LE, n | ECAT_TYPE_DATAGRAMS << 12]
+        last = len(dgs) - 1
+        for i, d in enumerate(dgs):
+            word = len(d.data) | (_CIRCULATING if d.circulating else 0) | (_MORE if i < last else 0)
+            args += (d.cmd, d.idx & 0xFF, d.address, word, d.irq & 0xFFFF, d.data, d.wkc & 0xFFFF)
+        return layout.pack(*args)
+
+    def encode_by_datagram(self) -> bytes:
+        """The frame's bytes, datagram by datagram (:meth:`Datagram.encode`): the reference
+        :meth:`encode` is held to (tests/ethercat/test_frame.py)."""
         n = self._checked_datagrams_length()
         body = b"".join(d.encode(i + 1 < len(self.datagrams)) for i, d in enumerate(self.datagrams))
         raw = _ETH.pack(self.dst, self.src, ETHERTYPE_ETHERCAT) + _U16.pack(n | ECAT_TYPE_DATAGRAMS << 12) + body
@@ -193,8 +229,20 @@ class EthercatFrame:
         """What :meth:`decode` makes of :meth:`encode`'s bytes, made from the fields (the bus hands
         every frame it sends to the slaves as such a copy): the same datagrams, with the header
         fields cut to their widths on the wire."""
-        out = [Datagram(dg.cmd, dg.address, dg.data, idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF,
-                        irq=dg.irq & 0xFFFF, circulating=dg.circulating) for dg in self.datagrams]
+        out = []
+        for dg in self.datagrams:
+            cmd = dg.cmd
+            if type(cmd) is not Command or len(dg.data) > MAX_DATAGRAM_DATA_BYTES:
+                out.append(Datagram(cmd, dg.address, dg.data, idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF,
+                                    irq=dg.irq & 0xFFFF, circulating=dg.circulating))
+                continue
+            # Datagram(...) with its __post_init__'s steps done here (the command is one, the
+            # length within bounds): one object and its dict, every datagram of every frame
+            copy = _new(Datagram)
+            copy.__dict__.update(cmd=cmd, address=dg.address & 0xFFFFFFFF, data=bytearray(dg.data),
+                                 idx=dg.idx & 0xFF, wkc=dg.wkc & 0xFFFF, irq=dg.irq & 0xFFFF,
+                                 circulating=dg.circulating)
+            out.append(copy)
         return EthercatFrame(out, bytes(self.dst), bytes(self.src))
 
     @classmethod
@@ -234,6 +282,9 @@ class EthercatFrame:
             if not word & _MORE:
                 break
         return cls(datagrams, dst, src)
+
+
+_new = object.__new__
 
 
 def wire_bytes(frame_length: int) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import struct
 
 import pytest
@@ -93,3 +94,36 @@ def test_wire_time_includes_preamble_fcs_and_ifg() -> None:
     assert wire_bytes(20) == 84  # padded
     assert wire_time_ns(60) == 6720
     assert wire_time_ns(1514) == (8 + 1514 + 4 + 12) * 80
+
+
+def _random_frames(seed: int, n: int) -> list[EthercatFrame]:
+    rng = random.Random(seed)
+    commands = list(Command)
+    frames = []
+    for _ in range(n):
+        dgs = [Datagram(rng.choice(commands), rng.getrandbits(32),
+                        bytes(rng.getrandbits(8) for _ in range(rng.choice([0, 1, 2, 4, 8, rng.randint(0, 300)]))),
+                        idx=rng.randint(0, 300), wkc=rng.randint(0, 70_000), irq=rng.randint(0, 70_000),
+                        circulating=rng.random() < 0.2)
+               for _ in range(rng.randint(1, 5))]
+        frames.append(EthercatFrame(dgs, src=bytes(rng.getrandbits(8) for _ in range(6))))
+    return frames
+
+
+def test_the_frame_packed_at_once_is_the_datagrams_packed_one_by_one() -> None:
+    """ETG.1000.4 5.3: the one-pack encoder (a layout per frame shape) against the datagram-by-
+    datagram reference, on frames of 1-5 datagrams of 0-300 bytes, short ones padded to 60
+    bytes; the index, IRQ and working counter cut to their widths."""
+    for frame in _random_frames(3, 2000):
+        raw = frame.encode()
+        assert raw == frame.encode_by_datagram()
+        assert len(raw) == frame.length
+
+
+def test_the_copy_on_the_wire_is_what_the_bytes_decode_to() -> None:
+    """The bus hands the slaves EthercatFrame.copy_on_wire(): the frame decode() makes of the
+    bytes, with data buffers of its own (a slave writes into them; the master's stay)."""
+    for frame in _random_frames(4, 1000):
+        copy = frame.copy_on_wire()
+        assert copy == EthercatFrame.decode(frame.encode())
+        assert all(c.data is not d.data for c, d in zip(copy.datagrams, frame.datagrams, strict=True))
