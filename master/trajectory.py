@@ -21,6 +21,7 @@ a target that may change while moving (jog, re-targeting, a stop).
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -111,6 +112,9 @@ class MultiAxisMove:
         #: duration each axis would need alone (before time synchronisation)
         self.independent_durations_s = np.asarray(self._trajectory.independent_min_durations)
         self._jerk_tables = [self._phase_table(dof) for dof in range(n)]
+        #: the same tables as lists, and the target as floats, for :meth:`setpoints`
+        self._jerk_lists = [(ends.tolist(), jerks.tolist()) for ends, jerks in self._jerk_tables]
+        self._at_rest = [Setpoint(p, 0.0, 0.0, 0.0) for p in self.target.tolist()]
 
     def _phase_table(self, dof: int) -> tuple[np.ndarray, np.ndarray]:
         """(phase end times, jerk of each phase) of one axis, brake pre-phase included."""
@@ -154,10 +158,21 @@ class MultiAxisMove:
         return out
 
     def setpoints(self, t: float) -> list[Setpoint]:
-        pos, vel, acc = self.sample(t)
-        jerk = self.jerk(t)
-        return [Setpoint(float(p), float(v), float(a), float(j))
-                for p, v, a, j in zip(pos, vel, acc, jerk, strict=True)]
+        """:meth:`sample` and :meth:`jerk` at ``t`` as one set-point per axis: the same numbers,
+        from ruckig's lists and the phase tables as they are (a bisection for the
+        ``searchsorted``: the master asks every cycle)."""
+        if t >= self.duration_s:
+            return list(self._at_rest)
+        pos, vel, acc = self._trajectory.at_time(max(float(t), 0.0))
+        out = []
+        for p, v, a, (ends, jerks) in zip(pos, vel, acc, self._jerk_lists, strict=True):
+            j = 0.0
+            if t >= 0.0:
+                k = bisect_right(ends, t)
+                if k < len(jerks):
+                    j = jerks[k]
+            out.append(Setpoint(p, v, a, j))
+        return out
 
     def times(self) -> np.ndarray:
         """The cyclic sample times 0, cycle_s, ..., duration_s (n_cycles + 1 of them)."""

@@ -154,3 +154,23 @@ def test_min_jerk_duration_rounded_to_cycles_and_jerk_limit() -> None:
     T = MinimumJerkMove.duration_for_limits(0.1, 0.5, 5.0, j_max=50.0, cycle_s=CYCLE_S)
     assert T / CYCLE_S == pytest.approx(round(T / CYCLE_S), abs=1e-9)
     assert 60 * 0.1 / T**3 <= 50.0
+
+
+@pytest.mark.parametrize("start,target", [([0.0, 0.0, 0.05], [0.30, 0.30, -0.10]),
+                                          ([0.1, 0.2, 0.0], [0.1, -0.05, 0.0])])
+def test_the_setpoints_are_the_sample_and_the_jerk(start: list[float], target: list[float]) -> None:
+    """MultiAxisMove.setpoints (the master's every cycle, from ruckig's lists and a bisection of
+    the phase tables) against sample() and jerk() (numpy, searchsorted), exactly: at every
+    cycle, on the phase boundaries themselves, before the start and after the end."""
+    move = MultiAxisMove(start, target, V_MAX, A_MAX, J_MAX, CYCLE_S)
+    times = list(move.times()) + [-0.001, move.duration_s + 0.5]
+    times += [float(e) for ends, _ in move._jerk_tables for e in ends]
+    for t in times:
+        pos, vel, acc = move.sample(t)
+        jerk = move.jerk(t)
+        want = [Setpoint(float(p), float(v), float(a), float(j))
+                for p, v, a, j in zip(pos, vel, acc, jerk, strict=True)]
+        got = move.setpoints(t)
+        assert got == want, t
+        assert all(type(x) is float for sp in got for x in (sp.position_m, sp.velocity_m_s,
+                                                               sp.acceleration_m_s2, sp.jerk_m_s3))
