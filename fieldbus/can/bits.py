@@ -17,22 +17,18 @@ cycle-time computations, INCLUDES the 3 intermission bits, because no other
 frame can start during them; ``bits_without_intermission`` is SOF..EOF.
 
 The per-frame cost matters (the link layer runs thousands of frames per
-simulated second, and the daemon counts the bits of every frame on its bus), so
-:func:`frame_bits` uses table-driven CRC and stuffing over the data bytes,
-compiled (the byte loop is most of a frame's cost, and set-points and actual
-values make most payloads new to the LRU cache in front of it);
-:func:`frame_bit_sequence`, :func:`crc15` and :func:`stuff` are the plain
-bit-by-bit reference, and the tests check the two agree.
+simulated second), so :func:`frame_bits` uses table-driven CRC and stuffing
+over the data bytes and an LRU cache, and the link's :func:`stuffed_bits` the
+same loop compiled (:mod:`fieldbus.can.bits_kernel`); :func:`frame_bit_sequence`,
+:func:`crc15` and :func:`stuff` are the plain bit-by-bit reference, and the
+tests check the two agree.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-
-import numpy as np
-from numba import njit
 
 CRC15_POLY = 0x4599
 # ACK delimiter, ACK slot, CRC delimiter ... counted separately so callers can locate errors.
@@ -204,6 +200,11 @@ def _build_crc_table() -> list[int]:
 _STUFF_TABLE = _build_stuff_table()
 _STUFF_TABLE_7 = _build_stuff_table(7)  # the top 7 bits of the CRC sequence
 _CRC_TABLE = _build_crc_table()
+# The same tables with the state already scaled to a row offset (state * 256), so the
+# per-byte step is one index and one tuple unpack (this loop runs for every data frame
+# whose payload has not been seen: with changing set-points and actual values, most).
+_STUFF_ROWS = [(k, s * 256) for k, s in _STUFF_TABLE]
+_STUFF_ROWS_7 = [(k, s * 256) for k, s in _STUFF_TABLE_7]
 
 
 @lru_cache(maxsize=4096)
@@ -218,37 +219,21 @@ def _header_state(can_id: int, extended: bool, remote: bool, dlc: int) -> tuple[
     return stuffed, state, crc15(bits), len(bits)
 
 
-# The tables as arrays for the compiled loop: stuff bits and next state by state * 256 + byte (and
-# by state * 128 + the CRC sequence's top 7 bits), the CRC step by byte.
-_STUFF_BITS = np.array([k for k, _ in _STUFF_TABLE], dtype=np.int64)
-_STUFF_NEXT = np.array([s for _, s in _STUFF_TABLE], dtype=np.int64)
-_STUFF_BITS_7 = np.array([k for k, _ in _STUFF_TABLE_7], dtype=np.int64)
-_STUFF_NEXT_7 = np.array([s for _, s in _STUFF_TABLE_7], dtype=np.int64)
-_CRC_STEP = np.array(_CRC_TABLE, dtype=np.int64)
-
-
-@njit(cache=True)
-def _data_stuff_and_crc(data: bytes, stuffed: int, state: int, crc: int) -> tuple[int, int]:
-    """The data bytes and the CRC sequence stuffed after the header's state: (stuff bits, CRC)."""
-    for j in range(len(data)):
-        byte = data[j]
-        i = state * 256 + byte
-        stuffed += _STUFF_BITS[i]
-        state = _STUFF_NEXT[i]
-        crc = ((crc << 8) & 0x7FFF) ^ _CRC_STEP[((crc >> 7) ^ byte) & 0xFF]
-    # CRC sequence: 15 bits = the 7 high bits, then the low byte.
-    i = state * 128 + (crc >> 8)
-    stuffed += _STUFF_BITS_7[i]
-    state = _STUFF_NEXT_7[i]
-    stuffed += _STUFF_BITS[state * 256 + (crc & 0xFF)]
-    return stuffed, crc
-
-
 def _stuff_and_crc(can_id: int, data: bytes, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int]:
     """(stuff bits, CRC, unstuffed length) of SOF..CRC sequence, by the byte-wise tables."""
     stuffed, state, crc, n_header = _header_state(can_id, extended, remote, dlc)
-    stuffed, crc = _data_stuff_and_crc(data, stuffed, state, crc)
-    return stuffed, crc, n_header + 8 * len(data) + 15
+    rows = _STUFF_ROWS
+    crc_table = _CRC_TABLE
+    row = state * 256
+    for byte in data:
+        k, row = rows[row + byte]
+        stuffed += k
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+    # CRC sequence: 15 bits = the 7 high bits, then the low byte.
+    k, row = _STUFF_ROWS_7[(row >> 1) + (crc >> 8)]  # row >> 1 = state * 128
+    stuffed += k
+    k, row = rows[row + (crc & 0xFF)]
+    return stuffed + k, crc, n_header + 8 * len(data) + 15
 
 
 @lru_cache(maxsize=8192)
@@ -313,5 +298,24 @@ def stuffed_bits(can_id: int, data: bytes, extended: bool, remote: bool, dlc: in
     # the full check (and its error).
     if extended or remote or not 0 <= can_id <= MAX_STANDARD_ID or dlc != len(data) or dlc > 8:
         dlc = _check(can_id, data, extended, remote, dlc)
-    stuffed, _, n_unstuffed = _stuff_and_crc(can_id, data, extended, remote, dlc)
-    return n_unstuffed + stuffed
+    stuffed, state, crc, n_header = _header_state(can_id, extended, remote, dlc)
+    loop = _compiled_loop
+    if loop is None:
+        loop = _load_compiled_loop()
+    stuffed, _ = loop(data, stuffed, state, crc)
+    return n_header + 8 * len(data) + 15 + stuffed
+
+
+_DataLoop = Callable[[bytes, int, int, int], tuple[int, int]]
+_compiled_loop: _DataLoop | None = None
+
+
+def _load_compiled_loop() -> _DataLoop:
+    """fieldbus.can.bits_kernel's loop, imported at the first frame (not with this module: see
+    that module's doc)."""
+    global _compiled_loop
+    from fieldbus.can.bits_kernel import data_stuff_and_crc
+
+    loop: _DataLoop = data_stuff_and_crc
+    _compiled_loop = loop
+    return loop

@@ -37,6 +37,7 @@ from fieldbus.can.bits import (
     frame_bits,
     frame_bits_reference,
     stuff,
+    stuffed_bits,
     worst_case_bits,
 )
 
@@ -168,7 +169,7 @@ def test_every_frame_within_worst_case_bound(frame: tuple) -> None:
     """The stuffing bound 8n+44+floor((34+8n-1)/4) (base) / 8n+64+floor((54+8n-1)/4) (ext) holds.
 
     For a remote frame the data field is empty, so the bound for n = 0 applies.
-    The fast table-driven count must equal the bit-by-bit reference.
+    The fast table-driven count, and the link's compiled one, must equal the bit-by-bit reference.
     """
     can_id, payload, extended, remote = frame
     if remote:
@@ -180,6 +181,9 @@ def test_every_frame_within_worst_case_bound(frame: tuple) -> None:
         ref = frame_bits_reference(can_id, payload, extended=extended)
         n = len(payload)
     assert fb == ref
+    # the link's per-frame count, its loop compiled (fieldbus.can.bits_kernel): the same number
+    data = b"" if remote else payload
+    assert stuffed_bits(can_id, data, extended, remote, payload if remote else len(payload)) == ref.stuffed_bits
     assert fb.bits_without_intermission <= worst_case_bits(n, extended=extended)
     assert fb.total_bits == fb.bits_without_intermission + 3
     unstuffed = (34 if not extended else 54) + 8 * n
