@@ -7,8 +7,9 @@ The real-time factors of ``drive_network_rtf`` and ``up_axis_rtf`` move with the
 than a change of the cyclic path does (here the same up-axis line ran at 0.17x and 0.26x real
 time in consecutive runs), and ``cycle_cost``'s Python calls weigh a ``len()`` like a frame's
 whole encoding. The instructions a run executes do neither: cachegrind counts them
-(``--cache-sim=no``: the count alone), exactly the same on every run of the same code
-(``PYTHONHASHSEED=0``). Each case runs twice, in processes of its own, at two lengths, and the
+(``--cache-sim=no``: the count alone), the same on every run of the same code within a few instructions
+a cycle (``PYTHONHASHSEED=0``, one BLAS thread: idle OpenBLAS threads spin, and cachegrind
+counted theirs too, runs 5 % apart). Each case runs twice, in processes of its own, at two lengths, and the
 instructions per cycle are the difference over the difference in cycles, so that start-up,
 imports, the compiled kernels' loading and the network's boot drop out:
 
@@ -77,7 +78,9 @@ def child(case: str, arg: str) -> float:
 
 def instructions(case: str, arg: str) -> tuple[int, float]:
     """(instructions, cycles) of one run of ``case`` under cachegrind."""
-    env = dict(os.environ, PYTHONHASHSEED="0")
+    # one thread: OpenBLAS's idle threads spin, and cachegrind counts their instructions too
+    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
+               MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
     proc = subprocess.run(
         ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--cachegrind-out-file=/dev/null",
          sys.executable, "-m", "benchmarks.cycle_instructions", "--child", case, arg],
