@@ -1027,11 +1027,13 @@ class EthercatSlave:
                     pass  # as an RPDO: a refused value leaves the object unchanged
 
     def _pack_inputs(self) -> None:
-        if not self.tx_maps:
-            return
-        sm = self._sm_list()[SM_INPUTS]
-        data = b"".join(m.pack() for m in self.tx_maps)
-        self.mem[sm.start:sm.start + len(data)] = data
+        if self.tx_maps:
+            self._write_inputs(b"".join(m.pack() for m in self.tx_maps))
+
+    def _write_inputs(self, data: bytes) -> None:
+        """The inputs' bytes into the SM3 buffer (packed here, or by the application's compiled cycle)."""
+        start = self._sm_list()[SM_INPUTS].start
+        self.mem[start:start + len(data)] = data
 
     def _cycle(self, now_ns: int) -> None:
         offer = self.offer
@@ -1049,8 +1051,7 @@ class EthercatSlave:
                 if fresh:
                     self._outputs_fresh = False
                 if self.tx_maps:
-                    start = self._sm_list()[SM_INPUTS].start
-                    self.mem[start:start + self.input_bytes] = offer.tx
+                    self._write_inputs(offer.tx)
                 self.cycles += 1
                 return
         else:

@@ -221,7 +221,7 @@ def test_a_mapping_the_compiled_cycle_leaves_to_the_esc_is_the_reference(monkeyp
     assert ref["state"].name == "OPERATION_ENABLED"
 
 
-def _cst_line(*, own_advance: bool) -> dict[str, Any]:
+def _cst_line(*, own_advance: bool, jitter_ns: float = 0.0) -> dict[str, Any]:
     """The drive in cst behind its ESC: the torque offset of the RxPDO (0x60B2, the third
     object: the force a cst drive adds to its target torque) a sine, the drive disabled at
     cycle 120 (controlword 0x07: switched on, CiA 402-2 6.3) and enabled again at 160."""
@@ -233,7 +233,7 @@ def _cst_line(*, own_advance: bool) -> dict[str, Any]:
     drive = DriveNode(4, DriveConfig(start_position_m=0.02))
     if own_advance:
         drive.sim = UpAxisSim(drive.sim.config, up_axis().params, position_m=0.02)
-    host = SlaveNodeHost(drive, clock)
+    host = SlaveNodeHost(drive, clock, jitter=JitterModel(sigma_ns=jitter_ns, seed=7))
     bus.attach(host.slave)
     host.start()
     m = EthercatMaster(bus)
@@ -280,3 +280,19 @@ def test_a_drive_in_cst_is_the_reference(own_advance: bool, monkeypatch: pytest.
     assert max(torques) > 10 and min(torques) < -10
     # the cycles in operation enabled compiled (220 of 260: not the 40 switched on)
     assert 200 < calls["taken"] <= 230
+
+
+@pytest.mark.parametrize("jitter_ns", [500.0, 20_000.0])
+def test_a_drive_in_cst_under_a_jittered_sync0_is_the_reference(jitter_ns: float,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """cst off the drive's grid (the ESC's SYNC0 output jitter), on the up-axis's mechanics: early
+    pulses end a part cycle through the sim's own advance, late ones follow a cycle ended at its
+    deadline (the full path's); the compiled call takes what it can."""
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", False)
+    ref = _cst_line(own_advance=True, jitter_ns=jitter_ns)
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", True)
+    calls = _counting(monkeypatch)
+    new = _cst_line(own_advance=True, jitter_ns=jitter_ns)
+    assert new == ref
+    assert ref["state"].name == "OPERATION_ENABLED"
+    assert calls["taken"] > 100

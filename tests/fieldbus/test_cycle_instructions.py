@@ -1,5 +1,5 @@
-"""benchmarks.cycle_instructions: its runs and its arithmetic (the valgrind runs themselves are the
-benchmark's, minutes each; here what it reads from them and what it runs in them)."""
+"""benchmarks.cycle_instructions: what it reads from cachegrind and what it makes of it (the valgrind
+runs themselves are the benchmark's, minutes each)."""
 
 from __future__ import annotations
 
@@ -25,11 +25,21 @@ def test_the_cost_per_cycle_is_the_difference_over_the_difference() -> None:
     assert CI.per_cycle((1000 + 10 * 50, 10.0), (1000 + 40 * 50, 40.0)) == (50.0, 30.0)
 
 
+def test_an_unknown_case_is_named() -> None:
+    with pytest.raises(ValueError, match="unknown case 'gantry'"):
+        CI.child("gantry", "1")
+
+
 @pytest.mark.parametrize("case,arg,cycles", [("physics", "0.05", 50.0), ("local", "0.05", 60.0)])
 def test_a_child_runs_its_case_for_the_cycles_it_reports(case: str, arg: str, cycles: float) -> None:
     assert CI.child(case, arg) == cycles
 
 
-def test_an_unknown_case_is_named() -> None:
-    with pytest.raises(ValueError, match="unknown case 'gantry'"):
-        CI.child("gantry", "1")
+def test_the_cycles_a_child_reports_are_the_cycles_the_bus_carried() -> None:
+    """The drive-network children report the cycles by their simulated length: the runs do carry
+    one SYNC, three RPDOs and three TPDOs per 1 ms more for each millisecond longer, so the
+    difference of two runs is that many cycles (what the benchmark divides by)."""
+    from benchmarks import drive_network_rtf as D
+
+    short, long = D.local_bus_rtf(0.05)[1], D.local_bus_rtf(0.10)[1]
+    assert long - short == 7 * (CI.child("local", "0.10") - CI.child("local", "0.05"))
