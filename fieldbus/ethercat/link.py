@@ -12,8 +12,9 @@ NMT reset (0x81/0x82)     scan, station addresses, mailboxes, INIT -> PRE-OP; a 
 SDO request 0x600 + n     a CoE SDO request mailbox (the same 8 bytes); the CoE SDO
                           response comes back as 0x580 + n (an upload is fetched whole over
                           CoE and handed back in CiA 301's own frames)
-NMT start                 process image from the PDO mapping written in PRE-OP, DC and
-                          SYNC0 on the master's SYNC grid, SAFE-OP, OP
+NMT start                 the PDO assignment (0x1C12/0x1C13) from the PDOs the master made
+                          valid or invalid in PRE-OP (their COB-IDs' bit 31), the process
+                          image from it, DC and SYNC0 on the master's SYNC grid, SAFE-OP, OP
 NMT stop / pre-op         SAFE-OP (outputs off: the "stopped" of EtherCAT) / PRE-OP
 SYNC 0x080                one frame: LRD of the inputs (-> the TPDOs, 0x180 + n ...), the
                           DC drift datagram (FRMW 0x0910) and a BRD of the SM1 status
@@ -62,6 +63,7 @@ import can
 
 from fieldbus.cia301.abort import SdoAbortCode
 from fieldbus.cia301.nmt import NmtCommand, NmtState
+from fieldbus.cia301.pdo import RPDO_MAPPING, TPDO_MAPPING
 from fieldbus.cia301.sdo_client import SdoClientError
 from fieldbus.cia301.service import Event, frame
 from fieldbus.clock import Timer, s_to_ns
@@ -78,7 +80,13 @@ from fieldbus.ethercat.master import (
     SlaveConfig,
     WorkingCounterFault,
 )
-from fieldbus.ethercat.slave import SM_BYTES, SM_MAILBOX_IN, SM_STATUS_MAILBOX_FULL, Reg
+from fieldbus.ethercat.slave import (
+    RXPDO_ASSIGN,
+    SM_BYTES,
+    SM_MAILBOX_IN,
+    SM_STATUS_MAILBOX_FULL,
+    Reg,
+)
 from fieldbus.transport import FrameCallback
 
 log = logging.getLogger("servonet.ethercat")
@@ -140,6 +148,9 @@ class _Node:
     heartbeat_due_ns: int | None = None
     mailbox: _Mailbox = field(default_factory=_Mailbox)
     last_sdo: bytes = b""
+    #: mapping record (0x1600.., 0x1A00..) -> whether the master made its PDO valid (True) or
+    #: invalid (False) through its COB-ID (sub 1 of 0x1400.., 0x1800..), since the last start
+    pdo_valid: dict[int, bool] = field(default_factory=dict)
 
     @property
     def node_id(self) -> int:
@@ -336,6 +347,7 @@ class EthercatLink:
             positions = [n.config.position for n in targets]
             for node in targets:
                 node.heartbeat_ms, node.heartbeat_due_ns = 0, None
+                node.pdo_valid.clear()  # (its dictionary is back at its defaults)
             self._image_ready = False  # a reset node forgets its process data; START sets it up again
             await m.request_state(AlState.INIT, positions, raise_on_error=False)
         statuses = await m.request_state(AlState.PRE_OP, positions, raise_on_error=False)
@@ -353,7 +365,9 @@ class EthercatLink:
         m = self.master
         if not self._image_ready:
             await self._wait_mailboxes_idle()
-            await m.configure_process_data()
+            await m.configure_process_data(self._reassign)
+            for node in self._nodes:
+                node.pdo_valid.clear()
             self._build_image()
             if self.dc:
                 await m.configure_dc(drift_frames=self.drift_frames)
@@ -391,6 +405,23 @@ class EthercatLink:
             for k, p in enumerate(s.tx_pdos):
                 self._tx.append((node, _cob(p, _TPDO_BASE, k, node.node_id), s.input_offset - n_out + p.offset,
                                  p.length))
+
+    def _reassign(self, position: int, assign: int, assigned: list[int]) -> list[int]:
+        """The PDOs the master made valid in PRE-OP assigned, those it made invalid not
+        (:meth:`EthercatMaster.configure_process_data` writes the assignment if it changes).
+
+        On CAN a PDO is exchanged while its COB-ID's bit 31 is clear (CiA 301 7.5.2.35/7.5.2.37);
+        on EtherCAT the COB-IDs mean nothing and a PDO is exchanged while it is assigned to its
+        SyncManager (ETG.1000.6 5.6.7.4). The master configures by the CiA 301 procedure, so its
+        valid bit is carried over here, in PDO order (their CAN numbers' order, as the image is
+        then laid out). A PDO the master did not touch keeps its assignment: the slave's default
+        (``assign_valid_pdos``: the PDOs valid on CAN)."""
+        node = self._nodes[position]
+        base = RPDO_MAPPING if assign == RXPDO_ASSIGN else TPDO_MAPPING
+        changed = {i: v for i, v in node.pdo_valid.items() if base <= i < base + 0x200}
+        if not changed:
+            return assigned
+        return sorted({i for i in assigned if changed.get(i, True)} | {i for i, v in changed.items() if v})
 
     async def _sync0_start(self) -> int:
         """A SYNC0 start time (system time = the master's clock, ns) on the master's SYNC grid."""
@@ -503,8 +534,15 @@ class EthercatLink:
 
     def _snoop(self, node: _Node, request: bytes, answer: bytes) -> None:
         """An acknowledged expedited download of 0x1017:00 sets the heartbeat the link produces for
-        the slave (CiA 301, 7.5.2.32: producer heartbeat time, ms; 0 = off)."""
-        if request[0] & 0xE3 == 0x23 and request[1:4] == b"\x17\x10\x00" and answer[0] == 0x60:
+        the slave (CiA 301, 7.5.2.32: producer heartbeat time, ms; 0 = off); one of a PDO's COB-ID
+        (0x1400.., 0x1800.. sub 1) makes it valid or invalid, which the next start carries into
+        the PDO assignment (:meth:`_reassign`)."""
+        if request[0] & 0xE3 != 0x23 or answer[0] != 0x60:
+            return
+        index, sub = int.from_bytes(request[1:3], "little"), request[3]
+        if sub == 1 and request[0] & 0x0C == 0 and (0x1400 <= index < 0x1600 or 0x1800 <= index < 0x1A00):
+            node.pdo_valid[index + 0x200] = not request[7] & 0x80  # (bit 31: the top byte's top bit)
+        if request[1:4] == b"\x17\x10\x00":
             size = 4 - ((request[0] >> 2) & 0x03)
             ms = int.from_bytes(request[4:4 + min(size, 2)], "little")
             node.heartbeat_ms = ms

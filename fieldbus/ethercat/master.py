@@ -94,6 +94,10 @@ class AlStateError(EthercatError):
         )
 
 
+#: (position, 0x1C12 or 0x1C13, the mapping indices assigned) -> those to assign instead
+PdoReassign = Callable[[int, int, list[int]], list[int]]
+
+
 @dataclass(frozen=True)
 class WorkingCounterFault(Event):
     """A cyclic datagram came back with another working counter than expected."""
@@ -478,9 +482,12 @@ class EthercatMaster:
         return int.from_bytes(await self.sdo_upload(position, index, sub), "little")
 
     # --- process data -------------------------------------------------------------------
-    async def _pdo_layout(self, position: int, assign: int, mapping_base: int) -> list[PdoLayout]:
+    async def _pdo_layout(self, position: int, assign: int, mapping_base: int,
+                          reassign: PdoReassign | None = None) -> list[PdoLayout]:
         """The PDOs of one direction: those assigned in ``assign`` (0x1C12/0x1C13); without that
-        object, every non-empty mapping record of a valid PDO (what the slave compiles too)."""
+        object, every non-empty mapping record of a valid PDO (what the slave compiles too).
+        ``reassign`` may change the assignment read: what it returns, if different, is written
+        (sub 0 = 0, the entries, sub 0 = n: ETG.1000.6 5.6.7.4, in PRE-OP) and laid out."""
         comm_base = mapping_base - 0x200
 
         async def cob_id(index: int) -> int | None:
@@ -492,6 +499,13 @@ class EthercatMaster:
         try:
             n = await self._upload_uint(position, assign, 0)
             indices = [await self._upload_uint(position, assign, k) for k in range(1, n + 1)]
+            wanted = indices if reassign is None else reassign(position, assign, indices)
+            if wanted != indices:
+                await self.sdo_download(position, assign, 0, b"\x00")
+                for k, index in enumerate(wanted, start=1):
+                    await self.sdo_download(position, assign, k, index.to_bytes(2, "little"))
+                await self.sdo_download(position, assign, 0, bytes((len(wanted),)))
+                indices = wanted
         except SdoClientError as err:
             if err.code != SdoAbortCode.OBJECT_DOES_NOT_EXIST:
                 raise
@@ -519,11 +533,12 @@ class EthercatMaster:
             offset += bits // 8
         return out
 
-    async def configure_process_data(self) -> None:
-        """Read each slave's PDO assignment and mapping over CoE; set up SM2/SM3 and the FMMUs."""
+    async def configure_process_data(self, reassign: PdoReassign | None = None) -> None:
+        """Read each slave's PDO assignment and mapping over CoE; set up SM2/SM3 and the FMMUs.
+        ``reassign(position, 0x1C12 or 0x1C13, assigned)`` may change an assignment first."""
         for s in self.slaves:
-            s.rx_pdos = await self._pdo_layout(s.position, RXPDO_ASSIGN, RPDO_MAPPING)
-            s.tx_pdos = await self._pdo_layout(s.position, TXPDO_ASSIGN, TPDO_MAPPING)
+            s.rx_pdos = await self._pdo_layout(s.position, RXPDO_ASSIGN, RPDO_MAPPING, reassign)
+            s.tx_pdos = await self._pdo_layout(s.position, TXPDO_ASSIGN, TPDO_MAPPING, reassign)
             s.output_bytes = sum(p.length for p in s.rx_pdos)
             s.input_bytes = sum(p.length for p in s.tx_pdos)
         total_out = 0

@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 
 from cli.app import app
 from emulator.bench import Bench, make_bench
+from fieldbus.cia301.nmt import NmtCommand
 from fieldbus.cia402.pds import PdsState
 from fieldbus.ethercat.al import AlState, AlStatusCode
 from fieldbus.ethercat.coe import CoeService, Mailbox, MailboxType, split_coe
@@ -261,3 +262,77 @@ def test_demo_runs_the_gantry_on_ethercat_and_writes_the_ethernet_pcap(tmp_path:
     frames = _pcap_frames(pcap)
     assert len(frames) > 2 * figures["cycles"]  # LRD and LWR every cycle, both ways
     assert any(dg.cmd is Command.LWR for f in frames for dg in f.datagrams)
+
+
+def _fin_on(bus: str) -> tuple[Bench, dict[str, Any]]:
+    """The fin actuator (master/machines/fin_actuator.toml: cst, two TPDOs: the motor encoder in
+    TPDO1, the fin encoder 0x60E4:01 and the torque in TPDO2) on ``bus``, its default motion."""
+    from master.config import shipped_machine_path
+    from master.learning import default_motion
+
+    data = tomllib.loads(shipped_machine_path("fin_actuator.toml").read_text())
+    data["bus"] = {"kind": bus, "bitrate": 100_000_000 if bus == "ethercat" else 1_000_000}
+    bench = make_bench(parse_config(data, f"fin actuator on {bus}"))
+    m = bench.master
+
+    async def session() -> dict[str, Any]:
+        await m.boot()
+        await m.enable()
+        await m.home()
+        m.follow_setpoints()
+        for move in default_motion(m).moves:
+            await m.move(move.targets_m, v_max=move.v_max)
+        return m.figures()
+
+    return bench, bench.run(session())
+
+
+def test_a_second_tpdo_the_master_configures_is_assigned_and_exchanged() -> None:
+    """CiA 301 7.2.2.4 on CAN, ETG.1000.6 5.6.7.4 on EtherCAT: the master makes TPDO2 valid
+    (0x1801:01 bit 31 clear) in PRE-OP; behind the ESC that PDO is exchanged only once 0x1A01 is
+    assigned to SM3 in 0x1C13, which the link writes at NMT start. Without it the fin's TPDO2
+    never came, the master's loop never ran (it steps on a cycle's whole set of TPDOs) and the
+    first move ended in the master's following-error fault at its 2 mm window. With it the fin
+    moves as it does on CAN: the same following error (the link keeps CAN's timing), and the
+    fin encoder's position arrives in the master."""
+    figures = {}
+    for bus in ("can", "ethercat"):
+        bench, figures[bus] = _fin_on(bus)
+        assert "fault" not in figures[bus]
+        assert bench.master.stats.late_tpdos == 0
+    drive = bench.drives["FIN"]
+    assert [drive.od.get(0x1C13, k) for k in range(3)] == [2, 0x1A00, 0x1A01]
+    assert [drive.od.get(0x1C12, k) for k in range(2)] == [1, 0x1600]
+    slave = bench.line.slaves["FIN"] if bench.line is not None else None
+    assert slave is not None and slave.input_bytes == 8 + 6
+    can_fe, ecat_fe = (figures[b]["following_error_rms_m"]["FIN"] for b in ("can", "ethercat"))
+    assert can_fe > 1e-5
+    assert abs(ecat_fe - can_fe) < 0.05 * can_fe
+
+
+def test_a_pdo_the_master_makes_invalid_is_no_longer_assigned() -> None:
+    """The other way (CiA 301 7.2.2.4: a PDO whose COB-ID has bit 31 set does not exist): TPDO1
+    of an axis disabled in PRE-OP by the master leaves 0x1C13 at the next start, and TPDO1 made
+    valid again comes back; a PDO the master never touched keeps its default assignment."""
+    bench = homed_bench()
+    m = bench.master
+    line = bench.line
+    assert line is not None
+    node = m.axes["Y"].node_id
+    drive = bench.drives["Y"]
+    tpdo1 = list(m.axes["Y"].config.pdo.tpdo[0].entries)
+
+    async def remap(enabled: bool) -> None:
+        m.net.command(NmtCommand.ENTER_PRE_OPERATIONAL, node)
+        await bench.clock.sleep(0.05)
+        await m.net.configure_pdo(node, "tpdo", 1, tpdo1, enabled=enabled)
+        m.net.command(NmtCommand.START, node)
+        await bench.clock.sleep(0.05)
+
+    bench.run(remap(False))
+    assert drive.od.get(0x1C13, 0) == 0
+    assert line.slaves["Y"].input_bytes == 0
+    assert drive.od.get(0x1C12, 0) == 1  # (RxPDO1: not touched by this remap)
+    bench.run(remap(True))
+    assert [drive.od.get(0x1C13, k) for k in range(2)] == [1, 0x1A00]
+    assert line.slaves["Y"].input_bytes == 8
