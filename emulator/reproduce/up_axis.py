@@ -35,6 +35,16 @@ Z covers until the cut starts, the workpiece, and the stop. On this model the pu
 (sinc^2(f T / 2) = 0.033 of a step's), so the unshaped ripple stays about 14 nm, far inside
 1 um: t_res is 0 either way and IS only adds to the fade. ``break_even_tol_nm.*`` give the
 tolerance below which the methods pay off (the chapter's own break-even, 4.4).
+
+The published pairs themselves, checked by kinematics alone (any model: Z at v from the cut's
+start on, the ramp 2 sqrt(v/j) = 0.183 s long, the shaper's second half T_d/2 = 54.35 ms later):
+the FF+IS line's 0.55 s puts the cut's start at 0.31 s, 25.8 mm of feed less the ramps' lag
+(7.6 + 2.3 mm), so 16.0 mm before the 20 mm workpiece: 36.0 mm against the published 36.4 mm,
+if the travel ends with the workpiece (with the stop, as here, 45.8 mm). The unshaped pair does
+not close either way: 0.73 s puts the start at 0.49 s and the travel at 53.2 mm (60.8 mm with
+the stop), while the published 43.2 mm puts the start at 0.37 s and the line at 0.61 s. So the
+24.5 % and the 15.7 % cannot both hold at one feed of 5000 mm/min with the same definition of
+travel as the FF+IS pair's; this model is not tuned towards either.
 """
 
 from __future__ import annotations
