@@ -813,7 +813,7 @@ def _finish_csp_cycle(node: DriveNode, o: list[float], dt_ns: int, actuals_cycle
     if window != _FE_OFF:
         fe = node._fe
         fe.window, fe.timeout_s = window, float(node._v_fe_timeout.get()) * 1e-3
-        if fe.step(dt, o[K.O_Q_DEMAND] * cpm, counts / sim._cpm * cpm):
+        if fe.step(dt, o[K.O_FE] * cpm):
             node.fault(_EMCY_FOLLOWING_ERROR, _REGISTER_DEVICE_PROFILE)
     node._publish_values(counts, o[K.O_Q_DEMAND], o[K.O_V_EST], o[K.O_V_DEMAND], o[K.O_FORCE],
                          o[K.O_CURRENT], o[K.O_FE],

@@ -199,7 +199,7 @@ def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarra
             if fe_disabled == fe_disabled and window == fe_disabled:
                 outside, fe_flag = 0.0, 0
             else:
-                if abs(out[K.O_Q_DEMAND] * cpm - counts / sensor_cpm * cpm) > window:
+                if abs(out[K.O_FE] * cpm) > window:  # (0x60F4's error: FollowingErrorMonitor)
                     outside += dt
                 else:
                     outside = 0.0

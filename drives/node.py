@@ -637,7 +637,7 @@ class DriveNode:
             if window != 0xFFFFFFFF:
                 fe = self._fe
                 fe.window, fe.timeout_s = window, float(self._v_fe_timeout.get()) * 1e-3
-                if fe.step(dt, act.position_demand_m * self.cpm, act.position_m * self.cpm):
+                if fe.step(dt, act.following_error_m * self.cpm):
                     self.fault(EmcyCode.FOLLOWING_ERROR, ErrorRegister.DEVICE_PROFILE)
 
     def _react(self) -> None:

@@ -136,7 +136,16 @@ def plan_trapezoid(position: float, velocity: float, target: float, *, max_veloc
 
 
 class FollowingErrorMonitor:
-    """Statusword bit 13 in pp/csp: |demand - actual| > 0x6065 for longer than 0x6066."""
+    """Statusword bit 13 in pp/csp: the following error actual value (0x60F4) outside the window
+    0x6065 for longer than 0x6066 (CiA 402-2, 0x6065: the window lies symmetrically around the
+    position demand value; a position actual value outside it is a following error).
+
+    The error is the drive's own, demand minus feedback at one position-loop sample (what 0x60F4
+    publishes). Not the demand of that sample against the position at the cycle's end: in csp the
+    demand is held over the loop's period while the axis moves on, so at speed that pair differs
+    by a period's travel that no drive counts as error (1 mm at 1 m/s and a 1 ms loop: the book's
+    stage, pmlm.toml, faulted with 0x8611 at its own velocity limit while 0x60F4 read 40 um).
+    """
 
     def __init__(self, window: float, timeout_s: float, *, disabled_value: float | None = None) -> None:
         self.window = window
@@ -146,11 +155,13 @@ class FollowingErrorMonitor:
         self._outside_s = 0.0
         self.following_error = False
 
-    def step(self, dt_s: float, demand_position: float, actual_position: float) -> bool:
+    def step(self, dt_s: float, following_error: float) -> bool:
+        """One cycle of ``dt_s`` whose following error actual value is ``following_error`` (in the
+        window's unit)."""
         if self.disabled_value is not None and self.window == self.disabled_value:
             self._outside_s, self.following_error = 0.0, False
             return False
-        if abs(demand_position - actual_position) > self.window:
+        if abs(following_error) > self.window:
             self._outside_s += dt_s
         else:
             self._outside_s = 0.0

@@ -217,7 +217,7 @@ def _jittery_network(gantry: bool = False) -> dict[str, Any]:
     start_m = {1: GANTRY_START_M["X1"], 2: GANTRY_START_M["X2"], 3: GANTRY_START_M["Y"]} if gantry else {}
     NodeHost(_JitteryMaster(clock, drives, start_m), clock, bus.attach("master")).start()
     clock.advance(0.2)
-    drives[1].od.find(0x6065).set(30)  # counts: drive 2 faults at speed, in some cycle
+    drives[1].od.find(0x6065).set(10)  # counts: drive 2 faults at speed (0x60F4), in some cycle
     clock.advance(0.3 - clock.now())
     return _snapshot(frames, drives)
 

@@ -9,7 +9,10 @@ what the loops need to start braking.
 
 from __future__ import annotations
 
+import asyncio
 import struct
+
+import pytest
 
 from drives.axis_sim import ServoAxisConfig
 from drives.node import DriveConfig
@@ -46,6 +49,44 @@ def test_following_error_beyond_0x6065_for_0x6066_gives_emcy_0x8611() -> None:
     h.drive.od.find(0x607A).set(start + 200_000)  # a 40 mm step
     h.run(0.02)
     _stop_and_check(h, 0x8611)
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-path", "full-path"])
+def test_the_window_judges_the_following_error_actual_value_not_a_cycles_travel(
+        fast: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """CiA 402-2 0x6065/0x60F4: the following error is demand minus feedback at one position-loop
+    sample, as 0x60F4 publishes it. The book's stage (master/machines/pmlm.toml: 1 ms cycle and
+    position loop, 1 mm window) moved at its own velocity limit of 1 m/s: 0x60F4 stays within a
+    few hundred um, while the demand held over the loop's period and the position at the cycle's
+    end lie a cycle's travel (1 mm) apart. Judged on that pair, the drive faulted (0x8611) with
+    the axis following; judged on 0x60F4 the move completes, on the fast and on the full path."""
+    from drives.node import DriveNode
+    from emulator.bench import make_bench
+    from emulator.machine_file import load_machine
+    from master.config import shipped_machine_path
+
+    monkeypatch.setattr(DriveNode, "cyclic_fast_path", fast)
+    bench = make_bench(load_machine(shipped_machine_path("pmlm.toml")))
+    m = bench.master
+    drive = bench.drives["X"]
+    errors: list[int] = []
+    speeds: list[float] = []
+
+    async def session() -> None:
+        await m.boot()
+        await m.enable()
+        await m.home()
+        task = asyncio.ensure_future(m.move({"X": 0.2}))  # at the file's 1 m/s and 20 m/s^2
+        while not task.done():
+            await bench.clock.sleep(0.001)
+            errors.append(abs(drive.od.get(0x60F4)))
+            speeds.append(abs(drive.sim.truth().motor_velocity_m_s))
+        await task
+
+    bench.run(session())
+    assert drive.state is PdsState.OPERATION_ENABLED
+    assert max(speeds) > 0.95  # at the limit: a cycle's travel is 0.95 mm and more
+    assert 0 < max(errors) < 0.5 * drive.od.get(0x6065)  # 0x60F4 within half the window
 
 
 def test_hardware_limit_switch_in_the_direction_of_travel_gives_emcy_0xff01() -> None:

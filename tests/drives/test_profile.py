@@ -210,9 +210,9 @@ def test_target_reached_needs_the_position_window_for_the_window_time() -> None:
 def test_following_error_needs_the_window_exceeded_for_the_timeout() -> None:
     """0x6065 / 0x6066: statusword bit 13 in pp and csp."""
     mon = FollowingErrorMonitor(window=1e-3, timeout_s=0.003)
-    assert not any(mon.step(DT, 0.0, 2e-3) for _ in range(3))
-    assert mon.step(DT, 0.0, 2e-3)
-    assert not mon.step(DT, 0.0, 0.0)
+    assert not any(mon.step(DT, -2e-3) for _ in range(3))
+    assert mon.step(DT, -2e-3)
+    assert not mon.step(DT, 0.0)
 
 
 # --- profile velocity -----------------------------------------------------------------------
