@@ -25,7 +25,7 @@ import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
 
 from emulator.demo import SAMPLE_COUNTER, demo_device
-from fieldbus.can.link import SimCanNetwork
+from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
 from fieldbus.cia301.pdo import configure_pdo
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import WallClock
@@ -47,6 +47,8 @@ class BusRig:
         self._stop: asyncio.Event | None = None
         self.bridge: SocketcandBridge | None = None
         self.net: SimCanNetwork | None = None
+        #: when each SYNC was on the bus (the bus's own record, read on its loop)
+        self.sync_times_s: list[float] = []
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
 
     async def _main(self) -> None:
@@ -66,6 +68,7 @@ class BusRig:
             sync.start()
             self.bridge = SocketcandBridge(net.attach("socketcand"), clock, port=0, **self._bridge_kw)
             net.add_monitor(self.bridge.on_bus_event)
+            net.add_monitor(self._record_sync)
             await self.bridge.start()
         except BaseException as err:
             self._ready.set_exception(err)
@@ -75,6 +78,11 @@ class BusRig:
         sync.stop()
         node.stop()
         await self.bridge.stop()
+
+    def _record_sync(self, event: BusEvent) -> None:
+        msg = event.message
+        if event.kind is BusEventKind.FRAME and msg is not None and msg.arbitration_id == 0x080:
+            self.sync_times_s.append(event.t_s)
 
     def call(self, fn: Callable[[], Any]) -> Any:
         """Run ``fn`` on the bus loop and return its result (the bridge is single-threaded)."""
@@ -258,9 +266,16 @@ def test_frames_of_the_handshake_are_held_in_order_not_dropped() -> None:
             frames = [raw.next_reply() for _ in range(30)]
             assert all(f.startswith("< frame ") for f in frames)
             stamps = [float(f.split()[3]) for f in frames if f.split()[2] == "080"]
-            # SYNC every 10 ms: the held ones cover the hold without a gap, none lost.
+            # SYNC every 10 ms: the held ones cover the hold, none lost. Judged against the SYNCs
+            # the bus carried in that span, not by the gaps between them: a host that stalls the
+            # producer's loop (wall time) makes it skip SYNCs, which no bridge can deliver.
             assert len(stamps) >= 20
-            assert max(b - a for a, b in zip(stamps, stamps[1:], strict=False)) < 3 * SYNC_PERIOD_S
+            assert stamps == sorted(stamps)
+            # (a received frame is stamped at its end, the bus's record at its start: under 1 ms)
+            on_bus = rig.call(lambda: list(rig.sync_times_s))
+            first = next(k for k, t in enumerate(on_bus) if abs(t - stamps[0]) < 1e-3)
+            carried = on_bus[first:first + len(stamps)]
+            assert all(abs(t - st) < 1e-3 for t, st in zip(carried, stamps, strict=True))
             assert rig.bridge is not None and sum(c.frames_dropped for c in rig.bridge.clients) == 0
         finally:
             raw.close()
