@@ -46,8 +46,7 @@ from fieldbus.host import LockstepHost, NodeHost
 from fieldbus.local_bus import LocalBus
 from fieldbus.trace.pcap import EthercatPcapTrace
 from master.config import shipped_machine_path
-from master.learning import default_motion
-from tests.fieldbus.equivalence_scenarios import plant_state
+from tests.fieldbus import equivalence_scenarios as scenarios
 
 NODE_IDS = (1, 2, 3)
 _RPDO = struct.Struct("<HiH")  # 0x6040, 0x607A, 0x60B2 (the drive's default RPDO1)
@@ -279,27 +278,14 @@ def _machine_run(name: str, kind: str, cycle_s: float | None, tmp: Path) -> tupl
     pcap = tmp / "line.pcap"
     traces = [EthercatPcapTrace(pcap)] if kind == "ethercat" else []
     bench = make_bench(config, traces=traces, record_frames=kind == "can")
-    m = bench.master
-
-    async def session() -> Any:
-        await m.boot()
-        await m.enable()
-        await m.home()
-        # the machine's own out-and-back (as servonet demo runs a machine without the gantry's
-        # moves: 40 % of each axis's travel, at a speed its loops follow within their windows)
-        m.follow_setpoints()
-        for move in default_motion(m).moves:
-            await m.move(move.targets_m, v_max=move.v_max)
-        return m.figures()
-
     try:
-        out = bench.run(session())
+        out, plant = scenarios.session(bench, scenarios.default_moves)
     finally:
         for trace in traces:
             trace.close()
     frames = pcap.read_bytes() if kind == "ethercat" else \
         [(t, msg.arbitration_id, bytes(msg.data)) for t, msg in bench.frames]
-    return frames, out, plant_state(bench)
+    return frames, out, plant
 
 
 @pytest.mark.parametrize(("name", "kind", "cycle_s"), MACHINES,

@@ -24,6 +24,7 @@ from master.config import (
     replace_in,
     shipped_machine_path,
 )
+from master.learning import default_motion
 from master.machine import MachineFault
 
 MOVE = {"X1": 0.12, "Y": 0.06}
@@ -67,6 +68,16 @@ def plant_state(bench: Bench) -> dict[str, tuple[float, ...]]:
 async def plain_move(bench: Bench) -> dict[str, Any]:
     await bench.master.move(MOVE)
     return bench.master.figures()
+
+
+async def default_moves(bench: Bench) -> dict[str, Any]:
+    """The machine's own out-and-back (as servonet demo runs a machine without the gantry's
+    moves: 40 % of each axis's travel, at a speed its loops follow within their windows)."""
+    m = bench.master
+    m.follow_setpoints()
+    for move in default_motion(m).moves:
+        await m.move(move.targets_m, v_max=move.v_max)
+    return m.figures()
 
 
 async def remap_while_moving(bench: Bench) -> dict[str, Any]:

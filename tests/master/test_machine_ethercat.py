@@ -268,23 +268,12 @@ def _fin_on(bus: str) -> tuple[Bench, dict[str, Any]]:
     """The fin actuator (master/machines/fin_actuator.toml: cst, two TPDOs: the motor encoder in
     TPDO1, the fin encoder 0x60E4:01 and the torque in TPDO2) on ``bus``, its default motion."""
     from master.config import shipped_machine_path
-    from master.learning import default_motion
+    from tests.fieldbus.equivalence_scenarios import default_moves, session
 
     data = tomllib.loads(shipped_machine_path("fin_actuator.toml").read_text())
     data["bus"] = {"kind": bus, "bitrate": 100_000_000 if bus == "ethercat" else 1_000_000}
     bench = make_bench(parse_config(data, f"fin actuator on {bus}"))
-    m = bench.master
-
-    async def session() -> dict[str, Any]:
-        await m.boot()
-        await m.enable()
-        await m.home()
-        m.follow_setpoints()
-        for move in default_motion(m).moves:
-            await m.move(move.targets_m, v_max=move.v_max)
-        return m.figures()
-
-    return bench, bench.run(session())
+    return bench, session(bench, default_moves)[0]
 
 
 def test_a_second_tpdo_the_master_configures_is_assigned_and_exchanged() -> None:
