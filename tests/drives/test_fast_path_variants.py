@@ -17,6 +17,10 @@ What a seed varies, each a case the steady regime must notice it is not in, or s
   6.2, 0x6040);
 * set-point loss (DriveConfig.setpoint_loss_cycles) and a drive's set-points cut off;
 * the bus: the in-process LocalBus under one LockstepHost, or the bit-exact CAN link.
+
+And faults on the wire: the demo under CAN link faults (frames corrupted and retransmitted, the
+SYNC jittered, a SYNC one drive misses), the EtherCAT gantry with a slave that loses power or
+falls back to SAFE-OP on its watchdog and comes back (the pcap byte for byte).
 """
 
 from __future__ import annotations
@@ -304,4 +308,70 @@ def test_a_shipped_machine_elsewhere_is_the_reference(name: str, kind: str, cycl
     assert new[1] == ref[1]  # the figures
     assert new[2] == ref[2]  # the plant
     assert "fault" not in ref[1]
+    assert compiled_syncs[0] > 500
+
+
+# --- faults on the wire -----------------------------------------------------------------------
+#: CAN link-layer faults (fieldbus.faults, ``servonet demo --fault``) that the drives' cycles see:
+#: TPDOs destroyed and retransmitted (ISO 11898-1 error frames), the SYNC jittered, a SYNC that
+#: one receiver misses (CiA 301 7.2.5: its cycle then ends at its deadline)
+LINK_FAULTS = ("corrupt:id=0x180/0x780,p=0.05", "sync-jitter:jitter=300us", "silent-drop:id=0x080,p=0.03,to=X1")
+
+
+@pytest.mark.parametrize("spec", LINK_FAULTS)
+def test_the_demo_under_a_link_fault_is_the_reference(spec: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                       compiled_syncs: list[int]) -> None:
+    from emulator.gantry_demo import run_gantry_demo
+    from fieldbus.faults.spec import parse_faults
+    from fieldbus.trace.can_trace import CandumpTrace
+
+    runs = []
+    for fast in (False, True):
+        monkeypatch.setattr(DriveNode, "cyclic_fast_path", fast)
+        path = tmp_path / f"{fast}.log"
+        trace = CandumpTrace(path)
+        try:
+            figures = run_gantry_demo(traces=[trace], faults=parse_faults([spec]), fault_seed=1)
+        finally:
+            trace.close()
+        runs.append((path.read_text(), figures))
+    (ref_frames, ref), (frames, new) = runs
+    assert ref_frames.count("\n") > 50_000
+    assert frames == ref_frames  # every frame, error frames included, at its instant
+    assert new == ref
+    assert compiled_syncs[0] > 4000  # (of the fast run's three drives, most of their SYNCs)
+
+
+@pytest.mark.parametrize("fault", ["power-off-Y", "watchdog-X2"])
+def test_the_ethercat_gantry_under_a_slave_fault_is_the_reference(fault: str, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch,
+                                                                   compiled_syncs: list[int]) -> None:
+    """A slave loses power mid-move (the working counter one short, the machine's fault
+    reaction), or one falls back to SAFE-OP on its SM watchdog and the machine is reset once the
+    link brought it back (ETG.1000.6 AL states): the pcap byte for byte, the machine, the plant."""
+    from fieldbus.ethercat.al import AlStatusCode
+    from tests.master.test_machine_ethercat import MOVE, homed_bench
+
+    runs = []
+    for fast in (False, True):
+        monkeypatch.setattr(DriveNode, "cyclic_fast_path", fast)
+        pcap = tmp_path / f"{fast}.pcap"
+        trace = EthercatPcapTrace(pcap)
+        bench = homed_bench(traces=[trace])
+        assert bench.line is not None
+        try:
+            if fault == "power-off-Y":
+                bench.move_with_fault(MOVE, bench.line.slaves["Y"].power_off)
+            else:
+                x2 = bench.line.slaves["X2"]
+                bench.move_with_fault(MOVE, lambda x2=x2: x2.local_error(AlStatusCode.SYNC_MANAGER_WATCHDOG))
+                bench.run(bench.master.reset())
+        finally:
+            trace.close()
+        m = bench.master
+        runs.append((pcap.read_bytes(), m.fault_reason, m.state, scenarios.plant_state(bench),
+                     [d.state for d in bench.drives.values()]))
+    ref, new = runs
+    assert len(ref[0]) > 300_000
+    assert new == ref
     assert compiled_syncs[0] > 500
