@@ -78,8 +78,29 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
             "homing_speed_zero": max(1, round(axis.homing.speed_zero_m_s * cpm)),
             "following_error_window": max(1, round(axis.limits.following_error_window_m * cpm)),
             "max_profile_velocity": round(axis.limits.velocity_m_s * cpm),
+            **_ramp_defaults(axis),
         },
     )
+
+
+#: The drive's ramps in SI (its AxisDefaults in counts are these at 1e6 counts/m): profile
+#: velocity 0x6081, acceleration 0x6083, deceleration 0x6084 (the slow-down ramp of a halt, a
+#: shutdown or a disable), quick stop 0x6085 (the quick stop and the fault reaction)
+_RAMPS_SI = {"profile_velocity": 1.0, "profile_acceleration": 10.0, "profile_deceleration": 10.0,
+             "quick_stop_deceleration": 50.0}
+_U32_MAX = 2**32 - 1
+
+
+def _ramp_defaults(axis: AxisConfig) -> dict[str, int]:
+    """The ramps' objects in the axis's counts: the same speeds and decelerations in m/s and m/s^2
+    whatever its encoder (in counts they were 1000x too slow at the up-axis's 1 nm), the quick
+    stop's from the file if it sets one; each within its UNSIGNED32 (the up-axis's 0x6085 holds
+    at most 4.29 m/s^2)."""
+    cpm = axis.counts_per_m
+    si = dict(_RAMPS_SI)
+    if axis.limits.quick_stop_deceleration_m_s2 is not None:
+        si["quick_stop_deceleration"] = axis.limits.quick_stop_deceleration_m_s2
+    return {name: min(max(1, round(value * cpm)), _U32_MAX) for name, value in si.items()}
 
 
 def build_drives(config: MachineConfig, *, start_positions_m: dict[str, float] | None = None,

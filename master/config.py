@@ -163,6 +163,11 @@ class LimitsConfig:
     acceleration_m_s2: float = 5.0
     jerk_m_s3: float = 200.0
     following_error_window_m: float = 0.001  # 0x6065
+    #: 0x6085, the quick-stop ramp (a quick stop, and the fault reaction 0x605E = 2). The drive's
+    #: own default, 50e6 counts/s^2, is 50 m/s^2 only at 1e6 counts/m; a finer encoder made it a
+    #: crawl (the up-axis's 1 nm counts: 0.05 m/s^2, 1.7 s and 69 mm to stop from 83 mm/s).
+    #: None: 50 m/s^2, or the most 0x6085's UNSIGNED32 counts can hold.
+    quick_stop_deceleration_m_s2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -622,7 +627,14 @@ def _parse_limits(t: _Table, counts_per_m: float) -> LimitsConfig:
         jerk_m_s3=t.number("jerk_m_s3", d.jerk_m_s3, positive=True),
         following_error_window_m=t.number("following_error_window_m", d.following_error_window_m,
                                           positive=True),
+        quick_stop_deceleration_m_s2=(t.number("quick_stop_deceleration_m_s2", None, positive=True)
+                                      if t.has("quick_stop_deceleration_m_s2")
+                                      else t.optional_number("quick_stop_deceleration_m_s2")),
     )
+    qs = limits.quick_stop_deceleration_m_s2
+    if qs is not None and round(qs * counts_per_m) > 2**32 - 1:
+        raise t.error("quick_stop_deceleration_m_s2", f"{_fmt(qs)} m/s^2 is {qs * counts_per_m:.0f} counts/s^2, "
+                      "beyond the UNSIGNED32 of 0x6085")
     t.finish()
     return limits
 
