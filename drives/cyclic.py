@@ -248,7 +248,7 @@ class CompiledSync(RebuiltOnUnpickle):
         self.call = functools.partial(
             CK.csp_sync, node.image.values, self.ints, self.floats, sim._x, sim._rng,
             sim._pp, sim._pd, sim._cmd, sim._out, sim._no_trace, self.rx_map, self.tx, self.tx_map,
-            float(node.cpm), float(node._n_per_mille), float(node._rated_current_a), sim._cpm,
+            float(node.cpm), float(node._n_per_mille), float(node._rated_current_a),
             sim._cpm_load, sim._i2t_budget)
 
     def _rebuild(self) -> None:

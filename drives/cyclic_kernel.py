@@ -129,7 +129,7 @@ def _decode(rx: bytes, row: np.ndarray) -> int:
 def csp_sync(img: np.ndarray, ints: np.ndarray, floats: np.ndarray, x: np.ndarray, rng: np.ndarray,
              pp: np.ndarray, pd: np.ndarray, cmd: np.ndarray, out: np.ndarray, trace: np.ndarray,
              rx_map: np.ndarray, tx: np.ndarray, tx_map: np.ndarray, cpm: float,
-             n_per_mille: float, rated_a: float, sensor_cpm: float, load_cpm: float,
+             n_per_mille: float, rated_a: float, load_cpm: float,
              i2t_budget: float,
              n_steps: int, rx: bytes, rx_present: int, now_ns: int, t_ns: int, dt_ns: int,
              step_ns: int, sw_base: int, fe_on: bool, position_offset: float, interp_s: float,
