@@ -183,18 +183,17 @@ class GantryMember(ServoAxisSim):
             self.machine._place_member(self.index, position_m, velocity_m_s)
 
     def advance(self, cycle_s: float, command: AxisCommand) -> Actuals:
-        raise self._advanced_by_machine()
+        raise self._advanced_by_machine("advance")
 
     def advance_loaded(self, cycle_s: float) -> float:
-        raise self._advanced_by_machine()
-
-    def _advanced_by_machine(self) -> RuntimeError:
-        return RuntimeError(f"member {self.name} is advanced by its machine: "
-                            f"{type(self.machine).__name__}.advance(cycle_s, commands)")
+        raise self._advanced_by_machine("advance")
 
     def advance_traced(self, cycle_s: float, command: AxisCommand) -> tuple[Actuals, np.ndarray]:
-        raise RuntimeError(f"member {self.name} is advanced by its machine: "
-                           f"{type(self.machine).__name__}.advance_traced(cycle_s, commands)")
+        raise self._advanced_by_machine("advance_traced")
+
+    def _advanced_by_machine(self, method: str) -> RuntimeError:
+        return RuntimeError(f"member {self.name} is advanced by its machine: "
+                            f"{type(self.machine).__name__}.{method}(cycle_s, commands)")
 
     def set_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> None:
         """Replace this axis's load effects (in the machine's arrays); the state is kept."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 
 from drives.axis_sim import ServoAxisConfig
+from drives.cia402.objects import AxisDefaults
 from drives.machine_sim import ArmSim, GantryMember, GantryParams, GantrySim
 from drives.node import DriveConfig, DriveNode, MachineLink
 from drives.plant.sensors import SensorConfig
@@ -83,21 +84,23 @@ def drive_config(axis: AxisConfig, cycle_s: float, *, start_position_m: float = 
     )
 
 
-#: The drive's ramps in SI (its AxisDefaults in counts are these at 1e6 counts/m): profile
-#: velocity 0x6081, acceleration 0x6083, deceleration 0x6084 (the slow-down ramp of a halt, a
-#: shutdown or a disable), quick stop 0x6085 (the quick stop and the fault reaction)
-_RAMPS_SI = {"profile_velocity": 1.0, "profile_acceleration": 10.0, "profile_deceleration": 10.0,
-             "quick_stop_deceleration": 50.0}
+#: The drive's ramps: profile velocity 0x6081, acceleration 0x6083, deceleration 0x6084 (the
+#: slow-down ramp of a halt, a shutdown or a disable), quick stop 0x6085 (the quick stop and the
+#: fault reaction). Its defaults (drives.cia402.objects.AxisDefaults) are counts meant at
+#: 1e6 counts/m: 1 m/s, 10 m/s^2, 10 m/s^2, 50 m/s^2.
+_RAMPS = ("profile_velocity", "profile_acceleration", "profile_deceleration", "quick_stop_deceleration")
+_DEFAULTS_COUNTS_PER_M = 1e6
 _U32_MAX = 2**32 - 1
 
 
 def _ramp_defaults(axis: AxisConfig) -> dict[str, int]:
-    """The ramps' objects in the axis's counts: the same speeds and decelerations in m/s and m/s^2
-    whatever its encoder (in counts they were 1000x too slow at the up-axis's 1 nm), the quick
-    stop's from the file if it sets one; each within its UNSIGNED32 (the up-axis's 0x6085 holds
-    at most 4.29 m/s^2)."""
+    """The ramps' objects in the axis's counts: the drive's default speeds and decelerations in
+    m/s and m/s^2 whatever its encoder (in counts they were 1000x too slow at the up-axis's
+    1 nm), the quick stop's from the file if it sets one; each within its UNSIGNED32 (the
+    up-axis's 0x6085 holds at most 4.29 m/s^2)."""
     cpm = axis.counts_per_m
-    si = dict(_RAMPS_SI)
+    defaults = AxisDefaults()
+    si = {name: getattr(defaults, name) / _DEFAULTS_COUNTS_PER_M for name in _RAMPS}
     if axis.limits.quick_stop_deceleration_m_s2 is not None:
         si["quick_stop_deceleration"] = axis.limits.quick_stop_deceleration_m_s2
     return {name: min(max(1, round(value * cpm)), _U32_MAX) for name, value in si.items()}

@@ -539,9 +539,9 @@ class _Table:
         """Every key not read yet as a number (a table of named values checked elsewhere)."""
         return {name: self.number(name, None) for name in list(self.data) if name not in self.used}
 
-    def optional_number(self, name: str) -> float | None:
+    def optional_number(self, name: str, *, positive: bool = False) -> float | None:
         if self.has(name):
-            return self.number(name, None)
+            return self.number(name, None, positive=positive)
         self._touch(name)
         return None
 
@@ -627,9 +627,7 @@ def _parse_limits(t: _Table, counts_per_m: float) -> LimitsConfig:
         jerk_m_s3=t.number("jerk_m_s3", d.jerk_m_s3, positive=True),
         following_error_window_m=t.number("following_error_window_m", d.following_error_window_m,
                                           positive=True),
-        quick_stop_deceleration_m_s2=(t.number("quick_stop_deceleration_m_s2", None, positive=True)
-                                      if t.has("quick_stop_deceleration_m_s2")
-                                      else t.optional_number("quick_stop_deceleration_m_s2")),
+        quick_stop_deceleration_m_s2=t.optional_number("quick_stop_deceleration_m_s2", positive=True),
     )
     qs = limits.quick_stop_deceleration_m_s2
     if qs is not None and round(qs * counts_per_m) > 2**32 - 1:

@@ -21,6 +21,7 @@ from emulator.build import drive_config
 from emulator.machine_file import load_machine, parse_machine
 from fieldbus.cia402.pds import PdsState
 from master.config import ConfigError, shipped_machine_path
+from master.machine import MachineFault
 
 U32_MAX = 2**32 - 1
 
@@ -89,7 +90,7 @@ def test_the_up_axis_stops_on_its_quick_stop_ramp_when_the_guide_drops_off_the_l
             truth = z.sim.truth()
             speeds.append(truth.motor_velocity_m_s)
             positions.append(truth.motor_position_m)
-        with pytest.raises(Exception, match="GZ"):
+        with pytest.raises(MachineFault, match="GZ"):
             await move
 
     bench.run(session())
