@@ -330,7 +330,7 @@ class Axis:
         if x is None:
             x = self.target_m if self.target_m is not None else self.position_m
             if self.shaper is not None:
-                x = float(self.shaper.step(x))
+                x = self.shaper.step_scalar(float(x))
             self._shaped_this_cycle = x
         return x
 

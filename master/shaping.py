@@ -133,11 +133,21 @@ class CausalShaper:
     def reset(self, value: float | np.ndarray = 0.0) -> None:
         """Refill the history with ``value`` (an axis at rest there)."""
         v = np.asarray(value, dtype=float)
-        self._buffer = np.repeat(v[np.newaxis, ...], self._length, axis=0)
         self._k = 0
+        if v.ndim == 0:
+            # One axis's position, every cycle (at 16 kHz on the up-axis): a list of floats, as
+            # numpy's per-element overhead on a 0-d array is most of a cycle's filtering there.
+            # The same products and sums in the same order, so bit for bit the array's result.
+            self._history: list[float] | None = [float(v)] * self._length
+            self._buffer = np.empty(0)
+            return
+        self._history = None
+        self._buffer = np.repeat(v[np.newaxis, ...], self._length, axis=0)
 
     def step(self, x: float | np.ndarray) -> np.ndarray:
         """Push this cycle's set-point, return the shaped one."""
+        if self._history is not None:
+            return np.asarray(self.step_scalar(float(x)))
         length = self._length
         self._k = (self._k + 1) % length
         self._buffer[self._k] = x
@@ -146,6 +156,21 @@ class CausalShaper:
             y = y + w0 * self._buffer[(self._k - n) % length]
             if w1 != 0.0:
                 y = y + w1 * self._buffer[(self._k - n - 1) % length]
+        return y
+
+    def step_scalar(self, x: float) -> float:
+        """:meth:`step` for a shaper made with a scalar ``initial``: a float in, a float out."""
+        history = self._history
+        if history is None:
+            raise TypeError("step_scalar needs a shaper made with a scalar initial value")
+        length = self._length
+        k = self._k = (self._k + 1) % length
+        history[k] = x
+        y = 0.0
+        for n, w0, w1 in self._taps:
+            y = y + w0 * history[(k - n) % length]
+            if w1 != 0.0:
+                y = y + w1 * history[(k - n - 1) % length]
         return y
 
     def step_setpoint(self, sp: Setpoint) -> Setpoint:

@@ -183,12 +183,21 @@ STATE_PATTERNS: dict[PdsState, tuple[int, int]] = {
 }
 
 
-def state_from_statusword(statusword: int) -> PdsState | None:
-    """The state a statusword shows, or None if it matches no pattern (a master's view)."""
+def _match_state_pattern(statusword: int) -> PdsState | None:
     for state, (mask, value) in STATE_PATTERNS.items():
         if statusword & mask == value:
             return state
     return None
+
+
+#: Every pattern's mask lies within the low seven bits: the first match for each of their 128
+#: values, worked out once (a master asks for every axis's state several times a cycle).
+_STATE_BY_LOW_BITS: tuple[PdsState | None, ...] = tuple(_match_state_pattern(low) for low in range(0x80))
+
+
+def state_from_statusword(statusword: int) -> PdsState | None:
+    """The state a statusword shows, or None if it matches no pattern (a master's view)."""
+    return _STATE_BY_LOW_BITS[statusword & 0x7F]
 
 
 @dataclass(frozen=True)

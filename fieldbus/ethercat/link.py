@@ -196,6 +196,7 @@ class EthercatLink:
         self._outputs_out = False
         #: the cyclic LRD + FRMW + BRD frame and what it was built for (outputs, inputs, DC reference)
         self._inputs_frame: tuple[tuple[int, int, int | None], EthercatFrame] | None = None
+        self._outputs_frame: EthercatFrame | None = None
         self._heartbeat_timer: Timer | None = None
         self._recover_timer: Timer | None = None
 
@@ -620,8 +621,13 @@ class EthercatLink:
         if self._outputs_out:
             self._frame_lost()
         self._outputs_out = True
-        self.bus.send(EthercatFrame([Datagram.logical(Command.LWR, LOGICAL_BASE, bytes(self.master.outputs))]),
-                      self._outputs_back)
+        outputs = self.master.outputs
+        f = self._outputs_frame
+        if f is None or len(f.datagrams[0].data) != len(outputs):
+            f = self._outputs_frame = EthercatFrame([Datagram.logical(Command.LWR, LOGICAL_BASE, len(outputs))])
+        # one frame, this cycle's outputs written into it (as _on_sync's: the bus sends a copy)
+        f.datagrams[0].data[:] = outputs
+        self.bus.send(f, self._outputs_back)
 
     def _frame_lost(self) -> None:
         """A cyclic frame did not come back within a cycle: the first link is down."""

@@ -335,6 +335,15 @@ def test_fault_reset_edge_outside_fault_changes_no_state() -> None:
 # --- statusword -----------------------------------------------------------------------------
 
 
+def test_every_statusword_reads_as_the_table_says() -> None:
+    """CiA 402-2 table "State coding", read by the master for all 65 536 statusword values: the
+    one state whose pattern the word matches (bits 0-3, 5 and 6 count), or none."""
+    for word in range(0x10000):
+        matching = [state for state, pattern in STATUS_PATTERNS.items() if _matches(word, pattern)]
+        assert len(matching) <= 1, (f"{word:016b}", matching)
+        assert state_from_statusword(word) is (matching[0] if matching else None), f"{word:016b}"
+
+
 @pytest.mark.parametrize("state", list(S))
 def test_statusword_state_bits_per_state(state: PdsState) -> None:
     """CiA 402-2 table "State coding"; bit 9 remote and bit 4 voltage enabled are set."""

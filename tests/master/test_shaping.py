@@ -149,3 +149,22 @@ def test_invalid_shaper_parameters_are_refused() -> None:
         zvd_shaper(9.2, 1.0)
     with pytest.raises(ValueError, match="zvdd"):
         make_shaper("zvdd", 9.2)
+
+
+def test_scalar_shaper_is_bit_for_bit_the_array_shaper() -> None:
+    """The per-cycle scalar path (a list of floats) gives exactly what the array path gives, on
+    a drawn sequence through a damped ZVD at a delay that is not whole cycles."""
+    sh = zvd_shaper(F_HZ, ZETA)
+    rng = np.random.default_rng(7)
+    xs = np.cumsum(rng.normal(0.0, 1e-4, 400))
+    scalar = CausalShaper(sh, CYCLE_S, initial=0.01)
+    through_step = CausalShaper(sh, CYCLE_S, initial=0.01)
+    array = CausalShaper(sh, CYCLE_S, initial=np.array([0.01, 0.0]))
+    for x in xs:
+        y = scalar.step_scalar(float(x))
+        assert y == array.step(np.array([x, 0.0]))[0]
+        assert float(through_step.step(x)) == y
+    scalar.reset(0.5)
+    assert scalar.step_scalar(0.5) == 0.5
+    with pytest.raises(TypeError):
+        array.step_scalar(0.0)
