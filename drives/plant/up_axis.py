@@ -223,6 +223,11 @@ class UpAxisMechanics:
         self.x = np.zeros(N_STATE)
         self._u = np.zeros(N_INPUT)
 
+    @property
+    def discrete(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Ad, Bd) of ``x[k+1] = Ad x[k] + Bd u[k]`` at the step (slots ``S_*``, ``U_*``)."""
+        return self._ad, self._bd
+
     def reset(self, y_m: float = 0.0) -> None:
         """At rest, Z at ``y_m`` on the base, the base and the guide relaxed."""
         self.x[:] = 0.0

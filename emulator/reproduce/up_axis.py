@@ -27,6 +27,13 @@ zone ends (the acceleration and deceleration zones left out, 4.3), filtered by t
 Gaussian with a 2 mm cut-off (the long-wave part: form and waviness kept, the roughness the
 filter removes is not modelled); S_p2p and S_std of what is left.
 
+Z's loop on the mechanics (``loop_max_cycle_us``, :func:`loop_poles`): the master's design places
+the file's poles on the rigid 76 kg with one cycle of bus delay; written down on the coupled
+mechanics with the drive's lag and the delays, the loop stays stable only up to a 122 us cycle (at
+125 us a 549 Hz mode grows: above the guide's 80 Hz the motors move the 30 kg Z slide alone, and
+the loop crosses over higher than designed). A machine file at such a cycle is refused before any
+line runs (:func:`check_loop`), naming ``cycle_s``, the poles and the cause.
+
 Productivity (4.3): ``t_total = t_fade + t_res + l_wp / v``: ``t_fade`` until Z's speed stays
 within 2 % of the feed, ``t_res`` the further time until qz stays within 1 um; the travel is what
 Z covers until the cut starts, the workpiece, and the stop. On this model the published 24.5 % /
@@ -55,13 +62,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, signal
 
-from drives.plant.up_axis import UpAxisMechanics, UpAxisParams
+from drives.plant.up_axis import S_Y, U_F, UpAxisMechanics, UpAxisParams
 from emulator.machine_file import load_machine, machine_up_axis
 from emulator.reproduce.rows import Row
 from master.config import AxisConfig, MachineConfig, shipped_machine_path
+from master.controllers.config import design
 from master.controllers.loop import AxisLoop
+from master.controllers.pid import tustin_pid
 from master.shaping import InputShaper, make_shaper
 from master.trajectory import MultiAxisMove
 
@@ -232,20 +241,31 @@ class CurrentLoop:
     first-order lag (the drive's PI, kp = L wc and ki = R wc, cancels the winding's pole) behind
     one current period of compute delay; the force ``Kf i`` mean over each step."""
 
-    def __init__(self, machine: UpAxis) -> None:
+    def __init__(self, machine: UpAxis, cycle_s: float | None = None) -> None:
         from emulator.machine_file import drive_loops
 
         c = machine.axis.controller
         assert c is not None
         self.kf = c.model.current_gain
+        # the file's bandwidth (checked against the file's cycle), sampled at ``cycle_s``
         bw = drive_loops(machine.axis, machine.cycle_s).current_bandwidth_hz
-        h = machine.cycle_s
+        h = machine.cycle_s if cycle_s is None else float(cycle_s)
         wc = 2.0 * math.pi * bw
         self._pole = math.exp(-wc * h)
         # the mean of the first-order response over the step, for a command held over it
         self._mean_gain = 1.0 - (1.0 - self._pole) / (wc * h)
         self.current_a = 0.0
         self._pending_a = 0.0
+
+    @property
+    def pole(self) -> float:
+        """The lag's pole in z: ``current[k+1] = pole current[k] + (1 - pole) target``."""
+        return self._pole
+
+    @property
+    def mean_gain(self) -> float:
+        """The target's share of the step's mean current (the rest is the current's at the start)."""
+        return self._mean_gain
 
     def step(self, command_a: float) -> float:
         """The mean force (N) over the step in which ``command_a`` arrives (it acts a step
@@ -262,6 +282,112 @@ def make_loop(machine: UpAxis) -> AxisLoop:
     c = machine.axis.controller
     assert c is not None
     return AxisLoop(c, machine.cycle_s, ENCODER_M)
+
+
+# ----------------------------------------------------------------------------------------------
+# Z's loop on the machine's mechanics
+# ----------------------------------------------------------------------------------------------
+#: Laws whose loop is the PID of the design alone (the composite's feed-forward acts on the
+#: reference, outside the loop): what :func:`loop_poles` can write down.
+PID_LAWS = ("pid", "composite")
+
+
+def loop_poles(machine: UpAxis, cycle_s: float | None = None) -> np.ndarray | None:
+    """The poles (in z) of Z's closed loop as :func:`model_line` closes it at ``cycle_s``
+    (default the file's), linearised (no current limit, no encoder steps): the coupled mechanics
+    exactly discretised (base, guide and roll, where the design sees one rigid mass), the
+    drive's current loop (:class:`CurrentLoop`: its lag, its step's mean, one current period of
+    compute delay), the bus's cycle between the position's sample and the current it gives, and
+    the Tustin PID designed for that cycle from the file's poles. None for a law that is not
+    the PID's alone (state feedback, sliding mode, a disturbance observer in the loop).
+
+    The design's own check (:func:`master.controllers.config.design`) places the poles on the
+    rigid model with the bus's delay: above the guide's mode the motors move the Z slide
+    without the X slide, so the loop crosses over higher than its poles say, where the drive's
+    lag and the delays take more phase; what is stable there need not be on the mechanics."""
+    h = machine.cycle_s if cycle_s is None else float(cycle_s)
+    c = machine.axis.controller
+    if c is None or c.law not in PID_LAWS or c.observer is not None:
+        return None
+    d = design(c, h)
+    ac, bc, cc, dc = signal.tf2ss(*tustin_pid(d.pid, d.derivative_filter_s, h))
+    ad, bd = UpAxisMechanics(machine.params, h).discrete
+    bf = bd[:, U_F]
+    drive = CurrentLoop(machine, h)
+    g, p, kf = drive.mean_gain, drive.pole, drive.kf
+    # the state: the mechanics, the drive's current, its target (last cycle's command, acting
+    # now), the command it has received for the next step, the PID's own states
+    n, m = ad.shape[0], ac.shape[0]
+    i, target, received, pid = n, n + 1, n + 2, n + 3
+    a = np.zeros((n + 3 + m, n + 3 + m))
+    a[:n, :n] = ad
+    a[:n, target] = bf * kf * g  # the step's mean force: kf (g target + (1 - g) current)
+    a[:n, i] = bf * kf * (1.0 - g)
+    a[i, i], a[i, target] = p, 1.0 - p
+    a[target, received] = 1.0
+    a[received, pid:] = cc[0]  # this cycle's command from this cycle's position (error -y)
+    a[received, S_Y] -= dc[0, 0]
+    a[pid:, pid:] = ac
+    a[pid:, S_Y] -= bc[:, 0]
+    return np.linalg.eigvals(a)
+
+
+def loop_max_cycle_s(machine: UpAxis, *, top_s: float = 1e-3) -> float:
+    """The longest cycle (to 0.1 us) up to which Z's loop (:func:`loop_poles`) stays stable,
+    every cycle shorter than it included (on a grid of 2 % steps from an eighth of the file's
+    cycle); NaN for a law :func:`loop_poles` cannot write down or a loop unstable on the whole
+    grid, ``top_s`` if stable to there."""
+    def stable(h: float) -> bool:
+        poles = loop_poles(machine, h)
+        assert poles is not None
+        return bool(np.max(np.abs(poles)) < 1.0)
+
+    if loop_poles(machine, machine.cycle_s) is None:
+        return math.nan
+    lo = machine.cycle_s / 8.0
+    if not stable(lo):
+        return math.nan
+    hi = lo * 1.02
+    while stable(hi):
+        if hi > top_s:
+            return top_s
+        lo, hi = hi, hi * 1.02
+    while hi - lo > 1e-7:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    return lo
+
+
+def check_loop(machine: UpAxis) -> None:
+    """A clear answer, before any line is run, for a machine file whose Z loop is unstable at its
+    cycle (it would ring up to the current limit, and no line would settle)."""
+    poles = loop_poles(machine)
+    if poles is None:
+        return
+    k = int(np.argmax(np.abs(poles)))
+    radius = float(abs(poles[k]))
+    if radius < 1.0:
+        return
+    h = machine.cycle_s
+    mode_hz = abs(float(np.angle(poles[k]))) / (2.0 * math.pi * h)
+    longest = loop_max_cycle_s(machine)
+    within = f"; it is stable up to a {longest * 1e6:.1f} us cycle" if math.isfinite(longest) else ""
+    guide = machine.params.guide
+    stiff = dataclasses.replace(guide, frequency_hz=50.0 * guide.frequency_hz,
+                                roll_frequency_hz=50.0 * guide.roll_frequency_hz)
+    stiff_poles = loop_poles(machine.with_params(dataclasses.replace(machine.params, guide=stiff)))
+    if stiff_poles is not None and float(np.max(np.abs(stiff_poles))) < 1.0:
+        why = (f" Above the guide's {guide.frequency_hz:g} Hz mode the motors move the "
+               f"{machine.params.z_mass_kg:g} kg Z slide without the {guide.slide_mass_kg:g} kg X "
+               "slide, so the loop crosses over higher than its poles say (with the guide 50x as "
+               "stiff it would be stable);")
+    else:
+        why = " The poles are too fast for this cycle even with the X slide rigid on Z;"
+    raise ValueError(
+        f"cycle_s = {h * 1e6:g} us: {machine.axis.name}'s loop (axes.{machine.axis.name}.controller) "
+        f"is unstable on this machine's mechanics, a {mode_hz:.0f} Hz mode grows by {radius:.4f} a "
+        f"cycle{within}.{why} a shorter cycle_s or slower "
+        f"axes.{machine.axis.name}.controller.poles_1_s")
 
 
 def model_line(machine: UpAxis, v_m_s: float, jerk_m_s3: float, comp: str, *,
@@ -460,11 +586,14 @@ def reproduce_up_axis(config: MachineConfig | None = None, *,
     """Every cell of the grid, the productivity line, the mode; with ``bus`` also the 5000 mm/min,
     50 m/s^3 line over the EtherCAT-like bus at 16 kHz."""
     machine = up_axis(config)
+    check_loop(machine)
     lines: dict[str, Line] = {}
     profiles: dict[str, Profile] = {}
     emulated: dict[str, tuple[float, str, str]] = {}
     emulated["mode_hz"] = (tap_mode_hz(machine), "Hz", "")
     emulated["cycle_hz"] = (1.0 / machine.cycle_s, "Hz", "")
+    emulated["loop_max_cycle_us"] = (loop_max_cycle_s(machine) * 1e6, "us",
+                                     f"Z's loop on the mechanics; {machine.cycle_s * 1e6:g} us used")
     # rows hold numbers: the bus as a flag, its kind in the note
     kind = machine.config.bus.kind
     emulated["bus.ethercat"] = (1.0 if kind == "ethercat" else 0.0, "bool", f'[bus] kind = "{kind}"')
