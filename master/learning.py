@@ -87,6 +87,12 @@ SCALING_TOLERANCE = 0.01
 #: The default motion keeps a cst loop's ramp lag (:func:`loop_lag_s`) within this fraction of
 #: the axis's following-error window (trial 1 is unlearned: an I-PD lags by k1/ki x velocity).
 LAG_WINDOW_FRACTION = 0.25
+#: ... and an axis whose drive closes the loop (csp) to a speed at which one cycle's travel is
+#: within this fraction of its window: the master's following error compares the target sent
+#: last cycle with the position now (master/axis.py, "Timing of the following error"), so a
+#: cycle's travel is in it at any speed (pmlm.toml at a 4 ms cycle faulted at 1.18 mm of its
+#: 1 mm window 32 ms into the move at half its velocity limit).
+CYCLE_TRAVEL_WINDOW_FRACTION = 0.5
 #: A table change whose predicted effect is below this many encoder counts (rms over the
 #: record) is not judged by :func:`response_gain`: late in learning the change is at the
 #: count, and the ratio is the quantisation's (pmlm, learning factor 0.5: 0.11, a good table
@@ -583,12 +589,13 @@ def default_motion(machine: MachineController) -> Motion:
     of its travel from where it stands (towards the far end) and back, together, at half its
     velocity limit (the gantry's second carriage follows its first by the scheme); no faster
     than keeps a cst loop's ramp lag within ``LAG_WINDOW_FRACTION`` of its following-error
-    window (the fin's I-PD lags 11 ms x velocity: 0.045 m/s of its 0.25)."""
+    window (the fin's I-PD lags 11 ms x velocity: 0.045 m/s of its 0.25), nor, on an axis whose
+    drive closes the loop, a cycle's travel within ``CYCLE_TRAVEL_WINDOW_FRACTION`` of it."""
     g = machine.gantry
     out: dict[str, float] = {}
     back: dict[str, float] = {}
     v = math.inf
-    lagging = False
+    reason = ""  # what holds the speed below half the lowest velocity limit, if anything
     for name, ax in machine.axes.items():
         if g is not None and name == g.axes[1]:
             continue
@@ -599,7 +606,13 @@ def default_motion(machine: MachineController) -> Motion:
         # towards the end with more room (the larger side always holds 40 % of the travel)
         out[name] = here + 0.4 * travel if hi - here >= here - lo else here - 0.4 * travel
         back[name] = here
-        v = min(v, 0.5 * lim.velocity_m_s)
+        if 0.5 * lim.velocity_m_s < v:
+            v, reason = 0.5 * lim.velocity_m_s, ""
+        window = lim.following_error_window_m
+        if ax.loop is None and v * machine.cycle_s > CYCLE_TRAVEL_WINDOW_FRACTION * window:
+            v = CYCLE_TRAVEL_WINDOW_FRACTION * window / machine.cycle_s
+            reason = (f"where a {machine.cycle_s * 1e3:g} ms cycle's travel is "
+                      f"{CYCLE_TRAVEL_WINDOW_FRACTION:g} of {name}'s following-error window")
         if ax.loop is not None:
             try:
                 lag = loop_lag_s(ax)
@@ -609,9 +622,9 @@ def default_motion(machine: MachineController) -> Motion:
                 lag = 0.0
             if lag > 0.0 and LAG_WINDOW_FRACTION * lim.following_error_window_m / lag < v:
                 v = LAG_WINDOW_FRACTION * lim.following_error_window_m / lag
-                lagging = True
-    speed = (f"{v:.4g} m/s, where the master's loop lags by {LAG_WINDOW_FRACTION:g} of its "
-             "following-error window" if lagging else f"half the lowest velocity limit ({v:g} m/s)")
+                reason = (f"where the master's loop lags by {LAG_WINDOW_FRACTION:g} of its "
+                          "following-error window")
+    speed = f"{v:.4g} m/s, {reason}" if reason else f"half the lowest velocity limit ({v:g} m/s)"
     desc = (f"out and back by 40 % of each axis's travel at {speed}: "
             + ", ".join(f"{n} {back[n]:.4g} -> {out[n]:.4g} m" for n in out))
     return Motion((Move(out, v), Move(back, v)), 0.2, desc)

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import can
+import pytest
 from typer.testing import CliRunner
 
 from cli.app import app
@@ -84,6 +85,31 @@ def test_demo_runs_another_machine_file_with_its_default_motion(tmp_path: Path) 
     assert set(figures["following_error_rms_m"]) == {"X"}
     assert 0.0 < figures["following_error_peak_m"]["X"] < 1e-3
     assert "X1 - X2" not in res.output
+
+
+@pytest.mark.parametrize(("cycle_s", "speed_m_s"), [(0.001, 0.5), (0.004, 0.125)])
+def test_the_default_motion_keeps_a_cycles_travel_inside_the_window(cycle_s: float, speed_m_s: float,
+                                                                    tmp_path: Path) -> None:
+    """The master's following error holds a cycle's travel (master/axis.py: the target sent last
+    cycle against the position now). The stage at its own 1 ms keeps half its velocity limit; at
+    a 4 ms cycle the default motion slows to where a cycle's travel is half its 1 mm window, and
+    runs without the 1.18 mm fault it ended in at half the velocity limit."""
+    machine = tmp_path / "pmlm.toml"
+    text = (MACHINES / "pmlm.toml").read_text()
+    machine.write_text(text.replace("cycle_s = 0.001", f"cycle_s = {cycle_s}"))
+    assert f"cycle_s = {cycle_s}" in machine.read_text()
+    out = tmp_path / "pmlm.json"
+    res = CliRunner().invoke(app, ["demo", "--config", str(machine), "--quiet", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    figures = json.loads(out.read_text())
+    assert "fault" not in figures and figures["homed"] is True
+    assert figures["following_error_peak_m"]["X"] < 1e-3
+    from emulator.bench import make_bench
+    from emulator.machine_file import load_machine
+    from master.learning import default_motion
+
+    motion = default_motion(make_bench(load_machine(machine)).master)
+    assert [move.v_max for move in motion.moves] == [speed_m_s, speed_m_s]
 
 
 def test_a_cst_loop_follows_the_shaped_setpoint_it_is_judged_against(tmp_path: Path) -> None:
