@@ -125,8 +125,12 @@ def _report(name: str, cycle_s: float, periods: list[float], r: dict[str, Any], 
           f"loop work {r['work_us_per_cycle']:.0f} us/cycle")
     if r["fault"]:
         print(f"  stopped early by a FAULT: {r['fault']}")
-    ok = not r["fault"] and r["overruns"] == 0 and p99_wall <= 250
-    print(f"  target (0 overruns, p99 <= 250 us on wall time): {'met' if ok else 'NOT met'}")
+    # issue 13's targets for the default gantry's 1 ms cycle, each judged on its own: the loop's
+    # work under 150 us a cycle, so that the SYNC holds p99 <= 100 us on wall time, no overrun
+    for what, ok in (("0 overruns, no fault", not r["fault"] and r["overruns"] == 0),
+                     ("p99 <= 100 us on wall time", p99_wall <= 100.0),
+                     ("loop work < 150 us/cycle", r["work_us_per_cycle"] < 150.0)):
+        print(f"  target {what}: {'met' if ok else 'NOT met'}")
 
 
 async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
