@@ -103,6 +103,10 @@ def main() -> None:
               f"{best['frames_per_cycle']:>14.1f}{best['fe_rms_x1_um']:>9.1f}um")
     can, ecat = (max(r["rtf"] for r in results[b]) for b in BUSES)
     print(f"EtherCAT / CAN real-time factor: {ecat / can:.2f}")
+    # issue 13's targets for this gantry (best runs): both buses at 20x real time or more, the
+    # EtherCAT-like line no slower than CAN
+    print(f"target 20x real time or more: {'met' if min(can, ecat) >= 20.0 else 'NOT met'}; "
+          f"EtherCAT no slower than CAN: {'met' if ecat >= can else 'NOT met'}")
 
 
 if __name__ == "__main__":
