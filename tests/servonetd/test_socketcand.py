@@ -12,7 +12,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,13 +24,14 @@ import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
 
 from emulator.demo import SAMPLE_COUNTER, demo_device
-from fieldbus.can.link import BusEvent, BusEventKind, SimCanNetwork
+from fieldbus.can.link import SimCanNetwork
 from fieldbus.cia301.pdo import configure_pdo
 from fieldbus.cia301.sync import SyncProducer
 from fieldbus.clock import WallClock
 from fieldbus.host import NodeHost
 from fieldbus.trace.can_trace import fault_marker
 from servonetd.socketcand import SocketcandBridge, format_frame, parse_send
+from tests.python_tools import python_module
 
 NODE_ID = 5
 SYNC_PERIOD_S = 0.01
@@ -40,15 +40,15 @@ SYNC_PERIOD_S = 0.01
 class BusRig:
     """One node (TPDO1 synchronous), a SYNC producer and the bridge, on a loop in a thread."""
 
-    def __init__(self, **bridge_kw: Any) -> None:
+    def __init__(self, *, sync_overflow: int = 0, **bridge_kw: Any) -> None:
+        #: 0x1019 of the SYNC producer and the node: with 2..240 each SYNC carries its counter
+        self.sync_overflow = sync_overflow
         self._bridge_kw = bridge_kw
         self._ready: Future[None] = Future()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self.bridge: SocketcandBridge | None = None
         self.net: SimCanNetwork | None = None
-        #: when each SYNC was on the bus (the bus's own record, read on its loop)
-        self.sync_times_s: list[float] = []
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
 
     async def _main(self) -> None:
@@ -61,14 +61,16 @@ class BusRig:
             device = demo_device(NODE_ID)
             # TPDO1 = 0x2100 sample counter, sent on every SYNC (transmission type 1, CiA 301 7.2.2).
             configure_pdo(device.od, "tpdo", 1, [(SAMPLE_COUNTER, 0, 16)], transmission_type=1)
+            # the node expects what the producer sends (else EMCY 0x8240, CiA 301 7.2.5.2)
+            device.od.find(0x1019).set(self.sync_overflow)
             node = NodeHost(device, clock, net.attach(f"node{NODE_ID}"))
             node.start()
             node.emit(device.boot(clock.now_ns()))
-            sync = NodeHost(SyncProducer(period_s=SYNC_PERIOD_S), clock, net.attach("sync"))
+            sync = NodeHost(SyncProducer(period_s=SYNC_PERIOD_S, overflow=self.sync_overflow), clock,
+                            net.attach("sync"))
             sync.start()
             self.bridge = SocketcandBridge(net.attach("socketcand"), clock, port=0, **self._bridge_kw)
             net.add_monitor(self.bridge.on_bus_event)
-            net.add_monitor(self._record_sync)
             await self.bridge.start()
         except BaseException as err:
             self._ready.set_exception(err)
@@ -78,11 +80,6 @@ class BusRig:
         sync.stop()
         node.stop()
         await self.bridge.stop()
-
-    def _record_sync(self, event: BusEvent) -> None:
-        msg = event.message
-        if event.kind is BusEventKind.FRAME and msg is not None and msg.arbitration_id == 0x080:
-            self.sync_times_s.append(event.t_s)
 
     def call(self, fn: Callable[[], Any]) -> Any:
         """Run ``fn`` on the bus loop and return its result (the bridge is single-threaded)."""
@@ -252,8 +249,10 @@ def test_sdo_request_sent_right_after_connect_is_answered() -> None:
 
 def test_frames_of_the_handshake_are_held_in_order_not_dropped() -> None:
     """Bus frames that come while the ``< ok >`` to ``< rawmode >`` may be unread are held and
-    follow it in order: a listen-only client sees every SYNC (CiA 301 7.2.5) from its first one."""
-    with BusRig(raw_grace_s=0.3) as rig:
+    follow it in order: a listen-only client sees every SYNC (CiA 301 7.2.5) from its first one.
+    Each SYNC carries its counter (0x1019 = 240, CiA 301 7.2.5.2): one lost, held twice or out of
+    order breaks the run of counters, whatever the host's speed did to the frames' times."""
+    with BusRig(raw_grace_s=0.3, sync_overflow=240) as rig:
         raw = RawClient(rig.port)
         try:
             assert raw.next_reply() == "< hi >"
@@ -265,17 +264,13 @@ def test_frames_of_the_handshake_are_held_in_order_not_dropped() -> None:
             assert chunk == "< ok >"
             frames = [raw.next_reply() for _ in range(30)]
             assert all(f.startswith("< frame ") for f in frames)
-            stamps = [float(f.split()[3]) for f in frames if f.split()[2] == "080"]
-            # SYNC every 10 ms: the held ones cover the hold, none lost. Judged against the SYNCs
-            # the bus carried in that span, not by the gaps between them: a host that stalls the
-            # producer's loop (wall time) makes it skip SYNCs, which no bridge can deliver.
-            assert len(stamps) >= 20
+            syncs = [f.split() for f in frames if f.split()[2] == "080"]
+            # SYNC every 10 ms: the held ones cover the hold (0.3 s), none lost
+            assert len(syncs) >= 20
+            stamps = [float(f[3]) for f in syncs]
             assert stamps == sorted(stamps)
-            # (a received frame is stamped at its end, the bus's record at its start: under 1 ms)
-            on_bus = rig.call(lambda: list(rig.sync_times_s))
-            first = next(k for k, t in enumerate(on_bus) if abs(t - stamps[0]) < 1e-3)
-            carried = on_bus[first:first + len(stamps)]
-            assert all(abs(t - st) < 1e-3 for t, st in zip(carried, stamps, strict=True))
+            counters = [int(f[4], 16) for f in syncs]
+            assert all(b == a % 240 + 1 for a, b in zip(counters[:-1], counters[1:], strict=True)), counters
             assert rig.bridge is not None and sum(c.frames_dropped for c in rig.bridge.clients) == 0
         finally:
             raw.close()
@@ -383,8 +378,8 @@ def test_can_logger_subprocess_logs_the_bus(rig: BusRig, tmp_path: Path) -> None
     """``python -m can.logger -i socketcand -c can0 --bus-kwargs host=.. port=..`` logs the bus to a candump file."""
     out = tmp_path / "bus.log"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "can0", "-f", str(out),
-         "--bus-kwargs", "host=127.0.0.1", f"port={rig.port}"],
+        python_module("can.logger", "-i", "socketcand", "-c", "can0", "-f", str(out),
+                      "--bus-kwargs", "host=127.0.0.1", f"port={rig.port}"),
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )
     try:
@@ -400,6 +395,7 @@ def test_can_logger_subprocess_logs_the_bus(rig: BusRig, tmp_path: Path) -> None
         except subprocess.TimeoutExpired:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
+    assert proc.returncode == 0, "can.logger did not stop on its Ctrl-C (its file unclosed)"
     frames = list(can.CanutilsLogReader(out))
     syncs = [m for m in frames if m.arbitration_id == 0x080]
     assert len(syncs) >= 5 and all(m.dlc == 0 for m in syncs)

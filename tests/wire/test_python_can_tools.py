@@ -28,6 +28,8 @@ import can
 import pyte
 import pytest
 
+from tests.python_tools import python_module
+
 pytestmark = pytest.mark.wire
 
 DBC = Path(__file__).resolve().parents[2] / "dbc" / "servonet.dbc"
@@ -110,8 +112,8 @@ def test_can_logger_records_the_drives_answers_in_a_file_python_can_reads(
     """``python -m can.logger -f bus.log``: the file (candump format) holds our request and the
     drive's answer with the device type, read back with python-can's own ``LogReader``."""
     log = tmp_path / "bus.log"
-    logger = subprocess.Popen([sys.executable, "-m", "can.logger", *bus_args(wire_daemon.port),
-                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    logger = subprocess.Popen(python_module("can.logger", *bus_args(wire_daemon.port), "-f", str(log)),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         keep_asking(client, lambda: log.exists() and b"582#" in log.read_bytes().upper())
     finally:
