@@ -620,8 +620,8 @@ def default_motion(machine: MachineController) -> Motion:
                 # a loop the linear model does not take (an observer's: learning refuses it
                 # itself, later): no lag estimate, the motion keeps half the velocity limit
                 lag = 0.0
-            if lag > 0.0 and LAG_WINDOW_FRACTION * lim.following_error_window_m / lag < v:
-                v = LAG_WINDOW_FRACTION * lim.following_error_window_m / lag
+            if lag > 0.0 and LAG_WINDOW_FRACTION * window / lag < v:
+                v = LAG_WINDOW_FRACTION * window / lag
                 reason = (f"where the master's loop lags by {LAG_WINDOW_FRACTION:g} of its "
                           "following-error window")
     speed = f"{v:.4g} m/s, {reason}" if reason else f"half the lowest velocity limit ({v:g} m/s)"

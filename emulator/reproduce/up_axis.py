@@ -292,6 +292,12 @@ def make_loop(machine: UpAxis) -> AxisLoop:
 PID_LAWS = ("pid", "composite")
 
 
+def _pid_loop(machine: UpAxis) -> bool:
+    """Z's law is the PID of the design alone: what :func:`loop_poles` writes down."""
+    c = machine.axis.controller
+    return c is not None and c.law in PID_LAWS and c.observer is None
+
+
 def loop_poles(machine: UpAxis, cycle_s: float | None = None) -> np.ndarray | None:
     """The poles (in z) of Z's closed loop as :func:`model_line` closes it at ``cycle_s``
     (default the file's), linearised (no current limit, no encoder steps): the coupled mechanics
@@ -307,7 +313,7 @@ def loop_poles(machine: UpAxis, cycle_s: float | None = None) -> np.ndarray | No
     lag and the delays take more phase; what is stable there need not be on the mechanics."""
     h = machine.cycle_s if cycle_s is None else float(cycle_s)
     c = machine.axis.controller
-    if c is None or c.law not in PID_LAWS or c.observer is not None:
+    if c is None or not _pid_loop(machine):
         return None
     d = design(c, h)
     ac, bc, cc, dc = signal.tf2ss(*tustin_pid(d.pid, d.derivative_filter_s, h))
@@ -342,7 +348,7 @@ def loop_max_cycle_s(machine: UpAxis, *, top_s: float = 1e-3) -> float:
         assert poles is not None
         return bool(np.max(np.abs(poles)) < 1.0)
 
-    if loop_poles(machine, machine.cycle_s) is None:
+    if not _pid_loop(machine):
         return math.nan
     lo = machine.cycle_s / 8.0
     if not stable(lo):

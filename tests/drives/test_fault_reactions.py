@@ -72,10 +72,7 @@ def test_the_window_judges_the_following_error_actual_value_not_a_cycles_travel(
     errors: list[int] = []
     speeds: list[float] = []
 
-    async def session() -> None:
-        await m.boot()
-        await m.enable()
-        await m.home()
+    async def move() -> None:
         task = asyncio.ensure_future(m.move({"X": 0.2}))  # at the file's 1 m/s and 20 m/s^2
         while not task.done():
             await bench.clock.sleep(0.001)
@@ -83,7 +80,8 @@ def test_the_window_judges_the_following_error_actual_value_not_a_cycles_travel(
             speeds.append(abs(drive.sim.truth().motor_velocity_m_s))
         await task
 
-    bench.run(session())
+    bench.bring_up()
+    bench.run(move())
     assert drive.state is PdsState.OPERATION_ENABLED
     assert max(speeds) > 0.95  # at the limit: a cycle's travel is 0.95 mm and more
     assert 0 < max(errors) < 0.5 * drive.od.get(0x6065)  # 0x60F4 within half the window

@@ -77,9 +77,6 @@ def test_the_up_axis_stops_on_its_quick_stop_ramp_when_the_guide_drops_off_the_l
     positions: list[float] = []
 
     async def session() -> None:
-        await m.boot()
-        await m.enable()
-        await m.home()
         m.follow_setpoints()
         move = asyncio.ensure_future(m.move({"Z": 0.02}, v_max=0.05))
         await bench.clock.sleep(0.2)  # (at its 50 mm/s: the ramp and the shaper's delay past)
@@ -93,6 +90,7 @@ def test_the_up_axis_stops_on_its_quick_stop_ramp_when_the_guide_drops_off_the_l
         with pytest.raises(MachineFault, match="GZ"):
             await move
 
+    bench.bring_up()
     bench.run(session())
     assert max(speeds[:5]) > 0.04  # it was moving at speed when the fault came
     a_qs = z.od.get(0x6085) / z.cpm
