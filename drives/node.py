@@ -67,10 +67,6 @@ if TYPE_CHECKING:
 #: CiA 301 0x1000: device profile 402 in bits 0..15, "servo drive" (2) in bits 16..23.
 DEVICE_TYPE_CIA402_SERVO = 0x00020192
 
-#: How long after an expected SYNC the cycle that ends there is due without it, ns (one
-#: nanosecond: only the order at the very instant changes; see DriveNode.next_deadline_ns).
-SYNC_GRACE_NS = 1
-
 #: Manufacturer-specific EMCY code for a lost SYNC (CiA 402 defines none; 0xFF00.. is ours).
 EMCY_SYNC_LOST = 0xFF03
 
@@ -231,6 +227,9 @@ class DriveNode:
         if self.cycle_ns % self.step_ns:
             raise ValueError(f"node {node_id}: cycle_s {config.cycle_s} is not a whole number of "
                              f"plant steps ({self.sim.plant_step_s} s)")
+        #: How long past its end a cycle that ends where a SYNC is expected waits for it
+        #: (next_deadline_ns): less than a plant step, and at most half a cycle.
+        self.sync_wait_ns = min(self.step_ns, self.cycle_ns // 2)
         self.t_ns = 0
         #: The instant of the frame or deadline being handled (or the last one handled): an
         #: EMCY the drive raises on the way (a fault found in a cycle, a fault reset by the
@@ -420,17 +419,24 @@ class DriveNode:
 
     def next_deadline_ns(self) -> int | None:
         """The end of the current cycle, or the device's next deadline if earlier. A cycle
-        that ends where the next SYNC is expected is due :data:`SYNC_GRACE_NS` after it: a
-        SYNC at that instant runs the cycle itself (``_on_sync``), and the host makes no
-        separate call for it. On a SYNC that does not come, the cycle runs that much later,
-        and the drive runs free on its grid from there as before (a missing SYNC costs no
-        step of the plant, and SYNC loss supervision is the device's own deadline).
+        that ends where the next SYNC is expected (within :attr:`sync_wait_ns` of it) is due
+        that long after its end: a SYNC up to then runs the cycle itself (``_on_sync``), and
+        the host makes no separate call for it. SYNCs that jitter (the daemon's master on wall
+        time wakes microseconds late, a SYNC waits behind a frame on the wire) otherwise came
+        about every other cycle just after the cycle's end: its own deadline ran it and the
+        SYNC only locked, two wake-ups where one does (``tests/drives/test_sync_wait.py``).
+        Either way the same whole cycle runs and the grid locks to the same SYNC. On a SYNC
+        that does not come, the cycle runs that much later, and the drive runs free on its
+        grid from there as before (a missing SYNC costs no step of the plant, and SYNC loss
+        supervision is the device's own deadline).
         """
         if not self._booted:
             return None
         own = self.t_ns + self.cycle_ns
-        if own == self._sync_due_ns:
-            own += SYNC_GRACE_NS
+        due = self._sync_due_ns
+        wait = self.sync_wait_ns
+        if due >= 0 and -wait < due - own < wait:
+            own += wait
         dev = self.device.next_deadline_ns()
         return own if dev is None or own <= dev else dev
 

@@ -1,11 +1,11 @@
 """A SYNC-locked drive's cycle is run by the SYNC (CiA 301 7.2.5), not by a call of its own.
 
 ``DriveNode.next_deadline_ns`` puts the end of a cycle that ends where the next SYNC is
-expected ``SYNC_GRACE_NS`` after it, so the host makes no separate ``process`` call at the
-SYNC instant. These tests hold that this changes nothing a bus or the plant can see: with
-and without the grace, the same frames at the same instants with the same data, and the
+expected ``DriveNode.sync_wait_ns`` after it, so the host makes no separate ``process`` call
+at the SYNC instant. These tests hold that this changes nothing a bus or the plant can see:
+with and without the wait, the same frames at the same instants with the same data, and the
 same plant state, through steady SYNC, a SYNC outage (the drive runs free on its grid) and
-the SYNC's return.
+the SYNC's return. (SYNCs that jitter: ``tests/drives/test_sync_wait.py``.)
 """
 
 from __future__ import annotations
@@ -14,9 +14,7 @@ import math
 import struct
 
 import can
-import pytest
 
-import drives.node as drive_node
 from drives.node import DriveNode
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
 from fieldbus.cia301.service import frame
@@ -55,13 +53,14 @@ class _CspMaster:
         return self.sync.next_deadline_ns()
 
 
-def _run(grace_ns: int, monkeypatch: pytest.MonkeyPatch) -> tuple[list[tuple[int, int, bytes]], list[str], int]:
-    monkeypatch.setattr(drive_node, "SYNC_GRACE_NS", grace_ns)
+def _run(wait: bool) -> tuple[list[tuple[int, int, bytes]], list[str], int]:
     clock = SimClock()
     bus = LocalBus(clock)
     seen: list[tuple[int, int, bytes]] = []
     bus.add_monitor(lambda msg, t_s: seen.append((round(t_s * 1e9), msg.arbitration_id, bytes(msg.data))))
     drive = DriveNode(NODE)
+    if not wait:
+        drive.sync_wait_ns = 0
     calls = [0]
     process = drive.process
 
@@ -91,19 +90,18 @@ def _run(grace_ns: int, monkeypatch: pytest.MonkeyPatch) -> tuple[list[tuple[int
     return seen, states, calls[0]
 
 
-def test_sync_grace_changes_no_frame_and_no_plant_state(monkeypatch: pytest.MonkeyPatch) -> None:
-    frames_plain, states_plain, calls_plain = _run(0, monkeypatch)
-    frames_grace, states_grace, calls_grace = _run(1, monkeypatch)
-    assert frames_grace == frames_plain
-    assert states_grace == states_plain
+def test_sync_wait_changes_no_frame_and_no_plant_state() -> None:
+    frames_plain, states_plain, calls_plain = _run(False)
+    frames_wait, states_wait, calls_wait = _run(True)
+    assert frames_wait == frames_plain
+    assert states_wait == states_plain
     # steady SYNC: no process call of the drive's own (only the outage's cycles and the start)
     assert calls_plain > 250
-    assert calls_grace < 30
+    assert calls_wait < 30
 
 
-def test_free_running_drive_keeps_its_cycle_grid_after_the_sync_stops(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_free_running_drive_keeps_its_cycle_grid_after_the_sync_stops() -> None:
     """With the SYNC gone, whole cycles on the grid of the last SYNC (a missing SYNC costs no step)."""
-    monkeypatch.setattr(drive_node, "SYNC_GRACE_NS", 1)
     clock = SimClock()
     bus = LocalBus(clock)
     drive = DriveNode(NODE)
