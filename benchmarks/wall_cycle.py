@@ -9,9 +9,12 @@ Printed: p50/p99/max of ``|SYNC period - cycle_s|``, twice: on wall time (SYNC t
 the loop sent them, what a trace or an external tool sees) and on the machine's time (the
 emulated drives' and master's clock, which slips over host stalls: see
 ``fieldbus.clock.FrameTimeClock``); the host stalls slipped over (count, total,
-longest); the overruns and late TPDOs of the measured span; and the loop's work per cycle
+longest); the overruns and late TPDOs of the measured span; the loop's work per cycle
 (frame delivery, drive firmware and plant, the master's step; the spin of ``WallClock``
-excluded). ``--stall-probe`` also runs a bare busy loop in a second process for the same
+excluded); and how many drive cycles ran on the drive's own deadline instead of by a SYNC
+(each one timer and wake-up more: a SYNC a little late finds its cycle run already unless the
+drive waits for it, ``DriveNode.sync_wait_ns``; this count does not depend on the host's speed
+the way the work does). ``--stall-probe`` also runs a bare busy loop in a second process for the same
 time, which counts the host's stalls with no emulator at all.
 
 ``--bus virtual`` measures the alternative the daemon does not use: one python-can
@@ -37,6 +40,7 @@ from typing import Any
 
 import can
 
+from drives.node import DriveNode
 from emulator.build import build_drives
 from emulator.machine_file import load_machine, parse_machine
 from fieldbus import host as node_host
@@ -82,6 +86,24 @@ class WorkMeter:
         return timed
 
 
+class OwnDeadlineCycles:
+    """Drive cycles run on the drive's own deadline (``DriveNode.process``) rather than by a SYNC:
+    each is a timer and a wake-up more (``DriveNode.sync_wait_ns``). Counted while ``counting``."""
+
+    def __init__(self) -> None:
+        self.cycles = 0
+        self.counting = False
+
+    def wrap(self, process: Any) -> Any:
+        def counted(node: DriveNode, now_ns: int) -> Any:
+            t_ns = node.t_ns
+            out = process(node, now_ns)
+            if self.counting and node.t_ns != t_ns:
+                self.cycles += 1
+            return out
+        return counted
+
+
 async def _exercise(master: MachineController, duration_s: float, periods: list[float],
                     meter: WorkMeter) -> dict[str, Any]:
     s0 = (master.stats.cycles, master.stats.overruns, master.stats.late_tpdos, meter.total_s)
@@ -106,7 +128,7 @@ def _jitter(cycle_s: float, periods: list[float]) -> tuple[float, float, float, 
     """p50, p99, max of |period - cycle_s| and the mean period, in us."""
     dev = sorted(abs(p - cycle_s) for p in periods)
     if not dev:
-        return (math.nan,) * 4  # type: ignore[return-value]
+        return (math.nan,) * 4
     q = lambda f: dev[min(len(dev) - 1, int(f * len(dev)))] * 1e6  # noqa: E731
     return q(0.5), q(0.99), dev[-1] * 1e6, statistics.fmean(periods) * 1e6
 
@@ -139,6 +161,8 @@ async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
     local_bus.LocalBus.transmit = meter.wrap(local_bus.LocalBus.transmit)  # type: ignore[method-assign]
     node_host.LockstepHost._tick = meter.wrap(node_host.LockstepHost._tick)  # type: ignore[method-assign]
     MachineController._step = meter.wrap(MachineController._step)  # type: ignore[method-assign]
+    own = OwnDeadlineCycles()
+    DriveNode.process = own.wrap(DriveNode.process)  # type: ignore[method-assign]
     daemon = Daemon(config, DaemonOptions(quiet=True, socketcand_port=None, uplink=True,
                                           stall_gap_cycles=stall_gap_cycles))
     periods: list[float] = []
@@ -163,13 +187,18 @@ async def run_local(duration_s: float, stall_gap_cycles: float) -> None:
     mc.max_stall_ns = 0
     t0 = time.perf_counter()
     machine_periods.clear()
+    own.counting = True
     r = await _exercise(daemon.master, duration_s, periods, meter)
+    own.counting = False
     wall_s = time.perf_counter() - t0
     print(f"host stalls slipped over by the machine: {mc.stalls - s0[0]}, "
           f"{(mc.slip_ns - s0[1]) / 1e6:.1f} ms in all ({100 * (mc.slip_ns - s0[1]) / 1e9 / wall_s:.2f} % of "
           f"the time), longest {mc.max_stall_s * 1e3:.1f} ms")
     _report("daemon wiring (LocalBus + LockstepHost, uplink to python-can virtual)", config.cycle_s,
             periods, r, wall_s, machine_periods)
+    n_drives = len(config.axes)
+    print(f"  drive cycles on their own deadline, not run by a SYNC: {own.cycles} of "
+          f"{n_drives * r['cycles']} ({n_drives} drives)")
     await daemon.stop()
 
 
