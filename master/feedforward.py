@@ -238,6 +238,8 @@ class FeedForward:
         self.v_eps_m_s = config.friction_v_eps_m_s
         effects: tuple[LoadForceModel, ...] = config.effects
         self.viscous = tuple(e for e in effects if isinstance(e, ViscousFriction))
+        self._damping_of: tuple[ViscousFriction, ...] | None = None
+        self._damping = 0.0
         self.dry = tuple(e for e in effects if isinstance(e, DRY_FRICTION))
         self.cogs = tuple(e for e in effects if isinstance(e, Cogging))
         self.loads = tuple(e for e in effects if isinstance(e, LOAD))
@@ -264,7 +266,11 @@ class FeedForward:
     @property
     def damping_n_s_m(self) -> float:
         """D of the velocity term: the model's viscous friction."""
-        return float(sum(e.fv_n_s_m for e in self.viscous))
+        viscous = self.viscous
+        if viscous is not self._damping_of:  # (the effects are frozen: summed once per tuple)
+            self._damping = float(sum(e.fv_n_s_m for e in viscous))
+            self._damping_of = viscous
+        return self._damping
 
     def forces(self, x_d: Value, v_d: Value, a_d: Value, t: Value = 0.0) -> FeedForwardForces:
         """Every term at the desired position (m), velocity (m/s), acceleration (m/s^2)."""
@@ -297,6 +303,10 @@ class FeedForward:
         """:meth:`forces` at one instant (floats), as every cycle of every axis asks: the same
         terms in the same order, without the arrays (bit-identical: IEEE arithmetic either way,
         the transcendental functions numpy's in both; ``tests/master/test_feedforward.py``)."""
+        return FeedForwardForces(*self._terms_at(x, v, a, t))
+
+    def _terms_at(self, x: float, v: float, a: float, t: Value) -> tuple[float, float, float, float, float]:
+        """:meth:`_forces_at`'s five terms, in :class:`FeedForwardForces`' order."""
         c, on = self.config, self.terms
         vel = c.velocity_gain * self.damping_n_s_m * v + 0.0 if on.velocity else 0.0
         acc = c.acceleration_gain * self.mass_kg * a + 0.0 if on.acceleration else 0.0
@@ -307,7 +317,8 @@ class FeedForward:
             raw: Value = 0.0
             for dry in self.dry:
                 raw = raw + dry.force(x, v, t)
-            fric = c.friction_gain * raw * smooth_sign_weight(v, self.v_eps_m_s)
+            # smooth_sign_weight on a float: abs() is np.abs's value, the tanh numpy's
+            fric = c.friction_gain * raw * np.tanh(abs(v) / self.v_eps_m_s)
         if on.cogging and self.cogs:
             ripple: Value = 0.0
             for cogging in self.cogs:
@@ -318,10 +329,14 @@ class FeedForward:
             for term in self.loads:
                 loads = loads + term.force(x, v, t)
             load = c.load_gain * loads
-        return FeedForwardForces(float(vel), float(acc), float(fric), float(cog), float(load))
+        return float(vel), float(acc), float(fric), float(cog), float(load)
 
     def force_n(self, x_d: Value, v_d: Value, a_d: Value, t: Value = 0.0) -> Value:
         """The total feed-forward force (N)."""
+        if type(x_d) is float and type(v_d) is float and type(a_d) is float:
+            # FeedForwardForces.total_n's sum, in its order, without the record (every cycle)
+            vel, acc, fric, cog, load = self._terms_at(x_d, v_d, a_d, t)
+            return vel + acc + fric + cog + load
         return self.forces(x_d, v_d, a_d, t).total_n
 
     def command_v(self, x_d: Value, v_d: Value, a_d: Value, gtau_n_v: float,

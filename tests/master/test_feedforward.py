@@ -175,4 +175,9 @@ def test_one_instant_in_floats_is_bit_identical_to_the_array_path() -> None:
             assert type(f) is float
             assert f == g and math.copysign(1.0, f) == math.copysign(1.0, float(g)), (x, v, a)
             compared += 1
+        # the total the RPDO's torque offset is made from: summed without the record, the same
+        total = ff.force_n(float(x), float(v), float(a))
+        reference = ff.forces(np.asarray(x), np.asarray(v), np.asarray(a)).total_n
+        assert type(total) is float and total == reference
+        assert math.copysign(1.0, total) == math.copysign(1.0, float(reference)), (x, v, a)
     assert compared == 5 * len(values)
