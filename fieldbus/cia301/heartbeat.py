@@ -222,6 +222,10 @@ class HeartbeatConsumer(Service):
         self._dirty = True
         # (Service.has_deadline) 0x1016 to be read again, or a node watched
         self.has_deadline = True
+        # The earliest deadline, kept until a monitor's deadline or state changes (here only:
+        # a heartbeat, a timeout, 0x1016): asked after every frame, it changes a few times a second.
+        self._earliest_ns: int | None = None
+        self._earliest_valid = False
         for var in self._entry:
             var.change_hooks.append(self._mark_dirty)
         self._sync_config()
@@ -235,6 +239,7 @@ class HeartbeatConsumer(Service):
         if not self._dirty:
             return
         self._dirty = False
+        self._earliest_valid = False
         raw = tuple(int(v.get()) for v in self._entry if v.subindex)
         if raw == self._config:
             self.has_deadline = bool(self._monitors)
@@ -284,6 +289,7 @@ class HeartbeatConsumer(Service):
         except ValueError:
             return []  # not a state CiA 301 defines: not a heartbeat
         mon.deadline_ns = now_ns + mon.time_ms * _NS_PER_MS
+        self._earliest_valid = False
         if mon.timed_out:
             mon.timed_out = False
             self.events.append(HeartbeatResumed(node_id))
@@ -303,14 +309,19 @@ class HeartbeatConsumer(Service):
         for node_id, mon in self._monitors.items():
             if mon.deadline_ns is not None and not mon.timed_out and now_ns >= mon.deadline_ns:
                 mon.timed_out = True
+                self._earliest_valid = False
                 self.events.append(HeartbeatTimeout(node_id))
         return []
 
     def next_deadline_ns(self) -> int | None:
         if self._dirty:
             self._sync_config()
+        if self._earliest_valid:
+            return self._earliest_ns
         if not self._monitors:
             return None
         deadlines = [m.deadline_ns for m in self._monitors.values()
                      if m.deadline_ns is not None and not m.timed_out]
-        return min(deadlines) if deadlines else None
+        self._earliest_ns = min(deadlines) if deadlines else None
+        self._earliest_valid = True
+        return self._earliest_ns

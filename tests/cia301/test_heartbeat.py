@@ -235,3 +235,38 @@ def test_0x1016_same_node_twice_is_refused_with_0x06040043() -> None:
     # rewriting the entry that holds the node is fine
     od.find(0x1016, 1).write_bytes(consumer_entry(9, 400).to_bytes(4, "little"))
     assert od.get(0x1016, 1) == consumer_entry(9, 400)
+
+
+def test_0x1016_next_deadline_is_the_earliest_running_monitor_through_any_sequence() -> None:
+    """The consumer keeps its earliest deadline between changes (asked after every frame): through
+    heartbeats of three watched nodes (one unwatched), timeouts, resumptions and 0x1016 rewritten
+    (a time changed, a node dropped and added), it is at every step the plain minimum over the
+    monitors that run (CiA 301 7.2.8.3.2.2: last heartbeat + consumer time, none once timed out)."""
+    import random
+
+    od = make_od()
+    for sub, (node, ms) in enumerate(((9, 150), (10, 40), (11, 90)), start=1):
+        od.set(0x1016, sub, consumer_entry(node, ms))
+    cons = HeartbeatConsumer(od)
+    rng = random.Random(5)
+    now = 0
+    checked = 0
+    for _ in range(3000):
+        now += rng.randint(0, 30_000_000)
+        r = rng.random()
+        if r < 0.45:
+            cons.on_frame(hb(rng.choice((9, 10, 11, 12)), rng.choice((0, 4, 5, 127))), now)
+        elif r < 0.9:
+            cons.process(now)
+        elif r < 0.95:
+            try:
+                od.find(0x1016, rng.randint(1, 3)).write_bytes(
+                    consumer_entry(rng.choice((9, 10, 11, 13)), rng.choice((0, 60, 200))).to_bytes(4, "little"))
+            except SdoAbortError:
+                pass  # a node already watched in another entry (0x06040043): nothing changes
+        cons.drain_events()
+        cons._sync_config()
+        plain = [m.deadline_ns for m in cons._monitors.values() if m.deadline_ns is not None and not m.timed_out]
+        assert cons.next_deadline_ns() == (min(plain) if plain else None)
+        checked += bool(plain)
+    assert checked > 1000
