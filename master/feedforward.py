@@ -203,6 +203,8 @@ class SetpointLead:
 
 def smooth_sign_weight(v: Value, v_eps_m_s: float) -> Value:
     """``tanh(|v| / v_eps)``: the factor that turns ``F(v) sign(v)`` into a smooth law."""
+    if type(v) is float:  # (every cycle: abs() is np.abs's value without the array, tanh numpy's)
+        return np.tanh(abs(v) / v_eps_m_s)
     return np.tanh(np.abs(v) / v_eps_m_s)
 
 
@@ -238,8 +240,7 @@ class FeedForward:
         self.v_eps_m_s = config.friction_v_eps_m_s
         effects: tuple[LoadForceModel, ...] = config.effects
         self.viscous = tuple(e for e in effects if isinstance(e, ViscousFriction))
-        self._damping_of: tuple[ViscousFriction, ...] | None = None
-        self._damping = 0.0
+        self._damping_n_s_m = float(sum(e.fv_n_s_m for e in self.viscous))
         self.dry = tuple(e for e in effects if isinstance(e, DRY_FRICTION))
         self.cogs = tuple(e for e in effects if isinstance(e, Cogging))
         self.loads = tuple(e for e in effects if isinstance(e, LOAD))
@@ -266,11 +267,7 @@ class FeedForward:
     @property
     def damping_n_s_m(self) -> float:
         """D of the velocity term: the model's viscous friction."""
-        viscous = self.viscous
-        if viscous is not self._damping_of:  # (the effects are frozen: summed once per tuple)
-            self._damping = float(sum(e.fv_n_s_m for e in viscous))
-            self._damping_of = viscous
-        return self._damping
+        return self._damping_n_s_m  # (the effects are frozen: summed once)
 
     def forces(self, x_d: Value, v_d: Value, a_d: Value, t: Value = 0.0) -> FeedForwardForces:
         """Every term at the desired position (m), velocity (m/s), acceleration (m/s^2)."""
@@ -317,8 +314,7 @@ class FeedForward:
             raw: Value = 0.0
             for dry in self.dry:
                 raw = raw + dry.force(x, v, t)
-            # smooth_sign_weight on a float: abs() is np.abs's value, the tanh numpy's
-            fric = c.friction_gain * raw * np.tanh(abs(v) / self.v_eps_m_s)
+            fric = c.friction_gain * raw * smooth_sign_weight(v, self.v_eps_m_s)
         if on.cogging and self.cogs:
             ripple: Value = 0.0
             for cogging in self.cogs:

@@ -51,10 +51,16 @@ def _radius(m: UpAxis) -> float:
     return float(np.max(np.abs(poles)))
 
 
-def test_the_shipped_loop_is_stable_at_16_khz_with_room() -> None:
+@pytest.fixture(scope="module")
+def shipped_longest_s() -> float:
+    """The shipped file's longest stable cycle (a search over ~160 loops: found once)."""
+    return loop_max_cycle_s(up_axis())
+
+
+def test_the_shipped_loop_is_stable_at_16_khz_with_room(shipped_longest_s: float) -> None:
     m = up_axis()
     assert _radius(m) < 1.0
-    longest = loop_max_cycle_s(m)
+    longest = shipped_longest_s
     assert 1.5 * m.cycle_s < longest < 4.0 * m.cycle_s  # 122 us: 8 kHz would not do
     assert _radius(_at_cycle(m, round(0.97 * longest, 9))) < 1.0
     assert _radius(_at_cycle(m, round(1.03 * longest, 9))) > 1.0
@@ -75,12 +81,12 @@ def _ringing(m: UpAxis) -> tuple[float, float, float]:
             float(np.fft.rfftfreq(v.size, m.cycle_s)[np.argmax(spectrum)]))
 
 
-def test_the_poles_agree_with_the_simulated_line() -> None:
+def test_the_poles_agree_with_the_simulated_line(shipped_longest_s: float) -> None:
     """Just inside the longest stable cycle the line settles to its feed; just beyond it, the
     mode the poles say grows rings up to the current limit (the line run with the loop's own
     code, a limit cycle near, not on, the linear mode's frequency)."""
     m = up_axis()
-    longest = loop_max_cycle_s(m)
+    longest = shipped_longest_s
     inside, outside = _at_cycle(m, round(0.97 * longest, 9)), _at_cycle(m, round(1.03 * longest, 9))
     dv_in, i_in, _ = _ringing(inside)
     dv_out, i_out, ringing_hz = _ringing(outside)
@@ -94,20 +100,21 @@ def test_the_poles_agree_with_the_simulated_line() -> None:
     assert ringing_hz == pytest.approx(mode_hz, rel=0.05)
 
 
-def test_a_stiffer_guide_keeps_the_loop_stable_to_a_longer_cycle() -> None:
+def test_a_stiffer_guide_keeps_the_loop_stable_to_a_longer_cycle(shipped_longest_s: float) -> None:
     m = up_axis()
-    shipped = loop_max_cycle_s(m)
-    assert loop_max_cycle_s(_with_guide(m, 40.0)) < shipped < loop_max_cycle_s(_with_guide(m, 400.0))
-    assert loop_max_cycle_s(_with_guide(m, 400.0)) > 2.0 * shipped
+    shipped = shipped_longest_s
+    stiff = loop_max_cycle_s(_with_guide(m, 400.0))
+    assert loop_max_cycle_s(_with_guide(m, 40.0)) < shipped < stiff
+    assert stiff > 2.0 * shipped
 
 
-def test_slower_poles_keep_the_loop_stable_to_a_longer_cycle() -> None:
+def test_slower_poles_keep_the_loop_stable_to_a_longer_cycle(shipped_longest_s: float) -> None:
     m = up_axis()
     c = m.axis.controller
     assert c is not None
     slower = dataclasses.replace(c, poles_1_s=tuple(0.7 * p for p in c.poles_1_s))
     slow = dataclasses.replace(m, axis=dataclasses.replace(m.axis, controller=slower))
-    assert loop_max_cycle_s(slow) > 1.3 * loop_max_cycle_s(m)
+    assert loop_max_cycle_s(slow) > 1.3 * shipped_longest_s
 
 
 def test_an_unstable_cycle_gets_a_clear_answer(tmp_path: Path) -> None:
@@ -133,8 +140,8 @@ def test_a_law_it_cannot_write_down_is_left_alone() -> None:
     m = up_axis()
     c = m.axis.controller
     assert c is not None
-    ipd = dataclasses.replace(m, axis=dataclasses.replace(m.axis, controller=dataclasses.replace(
+    state_feedback = dataclasses.replace(m, axis=dataclasses.replace(m.axis, controller=dataclasses.replace(
         c, law="state_feedback")))
-    assert loop_poles(ipd) is None
-    assert math.isnan(loop_max_cycle_s(ipd))
-    check_loop(ipd)
+    assert loop_poles(state_feedback) is None
+    assert math.isnan(loop_max_cycle_s(state_feedback))
+    check_loop(state_feedback)
