@@ -9,7 +9,7 @@ may change with it: the same whole cycle runs either way, and the grid locks to 
 Checked against ``sync_wait_ns = 0`` (every cycle on its own deadline, as before), on every
 TPDO (instant and data), the plant's state, and the drive's clock, over SYNCs jittered by up to
 40 us, one SYNC dropped (the cycle then runs on its own, a step late at most: the plant is the
-same) and one 20 us late.
+same) and one 20 us late, at cycles of 0.5, 1 and 2 ms.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import struct
 
 import can
 import numpy as np
+import pytest
 
 from drives.node import DriveConfig, DriveNode
 from fieldbus.cia301.nmt import NmtCommand, NmtMaster
@@ -30,11 +31,12 @@ US = 1_000
 _RPDO = struct.Struct("<HiH")  # RPDO1: controlword, target position, torque offset
 
 
-def run(wait: bool, jitter_ns: int, syncs: int = 400, seed: int = 3) -> tuple[DriveNode, list, int]:
-    """One csp drive: SYNC every 1 ms (jittered, SYNC 150 dropped), its set-point right after.
+def run(wait: bool, jitter_ns: int, syncs: int = 400, seed: int = 3,
+        cycle_ns: int = MS) -> tuple[DriveNode, list, int]:
+    """One csp drive: SYNC every cycle (jittered, SYNC 150 dropped), its set-point right after.
     Each deadline the drive names is taken in time order before the next frame. Returns the
     drive, its frames (instant, CAN-ID, data) and how many deadlines ran a cycle."""
-    drive = DriveNode(1, DriveConfig(start_position_m=0.02))
+    drive = DriveNode(1, DriveConfig(start_position_m=0.02, cycle_s=cycle_ns / 1e9))
     if not wait:
         drive.sync_wait_ns = 0
     out: list[tuple[int, int, bytes]] = []
@@ -58,20 +60,21 @@ def run(wait: bool, jitter_ns: int, syncs: int = 400, seed: int = 3) -> tuple[Dr
             deadline_cycles += drive.t_ns != t
 
     for k in range(1, syncs + 1):
-        at = k * MS + (20 * US if k == 300 else rng.randint(0, jitter_ns))
+        at = k * cycle_ns + (20 * US if k == 300 else rng.randint(0, jitter_ns))
         until(at)
         if k != 150:
             keep(drive.on_frame(frame(0x080), at), at)
-        x = 0.01 * (1.0 - math.cos(2.0 * math.pi * 2.0 * k * 1e-3))
+        x = 0.01 * (1.0 - math.cos(2.0 * math.pi * 2.0 * k * cycle_ns * 1e-9))
         target = round(0.02 * drive.cpm + x * drive.cpm)
         keep(drive.on_frame(frame(0x201, _RPDO.pack(0x000F, target, 0)), at + 50 * US), at + 50 * US)
-    until((syncs + 2) * MS)
+    until((syncs + 2) * cycle_ns)
     return drive, out, deadline_cycles
 
 
-def test_jittered_syncs_run_the_cycle_and_nothing_the_drive_does_changes() -> None:
-    waits, frames_w, deadline_w = run(wait=True, jitter_ns=40 * US)
-    free, frames_f, deadline_f = run(wait=False, jitter_ns=40 * US)
+@pytest.mark.parametrize("cycle_ns", [MS, MS // 2, 2 * MS])
+def test_jittered_syncs_run_the_cycle_and_nothing_the_drive_does_changes(cycle_ns: int) -> None:
+    waits, frames_w, deadline_w = run(wait=True, jitter_ns=40 * US, cycle_ns=cycle_ns)
+    free, frames_f, deadline_f = run(wait=False, jitter_ns=40 * US, cycle_ns=cycle_ns)
     assert waits.state.name == "OPERATION_ENABLED" and abs(waits.sim.truth().load_position_m - 0.02) > 1e-3
     tpdos = [f for f in frames_w if f[1] == 0x181]
     assert len(tpdos) == 399  # one a SYNC: none for the dropped one
